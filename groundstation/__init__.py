@@ -1,0 +1,1 @@
+"""Ground station: live monitoring, operator commands, tlog recording and post-flight reports."""

@@ -1,0 +1,1 @@
+"""Loop harnesses: SITL demo, hardware-in-the-loop and timing checks."""

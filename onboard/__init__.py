@@ -1,0 +1,1 @@
+"""Onboard companion-computer runtime: LiDAR -> TSDF -> ONNX policy -> MAVLink setpoints."""

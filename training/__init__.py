@@ -1,0 +1,1 @@
+"""Offline training: datasets, CVAE, expert, DAgger, PPO, evaluation and ONNX export."""
