@@ -8,11 +8,11 @@ attitude errors are white, and the whole estimate is delayed by a fixed latency.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
+from sim_bridge.frames import quat_multiply
 from sim_bridge.state import VehicleState
 
 
@@ -43,58 +43,78 @@ class EstimatorConfig:
         return cls(0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0)
 
 
+_BLOCK = 512
+
+
 class Estimator:
-    """Delays and corrupts ground-truth states pushed at a fixed rate."""
+    """Delays and corrupts ground-truth states pushed at a fixed rate.
+
+    Noise is drawn in blocks and the history is a preallocated ring: this runs at the outer-loop rate
+    (250 Hz) inside the simulator's hot loop.
+    """
 
     def __init__(self, config: EstimatorConfig, update_dt_s: float, rng: np.random.Generator) -> None:
         self._cfg = config
         self._dt = update_dt_s
         self._rng = rng
         self._delay_steps = round(config.latency_s / update_dt_s)
-        self._history: deque[VehicleState] = deque(maxlen=self._delay_steps + 1)
+        # Ring of (position 3, velocity 3, quaternion 4) rows.
+        self._ring = np.zeros((self._delay_steps + 1, 10))
+        self._count = 0
         self._pos_err = np.zeros(3)
+        self._pos_decay = math.exp(-update_dt_s / config.position_noise_correlation_s)
+        self._block_index = _BLOCK
+        self._noise = np.zeros((_BLOCK, 12))
         self.latest = VehicleState()
 
     def reset(self, state: VehicleState) -> None:
         """Forgets the history; the estimate starts at ``state`` (no initial error)."""
-        self._history.clear()
+        self._count = 0
         self._pos_err[:] = 0.0
+        row = np.concatenate([state.position_enu_m, state.velocity_enu_m_s, state.quat_enu_flu])
+        self._ring[:] = row
         self.latest = state.copy()
+
+    def _next_noise(self) -> np.ndarray:
+        if self._block_index >= _BLOCK:
+            self._noise = self._rng.standard_normal((_BLOCK, 12))
+            self._block_index = 0
+        row = self._noise[self._block_index]
+        self._block_index += 1
+        return row
 
     def push(self, truth: VehicleState) -> VehicleState:
         """Records the true state at this update and returns the estimate valid now."""
-        self._history.append(truth.copy())
-        delayed = self._history[0]
         cfg = self._cfg
-        est = delayed.copy()
-        est.time_s = truth.time_s
-        if cfg.position_noise_m > 0.0:
-            a = math.exp(-self._dt / cfg.position_noise_correlation_s)
-            self._pos_err = a * self._pos_err + math.sqrt(1.0 - a * a) * cfg.position_noise_m * self._rng.standard_normal(3)
-            est.position_enu_m += self._pos_err
-        if cfg.velocity_noise_m_s > 0.0:
-            est.velocity_enu_m_s += cfg.velocity_noise_m_s * self._rng.standard_normal(3)
+        n = self._ring.shape[0]
+        slot = self._count % n
+        self._ring[slot, 0:3] = truth.position_enu_m
+        self._ring[slot, 3:6] = truth.velocity_enu_m_s
+        self._ring[slot, 6:10] = truth.quat_enu_flu
+        self._count += 1
+        # The oldest row in the ring is `latency` old once the ring has filled.
+        delayed = self._ring[self._count % n] if self._count >= n else self._ring[0]
+        noise = self._next_noise()
+        a = self._pos_decay
+        self._pos_err = a * self._pos_err + math.sqrt(1.0 - a * a) * cfg.position_noise_m * noise[0:3]
+        position = delayed[0:3] + self._pos_err
+        velocity = delayed[3:6] + cfg.velocity_noise_m_s * noise[3:6]
+        q = delayed[6:10]
         if cfg.attitude_noise_rad > 0.0:
-            half = 0.5 * cfg.attitude_noise_rad * self._rng.standard_normal(3)
-            dq = np.array([1.0, half[0], half[1], half[2]])
-            q = _qmul(est.quat_enu_flu, dq)
-            est.quat_enu_flu = q / np.linalg.norm(q)
+            half = 0.5 * cfg.attitude_noise_rad * noise[6:9]
+            q = quat_multiply(q, np.array([1.0, half[0], half[1], half[2]]))
+            q /= np.linalg.norm(q)
+        else:
+            q = q.copy()
         # Rates and specific force come from the IMU, which is not delayed like the fused estimate.
-        est.angular_velocity_flu_rad_s = truth.angular_velocity_flu_rad_s + self.gyro_noise()
-        if cfg.accel_noise_m_s2 > 0.0:
-            est.specific_force_flu_m_s2 = truth.specific_force_flu_m_s2 + cfg.accel_noise_m_s2 * self._rng.standard_normal(3)
-        self.latest = est
-        return est
+        gyro = truth.angular_velocity_flu_rad_s + cfg.gyro_noise_rad_s * noise[9:12]
+        accel = truth.specific_force_flu_m_s2 + cfg.accel_noise_m_s2 * noise[0:3][::-1]
+        self.latest = VehicleState(truth.time_s, position, velocity, q, gyro, accel)
+        return self.latest
 
-    def gyro_noise(self) -> np.ndarray:
-        """Returns one sample of gyro noise (rad/s, FLU)."""
+    def gyro_noise(self, n: int | None = None) -> np.ndarray:
+        """Returns one (3,) sample, or ``n`` samples as (n, 3), of gyro noise (rad/s, FLU)."""
+        shape = (3,) if n is None else (n, 3)
         if self._cfg.gyro_noise_rad_s == 0.0:
-            return np.zeros(3)
-        return self._cfg.gyro_noise_rad_s * self._rng.standard_normal(3)
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+            return np.zeros(shape)
+        return self._cfg.gyro_noise_rad_s * self._rng.standard_normal(shape)

@@ -225,6 +225,38 @@ def allocate(torque: FloatArray, thrust: float, mix: FloatArray) -> FloatArray:
 
 
 @numba.njit(cache=True)
+def rate_loop_step(
+    gyro: FloatArray, rates_sp: FloatArray, thrust: float, prev_gyro: FloatArray, ang_accel: FloatArray,
+    integ: FloatArray, gains: FloatArray, int_lim: FloatArray, mix: FloatArray, dt: float, dgyro_alpha: float,
+    freeze_integrator: bool, motors_out: FloatArray,
+) -> None:
+    """One rate-loop tick: D-term filter, rate PID, allocation; writes ``motors_out`` in place.
+
+    Fused into one compiled call because it runs at the physics rate (1 kHz), where Python overhead
+    per small numpy operation would dominate the simulator's real-time factor.
+    """
+    for i in range(3):
+        ang_accel[i] += dgyro_alpha * ((gyro[i] - prev_gyro[i]) / dt - ang_accel[i])
+        prev_gyro[i] = gyro[i]
+    torque = rate_law(rates_sp, gyro, ang_accel, integ, gains, int_lim, dt, freeze_integrator)
+    motors = allocate(torque, thrust, mix)
+    for i in range(motors.shape[0]):
+        motors_out[i] = motors[i]
+
+
+@numba.njit(cache=True)
+def apply_drag(qvel: FloatArray, qpos: FloatArray, linear_drag: float, angular_drag: float,
+               xfrc_out: FloatArray) -> None:
+    """Writes linear drag (world frame) and rotational damping (body rates rotated to world) into xfrc."""
+    for i in range(3):
+        xfrc_out[i] = -linear_drag * qvel[i]
+    w = -angular_drag * qvel[3:6]
+    r = _qrotate(qpos[3:7].copy(), w)
+    for i in range(3):
+        xfrc_out[3 + i] = r[i]
+
+
+@numba.njit(cache=True)
 def attitude_from_thrust_dir(body_z: FloatArray, yaw: float) -> FloatArray:
     """Returns the attitude whose z axis is ``body_z`` and whose heading is ``yaw`` (ENU, from east)."""
     x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
@@ -373,6 +405,8 @@ class MulticopterController:
         self._prev_vel = np.zeros(3)
         self._vel_deriv = np.zeros(3)
         self.motors = np.zeros(4)
+        self._dgyro_dt = 0.0
+        self._dgyro_alpha = 0.0
         self.refresh_params()
 
     def refresh_params(self) -> None:
@@ -450,16 +484,16 @@ class MulticopterController:
                                      self._rate_max)
 
     def update_rates(self, gyro_flu_rad_s: FloatArray, dt_s: float, landed: bool) -> FloatArray:
-        """Runs the rate loop and the allocator; returns the four motor commands in [0, 1]."""
+        """Runs the rate loop and the allocator; returns the four motor commands in [0, 1] (a live buffer)."""
         if self.mode == MODE_OFF:
             self.motors[:] = 0.0
             return self.motors
-        alpha = dt_s / (dt_s + 1.0 / (2.0 * math.pi * _DGYRO_CUTOFF_HZ))
-        self._ang_accel += alpha * ((gyro_flu_rad_s - self._prev_gyro) / dt_s - self._ang_accel)
-        self._prev_gyro[:] = gyro_flu_rad_s
-        torque = rate_law(self.rates_sp, gyro_flu_rad_s, self._ang_accel, self._rate_integ, self._rate_gains,
-                          self._int_lim, dt_s, landed)
-        self.motors = allocate(torque, self.thrust_norm, self._mix)
+        if dt_s != self._dgyro_dt:
+            self._dgyro_dt = dt_s
+            self._dgyro_alpha = dt_s / (dt_s + 1.0 / (2.0 * math.pi * _DGYRO_CUTOFF_HZ))
+        rate_loop_step(gyro_flu_rad_s, self.rates_sp, self.thrust_norm, self._prev_gyro, self._ang_accel,
+                       self._rate_integ, self._rate_gains, self._int_lim, self._mix, dt_s, self._dgyro_alpha,
+                       landed, self.motors)
         return self.motors
 
 
