@@ -1,0 +1,66 @@
+"""Benchmark: the in-process simulator's real-time factor, with and without the LiDAR, on one core.
+
+Flies the same hover for the same sim time three ways in one run (physics + control only; with the 10 Hz
+OS1-64 ray casting; with ray casting and Ouster packet building) so the ratios do not depend on how fast or
+loaded the machine is. Pinned to one CPU core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+from sim_bridge.lidar import LidarConfig
+from sim_bridge.simulator import SimConfig, Simulator
+
+
+def _realtime_factor(cfg: SimConfig, world: str, seed: int, sim_seconds: float) -> float:
+    sim = Simulator(cfg)
+    sim.reset(world, seed=seed, airborne=True)
+    hover = sim.hover_setpoint()
+    sim.step(hover, duration_s=0.2)  # warm-up (numba, first frame)
+    start = time.perf_counter()
+    steps = round(sim_seconds / 0.02)
+    for _ in range(steps):
+        sim.step(hover, duration_s=0.02)
+        sim.take_lidar_frames()
+    wall = time.perf_counter() - start
+    return steps * 0.02 / wall
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Prints the real-time factors as a table and JSON; returns 0."""
+    p = argparse.ArgumentParser(prog="latentpilot-sim-bench", description=__doc__)
+    p.add_argument("--world", default="room")
+    p.add_argument("--seed", type=int, default=1_100_000)
+    p.add_argument("--sim-seconds", type=float, default=10.0)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: no pinning)")
+    args = p.parse_args(argv)
+    if args.cpu >= 0 and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {args.cpu})
+    variants = {
+        "physics+control": SimConfig(lidar=None),
+        "+ LiDAR rays 10 Hz": SimConfig(lidar=LidarConfig(), emit_lidar_packets=False),
+        "+ LiDAR rays + packets": SimConfig(lidar=LidarConfig(), emit_lidar_packets=True),
+    }
+    results: dict[str, float] = {}
+    for name, cfg in variants.items():
+        runs = [_realtime_factor(cfg, args.world, args.seed, args.sim_seconds) for _ in range(args.repeats)]
+        results[name] = statistics.median(runs)
+    base = results["physics+control"]
+    print(f"world={args.world} seed={args.seed} sim_seconds={args.sim_seconds} repeats={args.repeats} "
+          f"(median), one core")
+    print(f"{'variant':<26}{'real-time factor':>18}{'vs physics only':>18}")
+    for name, rtf in results.items():
+        print(f"{name:<26}{rtf:>17.1f}x{rtf / base:>17.2f}")
+    print(json.dumps({"world": args.world, "realtime_factor": results}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,217 @@
+"""The SITL server: the in-process ``Simulator`` paced to wall-clock time, on the wire as PX4 and an OS1.
+
+MAVLink goes out on PX4 SITL's ports (onboard/API link bound on 14580 sending to 14540, GCS link to 14550),
+LiDAR packets to UDP 7502 as an Ouster sensor sends them, and the sensor metadata JSON is written to a file
+the onboard side reads (a real OS1 serves it over HTTP). Ctrl-C and SIGTERM shut it down cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+
+from sim_bridge.estimator import EstimatorConfig
+from sim_bridge.lidar import LidarConfig, LidarUdpSender
+from sim_bridge.mavlink import MavlinkAutopilot, MavlinkConfig
+from sim_bridge.simulator import SimConfig, Simulator
+from sim_bridge.worlds import WORLD_KINDS
+
+_LOG = logging.getLogger("latentpilot.sim")
+
+
+@dataclass(slots=True)
+class PacingStats:
+    """How well the server kept up with wall-clock time."""
+
+    sim_time_s: float = 0.0
+    wall_time_s: float = 0.0
+    max_lag_s: float = 0.0
+    lag_events: int = 0
+    lidar_packets_sent: int = 0
+    extra: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def realtime_factor(self) -> float:
+        """Returns sim seconds per wall second achieved."""
+        return self.sim_time_s / self.wall_time_s if self.wall_time_s > 0 else 0.0
+
+
+class SitlServer:
+    """Steps a Simulator at ``speed`` x real time and services MAVLink and the LiDAR stream."""
+
+    def __init__(
+        self,
+        sim: Simulator,
+        mavlink: MavlinkAutopilot,
+        lidar_sender: LidarUdpSender | None,
+        speed: float = 1.0,
+        mavlink_period_s: float = 0.002,
+    ) -> None:
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"speed must be a positive number, got {speed}")
+        self.sim = sim
+        self.mavlink = mavlink
+        self.lidar_sender = lidar_sender
+        self.speed = speed
+        self._mavlink_steps = max(1, round(mavlink_period_s / sim.config.physics_dt_s))
+        self._running = False
+        self.stats = PacingStats()
+        if lidar_sender is not None:
+            sim.on_lidar_packets = self._send_lidar
+
+    def _send_lidar(self, packets: list[bytes]) -> None:
+        assert self.lidar_sender is not None
+        for p in packets:
+            self.lidar_sender.send(p)
+        self.stats.lidar_packets_sent += len(packets)
+
+    def stop(self) -> None:
+        """Asks the loop to finish after the current step (safe from a signal handler)."""
+        self._running = False
+
+    def run(self, duration_s: float | None = None) -> PacingStats:
+        """Runs until ``stop()`` or until ``duration_s`` of sim time has passed.
+
+        Falling behind wall-clock (a slow or loaded CPU) is measured, never hidden: the lag is reported and
+        the loop catches up without skipping physics steps.
+        """
+        self._running = True
+        dt = self.sim.config.physics_dt_s
+        wall0 = time.monotonic()
+        sim0 = self.sim.time_s
+        steps = 0
+        self.mavlink.service()
+        while self._running:
+            sim_elapsed = self.sim.time_s - sim0
+            if duration_s is not None and sim_elapsed >= duration_s:
+                break
+            wall_target = wall0 + sim_elapsed / self.speed
+            now = time.monotonic()
+            if now < wall_target:
+                # Sleep in small slices so MAVLink latency stays around a millisecond.
+                time.sleep(min(wall_target - now, 0.002))
+                self.mavlink.service()
+                continue
+            lag = now - wall_target
+            if lag > 0.05:
+                self.stats.lag_events += 1
+            self.stats.max_lag_s = max(self.stats.max_lag_s, lag)
+            self.sim.step()
+            steps += 1
+            if steps % self._mavlink_steps == 0:
+                self.mavlink.service()
+        self.stats.sim_time_s = self.sim.time_s - sim0
+        self.stats.wall_time_s = time.monotonic() - wall0
+        return self.stats
+
+
+def _parse_params(items: list[str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--param expects NAME=VALUE, got {item!r}")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise SystemExit(f"--param {name}: {value!r} is not a number") from None
+    return out
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Returns the command-line parser of ``latentpilot-sim``."""
+    p = argparse.ArgumentParser(
+        prog="latentpilot-sim",
+        description=(
+            "MuJoCo quadrotor SITL that PX4 clients can fly. Takes a world and a seed; emits PX4-style MAVLink "
+            "(onboard link bound on UDP 14580 sending to 14540, GCS link to 14550) and Ouster OS1-64 LEGACY "
+            "LiDAR packets (UDP 7502), and writes the sensor metadata JSON."
+        ),
+    )
+    p.add_argument("--world", default="empty", choices=sorted(WORLD_KINDS), help="world kind (default: empty)")
+    p.add_argument("--seed", type=int, default=0, help="world and noise seed (default: 0)")
+    p.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second (default: 1.0)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many sim seconds")
+    p.add_argument("--host", default="127.0.0.1", help="address the MAVLink and LiDAR traffic goes to")
+    p.add_argument("--onboard-bind-port", type=int, default=14580)
+    p.add_argument("--onboard-port", type=int, default=14540, help="onboard/API link remote port")
+    p.add_argument("--gcs-bind-port", type=int, default=18570)
+    p.add_argument("--gcs-port", type=int, default=14550, help="GCS link remote port")
+    p.add_argument("--lidar-port", type=int, default=7502, help="LiDAR UDP destination port")
+    p.add_argument("--no-lidar", action="store_true", help="run without the LiDAR")
+    p.add_argument("--metadata", type=Path, default=Path("out/os1_metadata.json"),
+                   help="where to write the Ouster sensor metadata JSON")
+    p.add_argument("--onboard-signing-key", type=Path, default=None,
+                   help="32-byte MAVLink 2 signing key file for the onboard link (default: signing off)")
+    p.add_argument("--gcs-signing-key", type=Path, default=None, help="signing key file for the GCS link")
+    p.add_argument("--perfect-estimate", action="store_true", help="report ground truth (no noise, no latency)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="PX4 parameter override at boot, repeatable (e.g. COM_OF_LOSS_T=1.0)")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the SITL server until Ctrl-C, SIGTERM or ``--duration``; returns the exit code."""
+    args = build_arg_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        lidar_cfg = None if args.no_lidar else LidarConfig()
+        sim_cfg = SimConfig(
+            lidar=lidar_cfg,
+            emit_lidar_packets=lidar_cfg is not None,
+            estimator=EstimatorConfig.perfect() if args.perfect_estimate else EstimatorConfig(),
+            param_overrides=_parse_params(args.param),
+        )
+        sim = Simulator(sim_cfg)
+        sim.reset(args.world, seed=args.seed)
+        mav_cfg = MavlinkConfig(
+            host=args.host,
+            onboard_bind_port=args.onboard_bind_port,
+            onboard_remote_port=args.onboard_port,
+            gcs_bind_port=args.gcs_bind_port,
+            gcs_remote_port=args.gcs_port,
+            onboard_signing_key_path=args.onboard_signing_key,
+            gcs_signing_key_path=args.gcs_signing_key,
+        )
+        mavlink = MavlinkAutopilot(sim, mav_cfg)
+    except (ValueError, OSError) as exc:
+        print(f"latentpilot-sim: {exc}", file=sys.stderr)
+        return 2
+    sender = None
+    if sim.lidar is not None:
+        sim.lidar.write_metadata(args.metadata)
+        sender = LidarUdpSender(args.host, args.lidar_port)
+        _LOG.info("LiDAR metadata written to %s; packets to %s:%d", args.metadata, args.host, args.lidar_port)
+    server = SitlServer(sim, mavlink, sender, speed=args.speed)
+
+    def _on_signal(signum: int, _frame: FrameType | None) -> None:
+        _LOG.info("signal %d: shutting down", signum)
+        server.stop()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    _LOG.info("SITL up: world=%s seed=%d speed=%.2fx", args.world, args.seed, args.speed)
+    try:
+        stats = server.run(args.duration)
+    finally:
+        mavlink.close()
+        if sender is not None:
+            sender.close()
+    _LOG.info(
+        "SITL down: %.1f s sim in %.1f s wall (%.2fx), max lag %.3f s, %d LiDAR packets, collisions: %d",
+        stats.sim_time_s, stats.wall_time_s, stats.realtime_factor, stats.max_lag_s, stats.lidar_packets_sent,
+        len(sim.collisions),
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
