@@ -144,8 +144,8 @@ class Simulator:
         self.home_enu_m = spawn.copy()
         self.home_enu_m[2] = 0.0
         self.controller = MulticopterController(cfg.airframe, self.params)
-        self.commander = Commander(self.params)
         self.battery = Battery()
+        self.commander = Commander(self.params, battery=self.battery)
         self.estimator = Estimator(cfg.estimator, cfg.physics_dt_s * cfg.outer_loop_divisor,
                                    np.random.default_rng(rng.integers(2**63)))
         self.true_state = self._read_true_state()

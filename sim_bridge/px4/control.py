@@ -259,14 +259,16 @@ def apply_drag(qvel: FloatArray, qpos: FloatArray, linear_drag: float, angular_d
 @numba.njit(cache=True)
 def attitude_from_thrust_dir(body_z: FloatArray, yaw: float) -> FloatArray:
     """Returns the attitude whose z axis is ``body_z`` and whose heading is ``yaw`` (ENU, from east)."""
-    x_c = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-    y_b = np.cross(body_z, x_c)
-    n = math.sqrt(y_b[0] ** 2 + y_b[1] ** 2 + y_b[2] ** 2)
+    # PX4 ControlMath::bodyzToAttitude: the forward axis stays in the vertical plane of the heading.
+    y_c = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+    x_b = np.cross(y_c, body_z)
+    n = math.sqrt(x_b[0] ** 2 + x_b[1] ** 2 + x_b[2] ** 2)
     if n < 1e-6:
-        y_b = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+        # Thrust axis horizontal and along the heading: any forward axis orthogonal to it will do.
+        x_b = np.array([0.0, 0.0, 1.0])
     else:
-        y_b /= n
-    x_b = np.cross(y_b, body_z)
+        x_b /= n
+    y_b = np.cross(body_z, x_b)
     m00, m01, m02 = x_b[0], y_b[0], body_z[0]
     m10, m11, m12 = x_b[1], y_b[1], body_z[1]
     m20, m21, m22 = x_b[2], y_b[2], body_z[2]
