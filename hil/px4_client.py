@@ -68,6 +68,8 @@ class Px4Client:
         self.tel = Telemetry()
         self.acks: dict[int, int] = {}
         self._boot = time.monotonic()
+        # Set by a harness that owns the autopilot process: returns a reason to give up early (it died).
+        self.abort_reason: Any = None
 
     def close(self) -> None:
         """Closes the socket."""
@@ -125,6 +127,9 @@ class Px4Client:
         """
         deadline = time.monotonic() + timeout_s
         while not predicate():
+            reason = self.abort_reason() if self.abort_reason is not None else None
+            if reason:
+                raise TimeoutError(f"gave up waiting for {what}: {reason}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what} (mode {self.tel.mode})")
             if tick is not None:

@@ -170,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     sitl = start_sitl(args.world, args.seed, extra=["--metadata", str(args.out / "os1_metadata.json")],
                       log_path=args.out / "sitl.log")
     client = Px4Client()
+    client.abort_reason = lambda: f"the SITL exited with code {sitl.returncode}" if sitl.poll() is not None else None
     try:
         report = fly_attitude_demo(client)
     finally:
