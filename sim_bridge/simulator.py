@@ -23,6 +23,7 @@ from sim_bridge.airframe import (
     build_mjcf,
 )
 from sim_bridge.estimator import Estimator, EstimatorConfig
+from sim_bridge.lidar import LidarConfig, SimLidarFrame, SimulatedOusterLidar
 from sim_bridge.px4.battery import Battery
 from sim_bridge.px4.commander import Commander
 from sim_bridge.px4.control import MulticopterController, apply_drag
@@ -56,7 +57,7 @@ class SimConfig:
     outer_loop_divisor: int = 4
     airframe: AirframeConfig = field(default_factory=AirframeConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
-    lidar: object | None = None
+    lidar: LidarConfig | None = None
     emit_lidar_packets: bool = False
     param_overrides: dict[str, float] = field(default_factory=dict)
 
@@ -86,8 +87,7 @@ class Simulator:
         self.world: World | None = None
         self.collisions: list[CollisionEvent] = []
         self.on_lidar_packets: Callable[[list[bytes]], None] | None = None
-        self.lidar = None
-        self._lidar_frames: list[object] = []
+        self.lidar: SimulatedOusterLidar | None = None
 
     # --- episode control ---------------------------------------------------------------------------------
 
@@ -160,14 +160,11 @@ class Simulator:
 
     def _build_lidar(self, rng: np.random.Generator) -> None:
         self.lidar = None
-        self._lidar_frames = []
         if self.config.lidar is None:
             return
-        from sim_bridge.lidar import SimulatedOusterLidar
-
         self.lidar = SimulatedOusterLidar(
             self.model, self.data, self.config.lidar, site_name=LIDAR_SITE, exclude_body=VEHICLE_BODY, rng=rng,
-            emit_packets=self.config.emit_lidar_packets,
+            emit_packets=self.config.emit_lidar_packets, update_kinematics=True,
         )
 
     # --- stepping -----------------------------------------------------------------------------------------
@@ -311,8 +308,8 @@ class Simulator:
         """Returns the four motor commands, 0..1, PX4 motor order."""
         return self.controller.motors.copy()
 
-    def take_lidar_frames(self) -> list[object]:
+    def take_lidar_frames(self) -> list[SimLidarFrame]:
         """Returns and forgets the LiDAR frames completed since the last call."""
         if self.lidar is None:
             return []
-        return list(self.lidar.completed_frames())
+        return self.lidar.completed_frames()

@@ -111,3 +111,24 @@ def test_config_is_validated() -> None:
         SimConfig(physics_dt_s=0.02)
     with pytest.raises(ValueError, match="lift"):
         AirframeConfig(max_thrust_per_rotor_n=1.0)
+
+
+def test_lidar_frames_arrive_at_10_hz_and_see_the_wall() -> None:
+    from sim_bridge.lidar import LidarConfig
+
+    sim = Simulator(SimConfig(lidar=LidarConfig(dropout_prob=0.0), estimator=EstimatorConfig.perfect()))
+    sim.reset("wall_ahead", seed=0, spawn_enu_m=(0.0, 0.0, 1.5), airborne=True)
+    frames = []
+    for _ in range(50):
+        sim.step(sim.hover_setpoint(), duration_s=0.02)
+        frames += sim.take_lidar_frames()
+    # The sensor's first revolution starts on the first 100 ms boundary after boot (t = 0.1 s), and each
+    # takes 100 ms: frames 0..8 are complete at t = 1.0 s.
+    assert len(frames) == 9
+    assert [f.frame_id for f in frames] == list(range(9))
+    assert frames[0].timestamps_ns[0] == 100_000_000
+    r = frames[-1].range_m_destaggered
+    # Nothing is nearer than the wall's face 3 m ahead (the floor is 1.6 m down but the lowest beam,
+    # 22.5 deg below the horizon, meets it 4.2 m out).
+    nearest = float(r[r > 0].min())
+    assert nearest == pytest.approx(WALL_AHEAD_FACE_Y_M, abs=0.08)

@@ -1,0 +1,812 @@
+"""Simulated Ouster OS1 LiDAR for the MuJoCo SITL: rolling-shutter ray casting and real Ouster UDP packets.
+
+The sensor stands in for hardware (DESIGN.md, "LiDAR" wire contract). It serves the sensor metadata JSON an
+OS1 serves, and it streams lidar packets that ``ouster.sdk.core`` decodes exactly as it decodes a real OS1's
+stream. Nothing here is shared with ``onboard/``; the two sides agree only on what the metadata says.
+
+Geometry (ouster-sdk 1.0 ``XYZLut``; ``shared/reference/tsdf_lidar.md`` 3.2). For the staggered pixel
+(row r, measurement column c) the SDK maps a range to the sensor-frame point
+``p(range) = p0[r, c] + range * dir[r, c]``.
+The beam leaves the *beam origin*, ``lidar_origin_to_beam_origin_mm`` (n) off the lidar axis, so
+``p0 = beam_origin - n * dir``, and a surface at distance ``t`` from the beam origin reads ``range = t + n``.
+Rather than re-deriving this from the angles, the simulator evaluates the SDK's own ``XYZLut`` at two ranges
+and recovers ``dir`` and ``p0`` per pixel: whatever the SDK believes, the simulator casts.
+
+``mujoco.mj_multiRay`` takes one ray origin per call, but the 16 columns of a packet have 16 beam origins on
+a 15.8 mm circle. Each packet is therefore cast from the least-squares point ``o_k`` closest to all of its
+pixel lines, and a hit at distance ``t`` is reported as ``range = t + dot(o_k - p0, dir)``, the range whose
+XYZLut point is the hit projected onto the pixel's line. XYZLut(range) then lands within
+``max_origin_error_m`` (about 1.5 mm, computed at start-up) of the simulated hit point.
+
+Timing (rolling shutter). A frame lasts ``1 / rate_hz``; column c is measured at
+``t_frame + c * period / columns``, and these are the column timestamps on the wire (ns of sim time: the
+sensor's clock is the simulator's). Each packet of ``columns_per_packet`` columns is cast with one
+``mj_multiRay`` call once sim time reaches the middle of its columns, at the pose in ``MjData`` then. Its UDP
+payload is released once sim time reaches the end of its last column, when a real sensor puts it on the
+wire. A frame (``SimLidarFrame``) is complete with its last packet.
+
+Intensity channels are synthetic and merely plausible: reflectivity from the geom colour's luminance (0-100,
+the Lambertian scale of Ouster's calibrated reflectivity), signal ~ reflectivity * cos(incidence) / range^2,
+and a constant near-IR ambient level. This project's consumers use only RANGE.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import socket
+import tempfile
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final, Literal
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+import ouster.sdk.core as core
+
+__all__ = [
+    "LidarConfig",
+    "LidarStats",
+    "LidarUdpSender",
+    "SimLidarFrame",
+    "SimulatedOusterLidar",
+    "make_sensor_info",
+    "metadata_json",
+    "write_metadata",
+]
+
+# Column status word of a valid LEGACY column (0xFFFFFFFF); the SDK also treats bit 0 as "valid" for newer
+# profiles, so the same value works for both profiles supported here.
+_STATUS_VALID: Final = 0xFFFFFFFF
+_FRAME_ID_MODULO: Final = 65536
+_NS_PER_S: Final = 1_000_000_000
+# Ouster's lidar modes: (columns, rate) pairs the firmware offers.
+_LIDAR_MODES: Final = {(512, 10), (512, 20), (1024, 10), (1024, 20), (2048, 10), (4096, 5)}
+_BEAM_COUNTS: Final = (16, 32, 64, 128)
+_COLUMNS_PER_PACKET: Final = (1, 2, 4, 8, 16)
+_RANGE_BITS: Final = {"LEGACY": 20, "RNG19_RFL8_SIG16_NIR16": 19}
+# A signal of this many photons comes back from a reflectivity-100 target at 1 m, head on (synthetic scale).
+_SIGNAL_AT_1M: Final = 60000.0
+_NEAR_IR_AMBIENT: Final = 40
+
+UdpProfile = Literal["LEGACY", "RNG19_RFL8_SIG16_NIR16"]
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """Simulated Ouster OS1 parameters (defaults: the thesis's OS1-64, table A.1).
+
+    Attributes:
+        beams: Number of beams (rows of the range image).
+        columns: Columns per frame (measurements per revolution).
+        rate_hz: Frames per second; ``(columns, rate_hz)`` must be an Ouster lidar mode such as 512x10.
+        altitude_max_deg: Elevation of the top beam; beams are spaced uniformly down to ``altitude_min_deg``.
+        altitude_min_deg: Elevation of the bottom beam.
+        azimuth_offsets_deg: Per-beam azimuth offsets, repeated over the beams. The default is the
+            four-beam pattern of the ouster-sdk design values for an OS-1-64 (a real unit's calibration
+            differs slightly); ``(0.0,)`` gives an unstaggered sensor.
+        max_range_m: Farther returns are reported as no return (range 0), as on the real sensor.
+        min_range_m: Nearer returns are reported as range 0 (the window blind zone).
+        range_noise_sigma_m: Standard deviation of the Gaussian range noise (datasheet 1-sigma: 1.5 cm).
+        dropout_prob: Probability that a pixel with a valid return is reported as no return.
+        udp_profile: Lidar UDP profile; LEGACY (no packet header, 12,608-byte packets for 64x16) by default.
+        columns_per_packet: Columns in one UDP packet.
+        udp_port_lidar: Destination port recorded in the metadata (the sender's default too).
+        lidar_origin_to_beam_origin_mm: Distance from the lidar axis to the beam origin; the SDK's value for
+            OS-1 units (15.806 mm).
+        lidar_to_sensor_z_mm: Height of the lidar frame above the sensor frame origin (Ouster: 36.18 mm); the
+            lidar frame is also turned 180 deg about z, so the connector (lidar +x) points to sensor -x.
+        serial_number: Serial number written into the metadata.
+        init_id: Initialization id written into the metadata (and the packets of non-LEGACY profiles).
+        initial_frame_id: Frame id of the first frame; ids then increment and wrap at 65536.
+    """
+
+    beams: int = 64
+    columns: int = 512
+    rate_hz: int = 10
+    altitude_max_deg: float = 22.5
+    altitude_min_deg: float = -22.5
+    azimuth_offsets_deg: tuple[float, ...] = (3.164, 1.055, -1.055, -3.164)
+    max_range_m: float = 120.0
+    min_range_m: float = 0.3
+    range_noise_sigma_m: float = 0.015
+    dropout_prob: float = 0.001
+    udp_profile: UdpProfile = "LEGACY"
+    columns_per_packet: int = 16
+    udp_port_lidar: int = 7502
+    lidar_origin_to_beam_origin_mm: float = 15.806
+    lidar_to_sensor_z_mm: float = 36.18
+    serial_number: int = 992_100_000_064
+    init_id: int = 1
+    initial_frame_id: int = 0
+
+    def __post_init__(self) -> None:
+        """Rejects configurations that no OS1 could have or that the packet format cannot carry."""
+        if self.beams not in _BEAM_COUNTS:
+            raise ValueError(f"beams must be one of {_BEAM_COUNTS}, got {self.beams}")
+        if (self.columns, self.rate_hz) not in _LIDAR_MODES:
+            modes = ", ".join(f"{c}x{r}" for c, r in sorted(_LIDAR_MODES))
+            raise ValueError(f"{self.columns}x{self.rate_hz} is not an Ouster lidar mode ({modes})")
+        if self.columns_per_packet not in _COLUMNS_PER_PACKET:
+            raise ValueError(f"columns_per_packet must be one of {_COLUMNS_PER_PACKET}")
+        if not (-90.0 < self.altitude_min_deg < self.altitude_max_deg < 90.0):
+            raise ValueError("need -90 < altitude_min_deg < altitude_max_deg < 90 (degrees)")
+        if len(self.azimuth_offsets_deg) == 0 or self.beams % len(self.azimuth_offsets_deg) != 0:
+            raise ValueError("azimuth_offsets_deg must be a non-empty pattern whose length divides beams")
+        if any(not math.isfinite(a) or abs(a) >= 45.0 for a in self.azimuth_offsets_deg):
+            raise ValueError("azimuth offsets must be finite and smaller than 45 deg")
+        if self.udp_profile not in _RANGE_BITS:
+            raise ValueError(f"udp_profile must be one of {sorted(_RANGE_BITS)}, got {self.udp_profile!r}")
+        wire_max_m = ((1 << _RANGE_BITS[self.udp_profile]) - 1) / 1000.0
+        if not (0.0 < self.max_range_m <= wire_max_m):
+            raise ValueError(f"max_range_m must be in (0, {wire_max_m}] for {self.udp_profile}")
+        if not (0.0 <= self.min_range_m < self.max_range_m):
+            raise ValueError("need 0 <= min_range_m < max_range_m")
+        if not (math.isfinite(self.range_noise_sigma_m) and self.range_noise_sigma_m >= 0.0):
+            raise ValueError("range_noise_sigma_m must be finite and >= 0")
+        if not (0.0 <= self.dropout_prob < 1.0):
+            raise ValueError("dropout_prob must be in [0, 1)")
+        if not (0 < self.udp_port_lidar < 65536):
+            raise ValueError("udp_port_lidar must be in 1..65535")
+        if not (0.0 <= self.lidar_origin_to_beam_origin_mm < 100.0):
+            raise ValueError("lidar_origin_to_beam_origin_mm must be in [0, 100)")
+        if not math.isfinite(self.lidar_to_sensor_z_mm):
+            raise ValueError("lidar_to_sensor_z_mm must be finite")
+        if not (0 <= self.serial_number < (1 << 40)):
+            raise ValueError("serial_number must fit in 40 bits (the packet header field)")
+        if not (0 <= self.init_id < (1 << 24)):
+            raise ValueError("init_id must fit in 24 bits (the packet header field)")
+        if not (0 <= self.initial_frame_id < _FRAME_ID_MODULO):
+            raise ValueError("initial_frame_id must be in 0..65535")
+
+    @property
+    def lidar_mode(self) -> str:
+        """Ouster lidar mode string, e.g. ``"512x10"``."""
+        return f"{self.columns}x{self.rate_hz}"
+
+    @property
+    def frame_period_ns(self) -> int:
+        """Duration of one revolution in nanoseconds."""
+        return _NS_PER_S // self.rate_hz
+
+    @property
+    def packets_per_frame(self) -> int:
+        """Number of lidar packets per frame."""
+        return self.columns // self.columns_per_packet
+
+    def altitude_angles_deg(self) -> npt.NDArray[np.float64]:
+        """Beam elevations, top beam first, uniformly spaced (thesis table A.1)."""
+        return np.linspace(self.altitude_max_deg, self.altitude_min_deg, self.beams)
+
+    def azimuth_angles_deg(self) -> npt.NDArray[np.float64]:
+        """Per-beam azimuth offsets, the configured pattern tiled over the beams."""
+        reps = self.beams // len(self.azimuth_offsets_deg)
+        return np.tile(np.asarray(self.azimuth_offsets_deg, dtype=np.float64), reps)
+
+
+def make_sensor_info(config: LidarConfig | None = None) -> core.SensorInfo:
+    """Builds the metadata a real OS1 with this configuration would report.
+
+    The result is normalised through its own JSON, so ``core.SensorInfo(metadata_json(info)) == info``.
+
+    Args:
+        config: Sensor configuration; the default OS1-64 in 512x10 when omitted.
+
+    Returns:
+        The sensor metadata (beam angles, transforms, data format and config).
+    """
+    cfg = config if config is not None else LidarConfig()
+    info = core.SensorInfo.from_default(core.LidarMode(cfg.lidar_mode))
+    azimuth_deg = cfg.azimuth_angles_deg()
+    info.format.pixels_per_column = cfg.beams
+    info.format.columns_per_packet = cfg.columns_per_packet
+    info.format.udp_profile_lidar = core.UDPProfileLidar[cfg.udp_profile]
+    # The destagger shift is the integer column equivalent of each beam's azimuth offset, relative to the
+    # beam that trails most; the SDK's OS-1-64 design values follow exactly this rule ({9, 6, 3, 0} at 512).
+    shift = np.rint((azimuth_deg - azimuth_deg.min()) * cfg.columns / 360.0).astype(int)
+    info.format.pixel_shift_by_row = [int(s) for s in shift]
+    info.beam_altitude_angles = [float(a) for a in cfg.altitude_angles_deg()]
+    info.beam_azimuth_angles = [float(a) for a in azimuth_deg]
+    info.lidar_origin_to_beam_origin_mm = cfg.lidar_origin_to_beam_origin_mm
+    beam_to_lidar = np.eye(4)
+    beam_to_lidar[0, 3] = cfg.lidar_origin_to_beam_origin_mm
+    info.beam_to_lidar_transform = beam_to_lidar
+    lidar_to_sensor = np.diag([-1.0, -1.0, 1.0, 1.0])
+    lidar_to_sensor[2, 3] = cfg.lidar_to_sensor_z_mm
+    info.lidar_to_sensor_transform = lidar_to_sensor
+    info.prod_line = f"OS-1-{cfg.beams}"
+    info.sn = cfg.serial_number
+    info.init_id = cfg.init_id
+    info.fw_rev = "v2.5.3"
+    info.image_rev = "sim_bridge.lidar"
+    info.client_version = core.client_version()
+    sensor_config = info.config
+    sensor_config.lidar_mode = core.LidarMode(cfg.lidar_mode)
+    sensor_config.udp_profile_lidar = core.UDPProfileLidar[cfg.udp_profile]
+    sensor_config.columns_per_packet = cfg.columns_per_packet
+    # The parser treats port 0 as "lidar stream off" and drops the profile, so the port must be real.
+    sensor_config.udp_port_lidar = cfg.udp_port_lidar
+    info.config = sensor_config
+    # Parsing our own JSON fills the derived fields exactly as any consumer will see them.
+    return core.SensorInfo(info.to_json_string())
+
+
+def metadata_json(info: core.SensorInfo) -> str:
+    """Returns the metadata JSON (the string an OS1 serves at ``/api/v1/sensor/metadata``)."""
+    return str(info.to_json_string())
+
+
+def write_metadata(path: str | os.PathLike[str], info: core.SensorInfo) -> Path:
+    """Writes the metadata JSON atomically (temporary file in the same folder, then rename).
+
+    Args:
+        path: Destination file.
+        info: Sensor metadata, e.g. from ``make_sensor_info``.
+
+    Returns:
+        The destination path.
+    """
+    dest = Path(path)
+    text = metadata_json(info)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, dest)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    return dest
+
+
+@dataclass(frozen=True)
+class SimLidarFrame:
+    """One finished revolution, for in-process users (training) that skip the packets.
+
+    Attributes:
+        frame_id: Frame id as on the wire (wraps at 65536).
+        timestamps_ns: Column timestamps (columns,), uint64, sim time in ns.
+        range_mm: Range image (beams, columns), uint32 mm, staggered as on the wire (0 = no return).
+        range_m_destaggered: The same ranges destaggered with the metadata's pixel shifts, float32 m.
+        packet_time_ns: Sim time (packets,) at which each packet was cast; the poses below were sampled then.
+        packet_position_enu_m: Sensor-frame origin in the world (ENU) for each packet, (packets, 3).
+        packet_quat_enu_sensor: Sensor attitude (w, x, y, z), sensor -> ENU, for each packet, (packets, 4).
+    """
+
+    frame_id: int
+    timestamps_ns: npt.NDArray[np.uint64]
+    range_mm: npt.NDArray[np.uint32]
+    range_m_destaggered: npt.NDArray[np.float32]
+    packet_time_ns: npt.NDArray[np.int64]
+    packet_position_enu_m: npt.NDArray[np.float64]
+    packet_quat_enu_sensor: npt.NDArray[np.float64]
+
+    @property
+    def position_enu_m_first(self) -> npt.NDArray[np.float64]:
+        """Sensor position when the frame's first packet (first columns) was cast."""
+        return self.packet_position_enu_m[0]
+
+    @property
+    def quat_enu_sensor_first(self) -> npt.NDArray[np.float64]:
+        """Sensor attitude when the frame's first packet was cast."""
+        return self.packet_quat_enu_sensor[0]
+
+    @property
+    def position_enu_m_last(self) -> npt.NDArray[np.float64]:
+        """Sensor position when the frame's last packet (last columns) was cast."""
+        return self.packet_position_enu_m[-1]
+
+    @property
+    def quat_enu_sensor_last(self) -> npt.NDArray[np.float64]:
+        """Sensor attitude when the frame's last packet was cast."""
+        return self.packet_quat_enu_sensor[-1]
+
+
+@dataclass
+class _FrameBuffer:
+    """Arrays of the revolution being cast."""
+
+    index: int
+    start_ns: int
+    timestamps_ns: npt.NDArray[np.uint64]
+    range_mm: npt.NDArray[np.uint32]
+    noise_m: npt.NDArray[np.float32]
+    keep: npt.NDArray[np.bool_]
+    packet_time_ns: npt.NDArray[np.int64]
+    packet_position_enu_m: npt.NDArray[np.float64]
+    packet_quat_enu_sensor: npt.NDArray[np.float64]
+
+
+@dataclass
+class LidarStats:
+    """Counters of a simulated sensor.
+
+    Attributes:
+        packets_cast: Packets ray-cast so far.
+        late_packets: Packets cast after the next packet's trigger time had already passed (caller too slow).
+        frames_completed: Frames finished.
+        frames_skipped: Whole frames skipped because ``advance`` was called more than a frame late.
+        frames_dropped: Finished frames dropped from a full ``completed_frames`` queue (nobody read them).
+        payloads_built: UDP payloads built.
+    """
+
+    packets_cast: int = 0
+    late_packets: int = 0
+    frames_completed: int = 0
+    frames_skipped: int = 0
+    frames_dropped: int = 0
+    payloads_built: int = 0
+
+
+@dataclass
+class _PacketSlot:
+    """Precomputed, pose-independent ray geometry of one packet position in the frame."""
+
+    columns: slice
+    origin_sensor_m: npt.NDArray[np.float64]
+    dirs_sensor: npt.NDArray[np.float64]
+    range_offset_m: npt.NDArray[np.float64]
+    trigger_offset_ns: int
+    release_offset_ns: int
+
+
+class SimulatedOusterLidar:
+    """A spinning Ouster OS1 in a MuJoCo world, mounted on the site ``site_name``.
+
+    The site's frame is the Ouster *sensor* frame (x forward, y left, z up, origin at the base of the sensor).
+    Drive it with ``advance(time_ns)`` after every physics step; see the module docstring for the timing.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        config: LidarConfig | None = None,
+        *,
+        rng: np.random.Generator,
+        site_name: str = "lidar",
+        exclude_body: str | int | None = None,
+        emit_packets: bool = True,
+        update_kinematics: bool = True,
+        on_frame: Callable[[SimLidarFrame], None] | None = None,
+        max_queued_frames: int = 8,
+        geomgroup: npt.ArrayLike | None = None,
+    ) -> None:
+        """Creates the sensor and precomputes its ray geometry from the SDK's XYZ lookup table.
+
+        Args:
+            model: MuJoCo model holding the site.
+            data: MuJoCo data whose kinematics (``site_xpos``, ``geom_xpos``, ...) are cast against.
+            config: Sensor configuration (default OS1-64, 512x10).
+            rng: Random generator for range noise and dropouts (the only randomness here).
+            site_name: Name of the MuJoCo site whose frame is the Ouster sensor frame.
+            exclude_body: Body whose geoms the rays ignore (the vehicle): a name, an id, ``None`` for the body
+                carrying the site, or -1 to exclude nothing. MuJoCo excludes one body only, not its children.
+            emit_packets: Build UDP payloads; training sets False and reads ``completed_frames`` only.
+            update_kinematics: Run ``mj_kinematics`` before each cast (32 times a frame), so rays and pose
+                match ``data.qpos`` at ``time_ns``. Plain ``mj_step`` leaves the kinematics of the step's
+                start (``data.time - timestep``) in ``data``; pass False only if the caller refreshes them.
+            on_frame: Called with each finished frame (in addition to queueing it).
+            max_queued_frames: Bound of the ``completed_frames`` queue; older unread frames are dropped.
+            geomgroup: Optional 6 flags of geom groups to cast against (MuJoCo's ``geomgroup``); default all.
+
+        Raises:
+            ValueError: If the site or the body does not exist or an argument is out of range.
+        """
+        self._model = model
+        self._data = data
+        self.config = config if config is not None else LidarConfig()
+        self._rng = rng
+        self._emit_packets = emit_packets
+        self._update_kinematics = update_kinematics
+        self._on_frame = on_frame
+        if max_queued_frames < 1:
+            raise ValueError("max_queued_frames must be >= 1")
+        self._site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site_name)
+        if self._site_id < 0:
+            raise ValueError(f"MuJoCo model has no site named {site_name!r}")
+        self._exclude_body_id = self._resolve_body(exclude_body)
+        self._geomgroup = None if geomgroup is None else np.asarray(geomgroup, dtype=np.uint8).reshape(6)
+
+        cfg = self.config
+        self.info = make_sensor_info(cfg)
+        self.packet_format = core.PacketFormat(self.info)
+        self._cutoff_m = cfg.max_range_m + 1.0
+        self._reflectivity_by_geom = self._geom_reflectivity(model)
+        self._column_offsets_ns = np.array(
+            [self._column_offset_ns(c) for c in range(cfg.columns)], dtype=np.uint64
+        )
+        self._slots, self.max_origin_error_m = self._make_slots()
+        rays = cfg.beams * cfg.columns_per_packet
+        self._geomid = np.empty(rays, dtype=np.int32)
+        self._dist = np.empty(rays, dtype=np.float64)
+        self._normal = np.empty(3 * rays, dtype=np.float64)
+        self._vec = np.empty(3 * rays, dtype=np.float64)
+        self._packet_frame = core.LidarFrame(
+            cfg.beams, cfg.columns_per_packet, core.get_field_types(self.info), cfg.columns_per_packet
+        )
+        self._packet_frame.field(core.ChanField.NEAR_IR)[:] = _NEAR_IR_AMBIENT
+        self._packet_frame.status[:] = _STATUS_VALID
+
+        self.stats = LidarStats()
+        self._completed: deque[SimLidarFrame] = deque()
+        self._max_queued = max_queued_frames
+        self._pending_payloads: deque[tuple[int, bytes]] = deque()
+        self._pending_frames: deque[tuple[int, SimLidarFrame]] = deque()
+        self._epoch_ns: int | None = None
+        self._last_time_ns: int | None = None
+        self._frame_index = 0
+        self._packet_index = 0
+        self._frame: _FrameBuffer | None = None
+
+    # ---------------------------------------------------------------------------------------------- set-up
+
+    def _resolve_body(self, exclude_body: str | int | None) -> int:
+        if exclude_body is None:
+            return int(self._model.site_bodyid[self._site_id])
+        if isinstance(exclude_body, str):
+            body_id = mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_BODY, exclude_body)
+            if body_id < 0:
+                raise ValueError(f"MuJoCo model has no body named {exclude_body!r}")
+            return int(body_id)
+        if not (-1 <= exclude_body < self._model.nbody):
+            raise ValueError(f"exclude_body id {exclude_body} is out of range")
+        return int(exclude_body)
+
+    @staticmethod
+    def _geom_reflectivity(model: mujoco.MjModel) -> npt.NDArray[np.float64]:
+        rgba = np.array(model.geom_rgba, dtype=np.float64)
+        has_mat = model.geom_matid >= 0
+        rgba[has_mat] = model.mat_rgba[model.geom_matid[has_mat]]
+        luminance = rgba[:, :3] @ np.array([0.2126, 0.7152, 0.0722])
+        return np.clip(np.rint(100.0 * luminance), 1.0, 100.0)
+
+    def _make_slots(self) -> tuple[list[_PacketSlot], float]:
+        """Ray geometry per packet, and the worst distance from a cast origin to its pixels' lines (m)."""
+        cfg = self.config
+        lut = core.XYZLut(self.info, use_extrinsics=False)
+        # XYZLut is affine in range per pixel; two evaluations give the SDK's own ray directions and range-0
+        # points, so the simulator and every consumer use identical beam geometry.
+        near_mm, far_mm = 1000, 101_000
+        p_near = lut(np.full((cfg.beams, cfg.columns), near_mm, dtype=np.uint32))
+        p_far = lut(np.full((cfg.beams, cfg.columns), far_mm, dtype=np.uint32))
+        dirs = (p_far - p_near) / ((far_mm - near_mm) / 1000.0)
+        dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
+        p0 = p_near - dirs * (near_mm / 1000.0)
+        period_ns = cfg.frame_period_ns
+        cpp = cfg.columns_per_packet
+        slots = []
+        worst = 0.0
+        for k in range(cfg.packets_per_frame):
+            cols = slice(k * cpp, (k + 1) * cpp)
+            d = dirs[:, cols].reshape(-1, 3)
+            p = p0[:, cols].reshape(-1, 3)
+            origin = _closest_point_to_lines(p, d)
+            rel = origin - p
+            along = np.einsum("ij,ij->i", rel, d)
+            lateral = np.linalg.norm(rel - along[:, None] * d, axis=1)
+            worst = max(worst, float(lateral.max()))
+            first_ts = self._column_offset_ns(k * cpp)
+            last_ts = self._column_offset_ns((k + 1) * cpp - 1)
+            slots.append(
+                _PacketSlot(
+                    columns=cols,
+                    origin_sensor_m=origin,
+                    dirs_sensor=np.ascontiguousarray(d),
+                    range_offset_m=along,
+                    trigger_offset_ns=(first_ts + last_ts) // 2,
+                    release_offset_ns=(k + 1) * cpp * period_ns // cfg.columns,
+                )
+            )
+        return slots, worst
+
+    def _column_offset_ns(self, column: int) -> int:
+        return column * self.config.frame_period_ns // self.config.columns
+
+    # ------------------------------------------------------------------------------------------- public API
+
+    def metadata_json(self) -> str:
+        """Returns this sensor's metadata JSON."""
+        return metadata_json(self.info)
+
+    def write_metadata(self, path: str | os.PathLike[str]) -> Path:
+        """Writes this sensor's metadata JSON atomically to ``path``."""
+        return write_metadata(path, self.info)
+
+    @property
+    def next_trigger_ns(self) -> int | None:
+        """Sim time at which the next packet will be cast (None before the first ``advance``)."""
+        if self._epoch_ns is None:
+            return None
+        return self._packet_trigger_ns(self._frame_index, self._packet_index)
+
+    @property
+    def next_due_ns(self) -> int:
+        """Earliest sim time at which ``advance`` has work (a cast, a payload or a frame to release).
+
+        Lets a caller skip the call on the physics steps in between; 0 before the first ``advance``.
+        """
+        if self._epoch_ns is None:
+            return 0
+        due = self._packet_trigger_ns(self._frame_index, self._packet_index)
+        if self._pending_payloads:
+            due = min(due, self._pending_payloads[0][0])
+        if self._pending_frames:
+            due = min(due, self._pending_frames[0][0])
+        return due
+
+    def reset(self) -> None:
+        """Forgets timing, the partial frame and everything queued (for a simulator reset rewinding time)."""
+        self._epoch_ns = None
+        self._last_time_ns = None
+        self._frame = None
+        self._packet_index = 0
+        self._pending_payloads.clear()
+        self._pending_frames.clear()
+        self._completed.clear()
+
+    def advance(self, time_ns: int) -> list[bytes]:
+        """Casts every packet whose measurement time has come and returns the payloads now due on the wire.
+
+        Call it after every physics step with the sim time the kinematics in ``data`` belong to. The first
+        call starts the first frame at the next multiple of the frame period (``time_ns`` itself when it is
+        one). Packets whose time passed while nobody called are cast at the current pose; a call more than a
+        whole frame late skips the frames it missed entirely (their ids are used up, as a spinning sensor's).
+
+        Args:
+            time_ns: Current sim time in nanoseconds; must not decrease (call ``reset`` after rewinding time).
+
+        Returns:
+            UDP payloads (one lidar packet each) whose release time is at or before ``time_ns``, in order.
+            Empty when ``emit_packets`` is False.
+
+        Raises:
+            ValueError: If time is negative or went backwards.
+        """
+        if time_ns < 0:
+            raise ValueError(f"time_ns must be >= 0, got {time_ns}")
+        if self._last_time_ns is not None and time_ns < self._last_time_ns:
+            raise ValueError(f"time went backwards ({time_ns} < {self._last_time_ns} ns); call reset() first")
+        self._last_time_ns = time_ns
+        period_ns = self.config.frame_period_ns
+        if self._epoch_ns is None:
+            self._epoch_ns = -(-time_ns // period_ns) * period_ns
+            self._frame_index = 0
+            self._packet_index = 0
+
+        while self._packet_trigger_ns(self._frame_index, self._packet_index) <= time_ns:
+            frame_start_ns = self._epoch_ns + self._frame_index * period_ns
+            if self._packet_index == 0 and frame_start_ns + 2 * period_ns <= time_ns:
+                self._frame_index += 1
+                self.stats.frames_skipped += 1
+                continue
+            next_packet = self._packet_index + 1
+            next_frame = self._frame_index
+            if next_packet == self.config.packets_per_frame:
+                next_packet, next_frame = 0, next_frame + 1
+            if self._packet_trigger_ns(next_frame, next_packet) <= time_ns:
+                self.stats.late_packets += 1
+            self._cast_packet(time_ns)
+            self._frame_index, self._packet_index = next_frame, next_packet
+
+        out: list[bytes] = []
+        while self._pending_payloads and self._pending_payloads[0][0] <= time_ns:
+            out.append(self._pending_payloads.popleft()[1])
+        while self._pending_frames and self._pending_frames[0][0] <= time_ns:
+            self._publish(self._pending_frames.popleft()[1])
+        return out
+
+    def completed_frames(self) -> list[SimLidarFrame]:
+        """Returns the finished frames not yet read, oldest first, and empties the queue."""
+        frames = list(self._completed)
+        self._completed.clear()
+        return frames
+
+    # ------------------------------------------------------------------------------------------- internals
+
+    def _packet_trigger_ns(self, frame_index: int, packet_index: int) -> int:
+        assert self._epoch_ns is not None
+        start = self._epoch_ns + frame_index * self.config.frame_period_ns
+        return start + self._slots[packet_index].trigger_offset_ns
+
+    def _new_frame(self) -> _FrameBuffer:
+        cfg = self.config
+        assert self._epoch_ns is not None
+        start_ns = self._epoch_ns + self._frame_index * cfg.frame_period_ns
+        n_packets = cfg.packets_per_frame
+        rays = cfg.beams * cfg.columns_per_packet
+        # Drawn per frame, in packet order: one frame costs two generator calls, and the ranges do not depend
+        # on whether packets are emitted.
+        noise_m = self._rng.standard_normal((n_packets, rays), dtype=np.float32)
+        noise_m *= np.float32(cfg.range_noise_sigma_m)
+        keep = self._rng.random((n_packets, rays), dtype=np.float32) >= np.float32(cfg.dropout_prob)
+        return _FrameBuffer(
+            index=self._frame_index,
+            start_ns=start_ns,
+            timestamps_ns=np.uint64(start_ns) + self._column_offsets_ns,
+            range_mm=np.zeros((cfg.beams, cfg.columns), dtype=np.uint32),
+            noise_m=noise_m,
+            keep=keep,
+            packet_time_ns=np.zeros(n_packets, dtype=np.int64),
+            packet_position_enu_m=np.zeros((n_packets, 3)),
+            packet_quat_enu_sensor=np.zeros((n_packets, 4)),
+        )
+
+    def _frame_id(self, frame_index: int) -> int:
+        return (self.config.initial_frame_id + frame_index) % _FRAME_ID_MODULO
+
+    def _cast_packet(self, time_ns: int) -> None:
+        cfg = self.config
+        if self._packet_index == 0 or self._frame is None or self._frame.index != self._frame_index:
+            self._frame = self._new_frame()
+        frame = self._frame
+        k = self._packet_index
+        slot = self._slots[k]
+        if self._update_kinematics:
+            mujoco.mj_kinematics(self._model, self._data)
+        pos_enu_m = np.array(self._data.site_xpos[self._site_id], dtype=np.float64)
+        rot_enu_sensor = np.array(self._data.site_xmat[self._site_id], dtype=np.float64).reshape(3, 3)
+        pnt = pos_enu_m + rot_enu_sensor @ slot.origin_sensor_m
+        np.matmul(slot.dirs_sensor, rot_enu_sensor.T, out=self._vec.reshape(-1, 3))
+        normal = self._normal if self._emit_packets else None
+        mujoco.mj_multiRay(
+            self._model,
+            self._data,
+            pnt,
+            self._vec,
+            self._geomgroup,
+            True,
+            self._exclude_body_id,
+            self._geomid,
+            self._dist,
+            normal,
+            self._dist.shape[0],
+            self._cutoff_m,
+        )
+        # A miss reports geomid -1 (and distance -1); noise and dropouts were drawn for the whole frame.
+        range_m = self._dist + slot.range_offset_m
+        range_m += frame.noise_m[k]
+        valid = (self._geomid >= 0) & frame.keep[k]
+        valid &= range_m >= cfg.min_range_m
+        valid &= range_m <= cfg.max_range_m
+        range_mm = np.rint(range_m * 1000.0)
+        range_mm[~valid] = 0.0
+        frame.range_mm[:, slot.columns] = range_mm.astype(np.uint32).reshape(
+            cfg.beams, cfg.columns_per_packet
+        )
+        frame.packet_time_ns[k] = time_ns
+        frame.packet_position_enu_m[k] = pos_enu_m
+        mujoco.mju_mat2Quat(frame.packet_quat_enu_sensor[k], rot_enu_sensor.reshape(9))
+        self.stats.packets_cast += 1
+
+        release_ns = frame.start_ns + slot.release_offset_ns
+        if self._emit_packets:
+            self._pending_payloads.append((release_ns, self._build_payload(frame, slot, range_m, valid)))
+        if k == cfg.packets_per_frame - 1:
+            self._pending_frames.append((release_ns, self._finish_frame(frame)))
+            self._frame = None
+
+    def _build_payload(
+        self,
+        frame: _FrameBuffer,
+        slot: _PacketSlot,
+        range_m: npt.NDArray[np.float64],
+        valid: npt.NDArray[np.bool_],
+    ) -> bytes:
+        cfg = self.config
+        shape = (cfg.beams, cfg.columns_per_packet)
+        refl = self._reflectivity_by_geom[np.maximum(self._geomid, 0)]
+        refl[~valid] = 0.0
+        normals = self._normal.reshape(-1, 3)
+        cos_incidence = np.abs(np.einsum("ij,ij->i", normals, self._vec.reshape(-1, 3)))
+        signal = refl * cos_incidence * (_SIGNAL_AT_1M / 100.0) / np.maximum(range_m, 0.1) ** 2
+        # ouster-sdk builds packets from a LidarFrame; a frame one packet wide gives exactly one packet, so
+        # each packet is built as soon as it is cast and leaves at its own time, as a real sensor streams.
+        small = self._packet_frame
+        small.field(core.ChanField.RANGE)[:] = frame.range_mm[:, slot.columns]
+        small.field(core.ChanField.REFLECTIVITY)[:] = refl.reshape(shape)
+        small.field(core.ChanField.SIGNAL)[:] = np.minimum(np.rint(signal), 65535.0).reshape(shape)
+        small.timestamp[:] = frame.timestamps_ns[slot.columns]
+        small.frame_id = self._frame_id(frame.index)
+        pf = self.packet_format
+        packets = core.frame_to_packets(small, pf, cfg.init_id, cfg.serial_number)
+        if len(packets) != 1:
+            raise RuntimeError(f"ouster-sdk built {len(packets)} packets from one packet's columns")
+        packet = packets[0]
+        if not isinstance(packet, core.LidarPacket):
+            raise RuntimeError(f"ouster-sdk built a {type(packet).__name__}, not a lidar packet")
+        # frame_to_packets numbers columns by their index in the (one packet wide) frame; the wire wants the
+        # column's index in the revolution.
+        for i in range(cfg.columns_per_packet):
+            pf.set_col_measurement_id(packet, i, slot.columns.start + i)
+        self.stats.payloads_built += 1
+        return bytes(packet.buf)
+
+    def _finish_frame(self, frame: _FrameBuffer) -> SimLidarFrame:
+        destaggered_mm = core.destagger(self.info, frame.range_mm)
+        self.stats.frames_completed += 1
+        return SimLidarFrame(
+            frame_id=self._frame_id(frame.index),
+            timestamps_ns=frame.timestamps_ns,
+            range_mm=frame.range_mm,
+            range_m_destaggered=(destaggered_mm.astype(np.float32) / np.float32(1000.0)),
+            packet_time_ns=frame.packet_time_ns,
+            packet_position_enu_m=frame.packet_position_enu_m,
+            packet_quat_enu_sensor=frame.packet_quat_enu_sensor,
+        )
+
+    def _publish(self, frame: SimLidarFrame) -> None:
+        if len(self._completed) >= self._max_queued:
+            self._completed.popleft()
+            self.stats.frames_dropped += 1
+        self._completed.append(frame)
+        if self._on_frame is not None:
+            self._on_frame(frame)
+
+
+def _closest_point_to_lines(
+    points: npt.NDArray[np.float64], dirs: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
+    """Least-squares point nearest to the lines ``points[i] + s * dirs[i]`` (unit ``dirs``)."""
+    projector = np.eye(3)[None, :, :] - dirs[:, :, None] * dirs[:, None, :]
+    lhs = projector.sum(axis=0)
+    rhs = np.einsum("ijk,ik->j", projector, points)
+    return np.asarray(np.linalg.solve(lhs, rhs), dtype=np.float64)
+
+
+class LidarUdpSender:
+    """Sends lidar payloads over UDP, as the sensor does: fire and forget, never blocking the simulator."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 7502) -> None:
+        """Opens a non-blocking UDP socket aimed at ``(host, port)``.
+
+        Args:
+            host: Destination address (the onboard computer).
+            port: Destination port (Ouster default 7502).
+        """
+        self.address = (host, port)
+        self.sent = 0
+        self.errors = 0
+        self.last_error: str | None = None
+        self._sock: socket.socket | None = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setblocking(False)
+        # 320 packets/s of 12.6 kB: a larger send buffer rides out short scheduling hiccups of the sender.
+        with contextlib.suppress(OSError):
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 21)
+
+    def send(self, payload: bytes) -> bool:
+        """Sends one payload; returns False (and counts it) instead of raising when the send fails."""
+        if self._sock is None:
+            self.errors += 1
+            self.last_error = "sender closed"
+            return False
+        try:
+            self._sock.sendto(payload, self.address)
+        except OSError as exc:  # full buffer, unreachable host, ICMP refusals reported late...
+            self.errors += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return False
+        self.sent += 1
+        return True
+
+    def send_all(self, payloads: Iterable[bytes]) -> int:
+        """Sends payloads in order; returns how many went out."""
+        return sum(1 for p in payloads if self.send(p))
+
+    def close(self) -> None:
+        """Closes the socket (idempotent)."""
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> LidarUdpSender:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
