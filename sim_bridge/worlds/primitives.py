@@ -216,7 +216,9 @@ class Cylinder:
         theta = np.linspace(0.0, 2.0 * math.pi, n_around, endpoint=False)
         z = _grid_1d(-self.half_height_m, self.half_height_m, spacing_m)
         tt, zz = np.meshgrid(theta, z, indexing="ij")
-        side = np.stack([self.radius_m * np.cos(tt).ravel(), self.radius_m * np.sin(tt).ravel(), zz.ravel()], 1)
+        side = np.stack(
+            [self.radius_m * np.cos(tt).ravel(), self.radius_m * np.sin(tt).ravel(), zz.ravel()], 1
+        )
         caps: list[FloatArray] = [side]
         for radius in _grid_1d(0.0, self.radius_m, spacing_m)[:-1]:
             ring_n = max(1, math.ceil(2.0 * math.pi * radius / spacing_m))

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from sim_bridge.worlds.primitives import Box, Floor, FloatArray, Primitive, Solid, Vec3
+from sim_bridge.worlds.primitives import Box, FloatArray, Floor, Primitive, Solid, Vec3
 
 WALL_THICKNESS_M = 0.2
 """Thickness of walls and ceilings; they sit wholly outside the interior."""
@@ -262,17 +262,20 @@ class World:
         goal_wall_clearance_m: float = 1.0,
         goal_obstacle_clearance_m: float = 0.5,
         spawn_clearance_m: float = DEFAULT_SPAWN_CLEARANCE_M,
+        spawn_wall_clearance_m: float = 1.0,
         max_tries: int = 5000,
     ) -> tuple[FloatArray, FloatArray]:
-        """Samples a spawn and a goal the way thesis 4.5.2 describes, by rejection.
+        """Samples one spawn and goal the way thesis 4.5.2 describes, by rejection.
 
-        The spawn is uniform over the interior at ``altitude_m`` and must be ``spawn_clearance_m`` from
-        every surface (the vehicle, 0.4 x 0.4 x 0.11 m, fits with room to drift). The goal lies at a
+        The spawn is uniform over the interior at ``altitude_m``, ``spawn_clearance_m`` from every surface
+        (the vehicle, 0.4 x 0.4 x 0.11 m, fits with room to drift) and ``spawn_wall_clearance_m`` from the
+        side walls: in the thesis's evaluation a run starts where the previous goal was, so spawns obey
+        the goal's wall rule by default (pass ``spawn_wall_clearance_m=0`` to drop it). The goal lies at a
         uniform heading and a uniform distance in [min_distance_m, max_distance_m] from the spawn, at the
         same altitude, ``goal_wall_clearance_m`` from the side walls, ``goal_obstacle_clearance_m`` from the
         obstacles and ``spawn_clearance_m`` from floor and ceiling. The altitude is not checked against
-        obstacle tops: at the default 1.5 m every world here is below its obstacles' tops except where a
-        corridor obstacle is deliberately low.
+        obstacle tops: the default 1.5 m is below every room obstacle's top (6-8 m), while a corridor may
+        have low obstacles a vehicle flies over.
 
         Args:
             rng: Random source; the result is a pure function of its state.
@@ -282,6 +285,7 @@ class World:
             goal_wall_clearance_m: Goal clearance from the side walls.
             goal_obstacle_clearance_m: Goal clearance from the obstacles.
             spawn_clearance_m: Spawn clearance from every surface; goal clearance from floor/ceiling.
+            spawn_wall_clearance_m: Spawn clearance from the side walls.
             max_tries: Spawn-goal candidates to try before giving up.
 
         Returns:
@@ -291,8 +295,63 @@ class World:
             ValueError: If the arguments are inconsistent (altitude outside the interior, bad distances).
             SpawnGoalSamplingError: If no valid pair was found within max_tries.
         """
+        spawns, goals = self.sample_spawn_goals(
+            rng,
+            1,
+            altitude_m=altitude_m,
+            min_distance_m=min_distance_m,
+            max_distance_m=max_distance_m,
+            goal_wall_clearance_m=goal_wall_clearance_m,
+            goal_obstacle_clearance_m=goal_obstacle_clearance_m,
+            spawn_clearance_m=spawn_clearance_m,
+            spawn_wall_clearance_m=spawn_wall_clearance_m,
+            max_tries=max_tries,
+        )
+        return spawns[0], goals[0]
+
+    def sample_spawn_goals(
+        self,
+        rng: np.random.Generator,
+        n: int,
+        altitude_m: float = DEFAULT_ALTITUDE_M,
+        min_distance_m: float = 6.0,
+        max_distance_m: float = 7.0,
+        goal_wall_clearance_m: float = 1.0,
+        goal_obstacle_clearance_m: float = 0.5,
+        spawn_clearance_m: float = DEFAULT_SPAWN_CLEARANCE_M,
+        spawn_wall_clearance_m: float = 1.0,
+        max_tries: int = 5000,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Samples n independent spawn-goal pairs under the constraints of `sample_spawn_goal`.
+
+        Candidates are drawn and checked in vectorised batches; accepted pairs keep their draw order, so
+        the result is a pure function of the generator's state.
+
+        Args:
+            rng: Random source.
+            n: Number of pairs.
+            altitude_m: See `sample_spawn_goal`.
+            min_distance_m: See `sample_spawn_goal`.
+            max_distance_m: See `sample_spawn_goal`.
+            goal_wall_clearance_m: See `sample_spawn_goal`.
+            goal_obstacle_clearance_m: See `sample_spawn_goal`.
+            spawn_clearance_m: See `sample_spawn_goal`.
+            spawn_wall_clearance_m: See `sample_spawn_goal`.
+            max_tries: Candidates allowed per requested pair.
+
+        Returns:
+            (spawns_enu_m, goals_enu_m), each of shape (n, 3).
+
+        Raises:
+            ValueError: If the arguments are inconsistent.
+            SpawnGoalSamplingError: If fewer than n pairs were found within n * max_tries candidates.
+        """
+        if n <= 0:
+            raise ValueError(f"n must be positive, got {n}")
         if not 0.0 < min_distance_m <= max_distance_m:
-            raise ValueError(f"need 0 < min_distance_m <= max_distance_m, got {min_distance_m}, {max_distance_m}")
+            raise ValueError(
+                f"need 0 < min_distance_m <= max_distance_m, got {min_distance_m}, {max_distance_m}"
+            )
         z_lo = self.interior_min_enu_m[2] + spawn_clearance_m
         z_hi = self.interior_max_enu_m[2] - spawn_clearance_m
         if not z_lo <= altitude_m <= z_hi:
@@ -300,31 +359,48 @@ class World:
                 f"altitude_m {altitude_m} is outside [{z_lo}, {z_hi}], the interior of {self.kind!r} "
                 f"shrunk by spawn_clearance_m {spawn_clearance_m}"
             )
-        lo = np.asarray(self.interior_min_enu_m[:2]) + spawn_clearance_m
-        hi = np.asarray(self.interior_max_enu_m[:2]) - spawn_clearance_m
+        # The walls' inside faces are the interior's side faces, so drawing spawns from the interior shrunk
+        # by the wall clearance enforces it exactly.
+        xy_margin_m = max(spawn_clearance_m, spawn_wall_clearance_m)
+        lo = np.asarray(self.interior_min_enu_m[:2]) + xy_margin_m
+        hi = np.asarray(self.interior_max_enu_m[:2]) - xy_margin_m
         if np.any(lo > hi):
-            raise ValueError(f"spawn_clearance_m {spawn_clearance_m} leaves no room in {self.kind!r}")
-        for _ in range(max_tries):
-            spawn = np.array([*rng.uniform(lo, hi), altitude_m])
-            distance_m = rng.uniform(min_distance_m, max_distance_m)
-            heading_rad = rng.uniform(0.0, 2.0 * math.pi)
-            goal = spawn + distance_m * np.array([math.cos(heading_rad), math.sin(heading_rad), 0.0])
-            both = np.stack([spawn, goal])
-            free = self.is_free(both, spawn_clearance_m)
-            if not (free[0] and free[1]):
-                continue
-            if self.wall_distance_m(goal)[0] < goal_wall_clearance_m:
-                continue
-            if self.obstacle_distance_m(goal)[0] < goal_obstacle_clearance_m:
-                continue
-            return spawn, goal
-        raise SpawnGoalSamplingError(
-            f"no spawn-goal pair in world {self.kind!r} (seed {self.seed}) after {max_tries} tries: "
-            f"distance {min_distance_m}-{max_distance_m} m at altitude {altitude_m} m, goal >= "
-            f"{goal_wall_clearance_m} m from walls and >= {goal_obstacle_clearance_m} m from obstacles, "
-            f"spawn >= {spawn_clearance_m} m from everything; interior {self.interior_min_enu_m} .. "
-            f"{self.interior_max_enu_m}"
-        )
+            raise ValueError(
+                f"spawn clearance {xy_margin_m} m from the walls leaves no room in {self.kind!r}"
+            )
+        budget = n * max_tries
+        batch = min(budget, max(64, 4 * n))
+        spawns: list[FloatArray] = []
+        goals: list[FloatArray] = []
+        accepted = 0
+        while budget > 0 and accepted < n:
+            k = min(batch, budget)
+            budget -= k
+            spawn = np.column_stack([rng.uniform(lo, hi, size=(k, 2)), np.full(k, altitude_m)])
+            distance_m = rng.uniform(min_distance_m, max_distance_m, size=k)
+            heading_rad = rng.uniform(0.0, 2.0 * math.pi, size=k)
+            goal = spawn + distance_m[:, None] * np.column_stack(
+                [np.cos(heading_rad), np.sin(heading_rad), np.zeros(k)]
+            )
+            ok = (
+                self.is_free(spawn, spawn_clearance_m)
+                & self.is_free(goal, spawn_clearance_m)
+                & (self.wall_distance_m(goal) >= goal_wall_clearance_m)
+                & (self.obstacle_distance_m(goal) >= goal_obstacle_clearance_m)
+            )
+            take = np.flatnonzero(ok)[: n - accepted]
+            spawns.append(spawn[take])
+            goals.append(goal[take])
+            accepted += len(take)
+        if accepted < n:
+            raise SpawnGoalSamplingError(
+                f"only {accepted} of {n} spawn-goal pairs found in world {self.kind!r} (seed {self.seed}) "
+                f"after {n * max_tries} candidates: distance {min_distance_m}-{max_distance_m} m at "
+                f"altitude {altitude_m} m, goal >= {goal_wall_clearance_m} m from walls and >= "
+                f"{goal_obstacle_clearance_m} m from obstacles, spawn >= {spawn_clearance_m} m from "
+                f"everything; interior {self.interior_min_enu_m} .. {self.interior_max_enu_m}"
+            )
+        return np.concatenate(spawns), np.concatenate(goals)
 
     def fraction_blocked(
         self,
@@ -332,25 +408,28 @@ class World:
         n: int,
         margin_m: float = VEHICLE_HALF_WIDTH_M,
         altitude_m: float = DEFAULT_ALTITUDE_M,
+        step_m: float = 0.05,
     ) -> float:
         """Returns the fraction of n sampled spawn-goal lines that an obstacle blocks.
 
-        A line is blocked when an obstacle comes within margin_m of it (by default the vehicle's half
-        width: the straight flight would clip it). Thesis 4.5.2 asks that most such lines be blocked.
+        A line is blocked when an obstacle (walls excluded) comes within margin_m of it; by default the
+        vehicle's half width, so a straight flight would clip it. Thesis 4.5.2 asks that most such lines
+        be blocked.
 
         Args:
-            rng: Random source for `sample_spawn_goal`.
+            rng: Random source for `sample_spawn_goals` (default constraints).
             n: Number of spawn-goal pairs.
             margin_m: Clearance below which a line counts as blocked.
             altitude_m: Altitude of the sampled pairs.
+            step_m: Largest spacing of the points checked along each line.
 
         Returns:
             Blocked fraction in [0, 1].
         """
-        if n <= 0:
-            raise ValueError(f"n must be positive, got {n}")
-        blocked = 0
-        for _ in range(n):
-            spawn, goal = self.sample_spawn_goal(rng, altitude_m=altitude_m)
-            blocked += self.segment_blocked_by_obstacle(spawn, goal, margin_m)
-        return blocked / n
+        spawns, goals = self.sample_spawn_goals(rng, n, altitude_m=altitude_m)
+        lengths_m = np.linalg.norm(goals - spawns, axis=1)
+        k = max(2, math.ceil(float(lengths_m.max()) / step_m) + 1)
+        t = np.linspace(0.0, 1.0, k)[None, :, None]
+        pts = spawns[:, None, :] + t * (goals - spawns)[:, None, :]
+        clearance_m = self.obstacle_distance_m(pts.reshape(-1, 3)).reshape(n, k).min(axis=1)
+        return float(np.mean(clearance_m < margin_m))

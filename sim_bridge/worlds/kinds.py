@@ -1,0 +1,328 @@
+"""The world layouts and their registry: `make_world(kind, seed)`.
+
+Layouts (ENU, metres, floor at z = 0):
+
+* ``room`` (thesis 4.5.2): interior x in [-4, 4], y in [-11, 11] (8 m x 22 m), 10 m walls, no ceiling.
+  Four floor-standing obstacles: "obstacle_cyl_large" (r 1.5 m, 8 m tall), "obstacle_cyl_small" (r 1 m,
+  7 m tall), "obstacle_cuboid_a" and "obstacle_cuboid_b" (1 x 1 x 6 m, random yaw in [0, 90) deg). A seeded
+  permutation assigns one obstacle to each of four bands centred at y = -5.5, -1.83, 1.83, 5.5 m (+-0.75 m
+  jitter); their centres alternate sides of the centre line x = 0 by up to 0.75 m (a slalom), and layouts
+  are redrawn until every obstacle-obstacle footprint gap is at least `ROOM_PASSAGE_M` (1.2 m; wall gaps are
+  >= 1.75 m by construction). The bands sit where 6-7 m spawn-goal lines are densest, so that most lines
+  are blocked (thesis 4.5.2): about 60 % on average at the vehicle's half width, over seeds.
+* ``corridor`` (thesis 3.6.1, the CVAE data-collection world): interior x in [-4, 4], y in [0, 100]
+  (8 m wide, 100 m long along +y), 6 m high, with a ceiling. 30-40 obstacles of random kind and size at random
+  positions: cubes on the floor (edge 0.5-2 m, random yaw), floor-standing cylinders (r 0.25-1 m, 1.5-6 m
+  tall) and spheres (r 0.3-1 m, anywhere in height). Every obstacle keeps `CORRIDOR_PASSAGE_M` from every
+  other and from every wall horizontally, so the inflated obstacles are disjoint convex sets that touch no
+  wall: a 1.2 m-wide body can reach every free region. A new seed is a reshuffle; the walls never change.
+* Test fixtures, closed rooms with interior x, y in [-10, 10], z in [0, 6], ceiling, and
+  ``default_spawn_enu_m = (0, 0, 1.5)``. They ignore the seed for geometry (it is only recorded):
+  ``empty`` has no obstacles (from the spawn, +y meets wall_north's face at y = 10); ``wall_ahead`` adds
+  "wall_ahead", a 0.2 m slab across the full width and height whose south face is the plane y = 3.0;
+  ``pillar`` adds "pillar", a floor-to-ceiling cylinder of radius 0.5 m on the axis x = 0, y = 4.0 (from the
+  spawn, +y meets it at y = 3.5).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from sim_bridge.worlds.primitives import Box, Cylinder, FloatArray, Solid, Sphere, Vec3, primitive_gap_m
+from sim_bridge.worlds.world import DEFAULT_ALTITUDE_M, World, enclosure_walls
+
+ROOM_INTERIOR_MIN_ENU_M: Vec3 = (-4.0, -11.0, 0.0)
+ROOM_INTERIOR_MAX_ENU_M: Vec3 = (4.0, 11.0, 10.0)
+ROOM_PASSAGE_M = 1.2
+"""Smallest footprint gap between room obstacles, and between an obstacle and a wall."""
+ROOM_BAND_SPAN_Y_M = 5.5
+"""The four obstacle bands are centred at y = -5.5, -1.83, 1.83 and 5.5 m."""
+ROOM_BAND_JITTER_M = 0.75
+"""How far an obstacle may move in y from the centre of its band."""
+ROOM_MAX_X_OFFSET_M = 0.75
+"""How far an obstacle's centre may be from the room's centre line x = 0."""
+
+CORRIDOR_INTERIOR_MIN_ENU_M: Vec3 = (-4.0, 0.0, 0.0)
+CORRIDOR_INTERIOR_MAX_ENU_M: Vec3 = (4.0, 100.0, 6.0)
+CORRIDOR_PASSAGE_M = 1.2
+"""Smallest 3-D gap between corridor obstacles, and horizontal gap between an obstacle and a wall."""
+CORRIDOR_OBSTACLE_COUNT = (30, 40)
+"""Inclusive range of how many obstacles the corridor tries to place."""
+
+FIXTURE_INTERIOR_MIN_ENU_M: Vec3 = (-10.0, -10.0, 0.0)
+FIXTURE_INTERIOR_MAX_ENU_M: Vec3 = (10.0, 10.0, 6.0)
+FIXTURE_SPAWN_ENU_M: Vec3 = (0.0, 0.0, DEFAULT_ALTITUDE_M)
+WALL_AHEAD_FACE_Y_M = 3.0
+PILLAR_CENTER_XY_M = (0.0, 4.0)
+PILLAR_RADIUS_M = 0.5
+
+_LAYOUT_TRIES = 2000
+# Sampled-surface gap checks overestimate the gap by up to about the sample spacing; check against more.
+_GAP_SAMPLE_SPACING_M = 0.1
+
+_RGBA_CYL = (0.25, 0.45, 0.7, 1.0)
+_RGBA_BOX = (0.75, 0.5, 0.25, 1.0)
+_RGBA_SPHERE = (0.6, 0.3, 0.55, 1.0)
+
+
+# --------------------------------------------------------------------------- footprints (room obstacles)
+
+
+def _point_segment_distance_m(p: FloatArray, a: FloatArray, b: FloatArray) -> float:
+    ab = b - a
+    t = float(np.clip(np.dot(p - a, ab) / np.dot(ab, ab), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def _polygon_gap_m(p: FloatArray, q: FloatArray) -> float:
+    """Exact gap between two convex polygons (vertices in order); minus the penetration when they overlap."""
+    # Separating-axis test on the edge normals: the smallest overlap over all axes is the penetration.
+    min_overlap = math.inf
+    for poly in (p, q):
+        for i in range(len(poly)):
+            edge = poly[(i + 1) % len(poly)] - poly[i]
+            axis = np.array([-edge[1], edge[0]]) / np.linalg.norm(edge)
+            pa, qa = p @ axis, q @ axis
+            overlap = min(pa.max(), qa.max()) - max(pa.min(), qa.min())
+            if overlap <= 0.0:
+                min_overlap = -1.0
+                break
+            min_overlap = min(min_overlap, overlap)
+        if min_overlap < 0.0:
+            break
+    if min_overlap > 0.0:
+        return -min_overlap
+    # Disjoint convex polygons: the closest pair always involves a vertex of one and an edge of the other.
+    best = math.inf
+    for verts, other in ((p, q), (q, p)):
+        for v in verts:
+            for i in range(len(other)):
+                best = min(best, _point_segment_distance_m(v, other[i], other[(i + 1) % len(other)]))
+    return best
+
+
+def _box_footprint_sd_m(box: Box, xy: FloatArray) -> float:
+    """Exact 2-D signed distance from a point to a box's footprint rectangle."""
+    c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
+    dx, dy = xy[0] - box.center_enu_m[0], xy[1] - box.center_enu_m[1]
+    q = np.abs([c * dx + s * dy, -s * dx + c * dy]) - np.asarray(box.half_size_m[:2])
+    return float(np.linalg.norm(np.maximum(q, 0.0)) + min(q.max(), 0.0))
+
+
+def footprint_gap_m(a: Box | Cylinder, b: Box | Cylinder) -> float:
+    """Returns the exact horizontal gap between two footprints (negative when they overlap).
+
+    For floor-standing prisms (every room obstacle) this is also their 3-D gap.
+    """
+    if isinstance(a, Cylinder) and isinstance(b, Cylinder):
+        centre_m = math.dist(a.center_enu_m[:2], b.center_enu_m[:2])
+        return centre_m - a.radius_m - b.radius_m
+    if isinstance(a, Box) and isinstance(b, Box):
+        return _polygon_gap_m(a.footprint_corners_enu_m(), b.footprint_corners_enu_m())
+    box, cyl = (a, b) if isinstance(a, Box) else (b, a)
+    assert isinstance(box, Box) and isinstance(cyl, Cylinder)
+    return _box_footprint_sd_m(box, np.asarray(cyl.center_enu_m[:2])) - cyl.radius_m
+
+
+def horizontal_half_extents_m(obstacle: Solid) -> tuple[float, float]:
+    """Returns how far an obstacle reaches from its centre along world x and y."""
+    if isinstance(obstacle, Box):
+        c, s = abs(math.cos(obstacle.yaw_rad)), abs(math.sin(obstacle.yaw_rad))
+        hx, hy, _ = obstacle.half_size_m
+        return (c * hx + s * hy, s * hx + c * hy)
+    return (obstacle.radius_m, obstacle.radius_m)
+
+
+def wall_gap_m(obstacle: Solid, interior_min_enu_m: Vec3, interior_max_enu_m: Vec3) -> float:
+    """Returns the smallest horizontal gap between an obstacle and the interior's side faces."""
+    ex, ey = horizontal_half_extents_m(obstacle)
+    x, y, _ = obstacle.center_enu_m
+    return min(
+        x - ex - interior_min_enu_m[0],
+        interior_max_enu_m[0] - x - ex,
+        y - ey - interior_min_enu_m[1],
+        interior_max_enu_m[1] - y - ey,
+    )
+
+
+def _with_default_spawn(world: World, rng: np.random.Generator) -> World:
+    spawn, _ = world.sample_spawn_goal(rng)
+    return dataclasses.replace(world, default_spawn_enu_m=(float(spawn[0]), float(spawn[1]), float(spawn[2])))
+
+
+# ---------------------------------------------------------------------------------------------- room
+
+
+def _room_obstacle(index: int, xy: tuple[float, float], yaw_rad: float) -> Box | Cylinder:
+    x, y = xy
+    if index == 0:
+        return Cylinder("obstacle_cyl_large", (x, y, 4.0), 1.5, 4.0, rgba=_RGBA_CYL)
+    if index == 1:
+        return Cylinder("obstacle_cyl_small", (x, y, 3.5), 1.0, 3.5, rgba=_RGBA_CYL)
+    name = "obstacle_cuboid_a" if index == 2 else "obstacle_cuboid_b"
+    return Box(name, (x, y, 3.0), (0.5, 0.5, 3.0), yaw_rad=yaw_rad, rgba=_RGBA_BOX)
+
+
+def make_room(seed: int) -> World:
+    """Builds the thesis 4.5.2 evaluation room for a seed (see the module docstring for the geometry)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = ROOM_INTERIOR_MIN_ENU_M, ROOM_INTERIOR_MAX_ENU_M
+    band_centres_y_m = np.linspace(-ROOM_BAND_SPAN_Y_M, ROOM_BAND_SPAN_Y_M, 4)
+    for _ in range(_LAYOUT_TRIES):
+        order = rng.permutation(4)
+        first_side = float(rng.choice([-1.0, 1.0]))
+        placed: list[Box | Cylinder] = []
+        for band, index in enumerate(order):
+            yaw_rad = float(rng.uniform(0.0, 0.5 * math.pi))
+            ex, ey = horizontal_half_extents_m(_room_obstacle(int(index), (0.0, 0.0), yaw_rad))
+            # Alternate sides of the centre line (a slalom), so consecutive obstacles shadow different
+            # strips of the room and a line that misses one tends to meet the next.
+            side = first_side if band % 2 == 0 else -first_side
+            x_lim = min(ROOM_MAX_X_OFFSET_M, hi[0] - ROOM_PASSAGE_M - ex)
+            y_mid = float(band_centres_y_m[band])
+            y_lo = max(y_mid - ROOM_BAND_JITTER_M, lo[1] + ROOM_PASSAGE_M + ey)
+            y_hi = min(y_mid + ROOM_BAND_JITTER_M, hi[1] - ROOM_PASSAGE_M - ey)
+            xy = (side * float(rng.uniform(0.0, x_lim)), float(rng.uniform(y_lo, y_hi)))
+            placed.append(_room_obstacle(int(index), xy, yaw_rad))
+        if all(
+            footprint_gap_m(placed[i], placed[j]) >= ROOM_PASSAGE_M
+            for i in range(len(placed))
+            for j in range(i + 1, len(placed))
+        ):
+            break
+    else:  # pragma: no cover - the bands leave ample room; reaching this is a layout-constant bug
+        raise RuntimeError(f"room seed {seed}: no layout with {ROOM_PASSAGE_M} m passages found")
+    obstacles = tuple(sorted(placed, key=lambda o: o.name))
+    world = World("room", seed, lo, hi, enclosure_walls(lo, hi), obstacles, has_ceiling=False)
+    return _with_default_spawn(world, rng)
+
+
+# ------------------------------------------------------------------------------------------ corridor
+
+
+def _corridor_candidate(rng: np.random.Generator, index: int) -> Solid:
+    lo, hi = CORRIDOR_INTERIOR_MIN_ENU_M, CORRIDOR_INTERIOR_MAX_ENU_M
+    height_m = hi[2] - lo[2]
+    shape = int(rng.integers(3))
+    x = float(rng.uniform(lo[0], hi[0]))
+    y = float(rng.uniform(lo[1], hi[1]))
+    if shape == 0:
+        half_m = 0.5 * float(rng.uniform(0.5, 2.0))
+        yaw_rad = float(rng.uniform(0.0, 0.5 * math.pi))
+        return Box(
+            f"obstacle_cube_{index:02d}", (x, y, half_m), (half_m,) * 3, yaw_rad=yaw_rad, rgba=_RGBA_BOX
+        )
+    if shape == 1:
+        radius_m = float(rng.uniform(0.25, 1.0))
+        half_h_m = 0.5 * float(rng.uniform(1.5, height_m))
+        return Cylinder(f"obstacle_cyl_{index:02d}", (x, y, half_h_m), radius_m, half_h_m, rgba=_RGBA_CYL)
+    radius_m = float(rng.uniform(0.3, 1.0))
+    z = float(rng.uniform(radius_m, height_m - radius_m))
+    return Sphere(f"obstacle_sphere_{index:02d}", (x, y, z), radius_m, rgba=_RGBA_SPHERE)
+
+
+def _gap_at_least(a: Solid, b: Solid, gap_m: float) -> bool:
+    centre_m = math.dist(a.center_enu_m, b.center_enu_m)
+    if centre_m - a.bounding_radius_m - b.bounding_radius_m >= gap_m:
+        return True
+    if isinstance(a, Box | Cylinder) and isinstance(b, Box | Cylinder):
+        # Both stand on the floor, so their z ranges overlap and the footprint gap is exact in 3-D.
+        return footprint_gap_m(a, b) >= gap_m
+    return primitive_gap_m(a, b, _GAP_SAMPLE_SPACING_M) >= gap_m + _GAP_SAMPLE_SPACING_M
+
+
+def make_corridor(seed: int) -> World:
+    """Builds the 100 m obstacle corridor for a seed (see the module docstring for the geometry)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = CORRIDOR_INTERIOR_MIN_ENU_M, CORRIDOR_INTERIOR_MAX_ENU_M
+    target = int(rng.integers(CORRIDOR_OBSTACLE_COUNT[0], CORRIDOR_OBSTACLE_COUNT[1] + 1))
+    placed: list[Solid] = []
+    for _ in range(_LAYOUT_TRIES):
+        if len(placed) == target:
+            break
+        candidate = _corridor_candidate(rng, len(placed))
+        if wall_gap_m(candidate, lo, hi) < CORRIDOR_PASSAGE_M:
+            continue
+        if all(_gap_at_least(candidate, other, CORRIDOR_PASSAGE_M) for other in placed):
+            placed.append(candidate)
+    world = World("corridor", seed, lo, hi, enclosure_walls(lo, hi), tuple(placed), has_ceiling=True)
+    return _with_default_spawn(world, rng)
+
+
+# ------------------------------------------------------------------------------------------ fixtures
+
+
+def _fixture(kind: str, seed: int, obstacles: tuple[Solid, ...]) -> World:
+    lo, hi = FIXTURE_INTERIOR_MIN_ENU_M, FIXTURE_INTERIOR_MAX_ENU_M
+    return World(
+        kind,
+        seed,
+        lo,
+        hi,
+        enclosure_walls(lo, hi),
+        obstacles,
+        has_ceiling=True,
+        default_spawn_enu_m=FIXTURE_SPAWN_ENU_M,
+    )
+
+
+def make_empty(seed: int) -> World:
+    """A closed 20 x 20 x 6 m room with no obstacles; the seed is recorded but unused."""
+    return _fixture("empty", seed, ())
+
+
+def make_wall_ahead(seed: int) -> World:
+    """The empty room plus a full-width, full-height slab whose south face is the plane y = 3.0."""
+    lo, hi = FIXTURE_INTERIOR_MIN_ENU_M, FIXTURE_INTERIOR_MAX_ENU_M
+    thickness_m = 0.2
+    wall = Box(
+        "wall_ahead",
+        (0.5 * (lo[0] + hi[0]), WALL_AHEAD_FACE_Y_M + 0.5 * thickness_m, 0.5 * (lo[2] + hi[2])),
+        (0.5 * (hi[0] - lo[0]), 0.5 * thickness_m, 0.5 * (hi[2] - lo[2])),
+        rgba=_RGBA_BOX,
+    )
+    return _fixture("wall_ahead", seed, (wall,))
+
+
+def make_pillar(seed: int) -> World:
+    """The empty room plus a floor-to-ceiling cylinder, radius 0.5 m, on the vertical line (0, 4)."""
+    half_h_m = 0.5 * FIXTURE_INTERIOR_MAX_ENU_M[2]
+    pillar = Cylinder("pillar", (*PILLAR_CENTER_XY_M, half_h_m), PILLAR_RADIUS_M, half_h_m, rgba=_RGBA_CYL)
+    return _fixture("pillar", seed, (pillar,))
+
+
+# ------------------------------------------------------------------------------------------ registry
+
+WORLD_KINDS: dict[str, Callable[[int], World]] = {
+    "room": make_room,
+    "corridor": make_corridor,
+    "empty": make_empty,
+    "wall_ahead": make_wall_ahead,
+    "pillar": make_pillar,
+}
+"""World kind name -> factory taking the seed."""
+
+
+def make_world(kind: str, seed: int) -> World:
+    """Builds a world; a pure function of (kind, seed).
+
+    Args:
+        kind: A key of `WORLD_KINDS`.
+        seed: Non-negative integer seed (see `SEED_RANGES` for the train/val/test split).
+
+    Returns:
+        The world.
+
+    Raises:
+        ValueError: For an unknown kind or a seed that is not a non-negative integer.
+    """
+    factory = WORLD_KINDS.get(kind)
+    if factory is None:
+        raise ValueError(f"unknown world kind {kind!r}; known kinds: {', '.join(sorted(WORLD_KINDS))}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return factory(int(seed))
