@@ -1,0 +1,267 @@
+"""Mission goals: parsing them from the command line or a file, and stepping through them in flight.
+
+A goal counts as reached within ``reach_radius_m`` (1 m, thesis 4.5.4: the goal sphere); the sequencer then
+moves to the next one. After the last goal it either keeps commanding the last goal (the agent then holds
+position there: "hover") or reports that the vehicle should land.
+
+Goals are ENU positions in metres in the local frame of the state estimate. Files are JSON (``.json``) or TOML
+(``.toml``; read with the standard library's tomllib, so no YAML dependency):
+
+    goals = [[0.0, 6.0, 1.5], [2.0, 12.0, 1.5]]
+    reach_radius_m = 1.0        # optional
+    on_complete = "hover"       # optional: "hover" or "land"
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+OnComplete = Literal["hover", "land"]
+ON_COMPLETE_CHOICES: tuple[str, ...] = ("hover", "land")
+DEFAULT_REACH_RADIUS_M = 1.0
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class MissionError(ValueError):
+    """A goal list or mission file is malformed."""
+
+
+def _goal(values: Sequence[Any], where: str) -> FloatArray:
+    if len(values) != 3:
+        raise MissionError(f"{where}: expected 3 coordinates (x, y, z), got {len(values)}")
+    coords = []
+    for axis, v in zip("xyz", values, strict=True):
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise MissionError(f"{where}: {axis} is not a number: {v!r}")
+        if not math.isfinite(v):
+            raise MissionError(f"{where}: {axis} is not finite: {v!r}")
+        coords.append(float(v))
+    return np.array(coords)
+
+
+def parse_goals(text: str) -> list[FloatArray]:
+    """Parses goals written as ``"x,y,z;x,y,z"`` (ENU metres; spaces allowed, a trailing ';' ignored).
+
+    Args:
+        text: the goal string, e.g. from ``--goals``.
+
+    Returns:
+        The goals, in order, each a (3,) array.
+
+    Raises:
+        MissionError: empty list, a goal without exactly 3 numbers, or a non-finite number.
+    """
+    parts = [p.strip() for p in text.strip().split(";")]
+    if parts and parts[-1] == "":
+        parts.pop()
+    if not any(parts):
+        raise MissionError("no goals given (expected 'x,y,z;x,y,z')")
+    goals = []
+    for i, part in enumerate(parts):
+        where = f"goal {i + 1} ({part!r})"
+        if not part:
+            raise MissionError(f"goal {i + 1}: empty (two ';' in a row?)")
+        values: list[float] = []
+        for token in part.split(","):
+            try:
+                values.append(float(token.strip()))
+            except ValueError:
+                raise MissionError(f"{where}: {token.strip()!r} is not a number") from None
+        goals.append(_goal(values, where))
+    return goals
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A parsed mission.
+
+    Attributes:
+        goals: the goals in order, ENU metres.
+        reach_radius_m: distance at which a goal counts as reached.
+        on_complete: what to do after the last goal.
+    """
+
+    goals: tuple[FloatArray, ...]
+    reach_radius_m: float = DEFAULT_REACH_RADIUS_M
+    on_complete: OnComplete = "hover"
+
+
+def mission_from_dict(data: object, source: str = "mission") -> Mission:
+    """Validates a decoded mission (JSON object or TOML table).
+
+    Args:
+        data: the decoded document.
+        source: what to call it in error messages.
+
+    Returns:
+        The mission.
+
+    Raises:
+        MissionError: naming the field.
+    """
+    if not isinstance(data, dict):
+        raise MissionError(f"{source}: expected an object/table with 'goals'")
+    unknown = sorted(set(data) - {"goals", "reach_radius_m", "on_complete"})
+    if unknown:
+        raise MissionError(f"{source}: unknown field(s) {', '.join(map(repr, unknown))}")
+    if "goals" not in data:
+        raise MissionError(f"{source}: missing field 'goals'")
+    raw_goals = data["goals"]
+    if not isinstance(raw_goals, list) or not raw_goals:
+        raise MissionError(f"{source}: 'goals' must be a non-empty list of [x, y, z]")
+    goals = []
+    for i, g in enumerate(raw_goals):
+        if not isinstance(g, list):
+            raise MissionError(f"{source}: goals[{i}] must be a list [x, y, z], got {g!r}")
+        goals.append(_goal(g, f"{source}: goals[{i}]"))
+    radius = data.get("reach_radius_m", DEFAULT_REACH_RADIUS_M)
+    if (
+        isinstance(radius, bool)
+        or not isinstance(radius, int | float)
+        or not (math.isfinite(radius) and radius > 0)
+    ):
+        raise MissionError(f"{source}: reach_radius_m must be a number > 0, got {radius!r}")
+    on_complete = data.get("on_complete", "hover")
+    if on_complete not in ON_COMPLETE_CHOICES:
+        raise MissionError(
+            f"{source}: on_complete must be one of {list(ON_COMPLETE_CHOICES)}, got {on_complete!r}"
+        )
+    return Mission(goals=tuple(goals), reach_radius_m=float(radius), on_complete=on_complete)
+
+
+def load_mission(path: str | os.PathLike[str]) -> Mission:
+    """Reads a mission file (``.json`` or ``.toml``).
+
+    Args:
+        path: the file.
+
+    Returns:
+        The mission.
+
+    Raises:
+        MissionError: unreadable file, unknown extension, syntax error, or invalid content.
+    """
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in (".json", ".toml"):
+        raise MissionError(f"{p}: mission files must be .json or .toml")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise MissionError(f"{p}: cannot read: {e}") from e
+    try:
+        data: object = json.loads(text) if suffix == ".json" else tomllib.loads(text)
+    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
+        raise MissionError(f"{p}: not valid {suffix[1:].upper()}: {e}") from e
+    return mission_from_dict(data, str(p))
+
+
+@dataclass(frozen=True)
+class GoalUpdate:
+    """What the sequencer says after a position update.
+
+    Attributes:
+        goal_enu_m: the goal to fly to now (after the last one: the last goal, to hold position there).
+        index: index of that goal.
+        done: all goals reached.
+        reached_now: this update reached at least one goal.
+        land: done and the mission ends with landing (the caller asks the autopilot to land).
+    """
+
+    goal_enu_m: FloatArray
+    index: int
+    done: bool
+    reached_now: bool
+    land: bool
+
+
+class GoalSequencer:
+    """Steps through goals as the vehicle reaches them.
+
+    Args:
+        goals: at least one (3,) ENU goal.
+        reach_radius_m: 3D distance at which a goal counts as reached.
+        on_complete: "hover" (keep the last goal) or "land".
+    """
+
+    def __init__(
+        self,
+        goals: Sequence[npt.ArrayLike],
+        reach_radius_m: float = DEFAULT_REACH_RADIUS_M,
+        on_complete: OnComplete = "hover",
+    ) -> None:
+        if len(goals) == 0:
+            raise MissionError("GoalSequencer needs at least one goal")
+        self._goals = [
+            _goal(np.asarray(g, dtype=np.float64).reshape(-1).tolist(), f"goal {i + 1}")
+            for i, g in enumerate(goals)
+        ]
+        if not (math.isfinite(reach_radius_m) and reach_radius_m > 0):
+            raise MissionError(f"reach_radius_m must be > 0, got {reach_radius_m}")
+        if on_complete not in ON_COMPLETE_CHOICES:
+            raise MissionError(f"on_complete must be one of {list(ON_COMPLETE_CHOICES)}, got {on_complete!r}")
+        self._radius = float(reach_radius_m)
+        self._on_complete = on_complete
+        self._index = 0
+        self._done = False
+
+    @classmethod
+    def from_mission(cls, mission: Mission) -> GoalSequencer:
+        """Returns a sequencer for a parsed mission."""
+        return cls(mission.goals, mission.reach_radius_m, mission.on_complete)
+
+    @property
+    def index(self) -> int:
+        """Index of the current goal."""
+        return self._index
+
+    @property
+    def done(self) -> bool:
+        """Whether every goal has been reached."""
+        return self._done
+
+    @property
+    def goal_enu_m(self) -> FloatArray:
+        """The current goal (a copy)."""
+        return self._goals[self._index].copy()
+
+    def update(self, position_enu_m: npt.ArrayLike) -> GoalUpdate:
+        """Advances past every goal within the reach radius of the position and returns the current goal.
+
+        Several goals can be passed in one update if they lie within the radius of the same point. A
+        non-finite position (a broken estimate) advances nothing; the caller's safety logic handles the
+        estimate.
+
+        Args:
+            position_enu_m: (3,) vehicle position, ENU metres.
+
+        Returns:
+            The current goal and the done / land flags.
+        """
+        pos = np.asarray(position_enu_m, dtype=np.float64).reshape(-1)
+        reached_now = False
+        if pos.shape == (3,) and bool(np.all(np.isfinite(pos))):
+            while not self._done and float(np.linalg.norm(self._goals[self._index] - pos)) <= self._radius:
+                reached_now = True
+                if self._index + 1 < len(self._goals):
+                    self._index += 1
+                else:
+                    self._done = True
+        return GoalUpdate(
+            goal_enu_m=self._goals[self._index].copy(),
+            index=self._index,
+            done=self._done,
+            reached_now=reached_now,
+            land=self._done and self._on_complete == "land",
+        )
