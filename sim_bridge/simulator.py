@@ -141,8 +141,8 @@ class Simulator:
         self.collisions = []
         self._step_count = 0
         self._prev_velocity = np.zeros(3)
-        self.home_enu_m = spawn.copy()
-        self.home_enu_m[2] = 0.0
+        self._spawn_home_enu_m = spawn.copy()
+        self._spawn_home_enu_m[2] = 0.0
         self.controller = MulticopterController(cfg.airframe, self.params)
         self.battery = Battery()
         self.commander = Commander(self.params, battery=self.battery)
@@ -297,6 +297,12 @@ class Simulator:
         if self._target is None:
             return None
         return AttitudeSetpoint(self.controller.attitude_sp.copy(), self.controller.thrust_norm)
+
+    @property
+    def home_enu_m(self) -> np.ndarray:
+        """Returns the home position: set by the commander when it arms on the ground (as PX4), else the spawn."""
+        home = self.commander.home_enu_m
+        return self._spawn_home_enu_m if home is None else home
 
     @property
     def collective_thrust_norm(self) -> float:

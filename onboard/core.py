@@ -1,0 +1,254 @@
+"""The perception and policy core: scan -> TSDF -> occupancy -> latent, and state -> acceleration -> attitude.
+
+A pure step API with no I/O, no clocks and no threads, so that training runs exactly the code that flies:
+``integrate_scan`` on every LiDAR frame, ``act`` on every control tick. The perception configuration (grid,
+voxel size, truncation, threshold) is derived from the encoder's model contract, never configured twice.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from onboard import frames
+from onboard.contract import ModelContract
+from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
+from onboard.control.jerk_limiter import JerkLimiter
+from onboard.perception.lidar_geometry import LidarGeometry
+from onboard.perception.tsdf import LocalTsdf, TsdfConfig
+from onboard.policy import Policy
+
+FloatArray = npt.NDArray[np.float64]
+
+# A LiDAR whose vertical field of view differs from the training sensor's by more than this is refused.
+_FOV_TOLERANCE_DEG = 1.0
+
+
+class ConfigurationError(ValueError):
+    """The models, the sensor and the runtime configuration do not fit together."""
+
+
+@dataclass(frozen=True, slots=True)
+class CoreConfig:
+    """Vehicle-specific settings of the core (the model-specific ones come from the contracts).
+
+    Attributes:
+        attitude: acceleration -> attitude conversion (hover thrust, tilt limit, thrust range).
+        sensor_offset_flu_m: LiDAR sensor-frame origin in the body FLU frame.
+        sensor_quat_flu: rotation taking sensor-frame vectors into body FLU (w, x, y, z).
+        max_jerk_m_s3: ruckig jerk limit of the acceleration stream; None disables it (the default).
+        control_dt_s: control tick period, for the jerk limiter.
+        brake_gain_1_s: the brake-and-hover fallback commands ``-brake_gain * velocity``.
+        brake_accel_max_m_s2: bound of the brake acceleration.
+    """
+
+    attitude: AttitudeParams = field(default_factory=AttitudeParams)
+    sensor_offset_flu_m: tuple[float, float, float] = (0.0, 0.0, 0.09)
+    sensor_quat_flu: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    max_jerk_m_s3: float | None = None
+    control_dt_s: float = 0.02
+    brake_gain_1_s: float = 1.5
+    brake_accel_max_m_s2: float = 3.0
+
+    def __post_init__(self) -> None:
+        q = np.asarray(self.sensor_quat_flu, dtype=float)
+        if q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-6:
+            raise ConfigurationError(
+                f"sensor_quat_flu must be a unit quaternion (w, x, y, z), got {self.sensor_quat_flu}"
+            )
+        if not all(math.isfinite(v) for v in self.sensor_offset_flu_m):
+            raise ConfigurationError("sensor_offset_flu_m must be finite")
+        if not (0.0 < self.control_dt_s <= 0.5):
+            raise ConfigurationError(f"control_dt_s must be in (0, 0.5] s, got {self.control_dt_s}")
+        if self.brake_gain_1_s <= 0 or self.brake_accel_max_m_s2 <= 0:
+            raise ConfigurationError("brake_gain_1_s and brake_accel_max_m_s2 must be positive")
+
+
+def tsdf_config_from_contract(contract: ModelContract) -> TsdfConfig:
+    """Returns the TSDF configuration the encoder was trained with, as its contract states it."""
+    nz, ny, nx = contract.grid_shape
+    if tuple(contract.grid_axes) != ("z", "y", "x"):
+        raise ConfigurationError(
+            f"unsupported grid axis order {contract.grid_axes}; the TSDF is laid out (z, y, x)"
+        )
+    if not contract.unknown_is_occupied:
+        raise ConfigurationError(
+            "the encoder was trained with unknown-as-free occupancy; this runtime binarises "
+            "unknown as occupied (thesis 3.5.1)"
+        )
+    return TsdfConfig(
+        grid_shape_xyz=(nx, ny, nz),
+        voxel_size_m=contract.voxel_size_m,
+        truncation_m=contract.truncation_m,
+        occupancy_threshold_m=contract.occupancy_threshold_m,
+    )
+
+
+def check_lidar_matches_contract(contract: ModelContract, geometry: LidarGeometry) -> None:
+    """Refuses a LiDAR whose resolution or vertical field of view differs from the training sensor's."""
+    spec = contract.lidar
+    if (spec.rows, spec.columns) != (geometry.rows, geometry.columns):
+        raise ConfigurationError(
+            f"LiDAR is {geometry.rows}x{geometry.columns} but the encoder was trained on {spec.name} "
+            f"{spec.rows}x{spec.columns}"
+        )
+    low, high = (math.degrees(a) for a in geometry.vertical_fov_rad)
+    want_low, want_high = spec.vertical_fov_deg
+    if abs(low - want_low) > _FOV_TOLERANCE_DEG or abs(high - want_high) > _FOV_TOLERANCE_DEG:
+        raise ConfigurationError(
+            f"LiDAR vertical field of view [{low:.1f}, {high:.1f}] deg differs from the training sensor's "
+            f"[{want_low:.1f}, {want_high:.1f}] deg"
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class ScanUpdate:
+    """Result of integrating one scan: the new latent and what each stage cost."""
+
+    latent: npt.NDArray[np.float32]
+    voxels_updated: int
+    tsdf_s: float
+    encode_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Action:
+    """One control decision: the agent's acceleration and the attitude setpoint it becomes."""
+
+    accel_enu_m_s2: FloatArray
+    command: AttitudeCommand
+    agent_s: float
+
+
+class PilotCore:
+    """TSDF + encoder + agent + acceleration-to-attitude, as one object with a pure step API.
+
+    Args:
+        policy: loaded, cross-checked models (``onboard.policy.load_models``).
+        geometry: the LiDAR's ray geometry, from its metadata.
+        config: vehicle-specific settings.
+
+    Raises:
+        ConfigurationError: the sensor does not match the encoder's contract.
+    """
+
+    def __init__(self, policy: Policy, geometry: LidarGeometry, config: CoreConfig | None = None) -> None:
+        self.config = config or CoreConfig()
+        self.policy = policy
+        self.geometry = geometry
+        contract = policy.encoder_contract
+        check_lidar_matches_contract(contract, geometry)
+        self.tsdf = LocalTsdf(tsdf_config_from_contract(contract))
+        self._occupancy = np.ones(contract.grid_shape, dtype=np.uint8)
+        self._latent_scratch = np.zeros(contract.latent_size, dtype=np.float32)
+        # Until the first scan the vehicle knows nothing: everything unknown, i.e. occupied.
+        self.latent: npt.NDArray[np.float32] = policy.encoder.encode(self._occupancy)
+        self.scans_integrated = 0
+        self._sensor_offset_flu = np.asarray(self.config.sensor_offset_flu_m, dtype=np.float64)
+        self._sensor_quat_flu = np.asarray(self.config.sensor_quat_flu, dtype=np.float64)
+        self._jerk = None
+        if self.config.max_jerk_m_s3 is not None:
+            a_max = policy.agent.a_max_m_s2
+            self._jerk = JerkLimiter(self.config.max_jerk_m_s3, a_max, self.config.control_dt_s)
+
+    # --- perception (per LiDAR frame) ------------------------------------------------------------------
+
+    def sensor_pose(
+        self, position_enu_m: npt.ArrayLike, quat_enu_flu: npt.ArrayLike
+    ) -> tuple[FloatArray, FloatArray]:
+        """Returns the sensor's (position ENU, quaternion ENU<-sensor) for a vehicle pose."""
+        q = np.asarray(quat_enu_flu, dtype=np.float64)
+        pos = np.asarray(position_enu_m, dtype=np.float64) + frames.quat_rotate(q, self._sensor_offset_flu)
+        return pos, frames.quat_multiply(q, self._sensor_quat_flu)
+
+    def integrate_scan(
+        self,
+        range_m: npt.NDArray[np.float32],
+        vehicle_position_enu_m: npt.ArrayLike,
+        vehicle_quat_enu_flu: npt.ArrayLike,
+        column_positions_enu_m: FloatArray | None = None,
+        column_quats_enu_flu: FloatArray | None = None,
+    ) -> ScanUpdate:
+        """Recentres the grid on the vehicle, integrates the scan, binarises and encodes it.
+
+        Args:
+            range_m: (H, W) destaggered ranges, m, 0 = no return.
+            vehicle_position_enu_m: vehicle position at the scan's (middle) time.
+            vehicle_quat_enu_flu: vehicle attitude at that time.
+            column_positions_enu_m: optional (W, 3) vehicle positions at each column's time (motion de-skew).
+            column_quats_enu_flu: optional (W, 4) vehicle attitudes at each column's time.
+
+        Returns:
+            The new latent (a fresh array; the previous one is not modified) and the stage timings.
+        """
+        t0 = time.perf_counter()
+        sensor_pos, sensor_quat = self.sensor_pose(vehicle_position_enu_m, vehicle_quat_enu_flu)
+        self.tsdf.recenter(vehicle_position_enu_m)
+        col_pos = col_quat = None
+        if column_positions_enu_m is not None and column_quats_enu_flu is not None:
+            col_quat = np.array(
+                [frames.quat_multiply(q, self._sensor_quat_flu) for q in column_quats_enu_flu]
+            )
+            offsets = np.array([frames.quat_rotate(q, self._sensor_offset_flu) for q in column_quats_enu_flu])
+            col_pos = np.asarray(column_positions_enu_m, dtype=np.float64) + offsets
+        updated = self.tsdf.integrate(range_m, self.geometry, sensor_pos, sensor_quat, col_pos, col_quat)
+        self.tsdf.occupancy(out=self._occupancy)
+        t1 = time.perf_counter()
+        latent = self.policy.encoder.encode(self._occupancy)
+        t2 = time.perf_counter()
+        # A new array each scan (the old one is never written) lets a control thread read it without a lock.
+        self.latent = latent
+        self.scans_integrated += 1
+        return ScanUpdate(latent, updated, t1 - t0, t2 - t1)
+
+    @property
+    def occupancy(self) -> npt.NDArray[np.uint8]:
+        """The binarised grid (z, y, x) the encoder saw last."""
+        return self._occupancy
+
+    # --- control (per tick) --------------------------------------------------------------------------------
+
+    def act(
+        self,
+        position_enu_m: npt.ArrayLike,
+        velocity_enu_m_s: npt.ArrayLike,
+        yaw_enu_rad: float,
+        goal_enu_m: npt.ArrayLike,
+        latent: npt.NDArray[np.float32] | None = None,
+    ) -> Action:
+        """Runs the agent on the newest latent and converts its acceleration into an attitude setpoint.
+
+        Raises:
+            onboard.policy.InferenceError: the agent failed or produced non-finite values (the flight loop
+                catches it and brakes).
+        """
+        t0 = time.perf_counter()
+        z = self.latent if latent is None else latent
+        accel = self.policy.act(z, goal_enu_m, position_enu_m, velocity_enu_m_s)
+        if self._jerk is not None:
+            accel = self._jerk.step(accel)
+        cmd = accel_to_attitude(accel, yaw_enu_rad, self.config.attitude)
+        return Action(np.asarray(accel, dtype=np.float64), cmd, time.perf_counter() - t0)
+
+    def brake(self, velocity_enu_m_s: npt.ArrayLike, yaw_enu_rad: float) -> AttitudeCommand:
+        """Returns the brake-and-hover setpoint: decelerate towards zero velocity, level out, hover thrust.
+
+        With no usable velocity (non-finite) it levels at hover thrust.
+        """
+        v = np.asarray(velocity_enu_m_s, dtype=np.float64)
+        if v.shape != (3,) or not np.all(np.isfinite(v)):
+            accel = np.zeros(3)
+        else:
+            accel = -self.config.brake_gain_1_s * v
+            n = float(np.linalg.norm(accel))
+            if n > self.config.brake_accel_max_m_s2:
+                accel *= self.config.brake_accel_max_m_s2 / n
+        if self._jerk is not None:
+            self._jerk.reset(accel)
+        return accel_to_attitude(
+            accel, yaw_enu_rad if math.isfinite(yaw_enu_rad) else 0.0, self.config.attitude
+        )
