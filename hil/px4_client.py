@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
 PX4_MAIN_MODE = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
 PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
@@ -61,7 +61,9 @@ class Telemetry:
 class Px4Client:
     """Binds ``udpin:host:port`` and talks to system 1, component 1."""
 
-    def __init__(self, port: int = 14540, host: str = "127.0.0.1", sysid: int = 245, compid: int = 190) -> None:
+    def __init__(
+        self, port: int = 14540, host: str = "127.0.0.1", sysid: int = 245, compid: int = 190
+    ) -> None:
         self.conn: Any = mavutil.mavlink_connection(
             f"udpin:{host}:{port}", source_system=sysid, source_component=compid, dialect="common"
         )
@@ -131,7 +133,9 @@ class Px4Client:
             if reason:
                 raise TimeoutError(f"gave up waiting for {what}: {reason}")
             if time.monotonic() > deadline:
-                raise TimeoutError(f"timed out after {timeout_s:.0f} s waiting for {what} (mode {self.tel.mode})")
+                raise TimeoutError(
+                    f"timed out after {timeout_s:.0f} s waiting for {what} (mode {self.tel.mode})"
+                )
             if tick is not None:
                 tick()
             self.pump(0.05)
@@ -141,8 +145,12 @@ class Px4Client:
 
         def ok() -> bool:
             h = self.tel.sensors_health
-            return self.tel.last_heartbeat_wall_s > 0 and bool(h & _HEALTH_GPS) and bool(
-                h & _HEALTH_PREARM) and self.tel.home_received
+            return (
+                self.tel.last_heartbeat_wall_s > 0
+                and bool(h & _HEALTH_GPS)
+                and bool(h & _HEALTH_PREARM)
+                and self.tel.home_received
+            )
 
         self.wait(ok, timeout_s, "a healthy autopilot", tick=self._request_home)
 
@@ -151,8 +159,9 @@ class Px4Client:
         if not self.tel.home_received and int(time.monotonic() * 10) % 20 == 0:
             self.command_long(mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 242, wait_ack=False)
 
-    def command_long(self, command: int, *params: float, wait_ack: bool = True, timeout_s: float = 3.0,
-                     tick: Any = None) -> int | None:
+    def command_long(
+        self, command: int, *params: float, wait_ack: bool = True, timeout_s: float = 3.0, tick: Any = None
+    ) -> int | None:
         """Sends COMMAND_LONG to (1, 1), retrying like MAVSDK (0.5 s, 3 retries); returns the ACK result."""
         p = [*params, *([0.0] * (7 - len(params)))]
         self.acks.pop(command, None)
@@ -176,19 +185,28 @@ class Px4Client:
     def set_mode(self, main: int, sub: int = 0, tick: Any = None) -> int | None:
         """DO_SET_MODE with PX4's (main, sub) small-integer encoding."""
         base = mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
-            mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.tel.armed else 0)
+            mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.tel.armed else 0
+        )
         return self.command_long(mavutil.mavlink.MAV_CMD_DO_SET_MODE, base, main, sub, tick=tick)
 
     def arm(self, arm: bool = True, force: bool = False, tick: Any = None) -> int | None:
         """COMPONENT_ARM_DISARM; ``force`` sends PX4's magic 21196."""
-        return self.command_long(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
-                                 21196.0 if force else 0.0, tick=tick)
+        return self.command_long(
+            mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+            1.0 if arm else 0.0,
+            21196.0 if force else 0.0,
+            tick=tick,
+        )
 
     def send_attitude(self, roll_rad: float, pitch_rad: float, yaw_rad: float, thrust: float) -> None:
         """SET_ATTITUDE_TARGET with rates ignored (type_mask 7), q from NED Euler angles, as MAVSDK does."""
         cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
         cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
         cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
-        q = [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
-             cr * cp * sy - sr * sp * cy]
+        q = [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
         self.conn.mav.set_attitude_target_send(self.time_boot_ms(), 1, 1, 7, q, 0.0, 0.0, 0.0, thrust)

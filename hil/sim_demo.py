@@ -81,20 +81,26 @@ def fly_attitude_demo(client: Px4Client, altitude_m: float = 1.5, hover_s: float
         rep.checks["arm_accepted"] = client.arm(True) == _ACCEPTED
         client.wait(lambda: tel.armed, 3.0, "armed heartbeat")
         rep.checks["offboard_refused_without_stream"] = client.set_mode(PX4_MAIN_MODE["OFFBOARD"]) not in (
-            _ACCEPTED, None)
+            _ACCEPTED,
+            None,
+        )
         # Stream first, as PX4 requires, then switch.
         stream.altitude_ref_m = 0.0
         for _ in range(10):
             stream.tick()
             client.pump(0.05)
-        rep.checks["offboard_accepted"] = client.set_mode(PX4_MAIN_MODE["OFFBOARD"], tick=stream.tick) == _ACCEPTED
+        rep.checks["offboard_accepted"] = (
+            client.set_mode(PX4_MAIN_MODE["OFFBOARD"], tick=stream.tick) == _ACCEPTED
+        )
         client.wait(lambda: tel.mode == "OFFBOARD", 3.0, "OFFBOARD in the heartbeat", tick=stream.tick)
         stream.altitude_ref_m = altitude_m
         client.wait(lambda: -tel.position_ned_m[2] > altitude_m - 0.1, 10.0, "climb", tick=stream.tick)
         _run_for(client, 2.0, stream.tick)
         rep.checks["disarm_refused_in_air"] = client.arm(False, tick=stream.tick) not in (_ACCEPTED, None)
         errors: list[float] = []
-        _run_for(client, hover_s, stream.tick, lambda: errors.append(abs(-tel.position_ned_m[2] - altitude_m)))
+        _run_for(
+            client, hover_s, stream.tick, lambda: errors.append(abs(-tel.position_ned_m[2] - altitude_m))
+        )
         rep.hover_altitude_error_max_m = max(errors)
         rep.checks["hover_within_0.2m"] = rep.hover_altitude_error_max_m < 0.2
         rolls: list[float] = []
@@ -102,7 +108,7 @@ def fly_attitude_demo(client: Px4Client, altitude_m: float = 1.5, hover_s: float
             stream.roll_rad = math.radians(roll_deg)
             _run_for(client, 1.0, stream.tick, lambda: rolls.append(math.degrees(tel.roll_rad)))
         rep.roll_max_deg = max(abs(r) for r in rolls)
-        rep.checks["roll_manoeuvre_tracked"] = 12.0 < max(rolls) and min(rolls) < -12.0
+        rep.checks["roll_manoeuvre_tracked"] = max(rolls) > 12.0 and min(rolls) < -12.0
         _run_for(client, 1.0, stream.tick)
         stream.enabled = False
         lost = time.monotonic()
@@ -133,13 +139,23 @@ def _run_for(client: Px4Client, seconds: float, tick: object, sample: object = N
             sample()
 
 
-def start_sitl(world: str = "empty", seed: int = 0, ports: dict[str, int] | None = None,
-               extra: list[str] | None = None, log_path: Path | None = None) -> subprocess.Popen[bytes]:
+def start_sitl(
+    world: str = "empty",
+    seed: int = 0,
+    ports: dict[str, int] | None = None,
+    extra: list[str] | None = None,
+    log_path: Path | None = None,
+) -> subprocess.Popen[bytes]:
     """Starts ``latentpilot-sim`` as a child process (its own process group, so it can be stopped whole)."""
     ports = ports or {}
     cmd = [sys.executable, "-m", "sim_bridge.server", "--world", world, "--seed", str(seed)]
-    for flag, key in (("--onboard-port", "onboard"), ("--onboard-bind-port", "onboard_bind"),
-                      ("--gcs-port", "gcs"), ("--gcs-bind-port", "gcs_bind"), ("--lidar-port", "lidar")):
+    for flag, key in (
+        ("--onboard-port", "onboard"),
+        ("--onboard-bind-port", "onboard_bind"),
+        ("--gcs-port", "gcs"),
+        ("--gcs-bind-port", "gcs_bind"),
+        ("--lidar-port", "lidar"),
+    ):
         if key in ports:
             cmd += [flag, str(ports[key])]
     cmd += extra or []
@@ -167,10 +183,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    sitl = start_sitl(args.world, args.seed, extra=["--metadata", str(args.out / "os1_metadata.json")],
-                      log_path=args.out / "sitl.log")
+    sitl = start_sitl(
+        args.world,
+        args.seed,
+        extra=["--metadata", str(args.out / "os1_metadata.json")],
+        log_path=args.out / "sitl.log",
+    )
     client = Px4Client()
-    client.abort_reason = lambda: f"the SITL exited with code {sitl.returncode}" if sitl.poll() is not None else None
+    client.abort_reason = lambda: (
+        f"the SITL exited with code {sitl.returncode}" if sitl.poll() is not None else None
+    )
     try:
         report = fly_attitude_demo(client)
     finally:
@@ -179,8 +201,10 @@ def main(argv: list[str] | None = None) -> int:
     (args.out / "report.json").write_text(json.dumps(asdict(report), indent=2))
     for name, passed in report.checks.items():
         print(f"  {'PASS' if passed else 'FAIL'}  {name}")
-    print(f"hover altitude error max {report.hover_altitude_error_max_m:.3f} m, roll max {report.roll_max_deg:.1f} deg,"
-          f" failsafe -> {report.failsafe_mode} after {report.failsafe_detect_s:.2f} s; SITL exit code {code}")
+    print(
+        f"hover altitude error max {report.hover_altitude_error_max_m:.3f} m, roll max {report.roll_max_deg:.1f} deg,"
+        f" failsafe -> {report.failsafe_mode} after {report.failsafe_detect_s:.2f} s; SITL exit code {code}"
+    )
     if not report.ok:
         print(f"demo FAILED: {report.error or 'a check failed'} (log: {args.out / 'sitl.log'})")
         return 1

@@ -53,8 +53,10 @@ def main(argv: list[str] | None = None) -> int:
         runs = [_realtime_factor(cfg, args.world, args.seed, args.sim_seconds) for _ in range(args.repeats)]
         results[name] = statistics.median(runs)
     base = results["physics+control"]
-    print(f"world={args.world} seed={args.seed} sim_seconds={args.sim_seconds} repeats={args.repeats} "
-          f"(median), one core")
+    print(
+        f"world={args.world} seed={args.seed} sim_seconds={args.sim_seconds} repeats={args.repeats} "
+        f"(median), one core"
+    )
     print(f"{'variant':<26}{'real-time factor':>18}{'vs physics only':>18}")
     for name, rtf in results.items():
         print(f"{name:<26}{rtf:>17.1f}x{rtf / base:>17.2f}")

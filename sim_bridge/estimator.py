@@ -29,8 +29,14 @@ class EstimatorConfig:
     accel_noise_m_s2: float = 0.02
 
     def __post_init__(self) -> None:
-        for name in ("latency_s", "position_noise_m", "velocity_noise_m_s", "attitude_noise_rad",
-                     "gyro_noise_rad_s", "accel_noise_m_s2"):
+        for name in (
+            "latency_s",
+            "position_noise_m",
+            "velocity_noise_m_s",
+            "attitude_noise_rad",
+            "gyro_noise_rad_s",
+            "accel_noise_m_s2",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"EstimatorConfig.{name} must be finite and >= 0, got {value}")

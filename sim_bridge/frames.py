@@ -57,13 +57,17 @@ vec_frd_to_flu = vec_flu_to_frd
 
 def quat_enu_flu_to_ned_frd(q_enu_flu: npt.ArrayLike) -> FloatArray:
     """Returns the NED->FRD attitude quaternion (MAVLink's convention) for an ENU/FLU attitude."""
-    q = quat_multiply(quat_multiply(_Q_NED_FROM_ENU, np.asarray(q_enu_flu, dtype=np.float64)), _Q_FLU_FROM_FRD)
+    q = quat_multiply(
+        quat_multiply(_Q_NED_FROM_ENU, np.asarray(q_enu_flu, dtype=np.float64)), _Q_FLU_FROM_FRD
+    )
     return q if q[0] >= 0.0 else -q
 
 
 def quat_ned_frd_to_enu_flu(q_ned_frd: npt.ArrayLike) -> FloatArray:
     """Returns the ENU/FLU attitude quaternion for a MAVLink NED/FRD one (both unit rotations are involutions)."""
-    q = quat_multiply(quat_multiply(_Q_NED_FROM_ENU, np.asarray(q_ned_frd, dtype=np.float64)), _Q_FLU_FROM_FRD)
+    q = quat_multiply(
+        quat_multiply(_Q_NED_FROM_ENU, np.asarray(q_ned_frd, dtype=np.float64)), _Q_FLU_FROM_FRD
+    )
     return q if q[0] >= 0.0 else -q
 
 

@@ -83,7 +83,6 @@ class SitlServer:
         the loop catches up without skipping physics steps.
         """
         self._running = True
-        dt = self.sim.config.physics_dt_s
         wall0 = time.monotonic()
         sim0 = self.sim.time_s
         steps = 0
@@ -135,7 +134,9 @@ def build_arg_parser() -> argparse.ArgumentParser:
             "LiDAR packets (UDP 7502), and writes the sensor metadata JSON."
         ),
     )
-    p.add_argument("--world", default="empty", choices=sorted(WORLD_KINDS), help="world kind (default: empty)")
+    p.add_argument(
+        "--world", default="empty", choices=sorted(WORLD_KINDS), help="world kind (default: empty)"
+    )
     p.add_argument("--seed", type=int, default=0, help="world and noise seed (default: 0)")
     p.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second (default: 1.0)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many sim seconds")
@@ -146,14 +147,29 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--gcs-port", type=int, default=14550, help="GCS link remote port")
     p.add_argument("--lidar-port", type=int, default=7502, help="LiDAR UDP destination port")
     p.add_argument("--no-lidar", action="store_true", help="run without the LiDAR")
-    p.add_argument("--metadata", type=Path, default=Path("out/os1_metadata.json"),
-                   help="where to write the Ouster sensor metadata JSON")
-    p.add_argument("--onboard-signing-key", type=Path, default=None,
-                   help="32-byte MAVLink 2 signing key file for the onboard link (default: signing off)")
+    p.add_argument(
+        "--metadata",
+        type=Path,
+        default=Path("out/os1_metadata.json"),
+        help="where to write the Ouster sensor metadata JSON",
+    )
+    p.add_argument(
+        "--onboard-signing-key",
+        type=Path,
+        default=None,
+        help="32-byte MAVLink 2 signing key file for the onboard link (default: signing off)",
+    )
     p.add_argument("--gcs-signing-key", type=Path, default=None, help="signing key file for the GCS link")
-    p.add_argument("--perfect-estimate", action="store_true", help="report ground truth (no noise, no latency)")
-    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                   help="PX4 parameter override at boot, repeatable (e.g. COM_OF_LOSS_T=1.0)")
+    p.add_argument(
+        "--perfect-estimate", action="store_true", help="report ground truth (no noise, no latency)"
+    )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="PX4 parameter override at boot, repeatable (e.g. COM_OF_LOSS_T=1.0)",
+    )
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -207,7 +223,11 @@ def main(argv: list[str] | None = None) -> int:
             sender.close()
     _LOG.info(
         "SITL down: %.1f s sim in %.1f s wall (%.2fx), max lag %.3f s, %d LiDAR packets, collisions: %d",
-        stats.sim_time_s, stats.wall_time_s, stats.realtime_factor, stats.max_lag_s, stats.lidar_packets_sent,
+        stats.sim_time_s,
+        stats.wall_time_s,
+        stats.realtime_factor,
+        stats.max_lag_s,
+        stats.lidar_packets_sent,
         len(sim.collisions),
     )
     return 0

@@ -117,7 +117,9 @@ class Simulator:
         cfg = self.config
         rng = np.random.default_rng(seed)
         self._rng_physics = np.random.default_rng(rng.integers(2**63))
-        spawn = np.asarray(spawn_enu_m if spawn_enu_m is not None else self.world.default_spawn_enu_m, dtype=float)
+        spawn = np.asarray(
+            spawn_enu_m if spawn_enu_m is not None else self.world.default_spawn_enu_m, dtype=float
+        )
         if not airborne:
             spawn[2] = cfg.airframe.body_size_m[2] / 2.0
         xml = build_mjcf(cfg.airframe, self.world.mjcf_worldbody(), tuple(spawn), cfg.physics_dt_s)
@@ -146,8 +148,11 @@ class Simulator:
         self.controller = MulticopterController(cfg.airframe, self.params)
         self.battery = Battery()
         self.commander = Commander(self.params, battery=self.battery)
-        self.estimator = Estimator(cfg.estimator, cfg.physics_dt_s * cfg.outer_loop_divisor,
-                                   np.random.default_rng(rng.integers(2**63)))
+        self.estimator = Estimator(
+            cfg.estimator,
+            cfg.physics_dt_s * cfg.outer_loop_divisor,
+            np.random.default_rng(rng.integers(2**63)),
+        )
         self.true_state = self._read_true_state()
         self.estimator.reset(self.true_state)
         self.estimated_state = self.estimator.latest
@@ -163,8 +168,14 @@ class Simulator:
         if self.config.lidar is None:
             return
         self.lidar = SimulatedOusterLidar(
-            self.model, self.data, self.config.lidar, site_name=LIDAR_SITE, exclude_body=VEHICLE_BODY, rng=rng,
-            emit_packets=self.config.emit_lidar_packets, update_kinematics=True,
+            self.model,
+            self.data,
+            self.config.lidar,
+            site_name=LIDAR_SITE,
+            exclude_body=VEHICLE_BODY,
+            rng=rng,
+            emit_packets=self.config.emit_lidar_packets,
+            update_kinematics=True,
         )
 
     # --- stepping -----------------------------------------------------------------------------------------
@@ -187,8 +198,9 @@ class Simulator:
         """Returns a level attitude at the current heading with the airframe's hover thrust."""
         w, x, y, z = self.true_state.quat_enu_flu
         yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-        return AttitudeSetpoint(np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]),
-                                self.params["MPC_THR_HOVER"])
+        return AttitudeSetpoint(
+            np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]), self.params["MPC_THR_HOVER"]
+        )
 
     def step(self, setpoint: Setpoint | None = None, duration_s: float | None = None) -> VehicleState:
         """Advances the simulation.
@@ -221,8 +233,13 @@ class Simulator:
         np.add(d.qvel[3:6], self._gyro_noise[k], out=gyro)
         d.ctrl[:] = self.controller.update_rates(gyro, cfg.physics_dt_s, landed)
         af = cfg.airframe
-        apply_drag(d.qvel, d.qpos, af.linear_drag_n_per_m_s, af.angular_drag_nm_per_rad_s,
-                   d.xfrc_applied[self._body_id])
+        apply_drag(
+            d.qvel,
+            d.qpos,
+            af.linear_drag_n_per_m_s,
+            af.angular_drag_nm_per_rad_s,
+            d.xfrc_applied[self._body_id],
+        )
         mujoco.mj_step(self.model, d)
         self._step_count += 1
         if d.ncon:
@@ -265,8 +282,9 @@ class Simulator:
                 continue
             name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, other) or f"geom{other}"
             pos = d.qpos[0:3]
-            self.collisions.append(CollisionEvent(self.time_s, (float(pos[0]), float(pos[1]), float(pos[2])),
-                                                  name, speed))
+            self.collisions.append(
+                CollisionEvent(self.time_s, (float(pos[0]), float(pos[1]), float(pos[2])), name, speed)
+            )
         self._contacts_active = touching
 
     def _read_true_state(self) -> VehicleState:

@@ -107,7 +107,11 @@ def _quat_between(src: FloatArray, dst: FloatArray) -> FloatArray:
 
 @numba.njit(cache=True)
 def attitude_law(
-    q: FloatArray, qd_in: FloatArray, yaw_rate_ff: float, yaw_weight: float, gain: FloatArray,
+    q: FloatArray,
+    qd_in: FloatArray,
+    yaw_rate_ff: float,
+    yaw_weight: float,
+    gain: FloatArray,
     rate_max: FloatArray,
 ) -> FloatArray:
     """Returns body-rate setpoints (FLU, rad/s) from the PX4 quaternion attitude law.
@@ -132,8 +136,10 @@ def attitude_law(
     q_mix = _qcanonical(_qmul(_qconj(qd_red), qd))
     w0 = min(max(q_mix[0], -1.0), 1.0)
     w3 = min(max(q_mix[3], -1.0), 1.0)
-    qd = _qmul(qd_red, np.array([math.cos(yaw_weight * math.acos(w0)), 0.0, 0.0,
-                                 math.sin(yaw_weight * math.asin(w3))]))
+    qd = _qmul(
+        qd_red,
+        np.array([math.cos(yaw_weight * math.acos(w0)), 0.0, 0.0, math.sin(yaw_weight * math.asin(w3))]),
+    )
     qe = _qcanonical(_qmul(_qconj(q), qd))
     k_yaw = gain[2] / yaw_weight if yaw_weight > 1e-4 else gain[2]
     rates = np.array([2.0 * qe[1] * gain[0], 2.0 * qe[2] * gain[1], 2.0 * qe[3] * k_yaw])
@@ -147,8 +153,14 @@ def attitude_law(
 
 @numba.njit(cache=True)
 def rate_law(
-    rates_sp: FloatArray, rates: FloatArray, ang_accel: FloatArray, integ: FloatArray, gains: FloatArray,
-    int_lim: FloatArray, dt: float, freeze_integrator: bool,
+    rates_sp: FloatArray,
+    rates: FloatArray,
+    ang_accel: FloatArray,
+    integ: FloatArray,
+    gains: FloatArray,
+    int_lim: FloatArray,
+    dt: float,
+    freeze_integrator: bool,
 ) -> FloatArray:
     """Returns normalized body torques (FLU) from PX4's rate PID; updates ``integ`` in place.
 
@@ -226,9 +238,19 @@ def allocate(torque: FloatArray, thrust: float, mix: FloatArray) -> FloatArray:
 
 @numba.njit(cache=True)
 def rate_loop_step(
-    gyro: FloatArray, rates_sp: FloatArray, thrust: float, prev_gyro: FloatArray, ang_accel: FloatArray,
-    integ: FloatArray, gains: FloatArray, int_lim: FloatArray, mix: FloatArray, dt: float, dgyro_alpha: float,
-    freeze_integrator: bool, motors_out: FloatArray,
+    gyro: FloatArray,
+    rates_sp: FloatArray,
+    thrust: float,
+    prev_gyro: FloatArray,
+    ang_accel: FloatArray,
+    integ: FloatArray,
+    gains: FloatArray,
+    int_lim: FloatArray,
+    mix: FloatArray,
+    dt: float,
+    dgyro_alpha: float,
+    freeze_integrator: bool,
+    motors_out: FloatArray,
 ) -> None:
     """One rate-loop tick: D-term filter, rate PID, allocation; writes ``motors_out`` in place.
 
@@ -245,8 +267,9 @@ def rate_loop_step(
 
 
 @numba.njit(cache=True)
-def apply_drag(qvel: FloatArray, qpos: FloatArray, linear_drag: float, angular_drag: float,
-               xfrc_out: FloatArray) -> None:
+def apply_drag(
+    qvel: FloatArray, qpos: FloatArray, linear_drag: float, angular_drag: float, xfrc_out: FloatArray
+) -> None:
     """Writes linear drag (world frame) and rotational damping (body rates rotated to world) into xfrc."""
     for i in range(3):
         xfrc_out[i] = -linear_drag * qvel[i]
@@ -303,8 +326,16 @@ def attitude_from_thrust_dir(body_z: FloatArray, yaw: float) -> FloatArray:
 
 @numba.njit(cache=True)
 def position_law(
-    pos: FloatArray, vel: FloatArray, pos_sp: FloatArray, vel_ff: FloatArray, acc_ff: FloatArray,
-    vel_integ: FloatArray, vel_deriv: FloatArray, gains: FloatArray, limits: FloatArray, dt: float,
+    pos: FloatArray,
+    vel: FloatArray,
+    pos_sp: FloatArray,
+    vel_ff: FloatArray,
+    acc_ff: FloatArray,
+    vel_integ: FloatArray,
+    vel_deriv: FloatArray,
+    gains: FloatArray,
+    limits: FloatArray,
+    dt: float,
     freeze_integrator: bool,
 ) -> tuple[FloatArray, float]:
     """Returns (thrust direction in ENU, collective normalized thrust) from PX4's position control.
@@ -366,13 +397,16 @@ def position_law(
 def mixer_matrix(cfg: AirframeConfig) -> FloatArray:
     """Returns the (4, 3) normalized torque mix, normalized the way PX4's allocator does for multicopters."""
     pos = cfg.rotor_positions_flu_m()
-    km = np.array([-cfg.yaw_torque_coeff_m if ccw else cfg.yaw_torque_coeff_m for ccw in cfg.rotor_spin_ccw()])
+    km = np.array(
+        [-cfg.yaw_torque_coeff_m if ccw else cfg.yaw_torque_coeff_m for ccw in cfg.rotor_spin_ccw()]
+    )
     # Effectiveness of unit rotor thrusts on body torque (FLU): r x (0, 0, T).
     effectiveness = np.vstack([pos[:, 1], -pos[:, 0], km])
     mix = np.linalg.pinv(effectiveness)
     n = mix.shape[0]
     rp_scale = max(
-        math.sqrt(float(np.sum(mix[:, 0] ** 2)) / (n / 2.0)), math.sqrt(float(np.sum(mix[:, 1] ** 2)) / (n / 2.0))
+        math.sqrt(float(np.sum(mix[:, 0] ** 2)) / (n / 2.0)),
+        math.sqrt(float(np.sum(mix[:, 1] ** 2)) / (n / 2.0)),
     )
     mix[:, 0] /= rp_scale
     mix[:, 1] /= rp_scale
@@ -426,14 +460,25 @@ class MulticopterController:
         self._int_lim = np.array([p["MC_RR_INT_LIM"], p["MC_PR_INT_LIM"], p["MC_YR_INT_LIM"]])
         self._pos_gains = np.array(
             [
-                p["MPC_XY_P"], p["MPC_Z_P"], p["MPC_XY_VEL_P_ACC"], p["MPC_XY_VEL_I_ACC"], p["MPC_XY_VEL_D_ACC"],
-                p["MPC_Z_VEL_P_ACC"], p["MPC_Z_VEL_I_ACC"], p["MPC_Z_VEL_D_ACC"],
+                p["MPC_XY_P"],
+                p["MPC_Z_P"],
+                p["MPC_XY_VEL_P_ACC"],
+                p["MPC_XY_VEL_I_ACC"],
+                p["MPC_XY_VEL_D_ACC"],
+                p["MPC_Z_VEL_P_ACC"],
+                p["MPC_Z_VEL_I_ACC"],
+                p["MPC_Z_VEL_D_ACC"],
             ]
         )
         self._pos_limits = np.array(
             [
-                p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"], p["MPC_Z_VEL_MAX_DN"], p["MPC_THR_HOVER"],
-                p["MPC_THR_MIN"], p["MPC_THR_MAX"], math.radians(p["MPC_TILTMAX_AIR"]),
+                p["MPC_XY_VEL_MAX"],
+                p["MPC_Z_VEL_MAX_UP"],
+                p["MPC_Z_VEL_MAX_DN"],
+                p["MPC_THR_HOVER"],
+                p["MPC_THR_MIN"],
+                p["MPC_THR_MAX"],
+                math.radians(p["MPC_TILTMAX_AIR"]),
             ]
         )
         self._yaw_weight = p["MC_YAW_WEIGHT"]
@@ -463,8 +508,17 @@ class MulticopterController:
         if isinstance(target, PositionSetpoint):
             self.mode = MODE_POSITION
             body_z, thrust = position_law(
-                est.position_enu_m, vel, target.position_enu_m, target.velocity_enu_m_s, target.accel_enu_m_s2,
-                self._vel_integ, self._vel_deriv, self._pos_gains, self._pos_limits, dt_s, landed,
+                est.position_enu_m,
+                vel,
+                target.position_enu_m,
+                target.velocity_enu_m_s,
+                target.accel_enu_m_s2,
+                self._vel_integ,
+                self._vel_deriv,
+                self._pos_gains,
+                self._pos_limits,
+                dt_s,
+                landed,
             )
             yaw = target.yaw_enu_rad if math.isfinite(target.yaw_enu_rad) else _yaw_of(q)
             self.attitude_sp = attitude_from_thrust_dir(body_z, yaw)
@@ -482,8 +536,9 @@ class MulticopterController:
             return
         else:
             raise TypeError(f"unsupported setpoint {type(target).__name__}")
-        self.rates_sp = attitude_law(q, self.attitude_sp, self._yaw_rate_ff, self._yaw_weight, self._att_gain,
-                                     self._rate_max)
+        self.rates_sp = attitude_law(
+            q, self.attitude_sp, self._yaw_rate_ff, self._yaw_weight, self._att_gain, self._rate_max
+        )
 
     def update_rates(self, gyro_flu_rad_s: FloatArray, dt_s: float, landed: bool) -> FloatArray:
         """Runs the rate loop and the allocator; returns the four motor commands in [0, 1] (a live buffer)."""
@@ -493,9 +548,21 @@ class MulticopterController:
         if dt_s != self._dgyro_dt:
             self._dgyro_dt = dt_s
             self._dgyro_alpha = dt_s / (dt_s + 1.0 / (2.0 * math.pi * _DGYRO_CUTOFF_HZ))
-        rate_loop_step(gyro_flu_rad_s, self.rates_sp, self.thrust_norm, self._prev_gyro, self._ang_accel,
-                       self._rate_integ, self._rate_gains, self._int_lim, self._mix, dt_s, self._dgyro_alpha,
-                       landed, self.motors)
+        rate_loop_step(
+            gyro_flu_rad_s,
+            self.rates_sp,
+            self.thrust_norm,
+            self._prev_gyro,
+            self._ang_accel,
+            self._rate_integ,
+            self._rate_gains,
+            self._int_lim,
+            self._mix,
+            dt_s,
+            self._dgyro_alpha,
+            landed,
+            self.motors,
+        )
         return self.motors
 
 

@@ -44,7 +44,9 @@ def test_scan_of_a_wall_gives_free_space_then_occupied_wall(models, tmp_path: Pa
     sim, frame, meta = _wall_frame(tmp_path)
     policy = load_models(*models)
     # The simulator mounts the sensor 0.09 m above the body centre, level.
-    core = PilotCore(policy, LidarGeometry.from_metadata_json(meta), CoreConfig(sensor_offset_flu_m=(0.0, 0.0, 0.09)))
+    core = PilotCore(
+        policy, LidarGeometry.from_metadata_json(meta), CoreConfig(sensor_offset_flu_m=(0.0, 0.0, 0.09))
+    )
     state = sim.true_state
     update = core.integrate_scan(frame.range_m_destaggered, state.position_enu_m, state.quat_enu_flu)
     assert update.voxels_updated > 1000
@@ -54,7 +56,7 @@ def test_scan_of_a_wall_gives_free_space_then_occupied_wall(models, tmp_path: Pa
     voxel = core.tsdf.config.voxel_size_m
 
     def at(x: float, y: float, z: float) -> int:
-        i, j, k = (int(math.floor((c - o) / voxel)) for c, o in zip((x, y, z), origin, strict=True))
+        i, j, k = (math.floor((c - o) / voxel) for c, o in zip((x, y, z), origin, strict=True))
         return int(occ[k, j, i])
 
     # In front of the wall (y < 3 m) at sensor height: observed free. The wall face at y = 3.0: occupied.
@@ -90,7 +92,8 @@ def test_a_lidar_unlike_the_training_sensor_is_refused(models, tmp_path: Path) -
     from sim_bridge.lidar import LidarConfig, make_sensor_info, metadata_json
 
     narrow = LidarGeometry.from_metadata_json(
-        metadata_json(make_sensor_info(LidarConfig(altitude_max_deg=16.6, altitude_min_deg=-16.6))))
+        metadata_json(make_sensor_info(LidarConfig(altitude_max_deg=16.6, altitude_min_deg=-16.6)))
+    )
     policy = load_models(*models)
     with pytest.raises(ConfigurationError, match="vertical field of view"):
         check_lidar_matches_contract(policy.encoder_contract, narrow)

@@ -59,7 +59,9 @@ def test_mixer_inverts_the_effectiveness() -> None:
     cfg = AirframeConfig()
     mix = mixer_matrix(cfg)
     pos = cfg.rotor_positions_flu_m()
-    km = np.array([-cfg.yaw_torque_coeff_m, -cfg.yaw_torque_coeff_m, cfg.yaw_torque_coeff_m, cfg.yaw_torque_coeff_m])
+    km = np.array(
+        [-cfg.yaw_torque_coeff_m, -cfg.yaw_torque_coeff_m, cfg.yaw_torque_coeff_m, cfg.yaw_torque_coeff_m]
+    )
     effectiveness = np.vstack([pos[:, 1], -pos[:, 0], km])
     product = effectiveness @ mix
     # Diagonal (each torque axis drives only itself), with positive gains.
@@ -101,8 +103,17 @@ def test_position_law_at_rest_on_setpoint_hovers_level() -> None:
     limits = np.array([12.0, 3.0, 1.5, 0.5, 0.12, 1.0, math.radians(45)])
     gains = np.array([0.95, 1.0, 1.8, 0.4, 0.2, 4.0, 2.0, 0.0])
     body_z, thrust = position_law(
-        np.array([1.0, 2.0, 3.0]), np.zeros(3), np.array([1.0, 2.0, 3.0]), np.full(3, np.nan), np.full(3, np.nan),
-        np.zeros(3), np.zeros(3), gains, limits, 0.004, False,
+        np.array([1.0, 2.0, 3.0]),
+        np.zeros(3),
+        np.array([1.0, 2.0, 3.0]),
+        np.full(3, np.nan),
+        np.full(3, np.nan),
+        np.zeros(3),
+        np.zeros(3),
+        gains,
+        limits,
+        0.004,
+        False,
     )
     np.testing.assert_allclose(body_z, [0.0, 0.0, 1.0], atol=1e-12)
     assert thrust == pytest.approx(0.5)
@@ -112,8 +123,17 @@ def test_position_law_limits_tilt() -> None:
     limits = np.array([12.0, 3.0, 1.5, 0.5, 0.12, 1.0, math.radians(30)])
     gains = np.array([0.95, 1.0, 1.8, 0.4, 0.2, 4.0, 2.0, 0.0])
     body_z, _ = position_law(
-        np.zeros(3), np.zeros(3), np.array([100.0, 0.0, 0.0]), np.full(3, np.nan), np.full(3, np.nan),
-        np.zeros(3), np.zeros(3), gains, limits, 0.004, False,
+        np.zeros(3),
+        np.zeros(3),
+        np.array([100.0, 0.0, 0.0]),
+        np.full(3, np.nan),
+        np.full(3, np.nan),
+        np.zeros(3),
+        np.zeros(3),
+        gains,
+        limits,
+        0.004,
+        False,
     )
     assert math.degrees(math.acos(body_z[2])) == pytest.approx(30.0, abs=1e-6)
     assert body_z[0] > 0 and abs(body_z[1]) < 1e-12
@@ -125,12 +145,16 @@ def test_attitude_from_thrust_dir_has_that_axis_and_heading(yaw: float) -> None:
     body_z /= np.linalg.norm(body_z)
     q = attitude_from_thrust_dir(body_z, yaw)
     w, x, y, z = q
-    rot = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    rot = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
     np.testing.assert_allclose(rot[:, 2], body_z, atol=1e-9)
     forward = rot[:, 0]
     # The forward axis lies in the vertical plane of the heading.
-    assert math.atan2(forward[1], forward[0]) == pytest.approx(math.atan2(math.sin(yaw), math.cos(yaw)), abs=1e-9)
+    assert math.atan2(forward[1], forward[0]) == pytest.approx(
+        math.atan2(math.sin(yaw), math.cos(yaw)), abs=1e-9
+    )

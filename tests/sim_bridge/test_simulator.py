@@ -77,8 +77,12 @@ def test_flying_into_the_wall_is_reported() -> None:
     sim = Simulator(SimConfig(estimator=EstimatorConfig.perfect()))
     sim.reset("wall_ahead", seed=0, spawn_enu_m=(0.0, 0.0, 1.5), airborne=True)
     for _ in range(200):
-        sim.step(PositionSetpoint(velocity_enu_m_s=np.array([0.0, 2.0, 0.0]), position_enu_m=np.array(
-            [0.0, np.nan, 1.5])), duration_s=0.02)
+        sim.step(
+            PositionSetpoint(
+                velocity_enu_m_s=np.array([0.0, 2.0, 0.0]), position_enu_m=np.array([0.0, np.nan, 1.5])
+            ),
+            duration_s=0.02,
+        )
         if sim.collisions:
             break
     assert sim.collisions, "no collision reported"

@@ -12,7 +12,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.network]
 
 def test_pymavlink_client_flies_the_sitl(udp_ports: dict[str, int], tmp_path) -> None:
     log = tmp_path / "sitl.log"
-    sitl = start_sitl("empty", 0, ports=udp_ports, extra=["--metadata", str(tmp_path / "meta.json")], log_path=log)
+    sitl = start_sitl(
+        "empty", 0, ports=udp_ports, extra=["--metadata", str(tmp_path / "meta.json")], log_path=log
+    )
     client = Px4Client(port=udp_ports["onboard"])
     client.abort_reason = lambda: f"SITL exited ({sitl.returncode})" if sitl.poll() is not None else None
     try:
