@@ -84,6 +84,28 @@ AUTOPILOT_CAPABILITIES = (
 )
 # flight_sw_version = major << 24 | minor << 16 | patch << 8 | type (255 = FIRMWARE_VERSION_TYPE_OFFICIAL).
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
+# The "git hash" this SITL reports: 10 hex digits, as PX4 keeps only the first 5 bytes of its hash.
+FLIGHT_SW_GIT_HASH = "4c5053494d"  # "LPSIM" in ASCII
+# The vendor version PX4 reports unless a vendor release tag is set: none, 0.0.0.
+FLIGHT_SW_VENDOR_VERSION = (0, 0, 0)
+
+
+def _custom_version_bytes(git_hash: str, vendor: tuple[int, int, int] | None) -> list[int]:
+    """PX4's uint8[8] *_custom_version: the git hash as a little-endian uint64, vendor in bytes 0-2.
+
+    PX4 (mavlink_main.cpp send_autopilot_capabilities) parses the hash's first 16 hex digits into a uint64,
+    masks it to its top 5 bytes and memcpy's it, then, for flight_custom_version only, overwrites bytes 0-2
+    with the vendor version (patch, minor, major). MAVSDK's info plugin decodes exactly this layout (vendor
+    major/minor/patch = bytes 2/1/0, git hash = the bytes read from the top), so any other content shows up
+    there as a nonsense vendor version.
+    """
+    binary = int(git_hash.ljust(16, "0")[:16], 16) & 0xFFFF_FFFF_FF00_0000
+    out = list(binary.to_bytes(8, "little"))
+    if vendor is not None:
+        major, minor, patch = vendor
+        out[0:3] = [patch & 0xFF, minor & 0xFF, major & 0xFF]
+    return out
+
 
 # SYS_STATUS sensor bits (MAV_SYS_STATUS_SENSOR): what MAVSDK reads for health, plus the battery.
 _SENSORS = (
@@ -121,6 +143,8 @@ ONBOARD_RATES_HZ: Mapping[str, float] = {
     "LOCAL_POSITION_NED": 30.0,
     "ODOMETRY": 30.0,
     "HIGHRES_IMU": 50.0,
+    "ALTITUDE": 10.0,
+    "SCALED_PRESSURE": 1.0,
     "GLOBAL_POSITION_INT": 50.0,
     "HOME_POSITION": 0.5,
     "BATTERY_STATUS": 0.5,
@@ -298,6 +322,8 @@ class MavlinkAutopilot:
             "LOCAL_POSITION_NED": self._local_position_ned,
             "ODOMETRY": self._odometry,
             "HIGHRES_IMU": self._highres_imu,
+            "ALTITUDE": self._altitude,
+            "SCALED_PRESSURE": self._scaled_pressure,
             "GLOBAL_POSITION_INT": self._global_position_int,
             "HOME_POSITION": self._home_position,
             "BATTERY_STATUS": self._battery_status,
@@ -309,6 +335,7 @@ class MavlinkAutopilot:
             "SYSTEM_TIME": self._system_time,
             "GPS_GLOBAL_ORIGIN": self._gps_global_origin,
             "AUTOPILOT_VERSION": self._autopilot_version,
+            "FLIGHT_INFORMATION": self._flight_information,
         }
         self._name_by_id: dict[int, str] = {}
         for msg_id, cls in M.mavlink_map.items():
@@ -565,6 +592,9 @@ class MavlinkAutopilot:
             result, follow_up = MavResult.ACCEPTED, "AUTOPILOT_VERSION"
         elif command == M.MAV_CMD_GET_HOME_POSITION:
             result, follow_up = MavResult.ACCEPTED, "HOME_POSITION"
+        elif command == M.MAV_CMD_REQUEST_FLIGHT_INFORMATION:
+            # Deprecated, but PX4 still maps it onto REQUEST_MESSAGE(FLIGHT_INFORMATION).
+            result, follow_up = MavResult.ACCEPTED, "FLIGHT_INFORMATION"
         else:
             self.counters["unsupported_cmd"] += 1
             result = MavResult.UNSUPPORTED
@@ -1010,7 +1040,7 @@ class MavlinkAutopilot:
         q_ned = frames.quat_enu_flu_to_ned_frd(est.quat_enu_flu)
         mag = _rotate_to_body(q_ned, _MAG_NED_GAUSS)
         alt = self._enu_to_geo(np.asarray(est.position_enu_m))[2]
-        pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+        pressure_hpa = _pressure_hpa(alt)
         return M.MAVLink_highres_imu_message(
             self._sim.time_us,
             float(acc[0]),
@@ -1029,6 +1059,27 @@ class MavlinkAutopilot:
             0x1BFF,  # acc, gyro, mag, abs pressure, pressure alt, temperature
             0,
         )
+
+    def _altitude(self) -> M.MAVLink_message:
+        # As PX4's ALTITUDE stream: monotonic = barometric altitude, local = -z of the local frame, relative =
+        # above home. No distance sensor or terrain estimate, so terrain and bottom clearance are unknown (NaN).
+        sim = self._sim
+        up_m = float(sim.estimated_state.position_enu_m[2])
+        amsl = self._enu_to_geo(np.asarray(sim.estimated_state.position_enu_m))[2]
+        return M.MAVLink_altitude_message(
+            sim.time_us,
+            amsl,
+            amsl,
+            up_m,
+            up_m - float(np.asarray(sim.home_enu_m)[2]),
+            math.nan,
+            math.nan,
+        )
+
+    def _scaled_pressure(self) -> M.MAVLink_message:
+        # The barometer HIGHRES_IMU reports; no airspeed sensor, so no differential pressure.
+        amsl = self._enu_to_geo(np.asarray(self._sim.estimated_state.position_enu_m))[2]
+        return M.MAVLink_scaled_pressure_message(self._time_boot_ms(), _pressure_hpa(amsl), 0.0, 2500, 0)
 
     def _global_position_int(self) -> M.MAVLink_message:
         sim = self._sim
@@ -1184,14 +1235,33 @@ class MavlinkAutopilot:
             FLIGHT_SW_VERSION,
             0,
             0,
-            [ord(c) for c in "1atentp1"],
-            [0] * 8,
-            [0] * 8,
+            _custom_version_bytes(FLIGHT_SW_GIT_HASH, FLIGHT_SW_VENDOR_VERSION),
+            _custom_version_bytes(FLIGHT_SW_GIT_HASH, None),
+            [0] * 8,  # os_custom_version: the POSIX SITL build has no OS git hash
             0,
             0,
             0x4C50_5349_4D00_0001,  # a fixed, non-zero board uid ("LPSIM")
             [0] * 18,
         )
+
+    def _flight_information(self) -> M.MAVLink_message:
+        # As PX4's FLIGHT_INFORMATION stream: despite the *_utc names, the times are microseconds since boot
+        # (vehicle_status.armed_time / takeoff_time), 0 while disarmed or not yet airborne. MAVSDK's info
+        # plugin subtracts them from time_boot_ms for its durations since arming and takeoff.
+        cmdr = self._sim.commander
+        armed_s = cmdr.armed_time_s
+        takeoff_s = cmdr.takeoff_time_s
+        return M.MAVLink_flight_information_message(
+            self._time_boot_ms(),
+            0 if armed_s is None else round(armed_s * 1e6),
+            0 if takeoff_s is None else round(takeoff_s * 1e6),
+            0,  # flight_uuid: PX4's COM_FLIGHT_UUID, which this SITL does not keep
+        )
+
+
+def _pressure_hpa(altitude_amsl_m: float) -> float:
+    """Static pressure of the ISA standard atmosphere at ``altitude_amsl_m`` (what a barometer reads)."""
+    return float(1013.25 * (1.0 - 2.25577e-5 * altitude_amsl_m) ** 5.25588)
 
 
 def _clip_i16(value: float) -> int:

@@ -297,6 +297,8 @@ class Commander:
         self._terminated = False
         self._arm_time_s = 0.0
         self._have_taken_off = False
+        # PX4's vehicle_status.takeoff_time: when the land detector first saw flight since arming.
+        self._takeoff_time_s = 0.0
         self._home_enu_m: np.ndarray | None = None
         self._last_est: VehicleState | None = None
         self._time_s = 0.0
@@ -330,6 +332,16 @@ class Commander:
     def nav_state(self) -> NavState:
         """The navigation state being flown (after any failsafe fallback)."""
         return self._nav
+
+    @property
+    def armed_time_s(self) -> float | None:
+        """Sim time of the latest arming, or None while disarmed (PX4 vehicle_status.armed_time)."""
+        return self._arm_time_s if self._armed else None
+
+    @property
+    def takeoff_time_s(self) -> float | None:
+        """Sim time of the first takeoff since arming (PX4 vehicle_status.takeoff_time), else None."""
+        return self._takeoff_time_s if self._armed and self._have_taken_off else None
 
     @property
     def failsafe_active(self) -> bool:
@@ -570,6 +582,7 @@ class Commander:
         self._failsafe = False
         self._arm_time_s = time_s
         self._have_taken_off = True
+        self._takeoff_time_s = time_s
         self._enter(NavState.OFFBOARD)
         self._last_setpoint = setpoint
         self._last_setpoint_time_s = time_s
@@ -598,8 +611,9 @@ class Commander:
         self._update_land_detector(time_s, est, collective_thrust_norm)
         if not self._armed:
             return None
-        if not self._landed:
+        if not self._landed and not self._have_taken_off:
             self._have_taken_off = True
+            self._takeoff_time_s = time_s
         if self._nav is NavState.OFFBOARD and not self.offboard_signal_ok(time_s):
             self._offboard_lost()
             if not self._armed:

@@ -271,7 +271,10 @@ def test_takeoff_hold_land_and_auto_disarm(clock: Clock) -> None:
     params = c._params
     assert c.takeoff(clock.t).accepted  # a mode switch while disarmed
     assert c.custom_mode() == 33816576
+    assert c.armed_time_s is None and c.takeoff_time_s is None
     assert c.arm(clock.t).accepted
+    armed_at = clock.t
+    assert c.armed_time_s == armed_at and c.takeoff_time_s is None
     # Climb phase: xy latched, climb at MPC_TKO_SPEED.
     target = clock.run(0.05, _state(), 0.0)
     assert isinstance(target, PositionSetpoint)
@@ -279,6 +282,9 @@ def test_takeoff_hold_land_and_auto_disarm(clock: Clock) -> None:
     assert math.isnan(target.position_enu_m[2])
     clock.run(0.5, _state(z=1.0, vz=1.5), 0.6)
     assert c.landed_state == LandedState.TAKEOFF
+    # FLIGHT_INFORMATION's takeoff time: the first update the land detector saw the vehicle airborne.
+    takeoff_at = c.takeoff_time_s
+    assert takeoff_at is not None and armed_at < takeoff_at <= clock.t
     # Near the top: a position target at MIS_TAKEOFF_ALT above home.
     target = clock.run(0.05, _state(z=2.1, vz=0.5), 0.55)
     assert isinstance(target, PositionSetpoint)
@@ -306,6 +312,7 @@ def test_takeoff_hold_land_and_auto_disarm(clock: Clock) -> None:
     assert not c.armed
     assert c.nav_state is NavState.HOLD
     assert (Severity.INFO, "Disarmed by landing") in c.drain_events()
+    assert c.armed_time_s is None and c.takeoff_time_s is None
 
 
 def test_land_detector_needs_low_thrust_and_stillness(clock: Clock) -> None:

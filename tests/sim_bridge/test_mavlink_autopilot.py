@@ -20,7 +20,7 @@ from pymavlink import mavutil
 
 from sim_bridge import frames
 from sim_bridge.mavlink import MavlinkAutopilot, MavlinkConfig, load_signing_key
-from sim_bridge.mavlink.autopilot import AUTOPILOT_CAPABILITIES
+from sim_bridge.mavlink.autopilot import AUTOPILOT_CAPABILITIES, FLIGHT_SW_GIT_HASH
 from sim_bridge.px4.battery import Battery
 from sim_bridge.px4.commander import Commander, NavState
 from sim_bridge.px4.params import Params
@@ -363,6 +363,54 @@ def test_request_message_autopilot_version_and_home(h: Harness) -> None:
     h.pump(0.02)
     assert h.of("onboard", "AUTOPILOT_VERSION") and h.of("onboard", "HOME_POSITION")
     assert all(a.result == mavlink.MAV_RESULT_ACCEPTED for a in h.of("onboard", "COMMAND_ACK"))
+
+
+def test_autopilot_version_custom_versions_use_px4_layout(h: Harness) -> None:
+    # PX4: bytes 0-2 = vendor version (patch, minor, major), bytes 3-7 = top 5 bytes of the git hash as a
+    # little-endian uint64. MAVSDK's info plugin decodes it this way (vendor 0.0.0, hash from the top byte).
+    _hello(h, h.onboard)
+    h.onboard.mav.command_long_send(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
+    version = h.wait_for("onboard", "AUTOPILOT_VERSION")
+    custom = bytes(version.flight_custom_version)
+    assert custom[:3] == b"\x00\x00\x00"
+    assert custom[3:][::-1].hex() == FLIGHT_SW_GIT_HASH
+    assert bytes(version.middleware_custom_version)[3:] == custom[3:]
+
+
+def test_flight_information_on_request_and_as_stream(h: Harness) -> None:
+    _hello(h, h.onboard)
+    h.onboard.mav.command_long_send(1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, 264, 0, 0, 0, 0, 0, 0)
+    info = h.wait_for("onboard", "FLIGHT_INFORMATION")
+    assert (info.arming_time_utc, info.takeoff_time_utc) == (0, 0)  # disarmed
+    assert h.of("onboard", "COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_ACCEPTED
+    assert h.sim.commander.arm(h.sim.time_s).accepted
+    armed_at_us = h.sim.time_us
+    h.pump(0.5)
+    h.clear()
+    # MAVSDK's subscribe_flight_information asks for it at 1 Hz; the legacy command is answered too.
+    h.onboard.mav.command_long_send(
+        1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 264, 1_000_000, 0, 0, 0, 0, 0
+    )
+    h.onboard.mav.command_long_send(1, 1, mavlink.MAV_CMD_REQUEST_FLIGHT_INFORMATION, 0, 1, 0, 0, 0, 0, 0, 0)
+    h.pump(1.1)
+    assert [a.result for a in h.of("onboard", "COMMAND_ACK")] == [mavlink.MAV_RESULT_ACCEPTED] * 2
+    infos = h.of("onboard", "FLIGHT_INFORMATION")
+    assert len(infos) >= 2
+    # PX4 fills the *_utc fields with microseconds since boot; not airborne yet, so no takeoff time.
+    assert infos[-1].arming_time_utc == armed_at_us and infos[-1].takeoff_time_utc == 0
+    assert infos[-1].time_boot_ms > armed_at_us // 1000
+
+
+def test_altitude_and_scaled_pressure_streams(h: Harness) -> None:
+    h.sim.estimated_state.position_enu_m = np.array([1.0, 2.0, 3.0])  # 3 m above home
+    alt = h.wait_for("onboard", "ALTITUDE")
+    assert alt.altitude_relative == pytest.approx(3.0) and alt.altitude_local == pytest.approx(3.0)
+    assert alt.altitude_amsl == pytest.approx(488.0 + 3.0) and alt.altitude_monotonic == alt.altitude_amsl
+    assert math.isnan(alt.bottom_clearance)
+    pressure = h.wait_for("onboard", "SCALED_PRESSURE")
+    assert 940.0 < pressure.press_abs < 960.0  # ISA at ~490 m AMSL
+    imu = h.wait_for("onboard", "HIGHRES_IMU")
+    assert pressure.press_abs == pytest.approx(imu.abs_pressure, abs=0.01)
 
 
 def test_ping_timesync_and_mission_count(h: Harness) -> None:
