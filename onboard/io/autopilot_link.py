@@ -1,0 +1,1043 @@
+"""MAVLink 2 link between the onboard runtime (component 191) and a PX4-style autopilot.
+
+Everything that crosses this module is converted at the boundary: telemetry arrives in NED/FRD and leaves
+``poll()`` as ENU/FLU samples (``onboard.messages``) through ``onboard.frames``; setpoints are sent exactly as
+given (``send_attitude_target`` takes the MAVLink NED -> FRD quaternion; the caller converts with
+``onboard.frames.quat_enu_flu_to_ned_frd``).
+
+Who is listened to (``shared/reference/px4_mavlink.md`` sections 1-4):
+
+* Telemetry, HEARTBEAT, STATUSTEXT and COMMAND_ACK are taken only from the configured autopilot
+  ``(autopilot_sysid, autopilot_compid)``; everything else (other vehicles, cameras, the GCS traffic PX4
+  forwards) is counted in ``stats.ignored_source``. A COMMAND_ACK addressed to another component is counted in
+  ``stats.not_for_us`` (MAVSDK does the same).
+* COMMAND_LONG / COMMAND_INT addressed to this component (or broadcast) are queued in
+  ``PollResult.incoming_commands`` when they come from the autopilot or a ground station whose system id is in
+  ``allowed_gcs_sysids``; the application answers them with ``send_command_ack``.
+* Non-finite telemetry (NaN/inf in a field the sample needs) is dropped and counted, never passed on.
+
+Time: every sample carries the autopilot's own timestamp (``time_boot_ms`` / ``time_usec``, seconds since
+the autopilot booted) and the local ``time.monotonic()`` at which it was read; ``onboard.estimation`` maps one
+onto the other. Commands follow MAVSDK's policy: 0.5 s per attempt, 3 attempts, IN_PROGRESS extends the wait.
+Nothing here blocks except ``wait`` and ``wait_for_heartbeat``, which are meant for start-up.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import math
+import os
+import stat
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Final
+
+import numpy as np
+import numpy.typing as npt
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+
+from onboard import frames
+from onboard.messages import (
+    AttitudeSample,
+    AutopilotStatus,
+    ImuSample,
+    PositionSample,
+    StatusText,
+)
+
+__all__ = [
+    "PX4_MODES",
+    "AutopilotLink",
+    "CommandHandle",
+    "CommandState",
+    "IncomingCommand",
+    "LinkStats",
+    "PollResult",
+    "load_signing_key",
+    "px4_custom_mode",
+    "px4_mode_name",
+]
+
+MAV_COMP_ID_ONBOARD_COMPUTER: Final = 191
+MAV_COMP_ID_AUTOPILOT1: Final = 1
+# QGroundControl / MAVProxy (255) and MAVSDK (245) use these system ids by default.
+DEFAULT_GCS_SYSIDS: Final = (255, 245)
+
+# PX4 custom_mode = (main << 16) | (sub << 24) (px4_custom_mode.h); names as PX4/QGC print them.
+_PX4_MAIN_MODES: Final = {
+    1: "MANUAL",
+    2: "ALTCTL",
+    3: "POSCTL",
+    4: "AUTO",
+    5: "ACRO",
+    6: "OFFBOARD",
+    7: "STABILIZED",
+    8: "RATTITUDE",
+    10: "TERMINATION",
+    11: "ALTITUDE_CRUISE",
+}
+_PX4_AUTO_SUB_MODES: Final = {
+    1: "READY",
+    2: "TAKEOFF",
+    3: "LOITER",
+    4: "MISSION",
+    5: "RTL",
+    6: "LAND",
+    8: "FOLLOW_TARGET",
+    9: "PRECLAND",
+    10: "VTOL_TAKEOFF",
+    **{10 + i: f"EXTERNAL{i}" for i in range(1, 9)},
+}
+_PX4_POSCTL_SUB_MODES: Final = {1: "ORBIT", 2: "SLOW"}
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """Packs a PX4 (main, sub) mode into the HEARTBEAT ``custom_mode`` word."""
+    return ((main_mode & 0xFF) << 16) | ((sub_mode & 0xFF) << 24)
+
+
+def px4_mode_name(custom_mode: int) -> str:
+    """Decodes a PX4 ``custom_mode`` word, e.g. 0x03040000 -> ``"AUTO.LOITER"``.
+
+    Args:
+        custom_mode: HEARTBEAT ``custom_mode`` of a PX4 autopilot.
+
+    Returns:
+        ``"MAIN"`` or ``"MAIN.SUB"``; ``"UNKNOWN(main.sub)"`` for codes PX4 does not define.
+    """
+    main = (custom_mode >> 16) & 0xFF
+    sub = (custom_mode >> 24) & 0xFF
+    name = _PX4_MAIN_MODES.get(main)
+    if name is None:
+        return f"UNKNOWN({main}.{sub})"
+    if sub == 0:
+        return name
+    subs = _PX4_AUTO_SUB_MODES if main == 4 else _PX4_POSCTL_SUB_MODES if main == 3 else {}
+    sub_name = subs.get(sub)
+    return f"{name}.{sub_name}" if sub_name is not None else f"UNKNOWN({main}.{sub})"
+
+
+# Name -> (main, sub), the inverse of px4_mode_name for every defined mode.
+PX4_MODES: Final[dict[str, tuple[int, int]]] = {
+    **{name: (main, 0) for main, name in _PX4_MAIN_MODES.items()},
+    **{f"AUTO.{name}": (4, sub) for sub, name in _PX4_AUTO_SUB_MODES.items()},
+    **{f"POSCTL.{name}": (3, sub) for sub, name in _PX4_POSCTL_SUB_MODES.items()},
+}
+
+_MAV_RESULT_ACCEPTED: Final = mavlink2.MAV_RESULT_ACCEPTED
+_MAV_RESULT_IN_PROGRESS: Final = mavlink2.MAV_RESULT_IN_PROGRESS
+# PX4's magic number for a forced arm/disarm (skip pre-arm checks / disarm in the air).
+_FORCE_ARM_MAGIC: Final = 21196.0
+_STATUSTEXT_LEN: Final = 50
+_NAMED_VALUE_NAME_LEN: Final = 10
+_DEBUG_FLOAT_ARRAY_LEN: Final = 58
+_HEARTBEAT_PERIOD_S: Final = 1.0
+_STATUSTEXT_CHUNK_TIMEOUT_S: Final = 2.0
+# ATTITUDE_TARGET_TYPEMASK bits.
+_IGNORE_BODY_RATES: Final = 1 | 2 | 4
+_IGNORE_ROLL_PITCH_RATES: Final = 1 | 2
+# A quaternion further than this from unit norm is not an attitude (corrupted), not just rounding.
+_QUAT_NORM_TOL: Final = 0.05
+# Unsigned messages accepted even with signing on (PX4 does the same: radios cannot sign).
+_UNSIGNED_ALLOWED_IDS: Final = frozenset({mavlink2.MAVLINK_MSG_ID_RADIO_STATUS})
+_MAX_MESSAGES_PER_POLL: Final = 2000
+
+
+class CommandState(enum.Enum):
+    """Life of a COMMAND_LONG sent to the autopilot."""
+
+    PENDING = "pending"
+    ACKED = "acked"  # a final COMMAND_ACK arrived; see CommandHandle.result
+    TIMED_OUT = "timed_out"
+    SUPERSEDED = "superseded"  # the same command was sent again before this one was answered
+
+
+@dataclass
+class CommandHandle:
+    """A command in flight; ``poll()`` updates it. Compare ``result`` with ``mavlink2.MAV_RESULT_*``.
+
+    Attributes:
+        command: MAV_CMD id.
+        params: The seven COMMAND_LONG parameters.
+        target_component: Component the command was sent to.
+        state: Where it stands.
+        result: MAV_RESULT of the final ACK (None until acked).
+        progress: Progress of the last IN_PROGRESS ack (0-100, 255 unknown).
+        attempts: Times it was sent.
+        sent_monotonic_s: Local time of the first send.
+        done_monotonic_s: Local time it stopped being pending (None while pending).
+    """
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    target_component: int
+    state: CommandState = CommandState.PENDING
+    result: int | None = None
+    progress: int = 0
+    attempts: int = 0
+    sent_monotonic_s: float = 0.0
+    done_monotonic_s: float | None = None
+    _last_sent_s: float = field(default=0.0, repr=False)
+
+    @property
+    def done(self) -> bool:
+        """True once acked, timed out or superseded."""
+        return self.state is not CommandState.PENDING
+
+    @property
+    def accepted(self) -> bool:
+        """True if the autopilot answered MAV_RESULT_ACCEPTED."""
+        return self.state is CommandState.ACKED and self.result == _MAV_RESULT_ACCEPTED
+
+
+@dataclass(frozen=True, slots=True)
+class IncomingCommand:
+    """A COMMAND_LONG / COMMAND_INT addressed to this component by the autopilot or an allowed GCS.
+
+    Attributes:
+        command: MAV_CMD id.
+        params: param1..param7 (for COMMAND_INT, x and y are the raw integers as floats).
+        source_system: Sender's system id (answer with ``send_command_ack`` to it).
+        source_component: Sender's component id.
+        received_monotonic_s: Local receive time.
+    """
+
+    command: int
+    params: tuple[float, ...]
+    source_system: int
+    source_component: int
+    received_monotonic_s: float
+
+
+@dataclass
+class PollResult:
+    """Everything one ``poll()`` collected, oldest first in every list.
+
+    Attributes:
+        attitude: ATTITUDE_QUATERNION samples.
+        position: LOCAL_POSITION_NED and ODOMETRY samples (see ``PositionSample.source``).
+        imu: HIGHRES_IMU samples.
+        status: The newest autopilot status if a HEARTBEAT or EXTENDED_SYS_STATE changed it, else None.
+        status_texts: STATUSTEXTs from the autopilot.
+        command_results: Commands that finished (acked, timed out, superseded) during this poll.
+        incoming_commands: Commands addressed to us by allowed senders.
+    """
+
+    attitude: list[AttitudeSample] = field(default_factory=list)
+    position: list[PositionSample] = field(default_factory=list)
+    imu: list[ImuSample] = field(default_factory=list)
+    status: AutopilotStatus | None = None
+    status_texts: list[StatusText] = field(default_factory=list)
+    command_results: list[CommandHandle] = field(default_factory=list)
+    incoming_commands: list[IncomingCommand] = field(default_factory=list)
+
+    def merge(self, newer: PollResult) -> None:
+        """Appends a later result to this one (used to keep what blocking helpers read)."""
+        self.attitude.extend(newer.attitude)
+        self.position.extend(newer.position)
+        self.imu.extend(newer.imu)
+        if newer.status is not None:
+            self.status = newer.status
+        self.status_texts.extend(newer.status_texts)
+        self.command_results.extend(newer.command_results)
+        self.incoming_commands.extend(newer.incoming_commands)
+
+
+@dataclass
+class LinkStats:
+    """Counters of the autopilot link.
+
+    Attributes:
+        received: MAVLink messages parsed (any source, including bad data).
+        malformed: Bytes the parser could not turn into a message (bad CRC, bad prefix, unknown length...).
+        bad_signature: Messages rejected by MAVLink 2 signing (unsigned or wrongly signed) when a key is set.
+        ignored_source: Messages from a system/component other than the autopilot (and not an accepted
+            command).
+        not_for_us: Targeted messages (ACKs, commands) addressed to another system/component.
+        non_finite: Telemetry dropped for NaN/inf (or a non-unit quaternion).
+        unsupported_frame: ODOMETRY in a frame this link does not convert.
+        link_errors: Exceptions while reading the connection (socket/serial errors).
+        sent: Messages sent.
+        send_errors: Sends that failed.
+        heartbeats_sent: Own HEARTBEATs sent.
+        rejected_setpoints: Setpoints not sent because they held non-finite numbers.
+        thrust_clipped: Setpoints whose thrust was clipped into [0, 1].
+        commands_sent: COMMAND_LONG transmissions, retries included.
+        command_retries: Retransmissions after a 0.5 s timeout.
+        command_timeouts: Commands that got no final ACK after all attempts.
+        commands_superseded: Commands replaced by a newer send of the same command before an ACK.
+    """
+
+    received: int = 0
+    malformed: int = 0
+    bad_signature: int = 0
+    ignored_source: int = 0
+    not_for_us: int = 0
+    non_finite: int = 0
+    unsupported_frame: int = 0
+    link_errors: int = 0
+    sent: int = 0
+    send_errors: int = 0
+    heartbeats_sent: int = 0
+    rejected_setpoints: int = 0
+    thrust_clipped: int = 0
+    commands_sent: int = 0
+    command_retries: int = 0
+    command_timeouts: int = 0
+    commands_superseded: int = 0
+
+
+def load_signing_key(path: str | os.PathLike[str]) -> bytes:
+    """Reads a 32-byte MAVLink 2 signing key from a file only its owner can read.
+
+    The file holds either the 32 raw key bytes or 64 hexadecimal digits (surrounding whitespace allowed). No
+    error message ever contains the key or the file contents.
+
+    Args:
+        path: Key file; must be a regular file with no group/other permissions (``chmod 600``).
+
+    Returns:
+        The 32-byte secret key.
+
+    Raises:
+        PermissionError: If group or others may access the file.
+        ValueError: If the file is not a regular file or does not hold a 32-byte key.
+        OSError: If it cannot be opened.
+    """
+    # O_NOFOLLOW + fstat: the checked file is the file read (no symlink or swap between check and read).
+    fd = os.open(os.fspath(path), os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"signing key {path} is not a regular file")
+        if st.st_mode & 0o077:
+            raise PermissionError(
+                f"signing key {path} is accessible by group/others (mode {stat.S_IMODE(st.st_mode):o}); "
+                "chmod 600 it"
+            )
+        with os.fdopen(fd, "rb", closefd=False) as handle:
+            data = handle.read(1024)
+    finally:
+        os.close(fd)
+    if len(data) == 32:
+        return data
+    text = data.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    raise ValueError(f"signing key {path} must hold 32 raw bytes or 64 hex digits")
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+class AutopilotLink:
+    """The onboard computer's MAVLink connection to the autopilot. Single-threaded: one loop calls it."""
+
+    def __init__(
+        self,
+        url: str = "udpin:0.0.0.0:14540",
+        sysid: int = 1,
+        compid: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+        autopilot_sysid: int = 1,
+        autopilot_compid: int = MAV_COMP_ID_AUTOPILOT1,
+        signing_key_path: str | os.PathLike[str] | None = None,
+        allowed_gcs_sysids: Iterable[int] = DEFAULT_GCS_SYSIDS,
+        *,
+        baud: int = 921600,
+        command_timeout_s: float = 0.5,
+        command_attempts: int = 3,
+        heartbeat_period_s: float = _HEARTBEAT_PERIOD_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        """Opens the connection (it does not wait for the autopilot; see ``wait_for_heartbeat``).
+
+        Args:
+            url: pymavlink connection string: ``udpin:HOST:PORT`` (PX4 SITL's API link sends to 14540),
+                ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, or a serial device ``/dev/ttyUSB0,921600``.
+            sysid: Our system id (the vehicle's, as a companion computer).
+            compid: Our component id (191, MAV_COMP_ID_ONBOARD_COMPUTER).
+            autopilot_sysid: The autopilot's system id.
+            autopilot_compid: The autopilot's component id.
+            signing_key_path: File with the MAVLink 2 signing key (see ``load_signing_key``); None: no
+                signing. With a key, outgoing messages are signed and unsigned/badly signed incoming ones are
+                rejected.
+            allowed_gcs_sysids: Ground-station system ids whose commands to this component are accepted.
+            baud: Serial baud rate when ``url`` is a device without ``,baud``.
+            command_timeout_s: Wait for an ACK per attempt.
+            command_attempts: Sends of one command before it times out.
+            heartbeat_period_s: Period of our HEARTBEAT.
+            clock: Monotonic clock (seconds); injectable for tests.
+
+        Raises:
+            OSError: If the connection cannot be opened.
+            ValueError, PermissionError: From ``load_signing_key``.
+        """
+        if command_attempts < 1 or command_timeout_s <= 0.0:
+            raise ValueError("need command_attempts >= 1 and command_timeout_s > 0")
+        self.sysid = sysid
+        self.compid = compid
+        self.autopilot_sysid = autopilot_sysid
+        self.autopilot_compid = autopilot_compid
+        self.allowed_gcs_sysids = frozenset(allowed_gcs_sysids)
+        self.stats = LinkStats()
+        self.status: AutopilotStatus | None = None
+        self.signing_enabled = False
+        self._clock = clock
+        self._command_timeout_s = command_timeout_s
+        self._command_attempts = command_attempts
+        self._heartbeat_period_s = heartbeat_period_s
+        self._start_s = clock()
+        self._next_heartbeat_s = self._start_s
+        self._system_status = mavlink2.MAV_STATE_ACTIVE
+        self._pending: dict[tuple[int, int], CommandHandle] = {}
+        self._backlog = PollResult()
+        self._landed_state = mavlink2.MAV_LANDED_STATE_UNDEFINED
+        self._heartbeat: tuple[int, int, int, float] | None = None  # base_mode, custom_mode, status, time
+        self._text_chunks: dict[int, tuple[int, list[str], float]] = {}
+        self._text_id = 0
+
+        key = load_signing_key(signing_key_path) if signing_key_path is not None else None
+        conn: Any = mavutil.mavlink_connection(
+            url, baud=baud, source_system=sysid, source_component=compid, use_native=False
+        )
+        # Speak MAVLink 2 from the first byte without touching pymavlink's process-wide dialect (the MAVLINK20
+        # environment variable): a v2 parser also reads v1 frames, and first_byte=False stops mavutil from
+        # swapping the parser back.
+        conn.mav = mavlink2.MAVLink(conn, srcSystem=sysid, srcComponent=compid, use_native=False)
+        conn.mav.robust_parsing = True
+        conn.WIRE_PROTOCOL_VERSION = "2.0"
+        conn.first_byte = False
+        self._conn = conn
+        self._mav: mavlink2.MAVLink = conn.mav
+        if key is not None:
+            conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=self._allow_unsigned)
+            self.signing_enabled = True
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+
+    def close(self) -> None:
+        """Closes the connection (idempotent)."""
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._conn.close()
+            self._conn = None
+
+    def __enter__(self) -> AutopilotLink:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """Bound (host, port) of a UDP connection (useful with port 0), None for serial/TCP or when closed."""
+        port: Any = getattr(self._conn, "port", None)
+        if port is None or not hasattr(port, "getsockname"):
+            return None
+        try:
+            host, number = port.getsockname()[:2]
+        except OSError:
+            return None
+        return str(host), int(number)
+
+    @staticmethod
+    def _allow_unsigned(_mav: Any, msg_id: int) -> bool:
+        return msg_id in _UNSIGNED_ALLOWED_IDS
+
+    def _now(self) -> float:
+        return self._clock()
+
+    def _time_boot_ms(self) -> int:
+        return int((self._now() - self._start_s) * 1000.0) & 0xFFFFFFFF
+
+    # ------------------------------------------------------------------------------------------ receiving
+
+    def poll(self) -> PollResult:
+        """Reads every pending message, sends a HEARTBEAT when due and services command retries/timeouts.
+
+        Returns:
+            What arrived since the last poll (including what a blocking helper read in between).
+        """
+        result = self._backlog
+        self._backlog = PollResult()
+        result.merge(self._poll_once())
+        return result
+
+    def _poll_once(self) -> PollResult:
+        result = PollResult()
+        conn = self._conn
+        if conn is None:
+            return result
+        for _ in range(_MAX_MESSAGES_PER_POLL):
+            try:
+                msg = conn.recv_msg()
+            except Exception:  # pymavlink raises many exception types on I/O and parse trouble
+                self.stats.link_errors += 1
+                break
+            if msg is None:
+                break
+            self.stats.received += 1
+            try:
+                self._handle(msg, self._now(), result)
+            except (ValueError, TypeError, AttributeError, OverflowError):
+                # A message with fields we cannot interpret is malformed; the loop keeps running.
+                self.stats.malformed += 1
+        now = self._now()
+        if now >= self._next_heartbeat_s:
+            self.send_heartbeat()
+            # Re-anchor rather than accumulate, so a stalled loop does not burst heartbeats afterwards.
+            self._next_heartbeat_s = max(self._next_heartbeat_s + self._heartbeat_period_s, now)
+        self._service_commands(now, result)
+        self._expire_text_chunks(now, result)
+        return result
+
+    def _handle(self, msg: Any, now: float, result: PollResult) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            reason = str(getattr(msg, "reason", ""))
+            if "signature" in reason.lower():
+                self.stats.bad_signature += 1
+            else:
+                self.stats.malformed += 1
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            self._handle_incoming_command(msg, src, now, result)
+            return
+        if src != (self.autopilot_sysid, self.autopilot_compid):
+            self.stats.ignored_source += 1
+            return
+        handler = self._handlers.get(mtype)
+        if handler is not None:
+            handler(self, msg, now, result)
+
+    def _addressed_to_us(self, target_system: int, target_component: int) -> bool:
+        return target_system in (0, self.sysid) and target_component in (0, self.compid)
+
+    def _handle_incoming_command(
+        self, msg: Any, src: tuple[int, int], now: float, result: PollResult
+    ) -> None:
+        if not self._addressed_to_us(msg.target_system, msg.target_component):
+            self.stats.not_for_us += 1
+            return
+        from_autopilot = src == (self.autopilot_sysid, self.autopilot_compid)
+        if not from_autopilot and src[0] not in self.allowed_gcs_sysids:
+            self.stats.ignored_source += 1
+            return
+        if msg.get_type() == "COMMAND_LONG":
+            params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        else:
+            params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+        result.incoming_commands.append(
+            IncomingCommand(int(msg.command), tuple(float(p) for p in params), src[0], src[1], now)
+        )
+
+    def _on_heartbeat(self, msg: Any, now: float, result: PollResult) -> None:
+        self._heartbeat = (int(msg.base_mode), int(msg.custom_mode), int(msg.system_status), now)
+        self._publish_status(result)
+
+    def _on_extended_sys_state(self, msg: Any, now: float, result: PollResult) -> None:
+        self._landed_state = int(msg.landed_state)
+        self._publish_status(result)
+
+    def _publish_status(self, result: PollResult) -> None:
+        if self._heartbeat is None:
+            return
+        base_mode, custom_mode, system_status, hb_time = self._heartbeat
+        custom = bool(base_mode & mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+        self.status = AutopilotStatus(
+            armed=bool(base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED),
+            custom_mode=custom_mode,
+            mode_name=px4_mode_name(custom_mode) if custom else "UNKNOWN",
+            system_status=system_status,
+            landed_state=self._landed_state,
+            heartbeat_monotonic_s=hb_time,
+        )
+        result.status = self.status
+
+    def _on_attitude_quaternion(self, msg: Any, now: float, result: PollResult) -> None:
+        q_ned_frd = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=np.float64)
+        rates_frd = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
+        norm = float(np.linalg.norm(q_ned_frd))
+        if not (np.all(np.isfinite(q_ned_frd)) and np.all(np.isfinite(rates_frd))) or (
+            abs(norm - 1.0) > _QUAT_NORM_TOL
+        ):
+            self.stats.non_finite += 1
+            return
+        result.attitude.append(
+            AttitudeSample(
+                time_s=msg.time_boot_ms * 1e-3,
+                received_monotonic_s=now,
+                quat_enu_flu=frames.quat_ned_frd_to_enu_flu(q_ned_frd / norm),
+                rates_flu_rad_s=frames.frd_to_flu(rates_frd),
+            )
+        )
+
+    def _on_local_position_ned(self, msg: Any, now: float, result: PollResult) -> None:
+        if not _finite(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz):
+            self.stats.non_finite += 1
+            return
+        result.position.append(
+            PositionSample(
+                time_s=msg.time_boot_ms * 1e-3,
+                received_monotonic_s=now,
+                position_enu_m=frames.ned_to_enu([msg.x, msg.y, msg.z]),
+                velocity_enu_m_s=frames.ned_to_enu([msg.vx, msg.vy, msg.vz]),
+                source="LOCAL_POSITION_NED",
+            )
+        )
+
+    def _on_odometry(self, msg: Any, now: float, result: PollResult) -> None:
+        # LOCAL_FRD is PX4's world frame without a heading reference; it is treated like NED (the same
+        # relabelling applies; only the absolute heading is arbitrary, consistently with ATTITUDE_QUATERNION).
+        world_frames = (mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_FRD)
+        if msg.frame_id not in world_frames or msg.child_frame_id not in (
+            *world_frames,
+            mavlink2.MAV_FRAME_BODY_FRD,
+        ):
+            self.stats.unsupported_frame += 1
+            return
+        pos_ned = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+        if not (np.all(np.isfinite(pos_ned)) and np.all(np.isfinite(vel))):
+            self.stats.non_finite += 1
+            return
+        if msg.child_frame_id == mavlink2.MAV_FRAME_BODY_FRD:
+            q_ned_frd = np.array(msg.q, dtype=np.float64)
+            norm = float(np.linalg.norm(q_ned_frd))
+            if not np.all(np.isfinite(q_ned_frd)) or abs(norm - 1.0) > _QUAT_NORM_TOL:
+                self.stats.non_finite += 1
+                return
+            vel = frames.quat_rotate(q_ned_frd / norm, vel)  # body FRD velocity -> NED
+        result.position.append(
+            PositionSample(
+                time_s=msg.time_usec * 1e-6,
+                received_monotonic_s=now,
+                position_enu_m=frames.ned_to_enu(pos_ned),
+                velocity_enu_m_s=frames.ned_to_enu(vel),
+                source="ODOMETRY",
+            )
+        )
+
+    def _on_highres_imu(self, msg: Any, now: float, result: PollResult) -> None:
+        # Only accelerometer and gyro are used; magnetometer/baro fields may legitimately be NaN.
+        if not _finite(msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro):
+            self.stats.non_finite += 1
+            return
+        result.imu.append(
+            ImuSample(
+                time_s=msg.time_usec * 1e-6,
+                received_monotonic_s=now,
+                accel_flu_m_s2=frames.frd_to_flu([msg.xacc, msg.yacc, msg.zacc]),
+                gyro_flu_rad_s=frames.frd_to_flu([msg.xgyro, msg.ygyro, msg.zgyro]),
+            )
+        )
+
+    def _on_statustext(self, msg: Any, now: float, result: PollResult) -> None:
+        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
+        text = text.split("\x00", 1)[0]
+        chunk_id = int(getattr(msg, "id", 0))
+        if chunk_id == 0:
+            result.status_texts.append(StatusText(int(msg.severity), text, now))
+            return
+        severity, parts, _ = self._text_chunks.get(chunk_id, (int(msg.severity), [], now))
+        parts.append(text)
+        # MAVLink 2 chunking: every chunk but the last fills all 50 characters.
+        if len(text) < _STATUSTEXT_LEN:
+            self._text_chunks.pop(chunk_id, None)
+            result.status_texts.append(StatusText(severity, "".join(parts), now))
+        else:
+            self._text_chunks[chunk_id] = (severity, parts, now)
+
+    def _expire_text_chunks(self, now: float, result: PollResult) -> None:
+        for chunk_id, (severity, parts, t) in list(self._text_chunks.items()):
+            if now - t > _STATUSTEXT_CHUNK_TIMEOUT_S:
+                del self._text_chunks[chunk_id]
+                result.status_texts.append(StatusText(severity, "".join(parts), now))
+
+    def _on_command_ack(self, msg: Any, now: float, result: PollResult) -> None:
+        target_system = int(getattr(msg, "target_system", 0))
+        target_component = int(getattr(msg, "target_component", 0))
+        if not self._addressed_to_us(target_system, target_component):
+            self.stats.not_for_us += 1
+            return
+        handle = self._pending.get((int(msg.command), self.autopilot_compid))
+        if handle is None:
+            return  # an ACK to a retry we already have the answer for, or to nothing we sent
+        if msg.result == _MAV_RESULT_IN_PROGRESS:
+            handle.progress = int(msg.progress)
+            handle._last_sent_s = now  # IN_PROGRESS restarts the wait, as in MAVSDK
+            return
+        handle.result = int(msg.result)
+        handle.state = CommandState.ACKED
+        handle.done_monotonic_s = now
+        del self._pending[(handle.command, handle.target_component)]
+        result.command_results.append(handle)
+
+    _handlers: ClassVar[dict[str, Callable[[AutopilotLink, Any, float, PollResult], None]]] = {
+        "HEARTBEAT": _on_heartbeat,
+        "EXTENDED_SYS_STATE": _on_extended_sys_state,
+        "ATTITUDE_QUATERNION": _on_attitude_quaternion,
+        "LOCAL_POSITION_NED": _on_local_position_ned,
+        "ODOMETRY": _on_odometry,
+        "HIGHRES_IMU": _on_highres_imu,
+        "STATUSTEXT": _on_statustext,
+        "COMMAND_ACK": _on_command_ack,
+    }
+
+    # ------------------------------------------------------------------------------------------ sending
+
+    def _send(self, fn: Callable[..., None], *args: Any) -> bool:
+        if self._conn is None:
+            self.stats.send_errors += 1
+            return False
+        try:
+            fn(*args)
+        except (OSError, ValueError, TypeError, OverflowError):
+            # Serial write errors, or a field pymavlink cannot pack; the caller sees False.
+            self.stats.send_errors += 1
+            return False
+        self.stats.sent += 1
+        return True
+
+    def set_system_status(self, mav_state: int) -> None:
+        """Sets the ``system_status`` our HEARTBEAT reports (MAV_STATE_ACTIVE by default).
+
+        Args:
+            mav_state: e.g. ``mavlink2.MAV_STATE_CRITICAL`` while the safety layer holds a brake setpoint.
+        """
+        self._system_status = int(mav_state)
+
+    def send_heartbeat(self) -> bool:
+        """Sends our HEARTBEAT now (``poll`` does it at 1 Hz). Returns False if the send failed."""
+        ok = self._send(
+            self._mav.heartbeat_send,
+            mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+            mavlink2.MAV_AUTOPILOT_INVALID,
+            0,
+            0,
+            self._system_status,
+        )
+        if ok:
+            self.stats.heartbeats_sent += 1
+        return ok
+
+    def send_attitude_target(
+        self,
+        q_ned_frd: npt.ArrayLike,
+        thrust: float,
+        body_yaw_rate_frd_rad_s: float | None = None,
+        type_mask: int | None = None,
+    ) -> bool:
+        """Sends SET_ATTITUDE_TARGET to the autopilot.
+
+        Args:
+            q_ned_frd: (w, x, y, z) attitude setpoint rotating FRD body vectors into NED (absolute yaw).
+            thrust: Collective thrust, normalized 0..1 (clipped into that range and counted).
+            body_yaw_rate_frd_rad_s: Yaw-rate feed-forward about body z (down); None to ignore the rates.
+            type_mask: ATTITUDE_TARGET_TYPEMASK; default 7 (ignore all rates) without a yaw rate, 3 with one.
+
+        Returns:
+            True if sent. False (nothing sent, counted in ``rejected_setpoints``) if any number is non-finite
+            or the quaternion has (near) zero norm.
+        """
+        q = np.asarray(q_ned_frd, dtype=np.float64).reshape(-1)
+        yaw_rate = 0.0 if body_yaw_rate_frd_rad_s is None else float(body_yaw_rate_frd_rad_s)
+        norm = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
+        if q.shape != (4,) or not (np.all(np.isfinite(q)) and _finite(thrust, yaw_rate)) or norm < 1e-6:
+            self.stats.rejected_setpoints += 1
+            return False
+        clipped = min(1.0, max(0.0, float(thrust)))
+        if clipped != thrust:
+            self.stats.thrust_clipped += 1
+        if type_mask is None:
+            type_mask = _IGNORE_BODY_RATES if body_yaw_rate_frd_rad_s is None else _IGNORE_ROLL_PITCH_RATES
+        return self._send(
+            self._mav.set_attitude_target_send,
+            self._time_boot_ms(),
+            self.autopilot_sysid,
+            self.autopilot_compid,
+            int(type_mask),
+            [float(v) for v in q / norm],
+            0.0,
+            0.0,
+            yaw_rate,
+            clipped,
+        )
+
+    def send_statustext(self, severity: int, text: str) -> bool:
+        """Sends a STATUSTEXT; text longer than 50 characters goes out in MAVLink 2 chunks.
+
+        Args:
+            severity: MAV_SEVERITY (0 emergency ... 7 debug).
+            text: Message; non-ASCII characters are replaced by '?'.
+
+        Returns:
+            True if every chunk was sent.
+        """
+        data = text.encode("ascii", "replace")
+        if len(data) < _STATUSTEXT_LEN:
+            return self._send(self._mav.statustext_send, int(severity), data, 0, 0)
+        self._text_id = self._text_id % 65535 + 1
+        chunks = [data[i : i + _STATUSTEXT_LEN] for i in range(0, len(data), _STATUSTEXT_LEN)]
+        if len(chunks[-1]) == _STATUSTEXT_LEN:
+            chunks.append(b"")  # a full last chunk would not say it is the last
+        ok = True
+        for seq, chunk in enumerate(chunks[:256]):
+            ok &= self._send(self._mav.statustext_send, int(severity), chunk, self._text_id, seq)
+        return ok
+
+    def send_named_value_float(self, name: str, value: float) -> bool:
+        """Sends NAMED_VALUE_FLOAT (health figures for the ground station).
+
+        Args:
+            name: At most 10 ASCII characters.
+            value: The value (NaN allowed: "unknown").
+
+        Returns:
+            True if sent.
+
+        Raises:
+            ValueError: If the name is longer than 10 characters or not ASCII.
+        """
+        raw = name.encode("ascii")
+        if len(raw) > _NAMED_VALUE_NAME_LEN:
+            raise ValueError(f"NAMED_VALUE_FLOAT name {name!r} is longer than {_NAMED_VALUE_NAME_LEN}")
+        return self._send(self._mav.named_value_float_send, self._time_boot_ms(), raw, float(value))
+
+    def send_debug_float_array(
+        self, array_id: int, name: str, values: Sequence[float] | npt.ArrayLike
+    ) -> bool:
+        """Sends DEBUG_FLOAT_ARRAY (the latent vector: 50 floats of the 58 the message carries).
+
+        Unused trailing slots are zero, which MAVLink 2 payload truncation drops from the wire.
+
+        Args:
+            array_id: Identifies the array to the receiver (uint16).
+            name: At most 10 ASCII characters.
+            values: Up to 58 floats.
+
+        Returns:
+            True if sent.
+
+        Raises:
+            ValueError: If there are more than 58 values or the name is too long.
+        """
+        data = np.asarray(values, dtype=np.float32).reshape(-1)
+        if data.shape[0] > _DEBUG_FLOAT_ARRAY_LEN:
+            raise ValueError(f"DEBUG_FLOAT_ARRAY carries at most {_DEBUG_FLOAT_ARRAY_LEN} values")
+        raw = name.encode("ascii")
+        if len(raw) > _NAMED_VALUE_NAME_LEN:
+            raise ValueError(f"DEBUG_FLOAT_ARRAY name {name!r} is longer than {_NAMED_VALUE_NAME_LEN}")
+        padded = [0.0] * _DEBUG_FLOAT_ARRAY_LEN
+        padded[: data.shape[0]] = [float(v) for v in data]
+        time_usec = int((self._now() - self._start_s) * 1e6)
+        return self._send(self._mav.debug_float_array_send, time_usec, raw, int(array_id) & 0xFFFF, padded)
+
+    def send_command_ack(
+        self, command: IncomingCommand, result: int, progress: int = 0, result_param2: int = 0
+    ) -> bool:
+        """Answers a command addressed to us (``PollResult.incoming_commands``).
+
+        Args:
+            command: The command being answered.
+            result: MAV_RESULT.
+            progress: Progress for IN_PROGRESS answers.
+            result_param2: Command-specific extra result.
+
+        Returns:
+            True if sent.
+        """
+        return self._send(
+            self._mav.command_ack_send,
+            command.command,
+            int(result),
+            int(progress),
+            int(result_param2),
+            command.source_system,
+            command.source_component,
+        )
+
+    # ------------------------------------------------------------------------------------------ commands
+
+    def send_command(
+        self, command: int, *params: float, target_component: int | None = None
+    ) -> CommandHandle:
+        """Sends COMMAND_LONG to the autopilot and tracks its ACK; returns at once.
+
+        ``poll()`` collects the ACK, retransmits after ``command_timeout_s`` (incrementing ``confirmation``)
+        and gives up after ``command_attempts`` sends. Sending the same command again while one is pending
+        supersedes the older one (ACKs carry only the command id, so the two cannot be told apart).
+
+        Args:
+            command: MAV_CMD id.
+            *params: Up to seven parameters; missing ones are 0.
+            target_component: Defaults to the autopilot component.
+
+        Returns:
+            The handle ``poll()`` updates.
+
+        Raises:
+            ValueError: If more than seven parameters are given.
+        """
+        if len(params) > 7:
+            raise ValueError("COMMAND_LONG has seven parameters")
+        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        target = self.autopilot_compid if target_component is None else target_component
+        now = self._now()
+        handle = CommandHandle(
+            command=int(command),
+            params=(p[0], p[1], p[2], p[3], p[4], p[5], p[6]),
+            target_component=target,
+            sent_monotonic_s=now,
+        )
+        key = (handle.command, target)
+        older = self._pending.pop(key, None)
+        if older is not None:
+            older.state = CommandState.SUPERSEDED
+            older.done_monotonic_s = now
+            self.stats.commands_superseded += 1
+            self._backlog.command_results.append(older)
+        self._pending[key] = handle
+        self._transmit(handle, now)
+        return handle
+
+    def _transmit(self, handle: CommandHandle, now: float) -> None:
+        confirmation = min(handle.attempts, 255)
+        self._send(
+            self._mav.command_long_send,
+            self.autopilot_sysid,
+            handle.target_component,
+            handle.command,
+            confirmation,
+            *handle.params,
+        )
+        handle.attempts += 1
+        handle._last_sent_s = now
+        self.stats.commands_sent += 1
+
+    def _service_commands(self, now: float, result: PollResult) -> None:
+        for key, handle in list(self._pending.items()):
+            if now - handle._last_sent_s < self._command_timeout_s:
+                continue
+            if handle.attempts < self._command_attempts:
+                self.stats.command_retries += 1
+                self._transmit(handle, now)
+                continue
+            handle.state = CommandState.TIMED_OUT
+            handle.done_monotonic_s = now
+            self.stats.command_timeouts += 1
+            del self._pending[key]
+            result.command_results.append(handle)
+
+    def arm(self, force: bool = False) -> CommandHandle:
+        """MAV_CMD_COMPONENT_ARM_DISARM, arm (``force`` skips PX4's pre-arm checks)."""
+        return self.send_command(
+            mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, _FORCE_ARM_MAGIC if force else 0.0
+        )
+
+    def disarm(self, force: bool = False) -> CommandHandle:
+        """MAV_CMD_COMPONENT_ARM_DISARM, disarm (``force`` disarms even in the air: a kill)."""
+        return self.send_command(
+            mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, _FORCE_ARM_MAGIC if force else 0.0
+        )
+
+    def set_mode(self, main_mode: int, sub_mode: int = 0) -> CommandHandle:
+        """MAV_CMD_DO_SET_MODE with PX4's encoding: param2 = main mode, param3 = sub mode (not packed).
+
+        Args:
+            main_mode: PX4 main mode (e.g. 6 OFFBOARD, 4 AUTO).
+            sub_mode: PX4 sub mode (e.g. 3 LOITER with AUTO).
+
+        Returns:
+            The command handle.
+        """
+        base_mode = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.status is not None and self.status.armed:
+            base_mode |= mavlink2.MAV_MODE_FLAG_SAFETY_ARMED  # as MAVSDK sends it; PX4 ignores the bit
+        nan = math.nan
+        return self.send_command(
+            mavlink2.MAV_CMD_DO_SET_MODE,
+            float(base_mode),
+            float(main_mode),
+            float(sub_mode),
+            nan,
+            nan,
+            nan,
+            nan,
+        )
+
+    def set_mode_name(self, mode_name: str) -> CommandHandle:
+        """``set_mode`` by PX4 name, e.g. ``"OFFBOARD"`` or ``"AUTO.LOITER"``.
+
+        Raises:
+            ValueError: If the name is not a PX4 mode (see ``PX4_MODES``).
+        """
+        try:
+            main, sub = PX4_MODES[mode_name]
+        except KeyError:
+            raise ValueError(f"unknown PX4 mode {mode_name!r}; known: {sorted(PX4_MODES)}") from None
+        return self.set_mode(main, sub)
+
+    def hold(self) -> CommandHandle:
+        """Switches to Hold (AUTO.LOITER)."""
+        return self.set_mode(*PX4_MODES["AUTO.LOITER"])
+
+    def takeoff(self, altitude_amsl_m: float = math.nan) -> CommandHandle:
+        """MAV_CMD_NAV_TAKEOFF; with the default NaN PX4 climbs to MIS_TAKEOFF_ALT (as MAVSDK sends it)."""
+        nan = math.nan
+        return self.send_command(mavlink2.MAV_CMD_NAV_TAKEOFF, nan, nan, nan, nan, nan, nan, altitude_amsl_m)
+
+    def land(self) -> CommandHandle:
+        """MAV_CMD_NAV_LAND at the current position (all parameters NaN = unset, for PX4)."""
+        nan = math.nan
+        return self.send_command(mavlink2.MAV_CMD_NAV_LAND, nan, nan, nan, nan, nan, nan, nan)
+
+    # ------------------------------------------------------------------------------------------ blocking
+
+    def wait(self, handle: CommandHandle, poll_interval_s: float = 0.005) -> CommandHandle:
+        """Blocks (polling) until ``handle`` is done; for start-up, not for the control loop.
+
+        What the polls read is kept and returned by the next ``poll()``. The wait is bounded by the command
+        policy (attempts x timeout, longer only while the autopilot reports IN_PROGRESS).
+
+        Args:
+            handle: A handle from ``send_command`` or a helper.
+            poll_interval_s: Sleep between polls.
+
+        Returns:
+            The same handle, done.
+        """
+        while not handle.done and self._conn is not None:
+            self._backlog.merge(self._poll_once())
+            if not handle.done:
+                time.sleep(poll_interval_s)
+        return handle
+
+    def wait_for_heartbeat(self, timeout_s: float, poll_interval_s: float = 0.01) -> AutopilotStatus | None:
+        """Blocks until a HEARTBEAT from the autopilot arrives (start-up), keeping what it reads for ``poll``.
+
+        Args:
+            timeout_s: Give up after this long.
+            poll_interval_s: Sleep between polls.
+
+        Returns:
+            The autopilot status, or None on timeout.
+        """
+        deadline = self._now() + timeout_s
+        while self._conn is not None:
+            part = self._poll_once()
+            self._backlog.merge(part)
+            if self.status is not None:
+                return self.status
+            if self._now() >= deadline:
+                return None
+            time.sleep(poll_interval_s)
+        return None
