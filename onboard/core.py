@@ -148,6 +148,8 @@ class PilotCore:
         # Until the first scan the vehicle knows nothing: everything unknown, i.e. occupied.
         self.latent: npt.NDArray[np.float32] = policy.encoder.encode(self._occupancy)
         self.scans_integrated = 0
+        # Per-column poses undo the motion during the 100 ms revolution; off, each scan uses its mid pose.
+        self.deskew = True
         self._sensor_offset_flu = np.asarray(self.config.sensor_offset_flu_m, dtype=np.float64)
         self._sensor_quat_flu = np.asarray(self.config.sensor_quat_flu, dtype=np.float64)
         self._jerk = None
@@ -189,7 +191,7 @@ class PilotCore:
         sensor_pos, sensor_quat = self.sensor_pose(vehicle_position_enu_m, vehicle_quat_enu_flu)
         self.tsdf.recenter(vehicle_position_enu_m)
         col_pos = col_quat = None
-        if column_positions_enu_m is not None and column_quats_enu_flu is not None:
+        if self.deskew and column_positions_enu_m is not None and column_quats_enu_flu is not None:
             col_quat = np.array(
                 [frames.quat_multiply(q, self._sensor_quat_flu) for q in column_quats_enu_flu]
             )

@@ -221,6 +221,10 @@ class GoalSequencer:
         """Returns a sequencer for a parsed mission."""
         return cls(mission.goals, mission.reach_radius_m, mission.on_complete)
 
+    def __len__(self) -> int:
+        """Number of goals in the mission."""
+        return len(self._goals)
+
     @property
     def index(self) -> int:
         """Index of the current goal."""

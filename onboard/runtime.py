@@ -1,0 +1,619 @@
+"""The onboard flight loop: a fixed-rate control tick around the perception and policy core.
+
+Every tick (default 50 Hz, monotonic clock): read the autopilot's telemetry and the LiDAR packets, predict
+the state at tick time, run the agent on the newest latent, convert and send SET_ATTITUDE_TARGET. A new LiDAR
+frame is registered at its own timestamps here and integrated + encoded on a worker thread, off the tick's
+path (the TSDF kernels release the GIL, onnxruntime does too). Missed deadlines are counted, never absorbed.
+
+The loop never raises. Stale LiDAR or state, non-finite numbers and inference errors give a brake-and-hover
+setpoint and a STATUSTEXT; if that persists the autopilot is asked for Hold, and later for Land.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from onboard import frames
+from onboard.control.accel_to_attitude import AttitudeCommand, attitude_command_to_mavlink
+from onboard.core import PilotCore
+from onboard.estimation import EstimatedState, StateEstimator
+from onboard.io.autopilot_link import AutopilotLink, CommandHandle
+from onboard.io.lidar_receiver import LidarReceiver
+from onboard.messages import LidarScan
+from onboard.mission import GoalSequencer
+from onboard.policy import InferenceError
+
+_LOG = logging.getLogger("latentpilot.onboard")
+
+# MAV_SEVERITY
+_SEV_CRITICAL = 2
+_SEV_WARNING = 4
+_SEV_NOTICE = 5
+_SEV_INFO = 6
+# MAV_LANDED_STATE
+_ON_GROUND = 1
+_IN_AIR = 2
+# DEBUG_FLOAT_ARRAY array_id of the latent vector (ground-station contract).
+LATENT_ARRAY_ID = 1
+LATENT_ARRAY_NAME = "latent"
+
+
+class Phase(enum.Enum):
+    """Where the flight is."""
+
+    WAIT_AUTOPILOT = "wait_autopilot"
+    WAIT_READY = "wait_ready"
+    ARMING = "arming"
+    TAKEOFF = "takeoff"
+    ENTER_OFFBOARD = "enter_offboard"
+    MISSION = "mission"
+    HOVER_END = "hover_end"
+    LANDING = "landing"
+    FAILSAFE_HOLD = "failsafe_hold"
+    FAILSAFE_LAND = "failsafe_land"
+    OPERATOR = "operator"
+    DONE = "done"
+
+
+class Fault(enum.Flag):
+    """Reasons the tick cannot trust its inputs."""
+
+    NONE = 0
+    LIDAR_STALE = enum.auto()
+    STATE_STALE = enum.auto()
+    NON_FINITE = enum.auto()
+    INFERENCE = enum.auto()
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimeConfig:
+    """Behaviour of the flight loop.
+
+    Attributes:
+        rate_hz: control tick rate.
+        startup: "auto" arms, takes off (PX4 Takeoff), streams, then switches to Offboard; "operator" waits
+            for the operator to arm and take off, streams setpoints once airborne, and flies the mission when
+            the operator switches to Offboard.
+        land_at_end: ask the autopilot to land after the last goal (else hover in Hold).
+        hover_at_end_s: brake-and-hover this long at the last goal before Hold or Land.
+        stale_lidar_s: no new latent for this long = stale LiDAR (DESIGN.md: 0.3 s).
+        stale_state_s: no state for this long = stale state (DESIGN.md: 0.2 s).
+        brake_before_hold_s: a fault lasting this long escalates from brake-and-hover to Hold.
+        hold_before_land_s: a fault lasting this long in Hold escalates to Land.
+        offboard_stream_s: setpoints streamed before requesting Offboard (PX4 needs a live stream).
+        health_rate_hz: NAMED_VALUE_FLOAT health figures to the ground station.
+        ready_timeout_s: give up (exit non-zero) when telemetry or LiDAR never arrives.
+    """
+
+    rate_hz: float = 50.0
+    startup: str = "auto"
+    land_at_end: bool = True
+    hover_at_end_s: float = 2.0
+    stale_lidar_s: float = 0.3
+    stale_state_s: float = 0.2
+    brake_before_hold_s: float = 1.0
+    hold_before_land_s: float = 5.0
+    offboard_stream_s: float = 0.5
+    health_rate_hz: float = 2.0
+    ready_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if not (1.0 <= self.rate_hz <= 500.0):
+            raise ValueError(f"rate_hz must be in [1, 500], got {self.rate_hz}")
+        if self.startup not in ("auto", "operator"):
+            raise ValueError(f"startup must be 'auto' or 'operator', got {self.startup!r}")
+        for name in ("stale_lidar_s", "stale_state_s", "brake_before_hold_s", "hold_before_land_s",
+                     "offboard_stream_s", "health_rate_hz", "ready_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive, got {value}")
+
+
+class _Ring:
+    """Preallocated samples of one timing figure (no allocation per tick)."""
+
+    def __init__(self, capacity: int = 1 << 16) -> None:
+        self._data = np.zeros(capacity)
+        self._n = 0
+
+    def add(self, value: float) -> None:
+        self._data[self._n % self._data.shape[0]] = value
+        self._n += 1
+
+    def values(self) -> npt.NDArray[np.float64]:
+        return self._data[: min(self._n, self._data.shape[0])]
+
+    def summary_ms(self) -> dict[str, float]:
+        v = self.values() * 1e3
+        if v.size == 0:
+            return {"n": 0}
+        return {"n": int(v.size), "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+                "max": float(v.max()), "mean": float(v.mean())}
+
+
+@dataclass
+class RunSummary:
+    """What the flight loop did, for the operator and for tests."""
+
+    phase: str = ""
+    ok: bool = False
+    reason: str = ""
+    goals_reached: int = 0
+    goals_total: int = 0
+    ticks: int = 0
+    deadline_misses: int = 0
+    scans_received: int = 0
+    scans_integrated: int = 0
+    scans_dropped_busy: int = 0
+    scans_unregistered: int = 0
+    fault_events: dict[str, int] = field(default_factory=dict)
+    brake_ticks: int = 0
+    timings_ms: dict[str, dict[str, float]] = field(default_factory=dict)
+    events: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True, slots=True)
+class _ScanJob:
+    scan: LidarScan
+    mid_position_enu_m: npt.NDArray[np.float64]
+    mid_quat_enu_flu: npt.NDArray[np.float64]
+    column_positions_enu_m: npt.NDArray[np.float64]
+    column_quats_enu_flu: npt.NDArray[np.float64]
+    local_time_s: float
+
+
+class _PerceptionWorker:
+    """Integrates and encodes scans on a thread; the tick only reads the published latent."""
+
+    def __init__(self, core: PilotCore) -> None:
+        self._core = core
+        self._jobs: queue.Queue[_ScanJob | None] = queue.Queue(maxsize=1)
+        self._thread = threading.Thread(target=self._run, name="perception", daemon=True)
+        self.latent_time_s = -math.inf
+        self.dropped_busy = 0
+        self.integrated = 0
+        self.errors = 0
+        self.last_error = ""
+        self.tsdf_s = _Ring()
+        self.encode_s = _Ring()
+        self.scan_to_latent_s = _Ring()
+        self._clock: Callable[[], float] = time.monotonic
+
+    def start(self, clock: Callable[[], float]) -> None:
+        self._clock = clock
+        self._thread.start()
+
+    def submit(self, job: _ScanJob) -> None:
+        try:
+            self._jobs.put_nowait(job)
+        except queue.Full:
+            # The newest scan wins: drop the one still waiting (the worker is busy with an older one).
+            try:
+                self._jobs.get_nowait()
+                self.dropped_busy += 1
+            except queue.Empty:
+                pass
+            self._jobs.put_nowait(job)
+
+    def stop(self) -> None:
+        with contextlib.suppress(queue.Full):
+            self._jobs.put(None, timeout=0.5)
+        self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            try:
+                upd = self._core.integrate_scan(job.scan.range_m, job.mid_position_enu_m, job.mid_quat_enu_flu,
+                                                job.column_positions_enu_m, job.column_quats_enu_flu)
+            except (InferenceError, ValueError) as exc:
+                self.errors += 1
+                self.last_error = str(exc)
+                continue
+            self.tsdf_s.add(upd.tsdf_s)
+            self.encode_s.add(upd.encode_s)
+            self.integrated += 1
+            self.latent_time_s = job.local_time_s
+            self.scan_to_latent_s.add(self._clock() - job.scan.received_monotonic_s)
+
+
+class OnboardRuntime:
+    """The companion computer's flight loop. Construct with live I/O objects, then ``run()``.
+
+    Args:
+        link: the MAVLink connection to the autopilot.
+        lidar: the LiDAR packet receiver.
+        core: the perception and policy core (models loaded, contract-checked).
+        estimator: the state estimator fed from ``link``.
+        goals: the mission's goal sequencer.
+        config: loop behaviour.
+        clock: monotonic clock (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        link: AutopilotLink,
+        lidar: LidarReceiver,
+        core: PilotCore,
+        estimator: StateEstimator,
+        goals: GoalSequencer,
+        config: RuntimeConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.link = link
+        self.lidar = lidar
+        self.core = core
+        self.estimator = estimator
+        self.goals = goals
+        self.config = config or RuntimeConfig()
+        self._clock = clock
+        self.phase = Phase.WAIT_AUTOPILOT
+        self.summary = RunSummary(goals_total=len(goals))
+        self._worker = _PerceptionWorker(core)
+        self._phase_since = 0.0
+        self._fault = Fault.NONE
+        self._fault_since: float | None = None
+        self._yaw_enu_rad: float | None = None
+        self._pending: CommandHandle | None = None
+        self._next_health_s = 0.0
+        self._stream_since: float | None = None
+        self._last_latent_sent = -math.inf
+        self._entered_offboard = False
+        self._took_off = False
+        self._start_s = 0.0
+        self._tick_s = _Ring()
+        self._agent_s = _Ring()
+        self._jitter_s = _Ring()
+        self._fault_counts: dict[str, int] = {}
+
+    # --- public ---------------------------------------------------------------------------------------
+
+    def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> RunSummary:
+        """Runs ticks at the configured rate until the mission ends, ``stop`` is set or ``duration_s`` passes."""
+        period = 1.0 / self.config.rate_hz
+        self._start_s = self._clock()
+        self._phase_since = self._start_s
+        self._worker.start(self._clock)
+        next_tick = self._start_s
+        try:
+            while self.phase is not Phase.DONE:
+                if stop is not None and stop.is_set():
+                    self._finish(False, "stopped")
+                    break
+                now = self._clock()
+                if duration_s is not None and now - self._start_s > duration_s:
+                    self._finish(False, f"duration {duration_s:.0f} s elapsed in phase {self.phase.value}")
+                    break
+                if now < next_tick:
+                    time.sleep(next_tick - now)
+                    continue
+                self._jitter_s.add(now - next_tick)
+                if now - next_tick > period:
+                    # More than a whole period late: that tick's deadline was missed.
+                    self.summary.deadline_misses += int((now - next_tick) / period)
+                    next_tick = now
+                self.tick(now)
+                self._tick_s.add(self._clock() - now)
+                next_tick += period
+        finally:
+            self._worker.stop()
+        return self._close_summary()
+
+    def tick(self, now: float) -> None:
+        """One control tick. Never raises: an unexpected error brakes and is reported."""
+        self.summary.ticks += 1
+        try:
+            self._tick(now)
+        except Exception as exc:  # the flight loop must survive anything its inputs do to it
+            _LOG.exception("tick failed")
+            self._note(f"tick error: {exc}", _SEV_CRITICAL)
+            self._send_brake(None)
+
+    # --- the tick -------------------------------------------------------------------------------------
+
+    def _tick(self, now: float) -> None:
+        res = self.link.poll()
+        self.estimator.add_samples(res.attitude, res.position)
+        for text in res.status_texts:
+            self.summary.events.append(f"autopilot: {text.text}")
+        for scan in self.lidar.poll():
+            self.summary.scans_received += 1
+            self.estimator.observe_lidar_scan(scan)
+            self._register(scan)
+        est = self.estimator.predict(now)
+        status = self.link.status
+        if status is not None and self._yaw_enu_rad is None and est.valid:
+            # Hold the initial heading for the whole flight (DESIGN.md: yaw fixed unless configured).
+            self._yaw_enu_rad = frames.quat_to_yaw(est.quat_enu_flu)
+        handler = {
+            Phase.WAIT_AUTOPILOT: self._wait_autopilot,
+            Phase.WAIT_READY: self._wait_ready,
+            Phase.ARMING: self._arming,
+            Phase.TAKEOFF: self._takeoff,
+            Phase.ENTER_OFFBOARD: self._enter_offboard,
+            Phase.MISSION: self._mission,
+            Phase.HOVER_END: self._hover_end,
+            Phase.LANDING: self._landing,
+            Phase.FAILSAFE_HOLD: self._failsafe_hold,
+            Phase.FAILSAFE_LAND: self._landing,
+            Phase.OPERATOR: self._operator,
+        }[self.phase]
+        handler(now, est)
+        if now >= self._next_health_s:
+            self._next_health_s = now + 1.0 / self.config.health_rate_hz
+            self._send_health(now, est)
+        if self._worker.latent_time_s > self._last_latent_sent:
+            self._last_latent_sent = self._worker.latent_time_s
+            self.link.send_debug_float_array(LATENT_ARRAY_ID, LATENT_ARRAY_NAME, self.core.latent)
+
+    def _register(self, scan: LidarScan) -> None:
+        """Looks up the vehicle pose at each column's timestamp and hands the scan to the worker."""
+        times = self.estimator.lidar_time_to_local(scan.timestamps_ns)
+        positions, quats, valid = self.estimator.poses_at(times)
+        mid = scan.timestamps_ns.shape[0] // 2
+        if not bool(np.all(valid)) or not np.all(np.isfinite(times)):
+            self.summary.scans_unregistered += 1
+            return
+        self._worker.submit(_ScanJob(scan, positions[mid], quats[mid], positions, quats, float(times[mid])))
+
+    # --- phases ---------------------------------------------------------------------------------------
+
+    def _set_phase(self, phase: Phase, now: float, why: str = "") -> None:
+        if phase is self.phase:
+            return
+        self.phase = phase
+        self._phase_since = now
+        self._note(f"phase {phase.value}" + (f": {why}" if why else ""), _SEV_INFO)
+
+    def _wait_autopilot(self, now: float, est: EstimatedState) -> None:
+        if self.link.status is not None:
+            self._set_phase(Phase.WAIT_READY, now, f"autopilot in {self.link.status.mode_name}")
+        elif now - self._phase_since > self.config.ready_timeout_s:
+            self._finish(False, "no heartbeat from the autopilot")
+
+    def _wait_ready(self, now: float, est: EstimatedState) -> None:
+        have_latent = self._worker.integrated > 0
+        if est.valid and have_latent:
+            if self.config.startup == "auto":
+                self._set_phase(Phase.ARMING, now)
+            else:
+                self._set_phase(Phase.OPERATOR, now, "waiting for the operator to arm, take off and switch to Offboard")
+        elif now - self._phase_since > self.config.ready_timeout_s:
+            missing = [n for n, ok in (("state estimate", est.valid), ("LiDAR", have_latent)) if not ok]
+            self._finish(False, f"not ready after {self.config.ready_timeout_s:.0f} s: no {' and no '.join(missing)}")
+
+    def _command(self, make: Callable[[], CommandHandle], now: float, on_accept: Phase, what: str) -> None:
+        if self._pending is None:
+            self._pending = make()
+            return
+        if not self._pending.done:
+            return
+        handle, self._pending = self._pending, None
+        if handle.accepted:
+            self._set_phase(on_accept, now, f"{what} accepted")
+        else:
+            self._finish(False, f"{what} refused by the autopilot (result {handle.result})")
+
+    def _arming(self, now: float, est: EstimatedState) -> None:
+        status = self.link.status
+        if status is not None and status.armed:
+            self._set_phase(Phase.TAKEOFF, now, "armed")
+            return
+        self._command(self.link.arm, now, Phase.TAKEOFF, "arming")
+
+    def _takeoff(self, now: float, est: EstimatedState) -> None:
+        status = self.link.status
+        if self._pending is None and status is not None and status.mode_name != "AUTO.TAKEOFF" and not self._took_off:
+            self._pending = self.link.takeoff()
+            return
+        if self._pending is not None and self._pending.done:
+            handle, self._pending = self._pending, None
+            if not handle.accepted:
+                self._finish(False, f"takeoff refused by the autopilot (result {handle.result})")
+                return
+            self._took_off = True
+        # PX4 switches to Hold once it reaches MIS_TAKEOFF_ALT.
+        if self._took_off and status is not None and status.mode_name == "AUTO.LOITER" and status.landed_state == _IN_AIR:
+            self._stream_since = now
+            self._set_phase(Phase.ENTER_OFFBOARD, now, "takeoff complete")
+
+
+    def _enter_offboard(self, now: float, est: EstimatedState) -> None:
+        self._fly(now, est)
+        if self._stream_since is None:
+            self._stream_since = now
+        if now - self._stream_since < self.config.offboard_stream_s:
+            return
+        status = self.link.status
+        if status is not None and status.mode_name == "OFFBOARD":
+            self._entered_offboard = True
+            self._pending = None
+            self._set_phase(Phase.MISSION, now, "Offboard")
+            return
+        self._command(lambda: self.link.set_mode_name("OFFBOARD"), now, Phase.MISSION, "Offboard")
+        if self.phase is Phase.MISSION:
+            self._entered_offboard = True
+
+    def _operator(self, now: float, est: EstimatedState) -> None:
+        status = self.link.status
+        if status is None or not status.armed or status.landed_state != _IN_AIR:
+            return
+        # Airborne under the operator: stream so that an Offboard switch is accepted, and fly once it is.
+        self._fly(now, est)
+        if status.mode_name == "OFFBOARD":
+            self._entered_offboard = True
+            self._set_phase(Phase.MISSION, now, "operator switched to Offboard")
+
+    def _mission(self, now: float, est: EstimatedState) -> None:
+        status = self.link.status
+        if status is not None and status.mode_name != "OFFBOARD" and self._entered_offboard:
+            # Someone else (the operator, or the autopilot's failsafe) took over: never fight them.
+            self._set_phase(Phase.DONE if not status.armed else Phase.OPERATOR, now,
+                            f"autopilot left Offboard for {status.mode_name}")
+            if self.phase is Phase.DONE:
+                self._finish(False, f"autopilot left Offboard for {status.mode_name}")
+            return
+        if est.valid:
+            update = self.goals.update(est.position_enu_m)
+            if update.reached_now:
+                self.summary.goals_reached = update.index + (1 if update.done else 0)
+                self._note(f"goal {self.summary.goals_reached} of {len(self.goals)} reached", _SEV_NOTICE)
+            if update.done:
+                self._set_phase(Phase.HOVER_END, now, "last goal reached")
+                self._send_brake(est)
+                return
+        self._fly(now, est)
+
+    def _hover_end(self, now: float, est: EstimatedState) -> None:
+        self._send_brake(est)
+        if now - self._phase_since < self.config.hover_at_end_s:
+            return
+        if self.config.land_at_end:
+            self._command(self.link.land, now, Phase.LANDING, "Land")
+        else:
+            self._command(self.link.hold, now, Phase.DONE, "Hold")
+            if self.phase is Phase.DONE:
+                self._finish(True, "mission complete, holding")
+
+    def _landing(self, now: float, est: EstimatedState) -> None:
+        status = self.link.status
+        if status is not None and not status.armed and status.landed_state == _ON_GROUND:
+            failsafe = self.phase is Phase.FAILSAFE_LAND
+            self._finish(not failsafe, "landed after a failsafe" if failsafe else "mission complete, landed")
+
+    def _failsafe_hold(self, now: float, est: EstimatedState) -> None:
+        fault = self._faults(now, est)
+        if fault is Fault.NONE:
+            self._fault_since = None
+            return
+        if self._fault_since is None:
+            self._fault_since = now
+        if now - self._fault_since > self.config.hold_before_land_s:
+            self._note(f"fault persists in Hold ({fault.name}): landing", _SEV_CRITICAL)
+            self._pending = self.link.land()
+            self._set_phase(Phase.FAILSAFE_LAND, now, "fault persisted")
+
+    # --- flying ---------------------------------------------------------------------------------------
+
+    def _faults(self, now: float, est: EstimatedState) -> Fault:
+        f = Fault.NONE
+        if now - self._worker.latent_time_s > self.config.stale_lidar_s:
+            f |= Fault.LIDAR_STALE
+        if not est.valid or est.age_s > self.config.stale_state_s:
+            f |= Fault.STATE_STALE
+        elif not (np.all(np.isfinite(est.position_enu_m)) and np.all(np.isfinite(est.velocity_enu_m_s))):
+            f |= Fault.NON_FINITE
+        if not np.all(np.isfinite(self.core.latent)):
+            f |= Fault.NON_FINITE
+        return f
+
+    def _fly(self, now: float, est: EstimatedState) -> None:
+        """Sends the agent's setpoint, or brake-and-hover with escalation when the inputs are bad."""
+        fault = self._faults(now, est)
+        cmd: AttitudeCommand | None = None
+        if fault is Fault.NONE:
+            t0 = self._clock()
+            try:
+                action = self.core.act(est.position_enu_m, est.velocity_enu_m_s, self._yaw(), self.goals.goal_enu_m)
+                cmd = action.command
+                if not cmd.valid:
+                    fault |= Fault.NON_FINITE
+                    cmd = None
+            except InferenceError as exc:
+                fault |= Fault.INFERENCE
+                self.summary.events.append(f"inference error: {exc}")
+            self._agent_s.add(self._clock() - t0)
+        if fault is not Fault.NONE:
+            self._on_fault(now, fault, est)
+            return
+        if self._fault_since is not None:
+            self._note("inputs recovered", _SEV_NOTICE)
+            self._fault_since = None
+            self._fault = Fault.NONE
+        assert cmd is not None
+        self._send(cmd)
+
+    def _on_fault(self, now: float, fault: Fault, est: EstimatedState) -> None:
+        if fault != self._fault or self._fault_since is None:
+            for flag in Fault:
+                if flag and flag in fault and flag not in self._fault:
+                    self._fault_counts[flag.name or "?"] = self._fault_counts.get(flag.name or "?", 0) + 1
+            self._note(f"brake-and-hover: {fault.name}", _SEV_WARNING)
+            self._fault = fault
+            if self._fault_since is None:
+                self._fault_since = now
+        self._send_brake(est)
+        if self.phase is Phase.MISSION and now - self._fault_since > self.config.brake_before_hold_s:
+            self._note(f"fault persists ({fault.name}): asking for Hold", _SEV_CRITICAL)
+            self._pending = self.link.hold()
+            self._fault_since = now
+            self._set_phase(Phase.FAILSAFE_HOLD, now, fault.name or "")
+
+    def _yaw(self) -> float:
+        return 0.0 if self._yaw_enu_rad is None else self._yaw_enu_rad
+
+    def _send_brake(self, est: EstimatedState | None) -> None:
+        self.summary.brake_ticks += 1
+        velocity = est.velocity_enu_m_s if est is not None and est.valid else np.full(3, np.nan)
+        self._send(self.core.brake(velocity, self._yaw()))
+
+    def _send(self, cmd: AttitudeCommand) -> None:
+        q, thrust, yaw_rate, mask = attitude_command_to_mavlink(cmd)
+        self.link.send_attitude_target(q, thrust, yaw_rate if mask & 4 == 0 else None, mask)
+
+    # --- reporting ------------------------------------------------------------------------------------
+
+    def _send_health(self, now: float, est: EstimatedState) -> None:
+        lidar_age = now - self._worker.latent_time_s
+        figures = {
+            "lidar_age": lidar_age if math.isfinite(lidar_age) else -1.0,
+            "state_age": est.age_s if math.isfinite(est.age_s) else -1.0,
+            "dl_miss": float(self.summary.deadline_misses),
+            "scans": float(self._worker.integrated),
+            "fault": float(self._fault.value),
+            "goal_idx": float(self.goals.index),
+        }
+        if est.valid:
+            figures["goal_dist"] = float(np.linalg.norm(self.goals.goal_enu_m - est.position_enu_m))
+        for name, value in figures.items():
+            self.link.send_named_value_float(name, value)
+
+    def _note(self, text: str, severity: int) -> None:
+        _LOG.info(text)
+        self.summary.events.append(text)
+        self.link.send_statustext(severity, text[:200])
+
+    def _finish(self, ok: bool, reason: str) -> None:
+        self.summary.ok = ok
+        self.summary.reason = reason
+        self.phase = Phase.DONE
+        self._note(("done: " if ok else "stopped: ") + reason, _SEV_INFO if ok else _SEV_WARNING)
+
+    def _close_summary(self) -> RunSummary:
+        s = self.summary
+        s.phase = self.phase.value
+        s.scans_integrated = self._worker.integrated
+        s.scans_dropped_busy = self._worker.dropped_busy
+        s.fault_events = dict(self._fault_counts)
+        s.timings_ms = {
+            "tick": self._tick_s.summary_ms(),
+            "agent_and_convert": self._agent_s.summary_ms(),
+            "tick_start_jitter": self._jitter_s.summary_ms(),
+            "tsdf": self._worker.tsdf_s.summary_ms(),
+            "encoder": self._worker.encode_s.summary_ms(),
+            "scan_received_to_latent": self._worker.scan_to_latent_s.summary_ms(),
+        }
+        return s

@@ -1,0 +1,729 @@
+"""CVAE training: data protocol, synthetic grids, the training loop with checkpoints and resume, and the CLI.
+
+Training (table 3.1, 3.6.2): Adam, learning rate 1e-3, weighted BCE 60/40 + beta * KL (beta 1.0 by default),
+validation after every epoch, early stop when the validation loss has not improved for ``patience`` epochs
+(the point where training and validation loss diverge); the model returned is the best-validation one.
+
+Validation uses the posterior mean (no sampling): the validation loss is then a deterministic function of the
+weights, so early stopping does not react to sampling noise. Its KL term is the same as with sampling; its
+reconstruction term is that of the mean latent, the one the vehicle uses (thesis 3.5.1 step 3).
+
+Determinism and resume: the weights are initialised from ``torch.manual_seed(seed)``; the shuffling order
+and the reparameterisation noise of epoch ``e`` come from generators seeded with ``(seed, e)``, so an epoch
+does not depend on how the run got there. After each epoch ``last.pt`` is written atomically (temporary file +
+``os.replace``) with the model, the Adam state, the epoch counter, the best validation loss and weights, the
+early-stopping counter, the history and the global torch RNG state; resuming from it continues exactly as
+the uninterrupted run (same thread count assumed: float reductions depend on it).
+
+Speed (architecture #4, batch 64, 2 threads, Xeon with AVX-512): forward + backward is ~0.44 GFLOP per grid
+(~44 TFLOP per 100 000-grid epoch), two thirds of it in the two full-resolution transposed convolutions
+(16 -> 8 and 8 -> 1 channels), which oneDNN runs far below peak at such small channel counts. Measured: 11.5
+ms/grid with ``channels_last`` (29 ms/grid without) on an otherwise idle machine, i.e. ~19 minutes per
+100 000-grid epoch; a 3-minute epoch on 2 cores would need ~250 GFLOP/s sustained and is out of reach for
+this architecture in float32. ``main`` prints the measured ms/grid and the extrapolated epoch time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from training.cvae.losses import FREE_WEIGHT, OCCUPIED_WEIGHT, cvae_loss
+from training.cvae.metrics import CvaeMetrics, MetricAccumulator
+from training.cvae.model import Cvae, CvaeConfig
+
+CHECKPOINT_FORMAT = 1
+LAST_CHECKPOINT = "last.pt"
+
+
+# ----------------------------------------------------------------------------------------------------
+# Data
+# ----------------------------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class OccupancyDataset(Protocol):
+    """What the trainer consumes: N binarised grids, fetched by batches of indices.
+
+    A ``numpy`` uint8 array or ``np.memmap`` of shape (N, Z, Y, X) satisfies it as is; a bit-packed store
+    only needs to unpack in ``__getitem__``. Values: 1 = occupied or unknown, 0 = free.
+    """
+
+    def __len__(self) -> int:
+        """Number of grids."""
+        ...
+
+    def __getitem__(self, index: npt.NDArray[np.intp]) -> npt.NDArray[np.uint8]:
+        """Returns the grids at ``index`` (sorted, unique), uint8 (len(index), Z, Y, X)."""
+        ...
+
+
+@runtime_checkable
+class ObservedMaskDataset(Protocol):
+    """Optional extra: datasets that know which voxels were observed (for the object recall)."""
+
+    def observed_mask(self, index: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
+        """Returns True where the voxel was observed, (len(index), Z, Y, X)."""
+        ...
+
+
+class ArrayDataset:
+    """An in-memory or memory-mapped dataset, optionally with an observed mask.
+
+    Args:
+        grids: uint8 (N, Z, Y, X).
+        observed: optional bool (N, Z, Y, X), True where observed.
+    """
+
+    def __init__(self, grids: npt.NDArray[np.uint8], observed: npt.NDArray[np.bool_] | None = None) -> None:
+        if grids.ndim != 4 or grids.dtype != np.uint8:
+            raise ValueError(f"grids must be uint8 (N, Z, Y, X), got {grids.dtype} {grids.shape}")
+        if observed is not None and observed.shape != grids.shape:
+            raise ValueError(f"observed {observed.shape} must match grids {grids.shape}")
+        self.grids = grids
+        self.observed = observed
+
+    def __len__(self) -> int:
+        """Number of grids."""
+        return int(self.grids.shape[0])
+
+    def __getitem__(self, index: npt.NDArray[np.intp]) -> npt.NDArray[np.uint8]:
+        """Grids at ``index``."""
+        return np.asarray(self.grids[index])
+
+    def observed_mask(self, index: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
+        """Observed mask at ``index`` (all True when none was given)."""
+        if self.observed is None:
+            return np.ones((len(index), *self.grids.shape[1:]), dtype=bool)
+        return np.asarray(self.observed[index])
+
+
+def synthetic_grids(
+    n: int,
+    seed: int,
+    grid_shape: tuple[int, int, int] = (16, 64, 64),
+    vertical_fov_deg: float = 22.5,
+) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
+    """Random scenes rasterised the way the onboard binarisation sees them (unknown = occupied).
+
+    Each scene: an optional floor slab and side wall, and 1-5 boxes or vertical cylinders, none closer than
+    3 voxels to the vehicle at the grid centre. Unknown voxels: the horizontal shadow behind each obstacle (as
+    seen from the centre, up to the obstacle's top), the cones above and below the centre outside the LiDAR's
+    vertical field of view, and sometimes a fresh slab at one edge (the grid just scrolled). This is a
+    stand-in for the simulator data of ``training/dataset`` with the same statistics in spirit, not in detail.
+
+    Args:
+        n: number of grids.
+        seed: seed (the grids are a pure function of (n, seed, grid_shape)).
+        grid_shape: (Z, Y, X).
+        vertical_fov_deg: half vertical field of view of the simulated LiDAR.
+
+    Returns:
+        (grids uint8 (n, Z, Y, X), observed bool (n, Z, Y, X)).
+    """
+    rng = np.random.default_rng(seed)
+    nz, ny, nx = grid_shape
+    zc, yc, xc = nz / 2.0, ny / 2.0, nx / 2.0
+    z = np.arange(nz)[:, None, None] + 0.5 - zc
+    y = np.arange(ny)[None, :, None] + 0.5 - yc
+    x = np.arange(nx)[None, None, :] + 0.5 - xc
+    r_xy = np.sqrt(y**2 + x**2)  # (1, Y, X)
+    az = np.arctan2(y, x)  # (1, Y, X)
+    scale = max(min(ny, nx) / 64.0, 0.25)  # obstacle sizes scale with the grid (tests use small grids)
+    fov_unknown = np.abs(z) > np.tan(np.radians(vertical_fov_deg)) * r_xy + 0.5  # (Z, Y, X)
+    grids = np.zeros((n, *grid_shape), dtype=np.uint8)
+    observed = np.zeros((n, *grid_shape), dtype=bool)
+    for i in range(n):
+        occ = np.zeros(grid_shape, dtype=bool)
+        unknown = fov_unknown.copy()
+        if rng.random() < 0.5:
+            occ[: rng.integers(1, 3)] = True  # floor
+        if rng.random() < 0.4:  # a side wall, parallel to x, on one side
+            w = int(rng.integers(ny // 2 + max(2, ny // 10), ny - 1))
+            if rng.random() < 0.5:
+                occ[:, w:, :] = True
+            else:
+                occ[:, : ny - w, :] = True
+        for _ in range(int(rng.integers(1, 6))):
+            top = int(nz if rng.random() < 0.6 else rng.integers(nz // 4, nz))
+            for _attempt in range(10):
+                cy, cx = rng.uniform(-yc, yc), rng.uniform(-xc, xc)
+                if rng.random() < 0.5:
+                    hy, hx = rng.uniform(1.0, 6.0 * scale + 1), rng.uniform(1.0, 6.0 * scale + 1)
+                    foot = (np.abs(y - cy) <= hy) & (np.abs(x - cx) <= hx)
+                else:
+                    foot = (y - cy) ** 2 + (x - cx) ** 2 <= rng.uniform(1.5, 7.0 * scale + 1.5) ** 2
+                if not np.any(foot & (r_xy < 3.0)):
+                    break
+            else:
+                continue
+            occ[:top] |= foot[0]
+            # Shadow: columns behind the obstacle within its azimuth span, up to its top.
+            rel = np.angle(np.exp(1j * (az - math.atan2(cy, cx))))
+            span = np.abs(rel[foot])
+            r_min = float(np.min(r_xy[foot]))
+            shadow = (np.abs(rel) <= span.max()) & (r_xy > r_min) & ~foot
+            unknown[:top] |= shadow[0]
+        if rng.random() < 0.3:  # the grid scrolled: a fresh, unknown slab at one edge
+            k = int(rng.integers(1, 5))
+            edge = (
+                (slice(None), slice(0, k)),
+                (slice(None), slice(ny - k, ny)),
+                (slice(None), slice(None), slice(0, k)),
+                (slice(None), slice(None), slice(nx - k, nx)),
+            )[int(rng.integers(4))]
+            unknown[edge] = True
+        grids[i] = occ | unknown
+        observed[i] = ~unknown
+    return grids, observed
+
+
+# ----------------------------------------------------------------------------------------------------
+# Configuration
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training hyper-parameters.
+
+    Attributes:
+        model: the architecture.
+        epochs: maximum number of epochs.
+        batch_size: grids per step.
+        learning_rate: Adam learning rate (table 3.1: 1e-3).
+        beta: KL weight (1.0: the plain VAE of the thesis).
+        occupied_weight: BCE weight of occupied voxels (table 3.1: 60/40).
+        free_weight: BCE weight of free voxels.
+        patience: early stop after this many epochs without a validation-loss improvement.
+        min_delta: an improvement must be larger than this.
+        seed: seed of everything random.
+        threads: torch intra-op threads (None: leave torch's default).
+        val_batch_size: grids per validation batch.
+        object_recall: compute the object recall at each validation (costs ~1 ms per grid).
+        max_steps_per_epoch: cap on training steps per epoch (None: full epochs); for smoke runs.
+        channels_last: run in torch's channels-last-3d memory layout (same maths; on CPU oneDNN is ~2x
+            faster with it for this model, mostly in the full-resolution transposed convolutions).
+    """
+
+    model: CvaeConfig = field(default_factory=CvaeConfig)
+    epochs: int = 200
+    batch_size: int = 64
+    learning_rate: float = 1e-3
+    beta: float = 1.0
+    occupied_weight: float = OCCUPIED_WEIGHT
+    free_weight: float = FREE_WEIGHT
+    patience: int = 10
+    min_delta: float = 0.0
+    seed: int = 0
+    threads: int | None = 2
+    val_batch_size: int = 64
+    object_recall: bool = True
+    max_steps_per_epoch: int | None = None
+    channels_last: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form (stored in checkpoints and the contract)."""
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        return d
+
+
+# Fields that must match when resuming (the others, e.g. epochs or patience, may change between sessions).
+_RESUME_FIXED = ("model", "batch_size", "learning_rate", "beta", "occupied_weight", "free_weight", "seed")
+
+TRAIN_PRESETS: dict[str, TrainConfig] = {
+    # A minute on 2 cores: a few hundred synthetic grids, three epochs.
+    "small": TrainConfig(epochs=3, batch_size=32, patience=3),
+    # The thesis setting: 100 000 training / 20 000 validation grids, run until the validation loss turns.
+    "full": TrainConfig(epochs=200, batch_size=64, patience=10),
+}
+# Synthetic data sizes used when no data files are given.
+SYNTHETIC_SIZES: dict[str, tuple[int, int]] = {"small": (256, 64), "full": (2000, 400)}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Records
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class EpochRecord:
+    """One epoch of history.
+
+    Attributes:
+        epoch: 1-based epoch number.
+        train_loss: mean training loss over the epoch's steps.
+        train_reconstruction: mean training reconstruction loss.
+        train_kl: mean training KL.
+        val: validation metrics.
+        train_seconds: wall time of the training steps.
+        val_seconds: wall time of the validation.
+        samples: training grids seen this epoch.
+    """
+
+    epoch: int
+    train_loss: float
+    train_reconstruction: float
+    train_kl: float
+    val: dict[str, float]
+    train_seconds: float
+    val_seconds: float
+    samples: int
+
+
+@dataclass
+class TrainResult:
+    """The outcome of :func:`train`.
+
+    Attributes:
+        model: the model with the best validation weights, in eval mode.
+        history: all epochs, including those of earlier sessions when resumed.
+        best_epoch: epoch of the best validation loss.
+        best_val: its validation metrics.
+        stopped_early: the patience criterion ended training.
+        config: the configuration used.
+    """
+
+    model: Cvae
+    history: list[EpochRecord]
+    best_epoch: int
+    best_val: dict[str, float]
+    stopped_early: bool
+    config: TrainConfig
+
+    def seconds_per_sample(self) -> float:
+        """Mean training wall time per grid over the history."""
+        secs = sum(r.train_seconds for r in self.history)
+        samples = sum(r.samples for r in self.history)
+        return secs / samples if samples else math.nan
+
+
+# ----------------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------------
+
+
+def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> None:
+    """Writes a checkpoint atomically: a crash mid-write leaves the previous file intact.
+
+    Args:
+        path: destination.
+        state: the checkpoint dictionary.
+    """
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, p)
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Reads a checkpoint (tensors and plain Python containers only: ``weights_only``).
+
+    Raises:
+        ValueError: an unknown checkpoint format.
+    """
+    state: dict[str, Any] = torch.load(Path(path), map_location="cpu", weights_only=True)
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path}: checkpoint format {state.get('format')!r}, expected {CHECKPOINT_FORMAT}")
+    return state
+
+
+def load_model(path: str | os.PathLike[str], best: bool = True) -> Cvae:
+    """Builds a model from a checkpoint's config and weights.
+
+    Args:
+        path: a checkpoint written by :func:`train`.
+        best: load the best-validation weights (else the latest).
+
+    Returns:
+        The model, in eval mode.
+    """
+    state = load_checkpoint(path)
+    model = Cvae(CvaeConfig.from_dict(state["train_config"]["model"]))
+    model.load_state_dict(state["best_model"] if best else state["model"])
+    return model.eval()
+
+
+# ----------------------------------------------------------------------------------------------------
+# Loop
+# ----------------------------------------------------------------------------------------------------
+
+
+def _batch_tensor(
+    data: OccupancyDataset, index: npt.NDArray[np.intp], channels_last: bool = False
+) -> torch.Tensor:
+    grids = np.ascontiguousarray(data[np.sort(index)])
+    x = torch.from_numpy(grids).unsqueeze(1).to(torch.float32)
+    return x.contiguous(memory_format=torch.channels_last_3d) if channels_last else x
+
+
+def _epoch_generators(seed: int, epoch: int) -> tuple[np.random.Generator, torch.Generator]:
+    # (seed, epoch) -> independent streams: an epoch's randomness does not depend on the path to it.
+    ss = np.random.SeedSequence([seed, epoch])
+    shuffle_ss, noise_ss = ss.spawn(2)
+    noise = torch.Generator().manual_seed(int(noise_ss.generate_state(1, dtype=np.uint64)[0] >> 1))
+    return np.random.default_rng(shuffle_ss), noise
+
+
+@torch.no_grad()
+def evaluate(
+    model: Cvae,
+    data: OccupancyDataset,
+    *,
+    batch_size: int = 64,
+    beta: float = 1.0,
+    occupied_weight: float = OCCUPIED_WEIGHT,
+    free_weight: float = FREE_WEIGHT,
+    object_recall: bool = True,
+    threshold: float = 0.5,
+    channels_last: bool = False,
+) -> CvaeMetrics:
+    """Validation metrics of a model on a dataset, with z = posterior mean.
+
+    Args:
+        model: the CVAE.
+        data: the grids; if it also implements :class:`ObservedMaskDataset`, the object recall ignores
+            unknown voxels.
+        batch_size: grids per batch.
+        beta: KL weight in the reported total loss.
+        occupied_weight: BCE weight of occupied voxels.
+        free_weight: BCE weight of free voxels.
+        object_recall: compute the object recall.
+        threshold: occupancy threshold of the reconstruction.
+        channels_last: feed channels-last-3d batches (speed only).
+
+    Returns:
+        The metrics.
+    """
+    was_training = model.training
+    model.eval()
+    acc = MetricAccumulator(model.config.grid_shape, threshold=threshold, object_recall=object_recall)
+    has_mask = isinstance(data, ObservedMaskDataset)
+    n = len(data)
+    for start in range(0, n, batch_size):
+        index = np.arange(start, min(start + batch_size, n), dtype=np.intp)
+        x = _batch_tensor(data, index, channels_last)
+        out = model(x, sample=False)
+        loss = cvae_loss(out.logits, x, out.mean, out.log_var, beta, occupied_weight, free_weight)
+        prob = torch.sigmoid(out.logits)
+        observed = data.observed_mask(index) if has_mask else None  # type: ignore[attr-defined]
+        acc.add(
+            x[:, 0].contiguous().numpy(),
+            prob[:, 0].contiguous().numpy(),
+            observed,
+            float(loss.total),
+            float(loss.reconstruction),
+            float(loss.kl),
+        )
+    model.train(was_training)
+    return acc.result()
+
+
+def train(
+    config: TrainConfig,
+    train_data: OccupancyDataset,
+    val_data: OccupancyDataset,
+    out_dir: str | os.PathLike[str] | None = None,
+    *,
+    resume: bool = True,
+    log: Callable[[str], None] | None = print,
+) -> TrainResult:
+    """Trains a CVAE, validating and checkpointing after every epoch.
+
+    Args:
+        config: hyper-parameters.
+        train_data: training grids.
+        val_data: validation grids.
+        out_dir: where ``last.pt`` goes (None: no checkpoints, no resume).
+        resume: continue from ``out_dir/last.pt`` if it exists.
+        log: called with one line per epoch (None: silent).
+
+    Returns:
+        The best model and the history.
+
+    Raises:
+        ValueError: empty data, or a checkpoint whose configuration differs in a fixed field.
+    """
+    if len(train_data) == 0 or len(val_data) == 0:
+        raise ValueError("training and validation data must not be empty")
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    model = Cvae(config.model)
+    if config.channels_last:
+        # Module.to accepts memory_format at runtime; torch's type stubs do not list it.
+        model = model.to(memory_format=torch.channels_last_3d)  # type: ignore[call-overload]
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    history: list[EpochRecord] = []
+    best_val = math.inf
+    best_epoch = 0
+    best_metrics: dict[str, float] = {}
+    best_state = {k: v.clone() for k, v in model.state_dict().items()}
+    bad_epochs = 0
+    start_epoch = 0
+    ckpt_path = None if out_dir is None else Path(out_dir) / LAST_CHECKPOINT
+
+    if resume and ckpt_path is not None and ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path)
+        saved = state["train_config"]
+        now = config.to_dict()
+        diffs = [k for k in _RESUME_FIXED if saved[k] != now[k]]
+        if diffs:
+            raise ValueError(
+                f"{ckpt_path}: cannot resume, configuration differs in "
+                + ", ".join(f"{k} (checkpoint {saved[k]!r}, now {now[k]!r})" for k in diffs)
+            )
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        start_epoch = int(state["epoch"])
+        best_val = float(state["best_val_loss"])
+        best_epoch = int(state["best_epoch"])
+        best_metrics = dict(state["best_metrics"])
+        best_state = state["best_model"]
+        bad_epochs = int(state["bad_epochs"])
+        history = [EpochRecord(**r) for r in state["history"]]
+        if log:
+            log(f"resumed from {ckpt_path} after epoch {start_epoch} (best {best_val:.3f} @ {best_epoch})")
+
+    stopped_early = bad_epochs >= config.patience
+    n = len(train_data)
+    for epoch in range(start_epoch + 1, config.epochs + 1):
+        if stopped_early:
+            break
+        shuffle, noise = _epoch_generators(config.seed, epoch)
+        order = shuffle.permutation(n)
+        steps = math.ceil(n / config.batch_size)
+        if config.max_steps_per_epoch is not None:
+            steps = min(steps, config.max_steps_per_epoch)
+        model.train()
+        sums = np.zeros(3)
+        seen = 0
+        t0 = time.perf_counter()
+        for step in range(steps):
+            index = order[step * config.batch_size : (step + 1) * config.batch_size]
+            x = _batch_tensor(train_data, index, config.channels_last)
+            out = model(x, sample=True, generator=noise)
+            loss = cvae_loss(
+                out.logits, x, out.mean, out.log_var, config.beta, config.occupied_weight, config.free_weight
+            )
+            optimizer.zero_grad(set_to_none=True)
+            loss.total.backward()
+            optimizer.step()
+            b = len(index)
+            sums += b * np.array([loss.total.item(), loss.reconstruction.item(), loss.kl.item()])
+            seen += b
+        train_seconds = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        val = evaluate(
+            model,
+            val_data,
+            batch_size=config.val_batch_size,
+            beta=config.beta,
+            occupied_weight=config.occupied_weight,
+            free_weight=config.free_weight,
+            object_recall=config.object_recall,
+            channels_last=config.channels_last,
+        )
+        val_seconds = time.perf_counter() - t1
+        record = EpochRecord(
+            epoch=epoch,
+            train_loss=float(sums[0] / seen),
+            train_reconstruction=float(sums[1] / seen),
+            train_kl=float(sums[2] / seen),
+            val=val.to_dict(),
+            train_seconds=train_seconds,
+            val_seconds=val_seconds,
+            samples=seen,
+        )
+        history.append(record)
+        if val.loss < best_val - config.min_delta:
+            best_val, best_epoch, bad_epochs = val.loss, epoch, 0
+            best_metrics = val.to_dict()
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            bad_epochs += 1
+        stopped_early = bad_epochs >= config.patience
+        if ckpt_path is not None:
+            save_checkpoint(
+                ckpt_path,
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    "epoch": epoch,
+                    "train_config": config.to_dict(),
+                    "model": model.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "torch_rng": torch.get_rng_state(),
+                    "best_val_loss": best_val,
+                    "best_epoch": best_epoch,
+                    "best_metrics": best_metrics,
+                    "best_model": best_state,
+                    "bad_epochs": bad_epochs,
+                    "history": [asdict(r) for r in history],
+                },
+            )
+        if log:
+            log(
+                f"epoch {epoch:3d}  train {record.train_loss:9.3f} (rec {record.train_reconstruction:9.3f} "
+                f"kl {record.train_kl:7.3f})  val {val.loss:9.3f} (rec {val.reconstruction:9.3f} "
+                f"kl {val.kl:7.3f})  P {val.precision:.4f} R {val.recall:.4f} F1 {val.f1:.4f} "
+                f"objR {val.object_recall:.3f}  {train_seconds:6.1f} s train "
+                f"({1e3 * train_seconds / seen:.1f} ms/grid) {val_seconds:5.1f} s val"
+                + ("  [early stop]" if stopped_early else "")
+            )
+
+    model.load_state_dict(best_state)
+    model.eval()
+    return TrainResult(model, history, best_epoch, best_metrics, stopped_early, config)
+
+
+# ----------------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------------
+
+
+def _load_array(path: str) -> OccupancyDataset:
+    # Memory-mapped: a 100 000-grid set is 6.5 GB as uint8 and need not fit in memory.
+    arr = np.load(path, mmap_mode="r")
+    if arr.dtype != np.uint8 or arr.ndim != 4:
+        raise SystemExit(f"{path}: expected a uint8 (N, Z, Y, X) array, got {arr.dtype} {arr.shape}")
+    return ArrayDataset(arr)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface of ``latentpilot-train-cvae``."""
+    p = argparse.ArgumentParser(
+        prog="latentpilot-train-cvae",
+        description="Train the occupancy CVAE (thesis 3.5), then optionally export encoder/decoder ONNX.",
+    )
+    p.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default="small")
+    p.add_argument("--arch", default="arch4", help="table-3.2 architecture preset (arch1..arch12)")
+    p.add_argument("--train", help="training grids, .npy uint8 (N, 16, 64, 64) (memory-mapped)")
+    p.add_argument("--val", help="validation grids, .npy uint8 (N, 16, 64, 64)")
+    p.add_argument("--synthetic-train", type=int, help="synthetic training grids when --train is not given")
+    p.add_argument("--synthetic-val", type=int, help="synthetic validation grids when --val is not given")
+    p.add_argument("--out", default="runs/cvae", help="output directory (checkpoints, ONNX, plots)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--max-steps", type=int, help="cap on steps per epoch (timing runs)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (0: torch default)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--beta", type=float)
+    p.add_argument("--patience", type=int)
+    p.add_argument("--no-object-recall", action="store_true")
+    p.add_argument("--no-resume", action="store_true", help="ignore an existing last.pt")
+    p.add_argument("--export", action="store_true", help="write encoder.onnx and decoder.onnx")
+    p.add_argument("--plots", type=int, default=0, help="reconstruction PNGs of this many validation grids")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``latentpilot-train-cvae``.
+
+    Args:
+        argv: arguments (None: ``sys.argv[1:]``).
+
+    Returns:
+        The exit status.
+    """
+    args = build_parser().parse_args(argv)
+    base = TRAIN_PRESETS[args.preset]
+    overrides: dict[str, Any] = {
+        "model": CvaeConfig.preset(args.arch),
+        "seed": args.seed,
+        "threads": None if args.threads == 0 else args.threads,
+        "object_recall": not args.no_object_recall,
+    }
+    for name, value in (
+        ("epochs", args.epochs),
+        ("batch_size", args.batch_size),
+        ("beta", args.beta),
+        ("patience", args.patience),
+        ("max_steps_per_epoch", args.max_steps),
+    ):
+        if value is not None:
+            overrides[name] = value
+    config = replace(base, **overrides)
+    n_train, n_val = SYNTHETIC_SIZES[args.preset]
+    description: dict[str, Any] = {}
+    if args.train:
+        train_data = _load_array(args.train)
+        description["train"] = {"path": args.train, "grids": len(train_data)}
+    else:
+        n = args.synthetic_train or n_train
+        train_data = ArrayDataset(*synthetic_grids(n, seed=1_000_000 + args.seed))
+        description["train"] = {"synthetic": n, "seed": 1_000_000 + args.seed}
+    if args.val:
+        val_data = _load_array(args.val)
+        description["val"] = {"path": args.val, "grids": len(val_data)}
+    else:
+        n = args.synthetic_val or n_val
+        # Disjoint seed range from the training grids (DESIGN.md: seeds split train/validation/test).
+        val_data = ArrayDataset(*synthetic_grids(n, seed=2_000_000 + args.seed))
+        description["val"] = {"synthetic": n, "seed": 2_000_000 + args.seed}
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(
+        f"training {config.model.name} on {len(train_data)} grids, validating on {len(val_data)}, "
+        f"threads {torch.get_num_threads() if config.threads is None else config.threads}",
+        flush=True,
+    )
+    result = train(config, train_data, val_data, out, resume=not args.no_resume)
+    per_grid = result.seconds_per_sample()
+    summary = {
+        "arch": config.model.name,
+        "best_epoch": result.best_epoch,
+        "best_val": result.best_val,
+        "stopped_early": result.stopped_early,
+        "train_seconds_per_grid": per_grid,
+        "extrapolated_seconds_per_100k_epoch": per_grid * 100_000,
+        "data": description,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(
+        f"best epoch {result.best_epoch}: val loss {result.best_val.get('loss', math.nan):.3f}, "
+        f"F1 {result.best_val.get('f1', math.nan):.4f}; {1e3 * per_grid:.2f} ms/grid training -> "
+        f"{per_grid * 100_000:.0f} s per 100 000-grid epoch (extrapolated)",
+        flush=True,
+    )
+    if args.plots > 0:
+        from training.cvae.plots import plot_history, plot_reconstructions
+
+        k = min(args.plots, len(val_data))
+        grids = val_data[np.arange(k, dtype=np.intp)]
+        recon = result.model.reconstruct(torch.from_numpy(np.ascontiguousarray(grids)).unsqueeze(1))
+        paths = plot_reconstructions(grids, recon[:, 0].numpy(), out / "reconstructions")
+        paths.append(plot_history(result.history, out / "history.png"))
+        print("plots: " + ", ".join(str(p) for p in paths))
+    if args.export:
+        from training.cvae.export import export_decoder, export_encoder, make_contract
+
+        training_info = {"cvae": config.to_dict(), "data": description, "best_epoch": result.best_epoch}
+        metrics = {k: v for k, v in result.best_val.items() if k != "samples"}
+        enc = make_contract("encoder", config.model, training=training_info, metrics=metrics)
+        export_encoder(result.model, out / "encoder.onnx", enc)
+        export_decoder(result.model, out / "decoder.onnx", replace(enc, role="decoder"))
+        print(f"exported {out / 'encoder.onnx'} and {out / 'decoder.onnx'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
