@@ -56,7 +56,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
                        help="'autopilot' when LiDAR timestamps are the autopilot's boot clock (SITL)")
     lidar.add_argument("--sensor-offset", type=_triple, default=(0.0, 0.0, 0.09), metavar="X,Y,Z",
                        help="LiDAR sensor-frame origin in the body FLU frame, m")
-    lidar.add_argument("--no-deskew", action="store_true", help="integrate each scan at its mid-scan pose only")
+    lidar.add_argument("--deskew", action="store_true",
+                       help="integrate each column at its own pose (motion de-skew; about twice the TSDF cost)")
     models = p.add_argument_group("models")
     models.add_argument("--encoder", type=Path, default=_MODELS_DIR / "encoder.onnx")
     models.add_argument("--agent", type=Path, default=_MODELS_DIR / "agent.onnx")
@@ -108,8 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ModelLoadError, ConfigurationError, LidarMetadataError, MissionError, ValueError, OSError) as exc:
         print(f"latentpilot-onboard: refusing to start: {exc}", file=sys.stderr)
         return 2
-    if args.no_deskew:
-        core.deskew = False
+    core.deskew = args.deskew
     runtime = OnboardRuntime(link, lidar, core, estimator, goals, rt_cfg)
     stop = threading.Event()
 

@@ -148,10 +148,12 @@ class PilotCore:
         # Until the first scan the vehicle knows nothing: everything unknown, i.e. occupied.
         self.latent: npt.NDArray[np.float32] = policy.encoder.encode(self._occupancy)
         self.scans_integrated = 0
-        # Per-column poses undo the motion during the 100 ms revolution; off, each scan uses its mid pose.
-        self.deskew = True
+        # Per-column poses undo the motion during the 100 ms revolution (0.2 m, one voxel, at 2 m/s) but double
+        # the TSDF cost (the voxel is projected twice); off by default to keep scan-to-setpoint within budget.
+        self.deskew = False
         self._sensor_offset_flu = np.asarray(self.config.sensor_offset_flu_m, dtype=np.float64)
         self._sensor_quat_flu = np.asarray(self.config.sensor_quat_flu, dtype=np.float64)
+        self._sensor_is_level = bool(np.allclose(self._sensor_quat_flu, (1.0, 0.0, 0.0, 0.0)))
         self._jerk = None
         if self.config.max_jerk_m_s3 is not None:
             a_max = policy.agent.a_max_m_s2
@@ -192,11 +194,12 @@ class PilotCore:
         self.tsdf.recenter(vehicle_position_enu_m)
         col_pos = col_quat = None
         if self.deskew and column_positions_enu_m is not None and column_quats_enu_flu is not None:
-            col_quat = np.array(
-                [frames.quat_multiply(q, self._sensor_quat_flu) for q in column_quats_enu_flu]
+            col_quat = np.asarray(column_quats_enu_flu, dtype=np.float64)
+            if not self._sensor_is_level:
+                col_quat = np.array([frames.quat_multiply(q, self._sensor_quat_flu) for q in col_quat])
+            col_pos = np.asarray(column_positions_enu_m, dtype=np.float64) + _rotate_many(
+                np.asarray(column_quats_enu_flu, dtype=np.float64), self._sensor_offset_flu
             )
-            offsets = np.array([frames.quat_rotate(q, self._sensor_offset_flu) for q in column_quats_enu_flu])
-            col_pos = np.asarray(column_positions_enu_m, dtype=np.float64) + offsets
         updated = self.tsdf.integrate(range_m, self.geometry, sensor_pos, sensor_quat, col_pos, col_quat)
         self.tsdf.occupancy(out=self._occupancy)
         t1 = time.perf_counter()
@@ -254,3 +257,11 @@ class PilotCore:
         return accel_to_attitude(
             accel, yaw_enu_rad if math.isfinite(yaw_enu_rad) else 0.0, self.config.attitude
         )
+
+
+def _rotate_many(quats: FloatArray, v: FloatArray) -> FloatArray:
+    """Rotates one vector by each of (N, 4) unit quaternions: v + 2w (u x v) + 2 u x (u x v)."""
+    w = quats[:, :1]
+    u = quats[:, 1:]
+    uv = np.cross(u, v)
+    return v + 2.0 * w * uv + 2.0 * np.cross(u, uv)

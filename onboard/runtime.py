@@ -439,13 +439,10 @@ class OnboardRuntime:
             return
         status = self.link.status
         if status is not None and status.mode_name == "OFFBOARD":
-            self._entered_offboard = True
             self._pending = None
             self._set_phase(Phase.MISSION, now, "Offboard")
             return
         self._command(lambda: self.link.set_mode_name("OFFBOARD"), now, Phase.MISSION, "Offboard")
-        if self.phase is Phase.MISSION:
-            self._entered_offboard = True
 
     def _operator(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
@@ -454,11 +451,13 @@ class OnboardRuntime:
         # Airborne under the operator: stream so that an Offboard switch is accepted, and fly once it is.
         self._fly(now, est)
         if status.mode_name == "OFFBOARD":
-            self._entered_offboard = True
             self._set_phase(Phase.MISSION, now, "operator switched to Offboard")
 
     def _mission(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
+        # The heartbeat (1 Hz) confirms the switch some time after the ACK; only then can we tell a takeover.
+        if status is not None and status.mode_name == "OFFBOARD":
+            self._entered_offboard = True
         if status is not None and status.mode_name != "OFFBOARD" and self._entered_offboard:
             # Someone else (the operator, or the autopilot's failsafe) took over: never fight them.
             self._set_phase(Phase.DONE if not status.armed else Phase.OPERATOR, now,

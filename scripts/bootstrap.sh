@@ -9,4 +9,4 @@ if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
-.venv/bin/python -m pip install --quiet -c constraints-ci.txt -e ".[sim,gcs,dev]"
+.venv/bin/python -m pip install --quiet -c constraints-ci.txt -e ".[sim,gcs,train,dev]"

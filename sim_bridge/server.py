@@ -83,6 +83,9 @@ class SitlServer:
         the loop catches up without skipping physics steps.
         """
         self._running = True
+        # The first steps load the compiled kernels and cast the first LiDAR packet; take that hit before
+        # the clock starts so clients never see a stalled autopilot right after boot.
+        self.sim.step()
         wall0 = time.monotonic()
         sim0 = self.sim.time_s
         steps = 0

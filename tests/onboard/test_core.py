@@ -97,3 +97,19 @@ def test_a_lidar_unlike_the_training_sensor_is_refused(models, tmp_path: Path) -
     policy = load_models(*models)
     with pytest.raises(ConfigurationError, match="vertical field of view"):
         check_lidar_matches_contract(policy.encoder_contract, narrow)
+
+
+def test_constant_column_poses_equal_the_single_pose(models, tmp_path: Path) -> None:
+    # With the vehicle at rest, de-skewing with per-column poses must change nothing.
+    sim, frame, meta = _wall_frame(tmp_path)
+    geometry = LidarGeometry.from_metadata_json(meta)
+    s = sim.true_state
+    a = PilotCore(load_models(*models), geometry)
+    b = PilotCore(load_models(*models), geometry)
+    b.deskew = True
+    a.integrate_scan(frame.range_m_destaggered, s.position_enu_m, s.quat_enu_flu)
+    cols = geometry.columns
+    b.integrate_scan(frame.range_m_destaggered, s.position_enu_m, s.quat_enu_flu,
+                     np.tile(s.position_enu_m, (cols, 1)), np.tile(s.quat_enu_flu, (cols, 1)))
+    np.testing.assert_allclose(a.tsdf.distances_m(), b.tsdf.distances_m(), atol=1e-6)
+    np.testing.assert_array_equal(a.occupancy, b.occupancy)
