@@ -1,0 +1,229 @@
+"""Benchmark: the onboard pipeline's scan-to-setpoint latency and the 50 Hz tick, on 2 cores and on 1.
+
+1. Records LiDAR frames by flying the in-process simulator through a room (cached in --cache).
+2. Replays them through the flying code (onboard.core.PilotCore: TSDF -> occupancy -> encoder -> agent ->
+   acceleration-to-attitude) plus the SET_ATTITUDE_TARGET encoding, pinned to the given cores with one
+   onnxruntime thread, and reports per-stage and total latency p50/p99/max beside the thesis's table 4.2.
+3. Runs the real-time tick: --ticks control ticks at --rate Hz with a scan handed to a perception thread
+   every 1/10 s, as the runtime does, and counts missed deadlines.
+
+Uses the shipped models in onboard/models when present, else the test models (fixed-weight encoder, analytic
+agent: the same graph shapes as the thesis's, so the timing is representative; it says which it used).
+
+    .venv/bin/python benchmarks/bench_onboard.py --cores 0,1 --scans 1000 --ticks 10000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+THESIS_MS = {"tsdf": 32.0, "encoder": 49.0, "agent": 2.4, "total": 83.0}
+
+
+def record(n_scans: int, cache: Path, seed: int) -> dict[str, np.ndarray]:
+    """Flies the simulator and returns ranges, vehicle poses and velocities at each frame's mid time."""
+    if cache.exists():
+        data = dict(np.load(cache))
+        if data["ranges"].shape[0] >= n_scans:
+            return data
+    from sim_bridge.lidar import LidarConfig
+    from sim_bridge.simulator import SimConfig, Simulator
+    from sim_bridge.state import PositionSetpoint
+
+    sim = Simulator(SimConfig(lidar=LidarConfig()))
+    sim.reset("room", seed=seed, airborne=True)
+    world = sim.world
+    assert world is not None
+    rng = np.random.default_rng(seed)
+    ranges, positions, quats, velocities = [], [], [], []
+    target = sim.true_state.position_enu_m.copy()
+    while len(ranges) < n_scans:
+        here = sim.true_state.position_enu_m
+        for _ in range(50):
+            cand = here + rng.uniform(-2.5, 2.5, 3) * np.array([1.0, 1.0, 0.2])
+            cand[2] = np.clip(cand[2], 1.0, 2.0)
+            if world.segment_is_free(here, cand, 0.6):
+                target = cand
+                break
+        for _ in range(20):
+            sim.step(PositionSetpoint(position_enu_m=target, yaw_enu_rad=0.0), duration_s=0.1)
+            for f in sim.take_lidar_frames():
+                ranges.append(f.range_m_destaggered)
+                s = sim.true_state
+                positions.append(s.position_enu_m)
+                quats.append(s.quat_enu_flu)
+                velocities.append(s.velocity_enu_m_s)
+    data = {
+        "ranges": np.array(ranges[:n_scans], dtype=np.float32),
+        "positions": np.array(positions[:n_scans]),
+        "quats": np.array(quats[:n_scans]),
+        "velocities": np.array(velocities[:n_scans]),
+        "metadata": np.array(sim.lidar.metadata_json()),
+    }
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(cache, **data)
+    return data
+
+
+def make_core(metadata_json: str, model_dir: Path, arch4: bool):
+    from onboard.core import PilotCore
+    from onboard.perception.lidar_geometry import LidarGeometry
+    from onboard.policy import load_models
+    from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
+
+    shipped = Path(__file__).resolve().parents[1] / "onboard" / "models"
+    if (shipped / "encoder.onnx").exists() and (shipped / "agent.onnx").exists():
+        enc, agent, which = shipped / "encoder.onnx", shipped / "agent.onnx", "shipped"
+    else:
+        enc, agent, which = model_dir / "encoder.onnx", model_dir / "agent.onnx", "test doubles"
+        build_go_to_goal_agent(agent)
+        if arch4:
+            # The thesis's encoder architecture #4 with untrained weights: the real graph's cost.
+            from training.cvae.export import export_encoder
+            from training.cvae.model import Cvae
+
+            export_encoder(Cvae(), enc)
+            which = "CVAE arch #4 encoder (untrained weights) + analytic test agent"
+        else:
+            build_test_encoder(enc)
+    core = PilotCore(load_models(enc, agent, threads=1), LidarGeometry.from_metadata_json(metadata_json))
+    return core, which
+
+
+def _stats(values_s: list[float]) -> dict[str, float]:
+    v = np.asarray(values_s) * 1e3
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max()),
+            "mean": float(v.mean())}
+
+
+def latency(core, data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Replays every recorded scan through the pipeline and times each stage."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from onboard.control.accel_to_attitude import accel_to_attitude, attitude_command_to_mavlink
+
+    mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    goal = np.array([0.0, 8.0, 1.5])
+    stages: dict[str, list[float]] = {"tsdf": [], "encoder": [], "agent": [], "convert_and_encode": [], "total": []}
+    for k in range(data["ranges"].shape[0]):
+        t0 = time.perf_counter()
+        upd = core.integrate_scan(data["ranges"][k], data["positions"][k], data["quats"][k])
+        t1 = time.perf_counter()
+        accel = core.policy.act(upd.latent, goal, data["positions"][k], data["velocities"][k])
+        t2 = time.perf_counter()
+        cmd = accel_to_attitude(accel, 0.0, core.config.attitude)
+        q, thrust, yaw_rate, mask = attitude_command_to_mavlink(cmd)
+        mav.set_attitude_target_encode(0, 1, 1, mask, q, 0.0, 0.0, yaw_rate, thrust).pack(mav)
+        t3 = time.perf_counter()
+        stages["tsdf"].append(upd.tsdf_s)
+        stages["encoder"].append(upd.encode_s)
+        stages["agent"].append(t2 - t1)
+        stages["convert_and_encode"].append(t3 - t2)
+        stages["total"].append(t3 - t0)
+    return {name: _stats(v) for name, v in stages.items()}
+
+
+def tick_loop(core, data: dict[str, np.ndarray], ticks: int, rate_hz: float) -> dict[str, float]:
+    """Runs the fixed-rate tick in real time with perception on a worker thread; counts missed deadlines."""
+    from onboard.control.accel_to_attitude import attitude_command_to_mavlink
+
+    period = 1.0 / rate_hz
+    scan_every = max(1, round(rate_hz / 10.0))
+    jobs: list[int] = []
+    cv = threading.Condition()
+    done = threading.Event()
+
+    def worker() -> None:
+        while not done.is_set():
+            with cv:
+                while not jobs and not done.is_set():
+                    cv.wait(0.1)
+                if done.is_set():
+                    return
+                k = jobs.pop()
+                jobs.clear()
+            core.integrate_scan(data["ranges"][k], data["positions"][k], data["quats"][k])
+
+    th = threading.Thread(target=worker, daemon=True)
+    th.start()
+    goal = np.array([0.0, 8.0, 1.5])
+    misses = 0
+    late: list[float] = []
+    work: list[float] = []
+    n = data["ranges"].shape[0]
+    next_tick = time.perf_counter()
+    for i in range(ticks):
+        now = time.perf_counter()
+        while now < next_tick:
+            time.sleep(max(0.0, next_tick - now - 0.0005))
+            now = time.perf_counter()
+        lateness = now - next_tick
+        late.append(lateness)
+        if lateness > period:
+            misses += 1
+        k = (i // scan_every) % n
+        if i % scan_every == 0:
+            with cv:
+                jobs.append(k)
+                cv.notify()
+        action = core.act(data["positions"][k], data["velocities"][k], 0.0, goal)
+        attitude_command_to_mavlink(action.command)
+        work.append(time.perf_counter() - now)
+        next_tick += period
+    done.set()
+    with cv:
+        cv.notify()
+    th.join(2.0)
+    return {"ticks": ticks, "rate_hz": rate_hz, "deadline_misses": misses,
+            "start_lateness_ms": _stats(late), "tick_work_ms": _stats(work)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cores", default="0,1", help="comma-separated CPU cores to pin to")
+    p.add_argument("--scans", type=int, default=1000)
+    p.add_argument("--ticks", type=int, default=10000, help="0 skips the real-time tick loop")
+    p.add_argument("--rate", type=float, default=50.0)
+    p.add_argument("--seed", type=int, default=1_100_000)
+    p.add_argument("--cache", type=Path, default=Path("out/bench/recorded_scans.npz"))
+    p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--arch4", action="store_true",
+                   help="without shipped models, time the thesis's encoder architecture #4 (needs torch)")
+    args = p.parse_args(argv)
+    data = record(args.scans, args.cache, args.seed)
+    data = {k: (v[: args.scans] if k != "metadata" else v) for k, v in data.items()}
+    cores = {int(c) for c in args.cores.split(",")}
+    os.sched_setaffinity(0, cores)
+    with tempfile.TemporaryDirectory() as tmp:
+        core, which = make_core(str(data["metadata"]), Path(tmp), args.arch4)
+        core.integrate_scan(data["ranges"][0], data["positions"][0], data["quats"][0])  # warm-up (numba)
+        lat = latency(core, data)
+        ticks = tick_loop(core, data, args.ticks, args.rate) if args.ticks else None
+    print(f"onboard pipeline on cores {sorted(cores)}, {data['ranges'].shape[0]} recorded scans, models: {which}")
+    print(f"{'stage':<22}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'thesis ms':>11}")
+    for name, s in lat.items():
+        thesis = THESIS_MS.get(name, math.nan)
+        print(f"{name:<22}{s['p50']:>9.2f}{s['p99']:>9.2f}{s['max']:>9.2f}{thesis:>11.1f}")
+    if ticks:
+        print(f"{ticks['ticks']} ticks at {ticks['rate_hz']:.0f} Hz: {ticks['deadline_misses']} missed deadlines; "
+              f"tick start lateness p99 {ticks['start_lateness_ms']['p99']:.2f} ms, "
+              f"tick work p99 {ticks['tick_work_ms']['p99']:.2f} ms")
+    out = {"cores": sorted(cores), "models": which, "latency_ms": lat, "ticks": ticks}
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
