@@ -102,8 +102,12 @@ def make_core(metadata_json: str, model_dir: Path, arch4: bool):
 
 def _stats(values_s: list[float]) -> dict[str, float]:
     v = np.asarray(values_s) * 1e3
-    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max()),
-            "mean": float(v.mean())}
+    return {
+        "p50": float(np.percentile(v, 50)),
+        "p99": float(np.percentile(v, 99)),
+        "max": float(v.max()),
+        "mean": float(v.mean()),
+    }
 
 
 def latency(core, data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
@@ -114,7 +118,13 @@ def latency(core, data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
 
     mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
     goal = np.array([0.0, 8.0, 1.5])
-    stages: dict[str, list[float]] = {"tsdf": [], "encoder": [], "agent": [], "convert_and_encode": [], "total": []}
+    stages: dict[str, list[float]] = {
+        "tsdf": [],
+        "encoder": [],
+        "agent": [],
+        "convert_and_encode": [],
+        "total": [],
+    }
     for k in range(data["ranges"].shape[0]):
         t0 = time.perf_counter()
         upd = core.integrate_scan(data["ranges"][k], data["positions"][k], data["quats"][k])
@@ -184,8 +194,13 @@ def tick_loop(core, data: dict[str, np.ndarray], ticks: int, rate_hz: float) -> 
     with cv:
         cv.notify()
     th.join(2.0)
-    return {"ticks": ticks, "rate_hz": rate_hz, "deadline_misses": misses,
-            "start_lateness_ms": _stats(late), "tick_work_ms": _stats(work)}
+    return {
+        "ticks": ticks,
+        "rate_hz": rate_hz,
+        "deadline_misses": misses,
+        "start_lateness_ms": _stats(late),
+        "tick_work_ms": _stats(work),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -197,8 +212,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1_100_000)
     p.add_argument("--cache", type=Path, default=Path("out/bench/recorded_scans.npz"))
     p.add_argument("--json", type=Path, default=None)
-    p.add_argument("--arch4", action="store_true",
-                   help="without shipped models, time the thesis's encoder architecture #4 (needs torch)")
+    p.add_argument(
+        "--arch4",
+        action="store_true",
+        help="without shipped models, time the thesis's encoder architecture #4 (needs torch)",
+    )
     args = p.parse_args(argv)
     data = record(args.scans, args.cache, args.seed)
     data = {k: (v[: args.scans] if k != "metadata" else v) for k, v in data.items()}
@@ -209,15 +227,19 @@ def main(argv: list[str] | None = None) -> int:
         core.integrate_scan(data["ranges"][0], data["positions"][0], data["quats"][0])  # warm-up (numba)
         lat = latency(core, data)
         ticks = tick_loop(core, data, args.ticks, args.rate) if args.ticks else None
-    print(f"onboard pipeline on cores {sorted(cores)}, {data['ranges'].shape[0]} recorded scans, models: {which}")
+    print(
+        f"onboard pipeline on cores {sorted(cores)}, {data['ranges'].shape[0]} recorded scans, models: {which}"
+    )
     print(f"{'stage':<22}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'thesis ms':>11}")
     for name, s in lat.items():
         thesis = THESIS_MS.get(name, math.nan)
         print(f"{name:<22}{s['p50']:>9.2f}{s['p99']:>9.2f}{s['max']:>9.2f}{thesis:>11.1f}")
     if ticks:
-        print(f"{ticks['ticks']} ticks at {ticks['rate_hz']:.0f} Hz: {ticks['deadline_misses']} missed deadlines; "
-              f"tick start lateness p99 {ticks['start_lateness_ms']['p99']:.2f} ms, "
-              f"tick work p99 {ticks['tick_work_ms']['p99']:.2f} ms")
+        print(
+            f"{ticks['ticks']} ticks at {ticks['rate_hz']:.0f} Hz: {ticks['deadline_misses']} missed deadlines; "
+            f"tick start lateness p99 {ticks['start_lateness_ms']['p99']:.2f} ms, "
+            f"tick work p99 {ticks['tick_work_ms']['p99']:.2f} ms"
+        )
     out = {"cores": sorted(cores), "models": which, "latency_ms": lat, "ticks": ticks}
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

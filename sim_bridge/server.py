@@ -233,6 +233,15 @@ def main(argv: list[str] | None = None) -> int:
         stats.lidar_packets_sent,
         len(sim.collisions),
     )
+    _LOG.info("MAVLink counters: %s", " ".join(f"{k}={v}" for k, v in sorted(mavlink.counters.items())))
+    for c in sim.collisions:
+        _LOG.warning(
+            "collision at t=%.2f s with %s at %s, %.2f m/s",
+            c.time_s,
+            c.geom_name,
+            c.position_enu_m,
+            c.speed_m_s,
+        )
     return 0
 
 
