@@ -30,7 +30,7 @@ from onboard.core import PilotCore
 from onboard.estimation import EstimatedState, StateEstimator
 from onboard.io.autopilot_link import AutopilotLink, CommandHandle
 from onboard.io.lidar_receiver import LidarReceiver
-from onboard.messages import LidarScan
+from onboard.messages import AutopilotStatus, LidarScan
 from onboard.mission import GoalSequencer
 from onboard.policy import InferenceError
 
@@ -66,6 +66,12 @@ class Phase(enum.Enum):
     DONE = "done"
 
 
+# Phases in which the runtime streams setpoints (a failing tick brakes there; elsewhere the autopilot flies).
+_STREAMING_PHASES: frozenset[Phase] = frozenset(
+    {Phase.ENTER_OFFBOARD, Phase.MISSION, Phase.HOVER_END, Phase.OPERATOR}
+)
+
+
 class Fault(enum.Flag):
     """Reasons the tick cannot trust its inputs."""
 
@@ -74,6 +80,7 @@ class Fault(enum.Flag):
     STATE_STALE = enum.auto()
     NON_FINITE = enum.auto()
     INFERENCE = enum.auto()
+    ERROR = enum.auto()  # reading the link, the LiDAR or the estimate raised (or the tick itself did)
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,6 +166,7 @@ class RunSummary:
     scans_unregistered: int = 0
     fault_events: dict[str, int] = field(default_factory=dict)
     brake_ticks: int = 0
+    tick_errors: int = 0
     timings_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     events: list[str] = field(default_factory=list)
 
@@ -174,10 +182,15 @@ class _ScanJob:
 
 
 class _PerceptionWorker:
-    """Integrates and encodes scans on a thread; the tick only reads the published latent."""
+    """Integrates and encodes scans on a thread; the tick only reads the published latent.
 
-    def __init__(self, core: PilotCore) -> None:
+    With ``threaded=False`` there is no thread: ``submit`` processes the scan at once, in the caller's (the
+    tick's) thread. That is deterministic, for unit tests and offline replays; flights use the thread.
+    """
+
+    def __init__(self, core: PilotCore, clock: Callable[[], float] = time.monotonic, threaded: bool = True) -> None:
         self._core = core
+        self._threaded = threaded
         self._jobs: queue.Queue[_ScanJob | None] = queue.Queue(maxsize=1)
         self._thread = threading.Thread(target=self._run, name="perception", daemon=True)
         self.latent_time_s = -math.inf
@@ -188,13 +201,16 @@ class _PerceptionWorker:
         self.tsdf_s = _Ring()
         self.encode_s = _Ring()
         self.scan_to_latent_s = _Ring()
-        self._clock: Callable[[], float] = time.monotonic
-
-    def start(self, clock: Callable[[], float]) -> None:
         self._clock = clock
-        self._thread.start()
+
+    def start(self) -> None:
+        if self._threaded:
+            self._thread.start()
 
     def submit(self, job: _ScanJob) -> None:
+        if not self._threaded:
+            self.process(job)
+            return
         try:
             self._jobs.put_nowait(job)
         except queue.Full:
@@ -207,6 +223,8 @@ class _PerceptionWorker:
             self._jobs.put_nowait(job)
 
     def stop(self) -> None:
+        if not self._thread.is_alive():
+            return
         with contextlib.suppress(queue.Full):
             self._jobs.put(None, timeout=0.5)
         self._thread.join(timeout=2.0)
@@ -216,18 +234,22 @@ class _PerceptionWorker:
             job = self._jobs.get()
             if job is None:
                 return
-            try:
-                upd = self._core.integrate_scan(job.scan.range_m, job.mid_position_enu_m, job.mid_quat_enu_flu,
-                                                job.column_positions_enu_m, job.column_quats_enu_flu)
-            except (InferenceError, ValueError) as exc:
-                self.errors += 1
-                self.last_error = str(exc)
-                continue
-            self.tsdf_s.add(upd.tsdf_s)
-            self.encode_s.add(upd.encode_s)
-            self.integrated += 1
-            self.latent_time_s = job.local_time_s
-            self.scan_to_latent_s.add(self._clock() - job.scan.received_monotonic_s)
+            self.process(job)
+
+    def process(self, job: _ScanJob) -> None:
+        """Integrates and encodes one scan and publishes its latent (errors are counted, never raised)."""
+        try:
+            upd = self._core.integrate_scan(job.scan.range_m, job.mid_position_enu_m, job.mid_quat_enu_flu,
+                                            job.column_positions_enu_m, job.column_quats_enu_flu)
+        except Exception as exc:  # an uncaught error would end the thread, and with it every later latent
+            self.errors += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return
+        self.tsdf_s.add(upd.tsdf_s)
+        self.encode_s.add(upd.encode_s)
+        self.integrated += 1
+        self.latent_time_s = job.local_time_s
+        self.scan_to_latent_s.add(self._clock() - job.scan.received_monotonic_s)
 
 
 class OnboardRuntime:
@@ -241,6 +263,9 @@ class OnboardRuntime:
         goals: the mission's goal sequencer.
         config: loop behaviour.
         clock: monotonic clock (injectable for tests).
+        sleep: how ``run()`` waits for the next tick (injectable for tests, with ``clock``).
+        threaded_perception: integrate and encode scans on the perception thread (the default: off the tick's
+            path). False does it inside the tick that received the scan: deterministic, for tests.
     """
 
     def __init__(
@@ -252,6 +277,8 @@ class OnboardRuntime:
         goals: GoalSequencer,
         config: RuntimeConfig | None = None,
         clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        threaded_perception: bool = True,
     ) -> None:
         self.link = link
         self.lidar = lidar
@@ -260,10 +287,12 @@ class OnboardRuntime:
         self.goals = goals
         self.config = config or RuntimeConfig()
         self._clock = clock
+        self._sleep = sleep
         self.phase = Phase.WAIT_AUTOPILOT
         self.summary = RunSummary(goals_total=len(goals))
-        self._worker = _PerceptionWorker(core)
+        self._worker = _PerceptionWorker(core, clock, threaded_perception)
         self._phase_since = 0.0
+        self._started = False  # the phase timer starts at run() or, when ticked from outside, the first tick
         self._fault = Fault.NONE
         self._fault_since: float | None = None
         self._yaw_enu_rad: float | None = None
@@ -273,6 +302,10 @@ class OnboardRuntime:
         self._last_latent_sent = -math.inf
         self._entered_offboard = False
         self._took_off = False
+        self._takeoff_acked_s = math.inf
+        self._input_error = False
+        self._last_error = ""
+        self._last_error_s = -math.inf
         self._start_s = 0.0
         self._tick_s = _Ring()
         self._agent_s = _Ring()
@@ -286,7 +319,8 @@ class OnboardRuntime:
         period = 1.0 / self.config.rate_hz
         self._start_s = self._clock()
         self._phase_since = self._start_s
-        self._worker.start(self._clock)
+        self._started = True
+        self._worker.start()
         next_tick = self._start_s
         try:
             while self.phase is not Phase.DONE:
@@ -298,7 +332,7 @@ class OnboardRuntime:
                     self._finish(False, f"duration {duration_s:.0f} s elapsed in phase {self.phase.value}")
                     break
                 if now < next_tick:
-                    time.sleep(next_tick - now)
+                    self._sleep(next_tick - now)
                     continue
                 self._jitter_s.add(now - next_tick)
                 if now - next_tick > period:
@@ -313,31 +347,34 @@ class OnboardRuntime:
         return self._close_summary()
 
     def tick(self, now: float) -> None:
-        """One control tick. Never raises: an unexpected error brakes and is reported."""
+        """One control tick. Never raises: an unexpected error brakes and is reported. Once done, does nothing."""
+        if self.phase is Phase.DONE:
+            return
+        if not self._started:
+            self._started = True
+            self._phase_since = now
         self.summary.ticks += 1
         try:
             self._tick(now)
         except Exception as exc:  # the flight loop must survive anything its inputs do to it
-            _LOG.exception("tick failed")
-            self._note(f"tick error: {exc}", _SEV_CRITICAL)
-            self._send_brake(None)
+            self.summary.tick_errors += 1
+            try:
+                if self.phase in _STREAMING_PHASES:
+                    self._on_fault(now, Fault.ERROR, None)  # brake first, then tell
+                self._report_error(now, f"tick error: {type(exc).__name__}: {exc}", exc)
+            except Exception:  # even braking failed (a broken link): still never raise
+                _LOG.exception("tick error handling failed")
 
     # --- the tick -------------------------------------------------------------------------------------
 
     def _tick(self, now: float) -> None:
-        res = self.link.poll()
-        self.estimator.add_samples(res.attitude, res.position)
-        for text in res.status_texts:
-            self.summary.events.append(f"autopilot: {text.text}")
-        for scan in self.lidar.poll():
-            self.summary.scans_received += 1
-            self.estimator.observe_lidar_scan(scan)
-            self._register(scan)
-        est = self.estimator.predict(now)
+        est = self._read_inputs(now)
         status = self.link.status
         if status is not None and self._yaw_enu_rad is None and est.valid:
             # Hold the initial heading for the whole flight (DESIGN.md: yaw fixed unless configured).
-            self._yaw_enu_rad = frames.quat_to_yaw(est.quat_enu_flu)
+            yaw = frames.quat_to_yaw(est.quat_enu_flu)
+            if math.isfinite(yaw):
+                self._yaw_enu_rad = yaw
         handler = {
             Phase.WAIT_AUTOPILOT: self._wait_autopilot,
             Phase.WAIT_READY: self._wait_ready,
@@ -358,6 +395,49 @@ class OnboardRuntime:
         if self._worker.latent_time_s > self._last_latent_sent:
             self._last_latent_sent = self._worker.latent_time_s
             self.link.send_debug_float_array(LATENT_ARRAY_ID, LATENT_ARRAY_NAME, self.core.latent)
+
+    def _read_inputs(self, now: float) -> EstimatedState:
+        """Reads the autopilot link and the LiDAR and predicts the state at ``now``.
+
+        An exception from any of them does not end the tick: it is reported (rate-limited) and makes this
+        tick's inputs untrustworthy (``Fault.ERROR``), so the flying phases brake and escalate as for any
+        other fault.
+        """
+        errors: list[tuple[str, Exception]] = []
+        try:
+            res = self.link.poll()
+            self.estimator.add_samples(res.attitude, res.position)
+            for text in res.status_texts:
+                self.summary.events.append(f"autopilot: {text.text}")
+        except Exception as exc:
+            errors.append(("autopilot link", exc))
+        try:
+            for scan in self.lidar.poll():
+                self.summary.scans_received += 1
+                self.estimator.observe_lidar_scan(scan)
+                self._register(scan)
+        except Exception as exc:
+            errors.append(("LiDAR", exc))
+        try:
+            est = self.estimator.predict(now)
+        except Exception as exc:
+            errors.append(("estimator", exc))
+            est = EstimatedState(np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3),
+                                 math.inf, False)
+        self._input_error = bool(errors)
+        if errors:
+            self.summary.tick_errors += 1
+            detail = "; ".join(f"{where}: {type(exc).__name__}: {exc}" for where, exc in errors)
+            self._report_error(now, f"input error: {detail}", errors[0][1])
+        return est
+
+    def _report_error(self, now: float, text: str, exc: Exception) -> None:
+        """Logs and reports an unexpected exception: at once when new, then at most once a second."""
+        if text == self._last_error and now - self._last_error_s < 1.0:
+            return
+        self._last_error, self._last_error_s = text, now
+        _LOG.error(text, exc_info=exc)
+        self._note(text, _SEV_CRITICAL)
 
     def _register(self, scan: LidarScan) -> None:
         """Looks up the vehicle pose at each column's timestamp and hands the scan to the worker."""
@@ -385,7 +465,8 @@ class OnboardRuntime:
             self._finish(False, "no heartbeat from the autopilot")
 
     def _wait_ready(self, now: float, est: EstimatedState) -> None:
-        have_latent = self._worker.integrated > 0
+        # A live LiDAR, not just one latent ever: never arm and take off on a sensor that has stopped.
+        have_latent = self._worker.integrated > 0 and now - self._worker.latent_time_s <= self.config.stale_lidar_s
         if est.valid and have_latent:
             if self.config.startup == "auto":
                 self._set_phase(Phase.ARMING, now)
@@ -410,6 +491,9 @@ class OnboardRuntime:
     def _arming(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
         if status is not None and status.armed:
+            # The heartbeat can say "armed" with (or before) the ACK: the arm handle is finished with, and must
+            # not be taken for the takeoff's.
+            self._pending = None
             self._set_phase(Phase.TAKEOFF, now, "armed")
             return
         self._command(self.link.arm, now, Phase.TAKEOFF, "arming")
@@ -425,8 +509,12 @@ class OnboardRuntime:
                 self._finish(False, f"takeoff refused by the autopilot (result {handle.result})")
                 return
             self._took_off = True
-        # PX4 switches to Hold once it reaches MIS_TAKEOFF_ALT.
-        if self._took_off and status is not None and status.mode_name == "AUTO.LOITER" and status.landed_state == _IN_AIR:
+            self._takeoff_acked_s = handle.done_monotonic_s if handle.done_monotonic_s is not None else -math.inf
+        # PX4 switches to Hold once it reaches MIS_TAKEOFF_ALT. The 1 Hz heartbeat can still show the Hold from
+        # before the takeoff while EXTENDED_SYS_STATE already says "in air": only a heartbeat newer than the
+        # ACK tells the takeoff is over.
+        if (self._took_off and status is not None and status.mode_name == "AUTO.LOITER"
+                and status.landed_state == _IN_AIR and status.heartbeat_monotonic_s > self._takeoff_acked_s):
             self._stream_since = now
             self._set_phase(Phase.ENTER_OFFBOARD, now, "takeoff complete")
 
@@ -459,11 +547,7 @@ class OnboardRuntime:
         if status is not None and status.mode_name == "OFFBOARD":
             self._entered_offboard = True
         if status is not None and status.mode_name != "OFFBOARD" and self._entered_offboard:
-            # Someone else (the operator, or the autopilot's failsafe) took over: never fight them.
-            self._set_phase(Phase.DONE if not status.armed else Phase.OPERATOR, now,
-                            f"autopilot left Offboard for {status.mode_name}")
-            if self.phase is Phase.DONE:
-                self._finish(False, f"autopilot left Offboard for {status.mode_name}")
+            self._hand_over(now, status, f"autopilot left Offboard for {status.mode_name}")
             return
         if est.valid:
             update = self.goals.update(est.position_enu_m)
@@ -476,7 +560,21 @@ class OnboardRuntime:
                 return
         self._fly(now, est)
 
+    def _hand_over(self, now: float, status: AutopilotStatus, why: str) -> None:
+        """Someone else (the operator, or the autopilot's own failsafe) took over: never fight them."""
+        self._pending = None
+        self._set_phase(Phase.DONE if not status.armed else Phase.OPERATOR, now, why)
+        if self.phase is Phase.DONE:
+            self._finish(False, why)
+
     def _hover_end(self, now: float, est: EstimatedState) -> None:
+        status = self.link.status
+        if status is not None and status.mode_name == "OFFBOARD":
+            self._entered_offboard = True
+        if self._pending is None and status is not None and status.mode_name != "OFFBOARD" and self._entered_offboard:
+            # Left Offboard before we asked for Land or Hold: not ours to end any more.
+            self._hand_over(now, status, f"autopilot left Offboard for {status.mode_name}")
+            return
         self._send_brake(est)
         if now - self._phase_since < self.config.hover_at_end_s:
             return
@@ -494,6 +592,12 @@ class OnboardRuntime:
             self._finish(not failsafe, "landed after a failsafe" if failsafe else "mission complete, landed")
 
     def _failsafe_hold(self, now: float, est: EstimatedState) -> None:
+        status = self.link.status
+        if status is not None and status.mode_name not in ("AUTO.LOITER", "OFFBOARD"):
+            # Neither our Hold nor the Offboard it replaces: the operator (or the autopilot's own failsafe)
+            # has the vehicle, and a Land from here would override them.
+            self._hand_over(now, status, f"{status.mode_name} took over from the failsafe Hold")
+            return
         fault = self._faults(now, est)
         if fault is Fault.NONE:
             self._fault_since = None
@@ -511,7 +615,9 @@ class OnboardRuntime:
         f = Fault.NONE
         if now - self._worker.latent_time_s > self.config.stale_lidar_s:
             f |= Fault.LIDAR_STALE
-        if not est.valid or est.age_s > self.config.stale_state_s:
+        if self._input_error:
+            f |= Fault.ERROR
+        if not est.valid or not (est.age_s <= self.config.stale_state_s):  # a NaN age is not fresh
             f |= Fault.STATE_STALE
         elif not (np.all(np.isfinite(est.position_enu_m)) and np.all(np.isfinite(est.velocity_enu_m_s))):
             f |= Fault.NON_FINITE
@@ -533,7 +639,8 @@ class OnboardRuntime:
                     cmd = None
             except InferenceError as exc:
                 fault |= Fault.INFERENCE
-                self.summary.events.append(f"inference error: {exc}")
+                if Fault.INFERENCE not in self._fault:  # once per episode, not at the tick rate
+                    self.summary.events.append(f"inference error: {exc}")
             self._agent_s.add(self._clock() - t0)
         if fault is not Fault.NONE:
             self._on_fault(now, fault, est)
@@ -545,7 +652,7 @@ class OnboardRuntime:
         assert cmd is not None
         self._send(cmd)
 
-    def _on_fault(self, now: float, fault: Fault, est: EstimatedState) -> None:
+    def _on_fault(self, now: float, fault: Fault, est: EstimatedState | None) -> None:
         if fault != self._fault or self._fault_since is None:
             for flag in Fault:
                 if flag and flag in fault and flag not in self._fault:
@@ -593,7 +700,10 @@ class OnboardRuntime:
     def _note(self, text: str, severity: int) -> None:
         _LOG.info(text)
         self.summary.events.append(text)
-        self.link.send_statustext(severity, text[:200])
+        try:
+            self.link.send_statustext(severity, text[:200])
+        except Exception:  # a report must never stop the loop (or the brake that follows it)
+            _LOG.exception("STATUSTEXT not sent")
 
     def _finish(self, ok: bool, reason: str) -> None:
         self.summary.ok = ok
