@@ -521,8 +521,13 @@ class OnboardRuntime:
 
     def _enter_offboard(self, now: float, est: EstimatedState) -> None:
         self._fly(now, est)
-        if self._stream_since is None:
+        if self._stream_since is None or (self._fault is not Fault.NONE and self._pending is None):
+            # Never hand the vehicle to a pilot that is braking on bad inputs: PX4 keeps holding meanwhile.
             self._stream_since = now
+        if self._fault is not Fault.NONE and now - self._phase_since > self.config.ready_timeout_s:
+            self._finish(False, f"inputs still bad ({self._fault.name}) after {self.config.ready_timeout_s:.0f} s "
+                                "in Hold; not entering Offboard")
+            return
         if now - self._stream_since < self.config.offboard_stream_s:
             return
         status = self.link.status
@@ -534,6 +539,10 @@ class OnboardRuntime:
 
     def _operator(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
+        if self._entered_offboard and status is not None and not status.armed and status.landed_state == _ON_GROUND:
+            # The operator took over during the mission and has landed: nothing left for us to do.
+            self._finish(False, "operator took over and landed")
+            return
         if status is None or not status.armed or status.landed_state != _IN_AIR:
             return
         # Airborne under the operator: stream so that an Offboard switch is accepted, and fly once it is.

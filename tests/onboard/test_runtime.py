@@ -1115,3 +1115,28 @@ def test_no_non_finite_number_ever_reaches_send_attitude_target(mission_rig: Rig
     rig.step_for(SCAN_PERIOD_S + DT)
     assert_agent(rig, rig.link.setpoints[-1], rig.est.state)
     assert not rig.link.text_matching("error"), "bad numbers are faults, not crashes"
+
+
+def test_operator_who_took_over_and_landed_ends_the_run(core: PilotCore) -> None:
+    rig = Rig(core)
+    rig.fly_to_mission()
+    rig.link.set_status(mode="POSCTL")
+    rig.step()
+    assert rig.rt.phase is Phase.OPERATOR
+    rig.link.set_status(armed=False, landed=ON_GROUND)
+    rig.step()
+    assert rig.rt.phase is Phase.DONE and not rig.rt.summary.ok
+    assert rig.rt.summary.reason == "operator took over and landed"
+
+
+def test_offboard_is_not_requested_while_the_inputs_are_bad(core: PilotCore) -> None:
+    rig = Rig(core, config=RuntimeConfig(ready_timeout_s=5.0))
+    rig.link.set_status(armed=False, mode="AUTO.LOITER", landed=ON_GROUND)
+    rig.est.state = state()
+    rig.step_until(lambda: rig.rt.phase is Phase.ENTER_OFFBOARD, 10.0, "enter_offboard")
+    rig.lidar_on = False  # the LiDAR dies during the climb
+    rig.step_for(4.0)
+    assert "mode:OFFBOARD" not in rig.link.names()
+    rig.step_for(2.0)
+    assert rig.rt.phase is Phase.DONE and not rig.rt.summary.ok
+    assert "not entering Offboard" in rig.rt.summary.reason
