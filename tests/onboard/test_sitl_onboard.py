@@ -19,13 +19,13 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from hil.px4_client import px4_mode_name  # noqa: E402
-from hil.sim_demo import start_sitl, stop_process  # noqa: E402
-from hil.udp_relay import UdpRelay  # noqa: E402
-from onboard.testing_models import build_go_to_goal_agent, build_test_encoder  # noqa: E402
-from tests.conftest import free_udp_ports  # noqa: E402
+from hil.px4_client import px4_mode_name
+from hil.sim_demo import start_sitl, stop_process
+from hil.udp_relay import UdpRelay
+from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
+from tests.conftest import free_udp_ports
 
 pytestmark = [pytest.mark.slow, pytest.mark.network]
 
@@ -120,7 +120,7 @@ def _collisions(sitl: subprocess.Popen[bytes], log: Path) -> int:
 
 
 def test_onboard_flies_to_a_goal_6m_away_and_lands(stack) -> None:
-    start_onboard, relay, gcs, sitl, sitl_log, tmp = stack
+    start_onboard, _relay, gcs, sitl, sitl_log, tmp = stack
     onboard, summary_path = start_onboard(f"{GOAL[0]},{GOAL[1]},{GOAL[2]}")
     gcs.wait(lambda: gcs.mode == "OFFBOARD", 40, "Offboard")
     gcs.wait(lambda: gcs.min_goal_dist < 1.0, 30, "the goal")
@@ -142,7 +142,7 @@ def test_onboard_flies_to_a_goal_6m_away_and_lands(stack) -> None:
 
 
 def test_lidar_loss_mid_flight_brakes_then_holds(stack) -> None:
-    start_onboard, relay, gcs, sitl, sitl_log, tmp = stack
+    start_onboard, relay, gcs, sitl, sitl_log, _tmp = stack
     onboard, _ = start_onboard("6,0,1.5;-6,0,1.5")
     gcs.wait(lambda: gcs.mode == "OFFBOARD", 40, "Offboard")
     gcs.wait(lambda: gcs.speed > 0.8, 20, "the vehicle under way")
