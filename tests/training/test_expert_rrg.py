@@ -1,0 +1,206 @@
+"""The RRG planner on true geometry: paths exist where they should, keep their margins, fail cleanly, repeat."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim_bridge.worlds import Box, World, enclosure_walls, make_world, seeds_for
+from sim_bridge.worlds.kinds import FIXTURE_INTERIOR_MAX_ENU_M, FIXTURE_INTERIOR_MIN_ENU_M
+from training.expert.rrg import (
+    GroupedSignedDistance,
+    PlanningError,
+    PlanResult,
+    RRGConfig,
+    RRGPlanner,
+    path_length_m,
+)
+
+START = np.array([0.0, 0.0, 1.5])
+
+
+def _wall_with_gap(gap_lo_x: float, gap_hi_x: float, face_y: float = 3.0) -> World:
+    """The 20 x 20 x 6 m fixture room crossed by a full-height wall at y = face_y with one opening in x."""
+    lo, hi = FIXTURE_INTERIOR_MIN_ENU_M, FIXTURE_INTERIOR_MAX_ENU_M
+    half_t, cz, hz = 0.1, 0.5 * hi[2], 0.5 * hi[2]
+    west = Box(
+        "wall_w", (0.5 * (lo[0] + gap_lo_x), face_y + half_t, cz), (0.5 * (gap_lo_x - lo[0]), half_t, hz)
+    )
+    east = Box(
+        "wall_e", (0.5 * (gap_hi_x + hi[0]), face_y + half_t, cz), (0.5 * (hi[0] - gap_hi_x), half_t, hz)
+    )
+    return World("wall_gap", 0, lo, hi, enclosure_walls(lo, hi), (west, east), has_ceiling=True)
+
+
+def _clearance_along(world: World, a: np.ndarray, b: np.ndarray, step_m: float = 0.01) -> float:
+    n = max(2, int(np.ceil(np.linalg.norm(b - a) / step_m)) + 1)
+    pts = np.linspace(a, b, n)
+    box = np.minimum(
+        (pts - np.asarray(world.interior_min_enu_m)).min(axis=1),
+        (np.asarray(world.interior_max_enu_m) - pts).min(axis=1),
+    )
+    return float(np.minimum(world.signed_distance(pts), box).min())
+
+
+def _assert_edges_keep_margin(world: World, result: PlanResult, step_m: float) -> None:
+    """Every graph edge and path segment is free with the margin (terminal allowances where relaxed)."""
+    graph = result.graph
+    assert graph is not None
+    v = graph.vertices_enu_m
+    terminals = {0: graph.start_clearance_m, graph.goal_index: graph.goal_clearance_m}
+    assert len(graph.edges) > 0
+    for i, j in graph.edges:
+        margin = min(
+            graph.margin_m, terminals.get(int(i), graph.margin_m), terminals.get(int(j), graph.margin_m)
+        )
+        assert world.segment_is_free(v[i], v[j], margin, step_m=step_m), (i, j)
+        # Between the checked points the 1-Lipschitz signed distance loses at most half a step.
+        assert _clearance_along(world, v[i], v[j]) >= margin - 0.5 * step_m - 1e-9
+    path = result.path_enu_m
+    for k in range(len(path) - 1):
+        margin = graph.margin_m
+        if k == 0:
+            margin = min(margin, graph.start_clearance_m)
+        if k == len(path) - 2:
+            margin = min(margin, graph.goal_clearance_m)
+        assert world.segment_is_free(path[k], path[k + 1], margin, step_m=step_m)
+
+
+def test_thesis_margins_and_attempt_schedule() -> None:
+    cfg = RRGConfig()
+    # The sphere around size + size_extension ([0.7, 0.7, 0.2]) and around size ([0.4, 0.4, 0.2]).
+    assert cfg.extended_margin_m == pytest.approx(0.7)
+    assert cfg.base_margin_m == pytest.approx(0.4)
+    assert cfg.max_attempts == 7
+    assert [cfg.margin_for_attempt(a) for a in range(1, 8)] == pytest.approx([0.7] + [0.4] * 6)
+
+
+@pytest.mark.parametrize("kind", ["room", "corridor", "pillar", "wall_ahead", "empty"])
+def test_grouped_signed_distance_matches_world(kind: str) -> None:
+    world = make_world(kind, 7)
+    lo = np.asarray(world.interior_min_enu_m) - 1.0
+    hi = np.asarray(world.interior_max_enu_m) + 1.0
+    pts = np.random.default_rng(0).uniform(lo, hi, size=(4000, 3))
+    np.testing.assert_allclose(
+        GroupedSignedDistance(world.obstacle_primitives())(pts), world.signed_distance(pts), atol=1e-12
+    )
+
+
+def test_straight_line_when_free() -> None:
+    world = make_world("empty", 0)
+    goal = np.array([3.0, 5.0, 1.5])
+    result = RRGPlanner(world).plan(START, goal, np.random.default_rng(0))
+    assert result.success and result.straight and result.attempts == 1
+    np.testing.assert_allclose(result.path_enu_m, [START, goal])
+    assert result.margin_m == pytest.approx(0.7)
+
+
+def test_pillar_path_goes_around_with_margin() -> None:
+    world = make_world("pillar", 0)
+    goal = np.array([0.0, 8.0, 1.5])
+    result = RRGPlanner(world).plan(START, goal, np.random.default_rng(1))
+    assert result.success and not result.straight and result.attempts == 1
+    np.testing.assert_allclose(result.path_enu_m[0], START)
+    np.testing.assert_allclose(result.path_enu_m[-1], goal)
+    assert result.length_m == pytest.approx(path_length_m(result.path_enu_m))
+    # Around a 0.5 m pillar with 0.7 m clearance: at least the tangent detour, and not a wild one.
+    assert 8.0 < result.length_m < 1.3 * 8.0
+    _assert_edges_keep_margin(world, result, RRGConfig().collision_step_m)
+    # The path passes beside the pillar (0, 4) at the margin or more.
+    clearance = min(
+        _clearance_along(world, a, b)
+        for a, b in zip(result.path_enu_m[:-1], result.path_enu_m[1:], strict=True)
+    )
+    assert clearance >= 0.7 - 0.05
+
+
+def test_wall_opening_is_found_and_used() -> None:
+    world = _wall_with_gap(1.5, 3.5)  # 2 m opening off the start-goal line
+    goal = np.array([0.0, 7.0, 1.5])
+    result = RRGPlanner(world).plan(START, goal, np.random.default_rng(2))
+    assert result.success and result.attempts == 1 and result.margin_m == pytest.approx(0.7)
+    _assert_edges_keep_margin(world, result, RRGConfig().collision_step_m)
+    path = result.path_enu_m
+    # Where the path crosses the wall's plane it is inside the opening, the margin away from its edges.
+    k = int(np.argmax(path[:, 1] > 3.1))
+    t = (3.1 - path[k - 1, 1]) / (path[k, 1] - path[k - 1, 1])
+    x_cross = path[k - 1, 0] + t * (path[k, 0] - path[k - 1, 0])
+    assert 1.5 + 0.65 <= x_cross <= 3.5 - 0.65
+
+
+def test_narrow_opening_needs_the_smaller_margin() -> None:
+    # 1.0 m: too narrow for 2 x 0.7 m, wide enough for 2 x 0.4 m, so attempt 1 fails and attempt 2 succeeds.
+    world = _wall_with_gap(1.0, 2.0)  # off the start-goal line, so the straight line stays blocked
+    cfg = RRGConfig(max_samples=300)
+    result = RRGPlanner(world, cfg).plan(START, np.array([0.0, 6.0, 1.5]), np.random.default_rng(3))
+    assert result.success
+    assert result.attempts == 2 and result.margin_m == pytest.approx(0.4) and not result.straight
+    assert result.samples > cfg.max_samples  # the first attempt used its whole budget
+    _assert_edges_keep_margin(world, result, cfg.collision_step_m)
+
+
+def test_no_path_through_a_closed_wall_fails_clearly_after_all_attempts() -> None:
+    world = make_world("wall_ahead", 0)  # full width and height: no way through
+    cfg = RRGConfig(min_samples=40, max_samples=120)
+    result = RRGPlanner(world, cfg).plan(START, np.array([0.0, 6.0, 1.5]), np.random.default_rng(4))
+    assert not result.success
+    assert result.attempts == 7
+    assert result.samples == 7 * 120
+    assert result.path_enu_m.shape == (0, 3) and result.length_m == np.inf
+    assert "after 7 attempts" in result.reason and "wall_ahead" in result.reason
+    with pytest.raises(PlanningError, match="no path"):
+        result.raise_for_failure()
+
+
+def test_start_in_collision_fails_without_sampling() -> None:
+    world = make_world("pillar", 0)
+    result = RRGPlanner(world).plan([0.0, 4.0, 1.5], [0.0, 8.0, 1.5], np.random.default_rng(0))
+    assert not result.success and result.samples == 0 and "in collision" in result.reason
+
+
+def test_start_closer_than_margin_still_plans_leaving_the_surface() -> None:
+    world = make_world("pillar", 0)
+    start = np.array([0.0, 3.2, 1.5])  # 0.3 m from the pillar's face: inside the 0.7 m margin
+    result = RRGPlanner(world).plan(start, [0.0, 8.0, 1.5], np.random.default_rng(5))
+    assert result.success and result.attempts == 1
+    graph = result.graph
+    assert graph is not None and graph.start_clearance_m == pytest.approx(0.29)
+    # The first segment never gets closer to the pillar than the start already is.
+    assert _clearance_along(world, result.path_enu_m[0], result.path_enu_m[1]) >= 0.29 - 0.05
+    _assert_edges_keep_margin(world, result, RRGConfig().collision_step_m)
+
+
+@pytest.mark.parametrize("seed", list(seeds_for("train", 3)))
+def test_room_layouts_blocked_pairs(seed: int) -> None:
+    world = make_world("room", seed)
+    rng = np.random.default_rng(seed)
+    planner = RRGPlanner(world)
+    planned = 0
+    for _ in range(40):
+        spawn, goal = world.sample_spawn_goal(rng)
+        if not world.segment_blocked_by_obstacle(spawn, goal):
+            continue
+        result = planner.plan(spawn, goal, rng)
+        assert result.success, result.reason
+        assert not result.straight
+        _assert_edges_keep_margin(world, result, RRGConfig().collision_step_m)
+        planned += 1
+        if planned == 2:
+            break
+    assert planned == 2
+
+
+def test_deterministic_given_the_generator() -> None:
+    world = make_world("room", seeds_for("test", 1)[0])
+    spawn, goal = world.sample_spawn_goal(np.random.default_rng(11))
+    planner = RRGPlanner(world)
+    a = planner.plan(spawn, goal, np.random.default_rng(42))
+    b = RRGPlanner(world).plan(spawn, goal, np.random.default_rng(42))
+    c = planner.plan(spawn, goal, np.random.default_rng(43))
+    assert a.success and b.success and c.success
+    np.testing.assert_array_equal(a.path_enu_m, b.path_enu_m)
+    if a.graph is not None:
+        assert b.graph is not None and c.graph is not None
+        np.testing.assert_array_equal(a.graph.vertices_enu_m, b.graph.vertices_enu_m)
+        np.testing.assert_array_equal(a.graph.edges, b.graph.edges)
+        assert not np.array_equal(a.graph.vertices_enu_m, c.graph.vertices_enu_m)
