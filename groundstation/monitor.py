@@ -1,0 +1,647 @@
+"""``latentpilot-gcs``: the operator's ground station on the GCS MAVLink port, as QGroundControl connects.
+
+It listens on ``udpin:0.0.0.0:14550`` (the autopilot speaks first and the station answers to the address it
+heard from), sends its own GCS HEARTBEAT (system 255, MAV_TYPE_GCS) at 1 Hz, feeds every message into
+:class:`groundstation.state.GcsState`, records a standard .tlog (what it receives and what it sends, as
+MAVProxy does), and sends operator commands to the autopilot (1, 1) as COMMAND_LONG with QGroundControl's
+retry behaviour, reporting each COMMAND_ACK.
+
+Use ``Monitor`` from Python (tests, the SITL demo) or the CLI::
+
+    latentpilot-gcs                                  # live terminal view; keys a/t/o/h/l/r, D disarm, q quit
+    latentpilot-gcs --plain --duration 60 --tlog out/gcs/flight.tlog
+    latentpilot-gcs --plain --command arm --command takeoff --command land@15 --duration 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import math
+import os
+import select
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any, TextIO
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
+
+from groundstation.px4 import px4_mode_ids, result_name
+from groundstation.state import AUTOPILOT_COMPONENT, GcsState
+from groundstation.tlog import TlogWriter
+
+M = mavutil.mavlink
+GCS_SYSTEM_ID = 255
+# MAV_COMP_ID_MISSIONPLANNER: the component id QGroundControl and MAVProxy use.
+GCS_COMPONENT_ID = 190
+COMMANDS = ("arm", "disarm", "takeoff", "offboard", "hold", "land", "rtl")
+KEYS: dict[str, str] = {
+    "a": "arm",
+    "D": "disarm",  # upper case: disarming in the air drops the vehicle, so no single lower-case slip
+    "t": "takeoff",
+    "o": "offboard",
+    "h": "hold",
+    "l": "land",
+    "r": "rtl",
+}
+_MAV_RESULT_IN_PROGRESS = 5
+
+
+@dataclass
+class CommandHandle:
+    """One operator command in flight, and its outcome.
+
+    Attributes:
+        name: the operator's name for it ("arm", "offboard", ...).
+        command: MAV_CMD id.
+        params: the seven COMMAND_LONG parameters.
+        max_attempts: sends before giving up without an ACK.
+        attempts: sends so far.
+        first_sent_s: local time of the first send (None before it).
+        last_sent_s: local time of the latest send.
+        result: MAV_RESULT of the final ACK, None while pending or after a timeout.
+        progress: the latest IN_PROGRESS percentage.
+        done: an ACK (other than IN_PROGRESS) came, or every attempt timed out.
+        finished_s: local time it became done.
+    """
+
+    name: str
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    max_attempts: int = 3
+    attempts: int = 0
+    first_sent_s: float | None = None
+    last_sent_s: float | None = None
+    result: int | None = None
+    progress: int = 0
+    done: bool = False
+    finished_s: float | None = None
+
+    @property
+    def accepted(self) -> bool:
+        """True when the autopilot answered MAV_RESULT_ACCEPTED."""
+        return self.done and self.result == M.MAV_RESULT_ACCEPTED
+
+    @property
+    def result_name(self) -> str:
+        """ "ACCEPTED", "DENIED", ..., "NO_ACK" after a timeout, "PENDING" before the end."""
+        return "PENDING" if not self.done else result_name(self.result)
+
+    def describe(self) -> str:
+        """A line for the operator: ``arm: ACCEPTED (1 try, 0.03 s)``."""
+        if not self.done:
+            return f"{self.name}: pending (try {self.attempts}/{self.max_attempts})"
+        took = (
+            f", {self.finished_s - self.first_sent_s:.2f} s"
+            if self.finished_s is not None and self.first_sent_s is not None
+            else ""
+        )
+        tries = f"{self.attempts} {'try' if self.attempts == 1 else 'tries'}"
+        return f"{self.name}: {self.result_name} ({tries}{took})"
+
+
+@dataclass(frozen=True, slots=True)
+class ScriptedCommand:
+    """``NAME`` or ``NAME@T``: T seconds after the first autopilot heartbeat (else right after the previous)."""
+
+    name: str
+    at_s: float | None = None
+
+    @staticmethod
+    def parse(text: str) -> ScriptedCommand:
+        """Parses ``arm``, ``land@15``.
+
+        Raises:
+            ValueError: unknown command or bad time.
+        """
+        name, sep, at = text.strip().partition("@")
+        name = name.strip().lower()
+        if name not in COMMANDS:
+            raise ValueError(f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
+        if not sep:
+            return ScriptedCommand(name)
+        t = float(at)
+        if not (math.isfinite(t) and t >= 0):
+            raise ValueError(f"command time must be >= 0 s, got {at!r}")
+        return ScriptedCommand(name, t)
+
+
+@dataclass
+class MonitorConfig:
+    """How the monitor connects and behaves.
+
+    Attributes:
+        url: pymavlink connection string (QGroundControl: ``udpin:0.0.0.0:14550``).
+        tlog_path: where to record the .tlog (None: no recording).
+        system_id: the vehicle's system id.
+        target_component: the autopilot's component id (commands go there).
+        heartbeat_rate_hz: our GCS HEARTBEAT rate (PX4 treats a silent GCS as lost after a few seconds).
+        ack_timeout_s: wait per attempt before resending a command.
+        command_attempts: sends per command before "NO_ACK" (QGroundControl retries 3 times).
+        record_sent: also record what we send (MAVProxy does), so the log shows the operator's commands.
+    """
+
+    url: str = "udpin:0.0.0.0:14550"
+    tlog_path: Path | None = None
+    system_id: int = 1
+    target_component: int = AUTOPILOT_COMPONENT
+    heartbeat_rate_hz: float = 1.0
+    ack_timeout_s: float = 1.0
+    command_attempts: int = 3
+    record_sent: bool = True
+
+
+class Monitor:
+    """The ground station's link: receive, record, keep the state, send heartbeats and commands.
+
+    Not thread-safe: one thread calls :meth:`poll`, :meth:`command` and :meth:`wait`.
+
+    Args:
+        config: connection and behaviour.
+        clock: local monotonic clock (ages, rates, retries).
+        wall_clock: epoch clock for the tlog timestamps.
+        decoder_latent_size: latent length to take from DEBUG_FLOAT_ARRAY (the decoder contract's).
+    """
+
+    def __init__(
+        self,
+        config: MonitorConfig | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+        latent_size: int = 50,
+    ) -> None:
+        self.config = config or MonitorConfig()
+        self._clock = clock
+        self._wall_clock = wall_clock
+        self.state = GcsState(clock=clock, system_id=self.config.system_id, latent_size=latent_size)
+        self.conn: Any = mavutil.mavlink_connection(
+            self.config.url,
+            source_system=GCS_SYSTEM_ID,
+            source_component=GCS_COMPONENT_ID,
+            dialect="common",
+            autoreconnect=True,
+        )
+        self.tlog = TlogWriter(self.config.tlog_path, wall_clock) if self.config.tlog_path else None
+        self.pending: list[CommandHandle] = []
+        self.history: list[CommandHandle] = []
+        self.events: deque[tuple[float, str]] = deque(maxlen=200)
+        self.on_event: Callable[[str], None] | None = None
+        self.received = 0
+        self.sent = 0
+        self._next_heartbeat_s = -math.inf
+        self._closed = False
+
+    # ------------------------------------------------------------------------------------------ the link
+
+    @property
+    def peer_known(self) -> bool:
+        """True once the autopilot has spoken (a ``udpin`` link can only answer then)."""
+        # pymavlink's udpin socket answers every address it has heard from; before that it has none.
+        return self.received > 0 or not self.config.url.startswith("udpin")
+
+    def _send(self, msg: Any) -> None:
+        try:
+            self.conn.mav.send(msg)
+        except OSError as exc:
+            # The link must survive a transient network error; it is reported, not raised.
+            self._event(f"send failed: {exc}")
+            return
+        self.sent += 1
+        if self.tlog is not None and self.config.record_sent:
+            self.tlog.write(msg.get_msgbuf(), self._wall_clock())
+
+    def poll(self, timeout_s: float = 0.0) -> int:
+        """Handles every waiting message (waiting up to ``timeout_s`` for the first), heartbeats and retries.
+
+        Returns:
+            The number of messages received.
+        """
+        if self._closed:
+            return 0
+        deadline = self._clock() + max(0.0, timeout_s)
+        while True:
+            self._service()
+            n = self._drain()
+            remaining = deadline - self._clock()
+            if n > 0 or remaining <= 0:
+                self._service()
+                return n
+            # Wait in short slices so heartbeats and command retries keep their schedule.
+            fd = getattr(self.conn, "fd", None)
+            if fd is None:
+                time.sleep(min(remaining, 0.01))
+            else:
+                with contextlib.suppress(OSError, ValueError):
+                    select.select([fd], [], [], min(remaining, 0.05))
+
+    def _drain(self, limit: int = 2000) -> int:
+        n = 0
+        # Bounded, so a flood cannot starve heartbeats and the display.
+        while n < limit:
+            try:
+                msg = self.conn.recv_msg()
+            except OSError:
+                # A UDP error (e.g. ICMP port unreachable echoed back) must not stop the station.
+                return n
+            if msg is None:
+                return n
+            self._on_message(msg)
+            n += 1
+        return n
+
+    def _on_message(self, msg: Any) -> None:
+        if msg.get_type() == "BAD_DATA":
+            return
+        self.received += 1
+        if self.tlog is not None:
+            self.tlog.write(msg.get_msgbuf(), self._wall_clock())
+        now = self._clock()
+        self.state.update(msg, now)
+        if msg.get_type() == "COMMAND_ACK":
+            self._on_ack(msg, now)
+
+    def _service(self) -> None:
+        now = self._clock()
+        if now >= self._next_heartbeat_s and self.peer_known:
+            self._next_heartbeat_s = now + 1.0 / self.config.heartbeat_rate_hz
+            self._send(
+                self.conn.mav.heartbeat_encode(
+                    M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE
+                )
+            )
+        for handle in list(self.pending):
+            if handle.last_sent_s is None:
+                if self.peer_known:
+                    self._transmit(handle, now)
+            elif now - handle.last_sent_s >= self.config.ack_timeout_s:
+                if handle.attempts >= handle.max_attempts:
+                    self._finish(handle, None, now)
+                else:
+                    self._transmit(handle, now)
+
+    # ------------------------------------------------------------------------------------------ commands
+
+    def command(self, name: str, altitude_m: float | None = None) -> CommandHandle:
+        """Sends an operator command to the autopilot (non-blocking; :meth:`poll` drives it).
+
+        Args:
+            name: one of ``COMMANDS``: arm, disarm, takeoff, offboard (DO_SET_MODE OFFBOARD), hold
+                (DO_SET_MODE AUTO.LOITER), land (NAV_LAND), rtl (NAV_RETURN_TO_LAUNCH).
+            altitude_m: takeoff only: height above home; None lets the autopilot use MIS_TAKEOFF_ALT.
+
+        Returns:
+            The handle; ``done`` and ``result`` tell the outcome.
+
+        Raises:
+            ValueError: unknown command.
+        """
+        command, params = self._command_params(name.lower(), altitude_m)
+        handle = CommandHandle(
+            name.lower(), command, params, max_attempts=max(1, self.config.command_attempts)
+        )
+        # A newer request for the same MAV_CMD replaces the older one: its ACK could not be told apart.
+        for old in [h for h in self.pending if h.command == command]:
+            self._finish(old, None, self._clock(), superseded=True)
+        self.pending.append(handle)
+        self._event(f"{handle.name}: sending")
+        self._service()
+        return handle
+
+    def _command_params(
+        self, name: str, altitude_m: float | None
+    ) -> tuple[int, tuple[float, float, float, float, float, float, float]]:
+        nan = math.nan
+        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if self.state.armed else 0)
+        if name == "arm":
+            return M.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        if name == "disarm":
+            return M.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        if name == "takeoff":
+            # COMMAND_LONG takeoff altitude is AMSL (PX4); NaN asks for MIS_TAKEOFF_ALT above home.
+            alt = nan
+            if altitude_m is not None:
+                if self.state.home_alt_amsl_m is None:
+                    raise ValueError("takeoff altitude needs the home position, not received yet")
+                alt = self.state.home_alt_amsl_m + float(altitude_m)
+            return M.MAV_CMD_NAV_TAKEOFF, (-1.0, 0.0, 0.0, nan, nan, nan, alt)
+        if name in ("offboard", "hold"):
+            main, sub = px4_mode_ids("OFFBOARD" if name == "offboard" else "AUTO.LOITER")
+            return M.MAV_CMD_DO_SET_MODE, (float(base), float(main), float(sub), 0.0, 0.0, 0.0, 0.0)
+        if name == "land":
+            return M.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan)
+        if name == "rtl":
+            return M.MAV_CMD_NAV_RETURN_TO_LAUNCH, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        raise ValueError(f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
+
+    def _transmit(self, handle: CommandHandle, now: float) -> None:
+        # The confirmation field counts retransmissions (MAVLink command protocol).
+        msg = self.conn.mav.command_long_encode(
+            self.config.system_id,
+            self.config.target_component,
+            handle.command,
+            min(handle.attempts, 255),
+            *handle.params,
+        )
+        self._send(msg)
+        handle.attempts += 1
+        handle.last_sent_s = now
+        if handle.first_sent_s is None:
+            handle.first_sent_s = now
+
+    def _on_ack(self, msg: Any, now: float) -> None:
+        if msg.get_srcSystem() != self.config.system_id:
+            return
+        # PX4 addresses the ACK to the sender; 0 (broadcast) is accepted from older firmware.
+        if int(getattr(msg, "target_system", 0)) not in (0, GCS_SYSTEM_ID):
+            return
+        for handle in self.pending:
+            if handle.command == int(msg.command):
+                if int(msg.result) == _MAV_RESULT_IN_PROGRESS:
+                    handle.progress = int(getattr(msg, "progress", 0) or 0)
+                    handle.last_sent_s = now  # the autopilot is working on it: do not resend
+                    return
+                self._finish(handle, int(msg.result), now)
+                return
+
+    def _finish(
+        self, handle: CommandHandle, result: int | None, now: float, superseded: bool = False
+    ) -> None:
+        handle.result = result
+        handle.done = True
+        handle.finished_s = now
+        if handle in self.pending:
+            self.pending.remove(handle)
+        self.history.append(handle)
+        self._event(handle.describe() + (" (superseded)" if superseded else ""))
+
+    def wait(self, handle: CommandHandle, timeout_s: float = 5.0) -> CommandHandle:
+        """Polls until ``handle`` is done or ``timeout_s`` passes; returns it."""
+        end = self._clock() + timeout_s
+        while not handle.done and self._clock() < end:
+            self.poll(0.05)
+        return handle
+
+    def run_command(
+        self, name: str, timeout_s: float = 5.0, altitude_m: float | None = None
+    ) -> CommandHandle:
+        """Sends a command and waits for its outcome (the small blocking API for scripts and tests)."""
+        return self.wait(self.command(name, altitude_m), timeout_s)
+
+    def wait_for(self, predicate: Callable[[GcsState], bool], timeout_s: float) -> bool:
+        """Polls until ``predicate(state)`` holds; returns whether it did within ``timeout_s``."""
+        end = self._clock() + timeout_s
+        while not predicate(self.state):
+            if self._clock() >= end:
+                return False
+            self.poll(0.05)
+        return True
+
+    def _event(self, text: str) -> None:
+        self.events.append((self._clock(), text))
+        if self.on_event is not None:
+            self.on_event(text)
+
+    def close(self) -> None:
+        """Closes the tlog and the socket (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self.tlog is not None:
+            self.tlog.close()
+        with contextlib.suppress(OSError):
+            self.conn.close()
+
+    def __enter__(self) -> Monitor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------------------------- the CLI
+
+
+@dataclass
+class _Script:
+    """Runs scripted commands in order; ``@T`` ones wait for T s after the first autopilot heartbeat."""
+
+    items: list[ScriptedCommand]
+    takeoff_alt_m: float | None = None
+    current: CommandHandle | None = None
+    done: list[CommandHandle] = field(default_factory=list)
+    t0: float | None = None
+
+    def step(self, mon: Monitor, now: float) -> None:
+        if self.t0 is None:
+            if mon.state.autopilot.last_heartbeat_s is None:
+                return
+            self.t0 = now
+        if self.current is not None:
+            if not self.current.done:
+                return
+            self.done.append(self.current)
+            self.current = None
+        if not self.items:
+            return
+        nxt = self.items[0]
+        if nxt.at_s is not None and now - self.t0 < nxt.at_s:
+            return
+        self.items.pop(0)
+        try:
+            self.current = mon.command(nxt.name, self.takeoff_alt_m if nxt.name == "takeoff" else None)
+        except ValueError as exc:
+            mon._event(f"{nxt.name}: not sent: {exc}")
+
+    @property
+    def finished(self) -> bool:
+        return not self.items and (self.current is None or self.current.done)
+
+    @property
+    def all_accepted(self) -> bool:
+        handles = [*self.done, *([self.current] if self.current is not None else [])]
+        return all(h.accepted for h in handles)
+
+
+@contextlib.contextmanager
+def _cbreak(stream: TextIO) -> Iterator[int | None]:
+    """Puts a TTY into cbreak mode (single key presses, no echo) and restores it; yields its fd or None."""
+    if not stream.isatty():
+        yield None
+        return
+    try:
+        import termios
+        import tty
+    except ImportError:  # not POSIX: no key commands, the view still runs
+        yield None
+        return
+    fd = stream.fileno()
+    saved = termios.tcgetattr(fd)
+    try:
+        tty.setcbreak(fd)
+        yield fd
+    finally:
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+def _read_keys(fd: int | None) -> str:
+    if fd is None:
+        return ""
+    ready, _, _ = select.select([fd], [], [], 0)
+    return os.read(fd, 32).decode("utf-8", "ignore") if ready else ""
+
+
+def default_decoder_path() -> Path | None:
+    """The shipped decoder (``onboard/models/decoder.onnx`` of this distribution), if installed.
+
+    Located with ``importlib.util.find_spec`` so the onboard package is not imported (its dependencies are not
+    the ground station's).
+    """
+    spec = importlib.util.find_spec("onboard")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    for location in spec.submodule_search_locations:
+        p = Path(location) / "models" / "decoder.onnx"
+        if p.is_file():
+            return p
+    return None
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Returns the command-line parser of ``latentpilot-gcs``."""
+    p = argparse.ArgumentParser(
+        prog="latentpilot-gcs",
+        description=(
+            "Ground station on the GCS MAVLink port (as QGroundControl connects): live view of the autopilot "
+            "and the onboard computer, the decoded latent, a .tlog recording and operator commands."
+        ),
+        epilog="keys in the live view: a arm, t takeoff, o offboard, h hold, l land, r rtl, D disarm, "
+        "v max/slab view, q quit",
+    )
+    p.add_argument("--url", default=None, help="pymavlink connection (default udpin:0.0.0.0:PORT)")
+    p.add_argument("--port", type=int, default=14550, help="GCS UDP port to listen on (default 14550)")
+    p.add_argument("--host", default="0.0.0.0", help="address to listen on (default 0.0.0.0)")
+    p.add_argument(
+        "--tlog", type=Path, default=None, help="record to this .tlog (default out/gcs/<time>.tlog)"
+    )
+    p.add_argument("--no-tlog", action="store_true", help="do not record")
+    p.add_argument(
+        "--decoder", type=Path, default=None, help="decoder.onnx (default: the shipped one if any)"
+    )
+    p.add_argument(
+        "--view", choices=("max", "slab"), default="max", help="latent top view: max over z or slab"
+    )
+    p.add_argument("--plain", action="store_true", help="a text line per second instead of the live view")
+    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
+    p.add_argument(
+        "--command",
+        action="append",
+        default=[],
+        metavar="NAME[@T]",
+        help=f"operator command to send ({', '.join(COMMANDS)}); @T: T s after the first heartbeat; repeatable",
+    )
+    p.add_argument(
+        "--takeoff-alt", type=float, default=None, help="takeoff height above home (default MIS_TAKEOFF_ALT)"
+    )
+    p.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the ground station until q, Ctrl-C, SIGTERM or ``--duration``.
+
+    Returns:
+        0; 1 when a scripted command was not accepted, or (with ``--duration``) no autopilot was ever heard;
+        2 for bad arguments or an unusable decoder.
+    """
+    from groundstation import display
+
+    args = build_arg_parser().parse_args(argv)
+    try:
+        script = _Script([ScriptedCommand.parse(c) for c in args.command], args.takeoff_alt)
+    except ValueError as exc:
+        print(f"latentpilot-gcs: {exc}", file=sys.stderr)
+        return 2
+    decoder = None
+    decoder_path = args.decoder or default_decoder_path()
+    if decoder_path is not None:
+        from groundstation.latent_view import DecoderError, LatentDecoder
+
+        try:
+            decoder = LatentDecoder(decoder_path)
+        except DecoderError as exc:
+            print(f"latentpilot-gcs: {exc}", file=sys.stderr)
+            return 2
+    tlog = None
+    if not args.no_tlog:
+        tlog = args.tlog or Path("out/gcs") / time.strftime("flight-%Y%m%d-%H%M%S.tlog")
+    cfg = MonitorConfig(
+        url=args.url or f"udpin:{args.host}:{args.port}", tlog_path=tlog, system_id=args.sysid
+    )
+    try:
+        mon = Monitor(cfg, latent_size=decoder.info.latent_size if decoder else 50)
+    except OSError as exc:
+        print(f"latentpilot-gcs: cannot open {cfg.url}: {exc}", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: FrameType | None) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    out = sys.stdout
+    interactive = not args.plain and out.isatty()
+    start = time.monotonic()
+    view = display.LatentCache(decoder, args.view)
+    try:
+        if interactive:
+            display.run_dashboard(mon, view, script.step, stop, args.duration, _read_keys, _cbreak)
+        else:
+            mon.on_event = lambda text: print(f"[gcs] {text}", file=out, flush=True)
+            next_line = start
+            printed_texts = 0
+            while not stop.is_set():
+                now = time.monotonic()
+                if args.duration is not None and now - start >= args.duration:
+                    break
+                mon.poll(0.05)
+                script.step(mon, now)
+                new_texts = mon.state.statustext_count - printed_texts
+                if new_texts > 0:
+                    for st in list(mon.state.statustexts)[-new_texts:]:
+                        print(display.statustext_line(st), file=out, flush=True)
+                    printed_texts = mon.state.statustext_count
+                if now >= next_line:
+                    next_line += 1.0
+                    print(display.plain_line(mon.state, now - start, view, now), file=out, flush=True)
+    finally:
+        for signum, handler in old.items():
+            signal.signal(signum, handler)
+        mon.close()
+    heard = mon.state.autopilot.last_heartbeat_s is not None
+    summary = f"[gcs] done: {mon.received} messages received, {mon.sent} sent" + (
+        f", tlog {tlog} ({mon.tlog.frames if mon.tlog else 0} frames)" if tlog else ""
+    )
+    print(summary, file=out, flush=True)
+    for h in [*script.done, *([script.current] if script.current else [])]:
+        print(f"[gcs] command {h.describe()}", file=out, flush=True)
+    if script.items or not script.all_accepted:
+        print("[gcs] FAILED: not every scripted command was accepted", file=out, flush=True)
+        return 1
+    if args.duration is not None and not heard:
+        print(f"[gcs] FAILED: no autopilot heartbeat on {cfg.url}", file=out, flush=True)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
