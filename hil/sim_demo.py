@@ -1,9 +1,14 @@
-"""The simulator demo: start the SITL server, fly it with a plain pymavlink client, report, clean up.
+"""The SITL demo: the simulator, flown first by a plain PX4 client, then by the onboard runtime.
 
-The flight is what a PX4 user does first with a new setup: wait for health, check the autopilot refuses
-Offboard without a setpoint stream, arm, stream attitude setpoints, switch to Offboard, climb and hover on a
+Part 1 is what a PX4 user does first with a new setup: wait for health, check the autopilot refuses Offboard
+without a setpoint stream, arm, stream attitude setpoints, switch to Offboard, climb and hover on a
 client-side altitude loop, fly a roll manoeuvre, stop streaming and watch the offboard-loss failsafe take over
 (Hold), land and see the auto-disarm, then check arming is refused in Land.
+
+Part 2 is the product's wire path: a fresh SITL, the onboard runtime (``latentpilot-onboard``) with the models
+in onboard/models (or, until learned ones ship, the test doubles: a fixed-weight encoder and an analytic
+go-to-goal agent) flying a mission of goals, the ground station recording a tlog, and its post-flight report.
+Every process is stopped at the end; the exit code says whether everything passed.
 """
 
 from __future__ import annotations
@@ -139,6 +144,15 @@ def _run_for(client: Px4Client, seconds: float, tick: object, sample: object = N
             sample()
 
 
+def spawn(cmd: list[str], log_path: Path | None) -> subprocess.Popen[bytes]:
+    """Starts ``cmd`` in its own process group (so it can be stopped whole), output to ``log_path``."""
+    if log_path is None:
+        return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
+    # The child keeps its own copy of the descriptor; ours can close at once.
+    with open(log_path, "wb") as log:
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+
 def start_sitl(
     world: str = "empty",
     seed: int = 0,
@@ -159,8 +173,7 @@ def start_sitl(
         if key in ports:
             cmd += [flag, str(ports[key])]
     cmd += extra or []
-    out = open(log_path, "wb") if log_path else subprocess.DEVNULL  # noqa: SIM115
-    return subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+    return spawn(cmd, log_path)
 
 
 def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int:
@@ -175,14 +188,130 @@ def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int:
     return proc.returncode
 
 
+def _models(out: Path) -> tuple[Path, Path, Path, str]:
+    shipped = Path(__file__).resolve().parents[1] / "onboard" / "models"
+    names = ("encoder.onnx", "agent.onnx", "decoder.onnx")
+    if all((shipped / n).exists() for n in names):
+        return shipped / names[0], shipped / names[1], shipped / names[2], "shipped models"
+    from onboard.testing_models import build_go_to_goal_agent, build_test_decoder, build_test_encoder
+
+    d = out / "models"
+    d.mkdir(parents=True, exist_ok=True)
+    build_test_encoder(d / names[0])
+    build_go_to_goal_agent(d / names[1])
+    build_test_decoder(d / names[2])
+    return d / names[0], d / names[1], d / names[2], "test doubles (no learned models shipped yet)"
+
+
+def fly_onboard_mission(world: str, seed: int, goals: str, out: Path) -> tuple[bool, str]:
+    """Part 2: SITL + onboard runtime + ground station on PX4's default ports; returns (ok, summary text)."""
+    encoder, agent, decoder, which = _models(out)
+    meta = out / "os1_metadata.json"
+    sitl = start_sitl(world, seed, extra=["--metadata", str(meta)], log_path=out / "sitl_mission.log")
+    procs: list[subprocess.Popen[bytes]] = [sitl]
+    try:
+        deadline = time.monotonic() + 30
+        while not meta.exists() and time.monotonic() < deadline and sitl.poll() is None:
+            time.sleep(0.1)
+        if not meta.exists():
+            return False, "the SITL did not write its LiDAR metadata"
+        tlog = out / "flight.tlog"
+        gcs_cmd = [
+            sys.executable,
+            "-m",
+            "groundstation.monitor",
+            "--plain",
+            "--duration",
+            "150",
+            "--tlog",
+            str(tlog),
+            "--decoder",
+            str(decoder),
+        ]
+        procs.append(spawn(gcs_cmd, out / "gcs.log"))
+        summary_path = out / "onboard_summary.json"
+        onboard_cmd = [
+            sys.executable,
+            "-m",
+            "onboard.cli",
+            "--lidar-host",
+            "127.0.0.1",
+            "--lidar-metadata",
+            str(meta),
+            "--lidar-clock",
+            "autopilot",
+            "--encoder",
+            str(encoder),
+            "--agent",
+            str(agent),
+            "--decoder",
+            str(decoder),
+            "--goals",
+            goals,
+            "--summary-json",
+            str(summary_path),
+            "--duration",
+            "120",
+        ]
+        onboard = spawn(onboard_cmd, out / "onboard.log")
+        procs.append(onboard)
+        try:
+            code = onboard.wait(150)
+        except subprocess.TimeoutExpired:
+            return False, "the onboard runtime did not finish in 150 s"
+    finally:
+        for proc in reversed(procs):
+            stop_process(proc)
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    collisions = _collisions_in(out / "sitl_mission.log")
+    from groundstation.report import build_report
+
+    report = build_report(tlog, out / "report", world_kind=world, world_seed=seed, decoder=decoder)
+    tick = summary.get("timings_ms", {}).get("tick", {})
+    text = (
+        f"models: {which}\n"
+        f"onboard: {summary.get('reason', '?')}; goals {summary.get('goals_reached', 0)}/{summary.get('goals_total', 0)}, "
+        f"{summary.get('scans_integrated', 0)} scans integrated, {summary.get('ticks', 0)} ticks, "
+        f"{summary.get('deadline_misses', '?')} missed deadlines, tick p50/p99 {tick.get('p50', float('nan')):.2f}/"
+        f"{tick.get('p99', float('nan')):.2f} ms; collisions: {collisions}\n"
+        f"report: {out / 'report' / 'report.md'} ({len(report.figures)} figures), tlog: {tlog}"
+    )
+    ok = code == 0 and collisions == 0 and summary.get("ok", False)
+    return ok, text
+
+
+def _collisions_in(log: Path) -> int:
+    import re
+
+    m = re.search(r"collisions: (\d+)", log.read_text()) if log.exists() else None
+    return int(m.group(1)) if m else -1
+
+
 def main(argv: list[str] | None = None) -> int:
     """Runs the demo; exits 0 when every check passed, 1 with the reason otherwise."""
-    p = argparse.ArgumentParser(prog="latentpilot-demo", description=__doc__)
+    p = argparse.ArgumentParser(
+        prog="latentpilot-demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--world", default="empty")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--goals", default="6,0,1.5;6,6,2.0;0,4,1.5", help="part 2's mission, ENU metres")
+    p.add_argument("--skip-client-checks", action="store_true", help="run part 2 only")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    if not args.skip_client_checks:
+        code = _client_checks(args)
+        if code:
+            return code
+    print("part 2: the onboard runtime flies a mission over the wire, the ground station records")
+    ok, text = fly_onboard_mission(args.world, args.seed, args.goals, args.out)
+    print(text)
+    print("demo OK" if ok else f"demo FAILED (logs in {args.out})")
+    return 0 if ok else 1
+
+
+def _client_checks(args: argparse.Namespace) -> int:
+    print("part 1: a plain pymavlink client flies the SITL")
     sitl = start_sitl(
         args.world,
         args.seed,
@@ -208,7 +337,6 @@ def main(argv: list[str] | None = None) -> int:
     if not report.ok:
         print(f"demo FAILED: {report.error or 'a check failed'} (log: {args.out / 'sitl.log'})")
         return 1
-    print(f"demo OK (report: {args.out / 'report.json'})")
     return 0
 
 
