@@ -617,6 +617,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arch", default="arch4", help="table-3.2 architecture preset (arch1..arch12)")
     p.add_argument("--train", help="training grids, .npy uint8 (N, 16, 64, 64) (memory-mapped)")
     p.add_argument("--val", help="validation grids, .npy uint8 (N, 16, 64, 64)")
+    p.add_argument(
+        "--dataset",
+        help="a generated dataset directory (latentpilot-gen-dataset): its train and val splits, memory-mapped "
+        "(instead of --train/--val)",
+    )
     p.add_argument("--synthetic-train", type=int, help="synthetic training grids when --train is not given")
     p.add_argument("--synthetic-val", type=int, help="synthetic validation grids when --val is not given")
     p.add_argument("--out", default="runs/cvae", help="output directory (checkpoints, ONNX, plots)")
@@ -663,14 +668,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = replace(base, **overrides)
     n_train, n_val = SYNTHETIC_SIZES[args.preset]
     description: dict[str, Any] = {}
-    if args.train:
+    train_data: OccupancyDataset
+    val_data: OccupancyDataset
+    if args.dataset:
+        # Shards written by training.dataset (latentpilot-gen-dataset), checksums verified at open.
+        from training.dataset.store import ShardedOccupancyDataset
+
+        train_data = ShardedOccupancyDataset(args.dataset, "train")
+        description["train"] = {"dataset": args.dataset, "grids": len(train_data)}
+    elif args.train:
         train_data = _load_array(args.train)
         description["train"] = {"path": args.train, "grids": len(train_data)}
     else:
         n = args.synthetic_train or n_train
         train_data = ArrayDataset(*synthetic_grids(n, seed=1_000_000 + args.seed))
         description["train"] = {"synthetic": n, "seed": 1_000_000 + args.seed}
-    if args.val:
+    if args.dataset:
+        val_data = ShardedOccupancyDataset(args.dataset, "val")
+        description["val"] = {"dataset": args.dataset, "grids": len(val_data)}
+    elif args.val:
         val_data = _load_array(args.val)
         description["val"] = {"path": args.val, "grids": len(val_data)}
     else:

@@ -1,0 +1,79 @@
+"""The one-command pipeline: generate -> train -> export, resumable, into models the onboard runtime loads."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard.contract import read_contract
+from onboard.policy import load_models
+from onboard.testing_models import build_go_to_goal_agent
+from training.dataset.generate import GenerationConfig
+from training.dataset.runner import DatasetPreset
+from training.pipeline import PIPELINE_PRESETS, run_pipeline
+
+# The small preset's stages with less data and a one-step epoch, so the whole chain runs in well under a minute.
+TINY = DatasetPreset(
+    GenerationConfig(samples_per_shard=16, warmup_frames=3, max_frames_per_episode=12), {"train": 2, "val": 1}
+)
+
+
+@pytest.mark.slow
+def test_pipeline_small_end_to_end_produces_models_the_onboard_loader_accepts(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    kwargs = dict(
+        data=TINY,
+        train_overrides={"epochs": 1, "batch_size": 8, "max_steps_per_epoch": 2},
+        plots=2,
+        workers=1,
+        progress=False,
+        command="latentpilot-train-pipeline --preset small --out run",
+        log=None,
+    )
+    result = run_pipeline(out, "small", **kwargs)  # type: ignore[arg-type]
+    assert result.stages_run == ["data", "train", "export"]
+    for name in ("encoder.onnx", "decoder.onnx", "MODEL_CARD.md", "metrics.json", "history.png"):
+        assert (out / "model" / name).is_file(), name
+    assert len(list((out / "model" / "reconstructions").glob("*.png"))) == 2
+
+    agent = tmp_path / "agent.onnx"
+    build_go_to_goal_agent(agent)
+    policy = load_models(result.encoder, agent, result.decoder)
+    grid = np.zeros((16, 64, 64), dtype=np.uint8)
+    grid[:, :, 40:] = 1
+    z = policy.encoder.encode(grid)
+    assert z.shape == (50,) and np.all(np.isfinite(z))
+
+    contract = read_contract(str(result.encoder))
+    assert contract.training["data"]["splits"]["train"]["samples"] == 32
+    assert contract.training["data"]["splits"]["val"]["samples"] == 16
+    assert set(result.metrics) >= {"precision", "recall", "f1", "kl", "reconstruction", "object_recall"}
+    assert contract.metrics["f1"] == pytest.approx(result.metrics["f1"])
+    card = result.model_card.read_text()
+    for needle in (
+        "latentpilot-train-pipeline --preset small",
+        "code revision",
+        "| train | 32 |",
+        "| val | 16 |",
+        "precision",
+        "object recall",
+        "bytes per sample",
+        "reconstructions/sample_000.png",
+    ):
+        assert needle in card, needle
+
+    # Rerunning skips every finished stage and leaves the models untouched.
+    mtime = result.encoder.stat().st_mtime_ns
+    again = run_pipeline(out, "small", **kwargs)  # type: ignore[arg-type]
+    assert again.stages_run == []
+    assert result.encoder.stat().st_mtime_ns == mtime
+    assert again.metrics == result.metrics
+
+
+def test_pipeline_presets_match_the_thesis_scale() -> None:
+    full = PIPELINE_PRESETS["full"].data
+    assert full.samples("train") == 100_000 and full.samples("val") == 20_000
+    small = PIPELINE_PRESETS["small"].data
+    assert small.shards["train"] == 2 and small.generation.samples_per_shard == 64

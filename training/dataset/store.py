@@ -1,0 +1,433 @@
+"""On-disk layout of a generated dataset: atomic shard files, the manifest, verification and the memmap loader.
+
+Layout of a dataset directory::
+
+    manifest.json                 # identity (configs), plan, one record per finished shard, totals
+    train/shard-00000.occ.npy     # uint8 (samples, 8192): bit-packed occupancy, one row per sample
+    val/shard-00000.occ.npy
+    val/shard-00000.obs.npy       # optional: bit-packed observed mask (weight > 0), same shape
+
+Crash safety: every file is written to a temporary name in the same directory, fsynced and moved into place
+with ``os.replace`` (atomic on POSIX), and the directory is fsynced, so a reader sees either the old file or
+the whole new one. A shard counts as finished only once its record (with the sha256 of each file) is in the
+manifest, which is itself replaced atomically after every shard. A shard file without a record (the writer
+died between the two replaces), with a wrong checksum (truncated, bit rot, edited) or missing is regenerated
+on resume and refused by the loader; it is never used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from training.dataset.packing import GRID_SHAPE_ZYX, packed_size, unpack_grids
+
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = 1
+_CHUNK = 1 << 20
+
+
+class DatasetIntegrityError(ValueError):
+    """A shard's content does not match the manifest (corrupted, truncated or replaced), or a shard is missing."""
+
+
+class DatasetConfigMismatch(ValueError):
+    """A directory holds a dataset generated with a different configuration than the one requested."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# Atomic files and checksums
+# ----------------------------------------------------------------------------------------------------
+
+
+def _fsync_dir(path: Path) -> None:
+    # Makes the rename itself durable; some filesystems do not support fsync on directories.
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
+    """Writes ``data`` to ``path`` so that a crash leaves either the old file or the complete new one.
+
+    Args:
+        path: destination.
+        data: the full content.
+    """
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, p)
+    _fsync_dir(p.parent)
+
+
+def npy_bytes(array: npt.NDArray[Any]) -> bytes:
+    """The ``.npy`` serialisation of an array (what ``np.save`` writes)."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
+    return buf.getvalue()
+
+
+def sha256_bytes(data: bytes) -> str:
+    """Hex sha256 of a byte string."""
+    return hashlib.sha256(data).hexdigest()
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def remove_stale_temporaries(root: str | os.PathLike[str]) -> list[Path]:
+    """Deletes temporary files an interrupted writer left behind (``.NAME.PID.tmp``).
+
+    Returns:
+        The paths removed.
+    """
+    removed = []
+    for p in Path(root).rglob(".*.tmp"):
+        p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
+
+
+# ----------------------------------------------------------------------------------------------------
+# Manifest
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FileRecord:
+    """One file of a shard: path relative to the dataset root, checksum and size."""
+
+    path: str
+    sha256: str
+    bytes: int
+
+
+@dataclass
+class ShardRecord:
+    """Provenance of a finished shard.
+
+    Attributes:
+        split: "train", "val" or "test".
+        index: shard index.
+        samples: rows in the shard.
+        occupancy: the packed-occupancy file.
+        observed: the packed observed-mask file, if stored.
+        world_seeds: layout seed of each contributing episode.
+        world_kinds: the world kind of each.
+        episode_samples: samples each contributed.
+        episodes: episodes flown.
+        collisions: episodes ended by a collision.
+        frames: LiDAR frames integrated.
+        seconds: generation wall time.
+        cpu_seconds: generation CPU time (of the worker process).
+        code_revision: revision of the code that generated it.
+    """
+
+    split: str
+    index: int
+    samples: int
+    occupancy: FileRecord
+    observed: FileRecord | None
+    world_seeds: list[int] = field(default_factory=list)
+    world_kinds: list[str] = field(default_factory=list)
+    episode_samples: list[int] = field(default_factory=list)
+    episodes: int = 0
+    collisions: int = 0
+    frames: int = 0
+    seconds: float = 0.0
+    cpu_seconds: float = 0.0
+    code_revision: str = "unknown"
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> ShardRecord:
+        """Inverse of ``dataclasses.asdict``."""
+        data = dict(d)
+        data["occupancy"] = FileRecord(**data["occupancy"])
+        data["observed"] = None if data.get("observed") is None else FileRecord(**data["observed"])
+        return ShardRecord(**data)
+
+    def files(self) -> list[FileRecord]:
+        """The shard's files."""
+        return [self.occupancy] if self.observed is None else [self.occupancy, self.observed]
+
+
+def shard_paths(split: str, index: int) -> tuple[str, str]:
+    """Relative paths of a shard's occupancy and observed-mask files."""
+    return f"{split}/shard-{index:05d}.occ.npy", f"{split}/shard-{index:05d}.obs.npy"
+
+
+@dataclass
+class Manifest:
+    """The dataset's single record of identity, plan and finished shards.
+
+    Attributes:
+        identity: what makes two datasets interchangeable: the generation, TSDF and LiDAR configurations and
+            the grid layout. Resuming with a different identity is refused.
+        plan: shards per split requested by the last generation run.
+        shards: finished shards, keyed by split then index.
+        code_revision: revision of the code of the last generation run.
+        extra: free-form run information (timings, backend).
+    """
+
+    identity: dict[str, Any]
+    plan: dict[str, int]
+    shards: dict[str, dict[int, ShardRecord]] = field(default_factory=dict)
+    code_revision: str = "unknown"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def records(self, split: str) -> list[ShardRecord]:
+        """Finished shards of a split within the plan, by index."""
+        have = self.shards.get(split, {})
+        return [have[i] for i in sorted(have) if i < self.plan.get(split, 0)]
+
+    def is_complete(self, split: str | None = None) -> bool:
+        """Whether every planned shard (of one split, or all) has a record."""
+        splits = [split] if split is not None else list(self.plan)
+        return all(len(self.records(s)) == self.plan.get(s, 0) for s in splits)
+
+    def samples(self, split: str) -> int:
+        """Samples in the finished planned shards of a split."""
+        return sum(r.samples for r in self.records(split))
+
+    def summary(self) -> dict[str, Any]:
+        """Per-split counts, world kinds and seeds (for logs and the model card)."""
+        out: dict[str, Any] = {}
+        for split in self.plan:
+            recs = self.records(split)
+            kinds: dict[str, int] = {}
+            seeds: list[int] = []
+            for r in recs:
+                for k, n in zip(r.world_kinds, r.episode_samples, strict=True):
+                    kinds[k] = kinds.get(k, 0) + n
+                seeds.extend(r.world_seeds)
+            out[split] = {
+                "shards": len(recs),
+                "planned_shards": self.plan[split],
+                "samples": sum(r.samples for r in recs),
+                "samples_by_world_kind": kinds,
+                "layouts": len(seeds),
+                "world_seed_min": min(seeds) if seeds else None,
+                "world_seed_max": max(seeds) if seeds else None,
+                "episodes": sum(r.episodes for r in recs),
+                "collisions": sum(r.collisions for r in recs),
+                "frames": sum(r.frames for r in recs),
+                "generation_seconds": sum(r.seconds for r in recs),
+                "generation_cpu_seconds": sum(r.cpu_seconds for r in recs),
+                "bytes": sum(f.bytes for r in recs for f in r.files()),
+            }
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {
+            "format": MANIFEST_FORMAT,
+            "identity": self.identity,
+            "plan": self.plan,
+            "complete": self.is_complete(),
+            "code_revision": self.code_revision,
+            "summary": self.summary(),
+            "extra": self.extra,
+            "shards": {
+                split: {str(i): asdict(r) for i, r in sorted(recs.items())}
+                for split, recs in self.shards.items()
+            },
+        }
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any]) -> Manifest:
+        """Inverse of :meth:`to_dict`."""
+        if d.get("format") != MANIFEST_FORMAT:
+            raise ValueError(f"manifest format {d.get('format')!r}, expected {MANIFEST_FORMAT}")
+        shards = {
+            split: {int(i): ShardRecord.from_dict(r) for i, r in recs.items()}
+            for split, recs in dict(d.get("shards", {})).items()
+        }
+        return Manifest(
+            identity=dict(d["identity"]),
+            plan={k: int(v) for k, v in dict(d["plan"]).items()},
+            shards=shards,
+            code_revision=str(d.get("code_revision", "unknown")),
+            extra=dict(d.get("extra", {})),
+        )
+
+    def save(self, root: str | os.PathLike[str]) -> None:
+        """Writes ``root/manifest.json`` atomically."""
+        write_atomic(Path(root) / MANIFEST, (json.dumps(self.to_dict(), indent=1) + "\n").encode())
+
+    @staticmethod
+    def load(root: str | os.PathLike[str]) -> Manifest:
+        """Reads ``root/manifest.json``.
+
+        Raises:
+            FileNotFoundError: there is none.
+            ValueError: it is not a manifest of this format.
+        """
+        path = Path(root) / MANIFEST
+        return Manifest.from_dict(json.loads(path.read_text()))
+
+
+def verify_shard(root: str | os.PathLike[str], record: ShardRecord) -> str | None:
+    """Checks a shard's files against its record.
+
+    Returns:
+        None when every file exists with the recorded size and checksum, else why not.
+    """
+    for f in record.files():
+        p = Path(root) / f.path
+        if not p.is_file():
+            return f"{f.path} is missing"
+        size = p.stat().st_size
+        if size != f.bytes:
+            return f"{f.path} has {size} bytes, the manifest records {f.bytes} (truncated or replaced)"
+        digest = sha256_file(p)
+        if digest != f.sha256:
+            return (
+                f"{f.path} has sha256 {digest[:16]}..., the manifest records {f.sha256[:16]}... (corrupted)"
+            )
+    return None
+
+
+# ----------------------------------------------------------------------------------------------------
+# Loader
+# ----------------------------------------------------------------------------------------------------
+
+
+class ShardedOccupancyDataset:
+    """A split of a generated dataset, memory-mapped shard by shard and unpacked per batch.
+
+    Implements the CVAE trainer's ``OccupancyDataset`` protocol (``__len__``, ``__getitem__(indices)``) and
+    ``ObservedMaskDataset`` (``observed_mask``; all True when the split stores no mask, as the trainer's
+    ``ArrayDataset`` does). Only the rows of a batch are read from disk: a 100 000-sample split costs a few
+    file handles of memory, not 0.8 GB.
+
+    Args:
+        root: the dataset directory.
+        split: "train", "val" or "test".
+        verify: check every shard's sha256 against the manifest at open (about 1 s per GB).
+        allow_incomplete: open a split whose generation has not finished (only its finished shards).
+
+    Raises:
+        FileNotFoundError: no manifest.
+        DatasetIntegrityError: a shard fails verification, or the split is incomplete and
+            ``allow_incomplete`` is False.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        split: str,
+        *,
+        verify: bool = True,
+        allow_incomplete: bool = False,
+    ) -> None:
+        self.root = Path(root)
+        self.split = split
+        self.manifest = Manifest.load(self.root)
+        if split not in self.manifest.plan:
+            raise ValueError(f"{self.root}: no split {split!r}; it has {sorted(self.manifest.plan)}")
+        self.records = self.manifest.records(split)
+        if not allow_incomplete and not self.manifest.is_complete(split):
+            raise DatasetIntegrityError(
+                f"{self.root}: split {split!r} has {len(self.records)} of {self.manifest.plan[split]} shards; "
+                "rerun the generation to finish it (it resumes)"
+            )
+        if not self.records:
+            raise DatasetIntegrityError(f"{self.root}: split {split!r} has no finished shard")
+        nz, ny, nx = (int(v) for v in self.manifest.identity.get("grid_shape_zyx", GRID_SHAPE_ZYX))
+        self.grid_shape: tuple[int, int, int] = (nz, ny, nx)
+        row = packed_size(self.grid_shape)
+        if verify:
+            for r in self.records:
+                problem = verify_shard(self.root, r)
+                if problem is not None:
+                    raise DatasetIntegrityError(
+                        f"{self.root}: shard {split}/{r.index} failed verification: {problem}; rerun the generation "
+                        "on this directory to regenerate it"
+                    )
+        self._occ: list[npt.NDArray[np.uint8]] = []
+        self._obs: list[npt.NDArray[np.uint8]] | None = (
+            [] if all(r.observed is not None for r in self.records) else None
+        )
+        for r in self.records:
+            occ = np.load(self.root / r.occupancy.path, mmap_mode="r", allow_pickle=False)
+            if occ.dtype != np.uint8 or occ.shape != (r.samples, row):
+                raise DatasetIntegrityError(
+                    f"{r.occupancy.path}: expected uint8 ({r.samples}, {row}), got {occ.dtype} {occ.shape}"
+                )
+            self._occ.append(occ)
+            if self._obs is not None:
+                assert r.observed is not None
+                self._obs.append(np.load(self.root / r.observed.path, mmap_mode="r", allow_pickle=False))
+        self._offsets = np.cumsum([0] + [r.samples for r in self.records], dtype=np.int64)
+
+    def __len__(self) -> int:
+        """Number of samples."""
+        return int(self._offsets[-1])
+
+    @property
+    def has_observed_mask(self) -> bool:
+        """Whether the split stores observed masks."""
+        return self._obs is not None
+
+    def _gather(self, arrays: list[npt.NDArray[np.uint8]], index: npt.ArrayLike) -> npt.NDArray[np.uint8]:
+        idx = np.asarray(index, dtype=np.intp).reshape(-1)
+        n = len(self)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise IndexError(f"indices must be in [0, {n}), got [{idx.min()}, {idx.max()}]")
+        out = np.empty((idx.size, *self.grid_shape), dtype=np.uint8)
+        shard = np.searchsorted(self._offsets, idx, side="right") - 1
+        for s in np.unique(shard):
+            sel = np.flatnonzero(shard == s)
+            rows = idx[sel] - self._offsets[s]
+            # Fancy indexing a memmap reads just those rows; sorted rows read the file front to back.
+            out[sel] = unpack_grids(np.asarray(arrays[s][rows]), self.grid_shape)
+        return out
+
+    def __getitem__(self, index: npt.ArrayLike) -> npt.NDArray[np.uint8]:
+        """Grids at ``index`` (any order, repeats allowed), uint8 (len(index), Z, Y, X) of 0/1."""
+        return self._gather(self._occ, index)
+
+    def observed_mask(self, index: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """True where the voxel had been observed (all True when the split stores no mask)."""
+        if self._obs is None:
+            return np.ones((np.asarray(index).size, *self.grid_shape), dtype=bool)
+        return self._gather(self._obs, index).astype(bool)
+
+    def shard_of(self, index: int) -> tuple[ShardRecord, int]:
+        """The shard record and row of sample ``index``."""
+        s = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        return self.records[s], int(index - self._offsets[s])
+
+
+def open_dataset(
+    root: str | os.PathLike[str], splits: Iterable[str] = ("train", "val"), verify: bool = True
+) -> dict[str, ShardedOccupancyDataset]:
+    """Opens several splits of a dataset (see :class:`ShardedOccupancyDataset`)."""
+    return {s: ShardedOccupancyDataset(root, s, verify=verify) for s in splits}

@@ -1,0 +1,453 @@
+"""One command from nothing to deployable perception models: generate -> train the CVAE -> export + model card.
+
+Stages, each resumable (rerunning the same command skips what is finished and continues what is not):
+
+1. ``data``: ``training.dataset.generate_dataset`` into ``OUT/data`` (verified shards are kept, missing or
+   corrupted ones regenerated).
+2. ``train``: ``training.cvae.train.train`` on the memory-mapped shards, checkpoints in ``OUT/cvae`` (an
+   interrupted run continues from ``last.pt``; a finished one returns at once).
+3. ``export``: ``encoder.onnx`` and ``decoder.onnx`` with the model contract (``training.cvae.export``),
+   reconstruction PNGs of validation samples, the loss history plot, ``metrics.json`` and ``MODEL_CARD.md`` in
+   ``OUT/model``. Skipped when its outputs exist and were made from the current checkpoint.
+
+``OUT/pipeline_state.json`` records each finished stage with its wall time (the card reports the time of the
+run that did the work, not of the rerun that skipped it).
+
+Usage::
+
+    latentpilot-train-pipeline --preset small --out runs/pipeline-small          # minutes on 2 cores
+    latentpilot-train-pipeline --preset full --out runs/pipeline-full             # the shipped model
+    latentpilot-train-pipeline --preset full --out runs/full --ray-address auto   # data generation on Ray
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import hashlib
+import json
+import math
+import os
+import shlex
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from training.dataset.runner import (
+    DATASET_PRESETS,
+    DatasetPreset,
+    GenerationReport,
+    add_generation_arguments,
+    generate_dataset,
+    preset_with_overrides,
+)
+from training.dataset.store import Manifest, ShardedOccupancyDataset, write_atomic
+
+STATE_FILE = "pipeline_state.json"
+
+
+@dataclass(frozen=True)
+class PipelinePreset:
+    """Data, training and reporting sizes of one pipeline run.
+
+    Attributes:
+        data: dataset preset.
+        train_preset: key of ``training.cvae.train.TRAIN_PRESETS``.
+        plots: validation samples drawn as reconstruction PNGs.
+    """
+
+    data: DatasetPreset
+    train_preset: str
+    plots: int
+
+
+PIPELINE_PRESETS: dict[str, PipelinePreset] = {
+    "small": PipelinePreset(DATASET_PRESETS["small"], "small", plots=4),
+    "full": PipelinePreset(DATASET_PRESETS["full"], "full", plots=8),
+}
+
+
+@dataclass
+class PipelineResult:
+    """Where everything went and what was reached.
+
+    Attributes:
+        out_dir: the run directory.
+        encoder: encoder.onnx.
+        decoder: decoder.onnx.
+        model_card: MODEL_CARD.md.
+        metrics: validation metrics of the exported model (best epoch).
+        stages_run: stages that did work in this invocation (the others were skipped as finished).
+        plots: PNGs written.
+    """
+
+    out_dir: Path
+    encoder: Path
+    decoder: Path
+    model_card: Path
+    metrics: dict[str, float]
+    stages_run: list[str] = field(default_factory=list)
+    plots: list[Path] = field(default_factory=list)
+
+
+def _load_state(out: Path) -> dict[str, Any]:
+    try:
+        state: dict[str, Any] = json.loads((out / STATE_FILE).read_text())
+        return state
+    except FileNotFoundError:
+        return {"stages": {}}
+
+
+def _save_state(out: Path, state: dict[str, Any]) -> None:
+    write_atomic(out / STATE_FILE, (json.dumps(state, indent=1) + "\n").encode())
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def run_pipeline(
+    out_dir: str | os.PathLike[str],
+    preset: str | PipelinePreset = "small",
+    *,
+    data: DatasetPreset | None = None,
+    train_overrides: Mapping[str, Any] | None = None,
+    arch: str = "arch4",
+    plots: int | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+    command: str | None = None,
+    log: Callable[[str], None] | None = print,
+) -> PipelineResult:
+    """Runs (or resumes) generate -> train -> export.
+
+    Args:
+        out_dir: run directory (created).
+        preset: a key of :data:`PIPELINE_PRESETS` or a preset.
+        data: dataset preset overriding the pipeline preset's.
+        train_overrides: ``TrainConfig`` fields to override (e.g. ``{"epochs": 1}``).
+        arch: table-3.2 architecture.
+        plots: reconstruction PNGs (None: the preset's).
+        workers: generation workers (None: all cores).
+        ray_address: generate on Ray (see ``generate_dataset``).
+        progress: progress bars.
+        command: the command line recorded in the model card (default: ``sys.argv``).
+        log: one-line messages (None: silent).
+
+    Returns:
+        The exported files and metrics.
+    """
+    import torch
+
+    from training.cvae.export import code_revision, export_decoder, export_encoder, make_contract
+    from training.cvae.model import CvaeConfig, count_parameters
+    from training.cvae.train import LAST_CHECKPOINT, TRAIN_PRESETS, train
+
+    say = log or (lambda _msg: None)
+    p = PIPELINE_PRESETS[preset] if isinstance(preset, str) else preset
+    data_preset = data or p.data
+    n_plots = p.plots if plots is None else plots
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data_dir, cvae_dir, model_dir = out / "data", out / "cvae", out / "model"
+    state = _load_state(out)
+    stages: dict[str, Any] = state.setdefault("stages", {})
+    state["command"] = command if command is not None else shlex.join(sys.argv)
+    stages_run: list[str] = []
+
+    # --- 1. data ----------------------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    report: GenerationReport = generate_dataset(
+        data_dir,
+        data_preset.generation,
+        data_preset.shards,
+        workers=workers,
+        ray_address=ray_address,
+        progress=progress,
+        log=log,
+    )
+    if report.generated or "data" not in stages:
+        stages["data"] = {
+            "seconds": time.perf_counter() - t0,
+            "generation": {k: v for k, v in report.to_dict().items() if k != "root"},
+        }
+        stages_run.append("data")
+    _save_state(out, state)
+    manifest = Manifest.load(data_dir)
+    train_data = ShardedOccupancyDataset(data_dir, "train")
+    val_data = ShardedOccupancyDataset(data_dir, "val")
+
+    # --- 2. train ---------------------------------------------------------------------------------------
+    config = replace(
+        TRAIN_PRESETS[p.train_preset], model=CvaeConfig.preset(arch), **dict(train_overrides or {})
+    )
+    t1 = time.perf_counter()
+    epochs_before = len(stages.get("train", {}).get("history_epochs", [])) if "train" in stages else 0
+    result = train(config, train_data, val_data, cvae_dir, resume=True, log=log)
+    epochs_after = len(result.history)
+    if epochs_after != epochs_before or "train" not in stages:
+        prior = stages.get("train", {}).get("seconds", 0.0) if epochs_before else 0.0
+        stages["train"] = {
+            "seconds": prior + time.perf_counter() - t1,
+            "history_epochs": [r.epoch for r in result.history],
+            "config": config.to_dict(),
+        }
+        stages_run.append("train")
+    _save_state(out, state)
+    metrics = {k: float(v) for k, v in result.best_val.items()}
+    ckpt_sha = _sha256(cvae_dir / LAST_CHECKPOINT)
+
+    # --- 3. export --------------------------------------------------------------------------------------
+    encoder, decoder, card = (
+        model_dir / "encoder.onnx",
+        model_dir / "decoder.onnx",
+        model_dir / "MODEL_CARD.md",
+    )
+    done = stages.get("export", {})
+    if done.get("checkpoint_sha256") == ckpt_sha and all(f.is_file() for f in (encoder, decoder, card)):
+        say(f"export: {model_dir} is up to date with {cvae_dir / LAST_CHECKPOINT}; skipped")
+        plot_paths = [Path(s) for s in done.get("plots", [])]
+    else:
+        t2 = time.perf_counter()
+        revision = code_revision()
+        summary = manifest.summary()
+        data_info = {
+            "kind": "simulated binarised TSDF grids (training.dataset)",
+            "manifest_sha256": _sha256(data_dir / "manifest.json"),
+            "code_revision": manifest.code_revision,
+            "splits": {
+                s: {
+                    k: summary[s][k]
+                    for k in (
+                        "samples",
+                        "layouts",
+                        "world_seed_min",
+                        "world_seed_max",
+                        "samples_by_world_kind",
+                    )
+                }
+                for s in summary
+            },
+            "generation": manifest.identity["generation"],
+        }
+        training_info = {"cvae": config.to_dict(), "data": data_info, "best_epoch": result.best_epoch}
+        headline = {k: v for k, v in metrics.items() if k != "samples"}
+        contract = make_contract(
+            "encoder", config.model, training=training_info, metrics=headline, revision=revision
+        )
+        export_encoder(result.model, encoder, contract)
+        export_decoder(result.model, decoder, replace(contract, role="decoder"))
+        from training.cvae.plots import plot_history, plot_reconstructions
+
+        # Evenly spaced validation samples: different layouts, not one episode's consecutive frames.
+        k = min(n_plots, len(val_data))
+        index = np.unique(np.linspace(0, len(val_data) - 1, k).astype(np.intp)) if k else np.zeros(0, np.intp)
+        plot_paths = []
+        if len(index):
+            grids = val_data[index]
+            with torch.no_grad():
+                recon = result.model.reconstruct(
+                    torch.from_numpy(np.ascontiguousarray(grids)).unsqueeze(1).float()
+                )
+            plot_paths = plot_reconstructions(grids, recon[:, 0].numpy(), model_dir / "reconstructions")
+        plot_paths.append(plot_history(result.history, model_dir / "history.png"))
+        export_seconds = time.perf_counter() - t2
+        stages["export"] = {
+            "seconds": export_seconds,
+            "checkpoint_sha256": ckpt_sha,
+            "plots": [str(x) for x in plot_paths],
+        }
+        metrics_doc = {
+            "validation": metrics,
+            "best_epoch": result.best_epoch,
+            "epochs": len(result.history),
+            "stopped_early": result.stopped_early,
+            "train_seconds_per_grid": result.seconds_per_sample(),
+            "parameters": count_parameters(result.model),
+        }
+        write_atomic(model_dir / "metrics.json", (json.dumps(metrics_doc, indent=1) + "\n").encode())
+        card_text = _model_card(
+            state=state,
+            manifest=manifest,
+            config=config,
+            result_info=metrics_doc,
+            revision=revision,
+            files={p_.name: _sha256(p_) for p_ in (encoder, decoder)},
+            plots=[x.relative_to(model_dir) for x in plot_paths],
+        )
+        write_atomic(card, card_text.encode())
+        stages_run.append("export")
+        say(f"exported {encoder}, {decoder} and {card}")
+    _save_state(out, state)
+    return PipelineResult(out, encoder, decoder, card, metrics, stages_run, plot_paths)
+
+
+def _fmt(v: float, digits: int = 4) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _model_card(
+    *,
+    state: Mapping[str, Any],
+    manifest: Manifest,
+    config: Any,
+    result_info: Mapping[str, Any],
+    revision: str,
+    files: Mapping[str, str],
+    plots: Sequence[Path],
+) -> str:
+    stages = state["stages"]
+    m = result_info["validation"]
+    summary = manifest.summary()
+    gen = stages.get("data", {}).get("generation", {})
+    total_s = sum(float(s.get("seconds", 0.0)) for s in stages.values())
+    lines = [
+        "# latentpilot occupancy CVAE: model card",
+        "",
+        f"Generated {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')} by `training.pipeline`.",
+        "",
+        "## Reproduce",
+        "",
+        f"    {state.get('command', '')}",
+        "",
+        f"- code revision: `{revision}` (dataset generated at `{manifest.code_revision}`)",
+        "- time taken: "
+        + ", ".join(f"{name} {float(s.get('seconds', 0.0)):.1f} s" for name, s in stages.items())
+        + f"; total {total_s:.1f} s",
+        "",
+        "## Data (thesis 3.6.1)",
+        "",
+        "Binarised 64 x 64 x 16 TSDF grids (0.2 m voxels, unknown = occupied) from privileged collision-free "
+        "flights through randomised worlds, integrated with the onboard TSDF; layouts from disjoint seed ranges.",
+        "",
+        "| split | samples | shards | layouts | world seeds | samples by world | collisions (episodes dropped) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for split, s in summary.items():
+        kinds = ", ".join(f"{k} {n}" for k, n in sorted(s["samples_by_world_kind"].items()))
+        lines.append(
+            f"| {split} | {s['samples']} | {s['shards']} | {s['layouts']} | {s['world_seed_min']}..{s['world_seed_max']} "
+            f"| {kinds} | {s['collisions']} |"
+        )
+    n_samples = sum(s["samples"] for s in summary.values())
+    n_bytes = sum(s["bytes"] for s in summary.values())
+    lines += [
+        "",
+        f"- stored: {n_bytes / 1e6:.1f} MB, {n_bytes / max(n_samples, 1):.0f} bytes per sample (bit-packed "
+        "occupancy, 8 KiB, plus the observed mask in the validation split)",
+        f"- generation speed (last run that generated): {_fmt(gen.get('samples_per_s', float('nan')), 1)} samples/s "
+        f"with {gen.get('workers', '?')} worker(s) ({gen.get('backend', '')}), "
+        f"{_fmt(gen.get('samples_per_s_per_worker', float('nan')), 1)} samples/s per worker "
+        f"({_fmt(gen.get('samples_per_cpu_s', float('nan')), 1)} per CPU second)",
+        f"- generation settings: `{json.dumps(manifest.identity['generation'])}`",
+        "",
+        "## Model (thesis 3.5, table 3.2)",
+        "",
+        f"- architecture {config.model.name}: `{json.dumps(config.model.to_dict())}`",
+        f"- parameters: {result_info['parameters']}",
+        f"- training: `{json.dumps({k: v for k, v in config.to_dict().items() if k != 'model'})}`",
+        f"- epochs run: {result_info['epochs']}, best epoch {result_info['best_epoch']}, "
+        f"stopped early: {result_info['stopped_early']}, "
+        f"{1e3 * float(result_info['train_seconds_per_grid']):.1f} ms per training grid",
+        "",
+        "## Validation metrics (best epoch, posterior mean, threshold 0.5)",
+        "",
+        "| precision | recall | F1 | KL | reconstruction loss | total loss | object recall (near obstacles) | samples |",
+        "|---|---|---|---|---|---|---|---|",
+        f"| {_fmt(m.get('precision', math.nan))} | {_fmt(m.get('recall', math.nan))} | {_fmt(m.get('f1', math.nan))} "
+        f"| {_fmt(m.get('kl', math.nan), 3)} | {_fmt(m.get('reconstruction', math.nan), 3)} "
+        f"| {_fmt(m.get('loss', math.nan), 3)} | {_fmt(m.get('object_recall', math.nan), 3)} "
+        f"({int(m.get('near_objects', 0))}) | {int(m.get('samples', 0))} |",
+        "",
+        "Thesis model #4 for reference: precision 0.9512, recall 0.9647, F1 0.9579.",
+        "",
+        "## Files",
+        "",
+    ]
+    lines += [f"- `{name}` sha256 `{digest}`" for name, digest in files.items()]
+    lines += [f"- ![{p_.stem}]({p_.as_posix()})" for p_ in plots]
+    return "\n".join(lines) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface of ``latentpilot-train-pipeline``."""
+    p = argparse.ArgumentParser(
+        prog="latentpilot-train-pipeline",
+        description="Generate the dataset, train the CVAE and export encoder/decoder ONNX with a model card; "
+        "rerun to resume.",
+    )
+    p.add_argument("--out", required=True, help="run directory")
+    add_generation_arguments(p)
+    p.add_argument("--arch", default="arch4", help="table-3.2 architecture (arch1..arch12)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--patience", type=int)
+    p.add_argument("--max-steps", type=int, help="cap on training steps per epoch (smoke runs)")
+    p.add_argument("--threads", type=int, help="torch threads (default: the preset's, 2)")
+    p.add_argument("--seed", type=int, help="training seed")
+    p.add_argument("--plots", type=int, help="reconstruction PNGs (default: the preset's)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``latentpilot-train-pipeline``."""
+    args = build_parser().parse_args(argv)
+    data = preset_with_overrides(
+        args.preset,
+        samples_per_shard=args.samples_per_shard,
+        train_shards=args.train_shards,
+        val_shards=args.val_shards,
+        seed=args.data_seed,
+        world_mix=args.world_mix,
+    )
+    overrides: dict[str, Any] = {}
+    for name, value in (
+        ("epochs", args.epochs),
+        ("batch_size", args.batch_size),
+        ("patience", args.patience),
+        ("max_steps_per_epoch", args.max_steps),
+        ("threads", args.threads),
+        ("seed", args.seed),
+    ):
+        if value is not None:
+            overrides[name] = value
+    argv_list = list(sys.argv[1:] if argv is None else argv)
+    result = run_pipeline(
+        args.out,
+        args.preset,
+        data=data,
+        train_overrides=overrides,
+        arch=args.arch,
+        plots=args.plots,
+        workers=args.workers,
+        ray_address=args.ray_address,
+        progress=not args.no_progress,
+        command=shlex.join(["latentpilot-train-pipeline", *argv_list]),
+    )
+    print(
+        json.dumps(
+            {
+                "encoder": str(result.encoder),
+                "decoder": str(result.decoder),
+                "model_card": str(result.model_card),
+                "stages_run": result.stages_run,
+                "metrics": result.metrics,
+            },
+            indent=1,
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
