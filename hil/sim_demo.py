@@ -147,7 +147,9 @@ def _run_for(client: Px4Client, seconds: float, tick: object, sample: object = N
 def spawn(cmd: list[str], log_path: Path | None) -> subprocess.Popen[bytes]:
     """Starts ``cmd`` in its own process group (so it can be stopped whole), output to ``log_path``."""
     if log_path is None:
-        return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True)
+        return subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True
+        )
     # The child keeps its own copy of the descriptor; ours can close at once.
     with open(log_path, "wb") as log:
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)

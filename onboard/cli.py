@@ -42,22 +42,40 @@ def _triple(text: str) -> tuple[float, float, float]:
 
 def build_arg_parser() -> argparse.ArgumentParser:
     """Returns the parser of ``latentpilot-onboard``."""
-    p = argparse.ArgumentParser(prog="latentpilot-onboard", description=__doc__,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="latentpilot-onboard",
+        description=__doc__,
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     link = p.add_argument_group("autopilot link")
-    link.add_argument("--autopilot", default="udpin:0.0.0.0:14540",
-                      help="pymavlink URL: PX4 SITL's API port, udpout:HOST:PORT, or a serial device /dev/ttyX,921600")
+    link.add_argument(
+        "--autopilot",
+        default="udpin:0.0.0.0:14540",
+        help="pymavlink URL: PX4 SITL's API port, udpout:HOST:PORT, or a serial device /dev/ttyX,921600",
+    )
     link.add_argument("--signing-key", type=Path, default=None, help="MAVLink 2 signing key file (mode 600)")
     lidar = p.add_argument_group("LiDAR")
     lidar.add_argument("--lidar-host", default="0.0.0.0", help="local address the Ouster packets arrive on")
     lidar.add_argument("--lidar-port", type=int, default=7502)
     lidar.add_argument("--lidar-metadata", type=Path, required=True, help="Ouster sensor metadata JSON")
-    lidar.add_argument("--lidar-clock", choices=("own", "autopilot"), default="own",
-                       help="'autopilot' when LiDAR timestamps are the autopilot's boot clock (SITL)")
-    lidar.add_argument("--sensor-offset", type=_triple, default=(0.0, 0.0, 0.09), metavar="X,Y,Z",
-                       help="LiDAR sensor-frame origin in the body FLU frame, m")
-    lidar.add_argument("--deskew", action="store_true",
-                       help="integrate each column at its own pose (motion de-skew; about twice the TSDF cost)")
+    lidar.add_argument(
+        "--lidar-clock",
+        choices=("own", "autopilot"),
+        default="own",
+        help="'autopilot' when LiDAR timestamps are the autopilot's boot clock (SITL)",
+    )
+    lidar.add_argument(
+        "--sensor-offset",
+        type=_triple,
+        default=(0.0, 0.0, 0.09),
+        metavar="X,Y,Z",
+        help="LiDAR sensor-frame origin in the body FLU frame, m",
+    )
+    lidar.add_argument(
+        "--deskew",
+        action="store_true",
+        help="integrate each column at its own pose (motion de-skew; about twice the TSDF cost)",
+    )
     models = p.add_argument_group("models")
     models.add_argument("--encoder", type=Path, default=_MODELS_DIR / "encoder.onnx")
     models.add_argument("--agent", type=Path, default=_MODELS_DIR / "agent.onnx")
@@ -67,12 +85,20 @@ def build_arg_parser() -> argparse.ArgumentParser:
     goals = mission.add_mutually_exclusive_group(required=True)
     goals.add_argument("--goals", help="goal positions, ENU metres from home: 'x,y,z;x,y,z'")
     goals.add_argument("--mission", type=Path, help="mission file (.json or .toml)")
-    mission.add_argument("--reach-radius", type=float, default=1.0, help="a goal counts as reached within this, m")
+    mission.add_argument(
+        "--reach-radius", type=float, default=1.0, help="a goal counts as reached within this, m"
+    )
     mission.add_argument("--no-land", action="store_true", help="hold at the last goal instead of landing")
-    mission.add_argument("--startup", choices=("auto", "operator"), default="auto",
-                         help="auto: arm, take off and enter Offboard; operator: wait for the operator to do so")
+    mission.add_argument(
+        "--startup",
+        choices=("auto", "operator"),
+        default="auto",
+        help="auto: arm, take off and enter Offboard; operator: wait for the operator to do so",
+    )
     ctl = p.add_argument_group("control")
-    ctl.add_argument("--rate", type=float, default=None, help="control tick rate, Hz (default: the agent contract's)")
+    ctl.add_argument(
+        "--rate", type=float, default=None, help="control tick rate, Hz (default: the agent contract's)"
+    )
     ctl.add_argument("--hover-thrust", type=float, default=0.5, help="MPC_THR_HOVER of the airframe")
     ctl.add_argument("--max-tilt-deg", type=float, default=35.0)
     ctl.add_argument("--max-jerk", type=float, default=None, help="ruckig jerk limit, m/s^3 (default off)")
@@ -93,10 +119,14 @@ def main(argv: list[str] | None = None) -> int:
             m = load_mission(args.mission)
             goals = GoalSequencer.from_mission(m)
         else:
-            goals = GoalSequencer(parse_goals(args.goals), args.reach_radius, "hover" if args.no_land else "land")
+            goals = GoalSequencer(
+                parse_goals(args.goals), args.reach_radius, "hover" if args.no_land else "land"
+            )
         rate = args.rate or policy.agent_contract.control_rate_hz or 50.0
         core_cfg = CoreConfig(
-            attitude=AttitudeParams(hover_thrust_norm=args.hover_thrust, max_tilt_rad=np.radians(args.max_tilt_deg)),
+            attitude=AttitudeParams(
+                hover_thrust_norm=args.hover_thrust, max_tilt_rad=np.radians(args.max_tilt_deg)
+            ),
             sensor_offset_flu_m=args.sensor_offset,
             max_jerk_m_s3=args.max_jerk,
             control_dt_s=1.0 / rate,
@@ -119,7 +149,9 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
-    _LOG.info("onboard up: %d goals at %.0f Hz; models %s, %s", len(goals), rate, args.encoder.name, args.agent.name)
+    _LOG.info(
+        "onboard up: %d goals at %.0f Hz; models %s, %s", len(goals), rate, args.encoder.name, args.agent.name
+    )
     try:
         summary = runtime.run(args.duration, stop)
     finally:
@@ -129,8 +161,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.summary_json is not None:
         args.summary_json.parent.mkdir(parents=True, exist_ok=True)
         args.summary_json.write_text(text)
-    _LOG.info("onboard down: %s (%s); goals %d/%d, ticks %d, deadline misses %d", summary.phase, summary.reason,
-              summary.goals_reached, summary.goals_total, summary.ticks, summary.deadline_misses)
+    _LOG.info(
+        "onboard down: %s (%s); goals %d/%d, ticks %d, deadline misses %d",
+        summary.phase,
+        summary.reason,
+        summary.goals_reached,
+        summary.goals_total,
+        summary.ticks,
+        summary.deadline_misses,
+    )
     return 0 if summary.ok else 1
 
 

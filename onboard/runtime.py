@@ -120,8 +120,15 @@ class RuntimeConfig:
             raise ValueError(f"rate_hz must be in [1, 500], got {self.rate_hz}")
         if self.startup not in ("auto", "operator"):
             raise ValueError(f"startup must be 'auto' or 'operator', got {self.startup!r}")
-        for name in ("stale_lidar_s", "stale_state_s", "brake_before_hold_s", "hold_before_land_s",
-                     "offboard_stream_s", "health_rate_hz", "ready_timeout_s"):
+        for name in (
+            "stale_lidar_s",
+            "stale_state_s",
+            "brake_before_hold_s",
+            "hold_before_land_s",
+            "offboard_stream_s",
+            "health_rate_hz",
+            "ready_timeout_s",
+        ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be positive, got {value}")
@@ -145,8 +152,13 @@ class _Ring:
         v = self.values() * 1e3
         if v.size == 0:
             return {"n": 0}
-        return {"n": int(v.size), "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
-                "max": float(v.max()), "mean": float(v.mean())}
+        return {
+            "n": int(v.size),
+            "p50": float(np.percentile(v, 50)),
+            "p99": float(np.percentile(v, 99)),
+            "max": float(v.max()),
+            "mean": float(v.mean()),
+        }
 
 
 @dataclass
@@ -188,7 +200,9 @@ class _PerceptionWorker:
     tick's) thread. That is deterministic, for unit tests and offline replays; flights use the thread.
     """
 
-    def __init__(self, core: PilotCore, clock: Callable[[], float] = time.monotonic, threaded: bool = True) -> None:
+    def __init__(
+        self, core: PilotCore, clock: Callable[[], float] = time.monotonic, threaded: bool = True
+    ) -> None:
         self._core = core
         self._threaded = threaded
         self._jobs: queue.Queue[_ScanJob | None] = queue.Queue(maxsize=1)
@@ -239,8 +253,13 @@ class _PerceptionWorker:
     def process(self, job: _ScanJob) -> None:
         """Integrates and encodes one scan and publishes its latent (errors are counted, never raised)."""
         try:
-            upd = self._core.integrate_scan(job.scan.range_m, job.mid_position_enu_m, job.mid_quat_enu_flu,
-                                            job.column_positions_enu_m, job.column_quats_enu_flu)
+            upd = self._core.integrate_scan(
+                job.scan.range_m,
+                job.mid_position_enu_m,
+                job.mid_quat_enu_flu,
+                job.column_positions_enu_m,
+                job.column_quats_enu_flu,
+            )
         except Exception as exc:  # an uncaught error would end the thread, and with it every later latent
             self.errors += 1
             self.last_error = f"{type(exc).__name__}: {exc}"
@@ -422,8 +441,9 @@ class OnboardRuntime:
             est = self.estimator.predict(now)
         except Exception as exc:
             errors.append(("estimator", exc))
-            est = EstimatedState(np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3),
-                                 math.inf, False)
+            est = EstimatedState(
+                np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), math.inf, False
+            )
         self._input_error = bool(errors)
         if errors:
             self.summary.tick_errors += 1
@@ -466,15 +486,21 @@ class OnboardRuntime:
 
     def _wait_ready(self, now: float, est: EstimatedState) -> None:
         # A live LiDAR, not just one latent ever: never arm and take off on a sensor that has stopped.
-        have_latent = self._worker.integrated > 0 and now - self._worker.latent_time_s <= self.config.stale_lidar_s
+        have_latent = (
+            self._worker.integrated > 0 and now - self._worker.latent_time_s <= self.config.stale_lidar_s
+        )
         if est.valid and have_latent:
             if self.config.startup == "auto":
                 self._set_phase(Phase.ARMING, now)
             else:
-                self._set_phase(Phase.OPERATOR, now, "waiting for the operator to arm, take off and switch to Offboard")
+                self._set_phase(
+                    Phase.OPERATOR, now, "waiting for the operator to arm, take off and switch to Offboard"
+                )
         elif now - self._phase_since > self.config.ready_timeout_s:
             missing = [n for n, ok in (("state estimate", est.valid), ("LiDAR", have_latent)) if not ok]
-            self._finish(False, f"not ready after {self.config.ready_timeout_s:.0f} s: no {' and no '.join(missing)}")
+            self._finish(
+                False, f"not ready after {self.config.ready_timeout_s:.0f} s: no {' and no '.join(missing)}"
+            )
 
     def _command(self, make: Callable[[], CommandHandle], now: float, on_accept: Phase, what: str) -> None:
         if self._pending is None:
@@ -500,7 +526,12 @@ class OnboardRuntime:
 
     def _takeoff(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
-        if self._pending is None and status is not None and status.mode_name != "AUTO.TAKEOFF" and not self._took_off:
+        if (
+            self._pending is None
+            and status is not None
+            and status.mode_name != "AUTO.TAKEOFF"
+            and not self._took_off
+        ):
             self._pending = self.link.takeoff()
             return
         if self._pending is not None and self._pending.done:
@@ -509,15 +540,21 @@ class OnboardRuntime:
                 self._finish(False, f"takeoff refused by the autopilot (result {handle.result})")
                 return
             self._took_off = True
-            self._takeoff_acked_s = handle.done_monotonic_s if handle.done_monotonic_s is not None else -math.inf
+            self._takeoff_acked_s = (
+                handle.done_monotonic_s if handle.done_monotonic_s is not None else -math.inf
+            )
         # PX4 switches to Hold once it reaches MIS_TAKEOFF_ALT. The 1 Hz heartbeat can still show the Hold from
         # before the takeoff while EXTENDED_SYS_STATE already says "in air": only a heartbeat newer than the
         # ACK tells the takeoff is over.
-        if (self._took_off and status is not None and status.mode_name == "AUTO.LOITER"
-                and status.landed_state == _IN_AIR and status.heartbeat_monotonic_s > self._takeoff_acked_s):
+        if (
+            self._took_off
+            and status is not None
+            and status.mode_name == "AUTO.LOITER"
+            and status.landed_state == _IN_AIR
+            and status.heartbeat_monotonic_s > self._takeoff_acked_s
+        ):
             self._stream_since = now
             self._set_phase(Phase.ENTER_OFFBOARD, now, "takeoff complete")
-
 
     def _enter_offboard(self, now: float, est: EstimatedState) -> None:
         self._fly(now, est)
@@ -525,8 +562,11 @@ class OnboardRuntime:
             # Never hand the vehicle to a pilot that is braking on bad inputs: PX4 keeps holding meanwhile.
             self._stream_since = now
         if self._fault is not Fault.NONE and now - self._phase_since > self.config.ready_timeout_s:
-            self._finish(False, f"inputs still bad ({self._fault.name}) after {self.config.ready_timeout_s:.0f} s "
-                                "in Hold; not entering Offboard")
+            self._finish(
+                False,
+                f"inputs still bad ({self._fault.name}) after {self.config.ready_timeout_s:.0f} s "
+                "in Hold; not entering Offboard",
+            )
             return
         if now - self._stream_since < self.config.offboard_stream_s:
             return
@@ -539,7 +579,12 @@ class OnboardRuntime:
 
     def _operator(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
-        if self._entered_offboard and status is not None and not status.armed and status.landed_state == _ON_GROUND:
+        if (
+            self._entered_offboard
+            and status is not None
+            and not status.armed
+            and status.landed_state == _ON_GROUND
+        ):
             # The operator took over during the mission and has landed: nothing left for us to do.
             self._finish(False, "operator took over and landed")
             return
@@ -580,7 +625,12 @@ class OnboardRuntime:
         status = self.link.status
         if status is not None and status.mode_name == "OFFBOARD":
             self._entered_offboard = True
-        if self._pending is None and status is not None and status.mode_name != "OFFBOARD" and self._entered_offboard:
+        if (
+            self._pending is None
+            and status is not None
+            and status.mode_name != "OFFBOARD"
+            and self._entered_offboard
+        ):
             # Left Offboard before we asked for Land or Hold: not ours to end any more.
             self._hand_over(now, status, f"autopilot left Offboard for {status.mode_name}")
             return
@@ -641,7 +691,9 @@ class OnboardRuntime:
         if fault is Fault.NONE:
             t0 = self._clock()
             try:
-                action = self.core.act(est.position_enu_m, est.velocity_enu_m_s, self._yaw(), self.goals.goal_enu_m)
+                action = self.core.act(
+                    est.position_enu_m, est.velocity_enu_m_s, self._yaw(), self.goals.goal_enu_m
+                )
                 cmd = action.command
                 if not cmd.valid:
                     fault |= Fault.NON_FINITE

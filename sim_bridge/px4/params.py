@@ -69,8 +69,17 @@ _SPECS: tuple[ParamSpec, ...] = (
     # Commander and navigator.
     ParamSpec("MIS_TAKEOFF_ALT", 2.5, False, 0.0, 80.0, "Takeoff altitude above home, m"),
     ParamSpec("COM_OF_LOSS_T", 1.0, False, 0.0, 60.0, "Offboard setpoint timeout, s"),
-    ParamSpec("COM_OBL_RC_ACT", 5, True, 0, 7, "Offboard-loss action: 0 Pos,1 Alt,2 Stab,3 RTL,4 Land,5 Hold,6 Term,7 Disarm"),
-    ParamSpec("COM_DISARM_PRFLT", 10.0, False, -1.0, 20.0, "Auto-disarm if no takeoff after arming, s (<0 off)"),
+    ParamSpec(
+        "COM_OBL_RC_ACT",
+        5,
+        True,
+        0,
+        7,
+        "Offboard-loss action: 0 Pos,1 Alt,2 Stab,3 RTL,4 Land,5 Hold,6 Term,7 Disarm",
+    ),
+    ParamSpec(
+        "COM_DISARM_PRFLT", 10.0, False, -1.0, 20.0, "Auto-disarm if no takeoff after arming, s (<0 off)"
+    ),
     ParamSpec("COM_DISARM_LAND", 2.0, False, -1.0, 20.0, "Auto-disarm after landing, s (<0 off)"),
     ParamSpec("COM_ARM_WO_GPS", 1, True, 0, 1, "Allow arming without GPS"),
     ParamSpec("RTL_RETURN_ALT", 60.0, False, 0.0, 150.0, "Return mode climbs to this height above home, m"),

@@ -109,7 +109,12 @@ def test_constant_column_poses_equal_the_single_pose(models, tmp_path: Path) -> 
     b.deskew = True
     a.integrate_scan(frame.range_m_destaggered, s.position_enu_m, s.quat_enu_flu)
     cols = geometry.columns
-    b.integrate_scan(frame.range_m_destaggered, s.position_enu_m, s.quat_enu_flu,
-                     np.tile(s.position_enu_m, (cols, 1)), np.tile(s.quat_enu_flu, (cols, 1)))
+    b.integrate_scan(
+        frame.range_m_destaggered,
+        s.position_enu_m,
+        s.quat_enu_flu,
+        np.tile(s.position_enu_m, (cols, 1)),
+        np.tile(s.quat_enu_flu, (cols, 1)),
+    )
     np.testing.assert_allclose(a.tsdf.distances_m(), b.tsdf.distances_m(), atol=1e-6)
     np.testing.assert_array_equal(a.occupancy, b.occupancy)

@@ -134,8 +134,14 @@ class FakeLink:
 
     # --- autopilot side -----------------------------------------------------------------------------------
 
-    def set_status(self, *, armed: bool | None = None, mode: str | None = None, landed: int | None = None,
-                   heartbeat: bool = True) -> None:
+    def set_status(
+        self,
+        *,
+        armed: bool | None = None,
+        mode: str | None = None,
+        landed: int | None = None,
+        heartbeat: bool = True,
+    ) -> None:
         """A HEARTBEAT (``heartbeat=True``) and/or EXTENDED_SYS_STATE changes the status."""
         old = self.status or AutopilotStatus(False, 0, "AUTO.LOITER", 3, ON_GROUND, self.clock.t)
         self.status = AutopilotStatus(
@@ -215,12 +221,24 @@ class FakeLink:
     def land(self) -> CommandHandle:
         return self._command("land")
 
-    def send_attitude_target(self, q_ned_frd: Any, thrust: float, body_yaw_rate_frd_rad_s: float | None = None,
-                             type_mask: int | None = None) -> bool:
+    def send_attitude_target(
+        self,
+        q_ned_frd: Any,
+        thrust: float,
+        body_yaw_rate_frd_rad_s: float | None = None,
+        type_mask: int | None = None,
+    ) -> bool:
         if self.send_error is not None:
             raise self.send_error
-        self.setpoints.append(Setpoint(np.array(q_ned_frd, dtype=np.float64), float(thrust),
-                                       body_yaw_rate_frd_rad_s, type_mask, self.clock.t))
+        self.setpoints.append(
+            Setpoint(
+                np.array(q_ned_frd, dtype=np.float64),
+                float(thrust),
+                body_yaw_rate_frd_rad_s,
+                type_mask,
+                self.clock.t,
+            )
+        )
         return True
 
     def send_statustext(self, severity: int, text: str) -> bool:
@@ -264,8 +282,14 @@ class FakeLidar:
         return out
 
 
-def state(position: Sequence[float] = START, velocity: Sequence[float] = (0.0, 0.0, 0.0), yaw: float = YAW0,
-          age_s: float = 0.01, valid: bool = True, quat: Sequence[float] | None = None) -> EstimatedState:
+def state(
+    position: Sequence[float] = START,
+    velocity: Sequence[float] = (0.0, 0.0, 0.0),
+    yaw: float = YAW0,
+    age_s: float = 0.01,
+    valid: bool = True,
+    quat: Sequence[float] | None = None,
+) -> EstimatedState:
     return EstimatedState(
         position_enu_m=np.array(position, dtype=np.float64),
         velocity_enu_m_s=np.array(velocity, dtype=np.float64),
@@ -297,8 +321,11 @@ class FakeEstimator:
     def poses_at(self, times_s: Any) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
         n = np.atleast_1d(times_s).shape[0]
         known = bool(np.all(np.isfinite(self.state.position_enu_m)))  # as the real one: no pose from NaN
-        return (np.tile(np.nan_to_num(self.state.position_enu_m), (n, 1)),
-                np.tile(frames.quat_from_yaw(YAW0), (n, 1)), np.full(n, known))
+        return (
+            np.tile(np.nan_to_num(self.state.position_enu_m), (n, 1)),
+            np.tile(frames.quat_from_yaw(YAW0), (n, 1)),
+            np.full(n, known),
+        )
 
     def predict(self, tick_time_s: float) -> EstimatedState:
         return self.state
@@ -311,8 +338,12 @@ _RANGE_M = np.full((64, 512), 5.0, dtype=np.float32)
 def make_scan(end_local_s: float, sensor_minus_local_s: float = 0.0) -> LidarScan:
     """A complete 100 ms revolution whose last column was measured at ``end_local_s`` (local clock)."""
     t = np.linspace(end_local_s - SCAN_PERIOD_S, end_local_s, 512) + sensor_minus_local_s
-    return LidarScan(frame_id=0, timestamps_ns=np.round(t * 1e9).astype(np.int64), range_m=_RANGE_M.copy(),
-                     received_monotonic_s=end_local_s + 0.002)
+    return LidarScan(
+        frame_id=0,
+        timestamps_ns=np.round(t * 1e9).astype(np.int64),
+        range_m=_RANGE_M.copy(),
+        received_monotonic_s=end_local_s + 0.002,
+    )
 
 
 # --- the rig --------------------------------------------------------------------------------------------
@@ -339,9 +370,15 @@ def core(model_paths: tuple[Path, Path], geometry: LidarGeometry) -> PilotCore:
 class Rig:
     """One runtime with its fakes, a fake clock, and a LiDAR that delivers a scan every 100 ms while on."""
 
-    def __init__(self, core: PilotCore, config: RuntimeConfig | None = None,
-                 goals: Sequence[Sequence[float]] = (GOAL,), estimator: Any = None, autopilot: bool = True,
-                 sensor_minus_local_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        core: PilotCore,
+        config: RuntimeConfig | None = None,
+        goals: Sequence[Sequence[float]] = (GOAL,),
+        estimator: Any = None,
+        autopilot: bool = True,
+        sensor_minus_local_s: float = 0.0,
+    ) -> None:
         self.clock = FakeClock()
         self.link = FakeLink(self.clock, autopilot=autopilot)
         self.lidar = FakeLidar()
@@ -349,8 +386,16 @@ class Rig:
         self.core = core
         self.goals = GoalSequencer(goals)
         self.config = config or RuntimeConfig()
-        self.rt = OnboardRuntime(cast(Any, self.link), cast(Any, self.lidar), core, cast(Any, self.est),
-                                 self.goals, self.config, clock=self.clock, threaded_perception=False)
+        self.rt = OnboardRuntime(
+            cast(Any, self.link),
+            cast(Any, self.lidar),
+            core,
+            cast(Any, self.est),
+            self.goals,
+            self.config,
+            clock=self.clock,
+            threaded_perception=False,
+        )
         self.lidar_on = True
         self.sensor_minus_local_s = sensor_minus_local_s
         self.next_scan_s = T0
@@ -375,7 +420,9 @@ class Rig:
         """Ticks until ``predicate`` holds; returns the time it first held."""
         end = self.clock.t + max_s
         while not predicate():
-            assert self.clock.t < end, f"no {what} within {max_s} s; phase {self.rt.phase}, events {self.rt.summary.events[-6:]}"
+            assert self.clock.t < end, (
+                f"no {what} within {max_s} s; phase {self.rt.phase}, events {self.rt.summary.events[-6:]}"
+            )
             self.step()
         return self.clock.t
 
@@ -387,8 +434,15 @@ class Rig:
         self.link.set_status(armed=False, mode="AUTO.LOITER", landed=ON_GROUND)
         if isinstance(self.est, FakeEstimator):
             self.est.state = state()
-        self.step_until(lambda: self.rt.phase is Phase.MISSION and self.link.status is not None
-                        and self.link.status.mode_name == "OFFBOARD", 10.0, "mission")
+        self.step_until(
+            lambda: (
+                self.rt.phase is Phase.MISSION
+                and self.link.status is not None
+                and self.link.status.mode_name == "OFFBOARD"
+            ),
+            10.0,
+            "mission",
+        )
         self.step()
 
     def expected_agent_setpoint(self, est: EstimatedState) -> tuple[FloatArray, float]:
@@ -509,7 +563,9 @@ def test_takeoff_completes_only_on_a_heartbeat_newer_than_the_takeoff_ack(core: 
 
 
 @pytest.mark.parametrize("ack_first", [True, False])
-def test_armed_heartbeat_before_or_with_the_arm_ack_still_sends_takeoff(core: PilotCore, ack_first: bool) -> None:
+def test_armed_heartbeat_before_or_with_the_arm_ack_still_sends_takeoff(
+    core: PilotCore, ack_first: bool
+) -> None:
     """The heartbeat can show "armed" in the same poll as the ACK, or before an ACK that is lost."""
     rig = Rig(core, autopilot=False)
     link = rig.link
@@ -624,10 +680,15 @@ def test_stale_lidar_brakes_against_the_velocity_at_hover_thrust_and_reports(
             assert_agent(rig, sp, est)
         else:
             assert_brake(sp, velocity)
-    first_brake = next(sp.time_s for sp in rig.link.setpoints[n_before:]
-                       if sp.time_s - last_latent > rig.config.stale_lidar_s)
+    first_brake = next(
+        sp.time_s
+        for sp in rig.link.setpoints[n_before:]
+        if sp.time_s - last_latent > rig.config.stale_lidar_s
+    )
     assert first_brake - last_latent <= rig.config.stale_lidar_s + DT + 1e-9
-    assert rig.link.text_matching("brake-and-hover: LIDAR_STALE") == [(SEV_WARNING, "brake-and-hover: LIDAR_STALE")]
+    assert rig.link.text_matching("brake-and-hover: LIDAR_STALE") == [
+        (SEV_WARNING, "brake-and-hover: LIDAR_STALE")
+    ]
     rig.step_for(0.5)  # still braking, one setpoint per tick, reported once
     assert_brake(rig.link.setpoints[-1], velocity)
     assert len(rig.link.text_matching("brake-and-hover")) == 1
@@ -732,8 +793,9 @@ def test_real_estimator_goes_stale_when_positions_stop(core: PilotCore) -> None:
         res = PollResult()
         res.attitude.append(AttitudeSample(remote, now - 0.001, frames.quat_from_yaw(YAW0), np.zeros(3)))
         if positions_on[0]:
-            res.position.append(PositionSample(remote, now - 0.001, np.array(START), np.zeros(3),
-                                               "LOCAL_POSITION_NED"))
+            res.position.append(
+                PositionSample(remote, now - 0.001, np.array(START), np.zeros(3), "LOCAL_POSITION_NED")
+            )
         return res
 
     rig.link.sample_source = samples
@@ -763,7 +825,10 @@ def test_non_finite_numbers_brake(core: PilotCore, bad: str) -> None:
         core.latent = np.full(50, np.nan, dtype=np.float32)
         rig.lidar_on = False  # no new scan replaces the poisoned latent
     rig.step()
-    assert rig.link.text_matching("brake-and-hover") and "NON_FINITE" in rig.link.text_matching("brake-and-hover")[0][1]
+    assert (
+        rig.link.text_matching("brake-and-hover")
+        and "NON_FINITE" in rig.link.text_matching("brake-and-hover")[0][1]
+    )
     # A finite velocity is braked against; a non-finite one is unknown: level.
     assert_brake(rig.link.setpoints[-1], None if bad == "velocity" else velocity)
 
@@ -780,7 +845,9 @@ def test_a_non_finite_attitude_at_start_up_does_not_poison_the_held_heading(core
     assert_agent(rig, rig.link.setpoints[-1], rig.est.state)
 
 
-def test_inference_error_brakes_never_raises_and_escalates(core: PilotCore, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_inference_error_brakes_never_raises_and_escalates(
+    core: PilotCore, monkeypatch: pytest.MonkeyPatch
+) -> None:
     rig = Rig(core)
     rig.fly_to_mission()
     rig.est.state = state(velocity=(1.0, 0.0, 0.0))
@@ -794,14 +861,18 @@ def test_inference_error_brakes_never_raises_and_escalates(core: PilotCore, monk
     assert rig.link.text_matching("brake-and-hover: INFERENCE")
     n_events = len(rig.rt.summary.events)
     rig.step_for(0.5)
-    assert len(rig.rt.summary.events) <= n_events + 1, "a persistent error must not grow the event log per tick"
+    assert len(rig.rt.summary.events) <= n_events + 1, (
+        "a persistent error must not grow the event log per tick"
+    )
     assert any("agent produced NaN" in e for e in rig.rt.summary.events)
     rig.step_until(lambda: rig.rt.phase is Phase.FAILSAFE_HOLD, 1.0, "Hold")
     assert not rig.link.text_matching("tick error")
 
 
 @pytest.mark.parametrize("where", ["link", "lidar"])
-def test_input_exception_does_not_raise_brakes_reports_once_and_escalates(core: PilotCore, where: str) -> None:
+def test_input_exception_does_not_raise_brakes_reports_once_and_escalates(
+    core: PilotCore, where: str
+) -> None:
     rig = Rig(core)
     rig.fly_to_mission()
     rig.est.state = state(velocity=(1.0, 0.0, 0.0))
@@ -817,7 +888,9 @@ def test_input_exception_does_not_raise_brakes_reports_once_and_escalates(core: 
     reports = [(s, t) for s, t in rig.link.texts if "socket went away" in t]
     assert reports and reports[0][0] == SEV_CRITICAL
     rig.step_for(0.5)
-    assert len([t for _, t in rig.link.texts if "socket went away" in t]) <= 2, "reports must not flood the link"
+    assert len([t for _, t in rig.link.texts if "socket went away" in t]) <= 2, (
+        "reports must not flood the link"
+    )
     assert len(rig.rt.summary.events) < 40
     assert rig.rt.summary.tick_errors >= 25
     # Persisting, it escalates like any other fault.
@@ -866,8 +939,14 @@ def test_perception_thread_survives_a_scan_that_fails_to_integrate() -> None:
             return ScanUpdate(np.zeros(50, dtype=np.float32), 1, 0.001, 0.001)
 
     def job(t: float) -> _ScanJob:
-        return _ScanJob(make_scan(t), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros((512, 3)),
-                        np.tile([1.0, 0.0, 0.0, 0.0], (512, 1)), t)
+        return _ScanJob(
+            make_scan(t),
+            np.zeros(3),
+            np.array([1.0, 0.0, 0.0, 0.0]),
+            np.zeros((512, 3)),
+            np.tile([1.0, 0.0, 0.0, 0.0], (512, 1)),
+            t,
+        )
 
     def wait_for(predicate: Callable[[], bool]) -> None:
         end = time.monotonic() + 5.0
@@ -1017,8 +1096,17 @@ def test_run_counts_missed_deadlines_with_a_jumping_clock(core: PilotCore) -> No
         slept.append(seconds)
         clock.t += seconds
 
-    rt = OnboardRuntime(cast(Any, rig.link), cast(Any, rig.lidar), core, cast(Any, rig.est), rig.goals,
-                        RuntimeConfig(), clock=clock, sleep=fake_sleep, threaded_perception=False)
+    rt = OnboardRuntime(
+        cast(Any, rig.link),
+        cast(Any, rig.lidar),
+        core,
+        cast(Any, rig.est),
+        rig.goals,
+        RuntimeConfig(),
+        clock=clock,
+        sleep=fake_sleep,
+        threaded_perception=False,
+    )
     period = 1.0 / 50.0
     polls = [0]
     poll = rig.link.poll
@@ -1052,8 +1140,17 @@ def test_run_without_missed_deadlines_counts_none(core: PilotCore) -> None:
     def fake_sleep(seconds: float) -> None:
         clock.t += seconds
 
-    rt = OnboardRuntime(cast(Any, rig.link), cast(Any, rig.lidar), core, cast(Any, rig.est), rig.goals,
-                        RuntimeConfig(rate_hz=100.0), clock=clock, sleep=fake_sleep, threaded_perception=False)
+    rt = OnboardRuntime(
+        cast(Any, rig.link),
+        cast(Any, rig.lidar),
+        core,
+        cast(Any, rig.est),
+        rig.goals,
+        RuntimeConfig(rate_hz=100.0),
+        clock=clock,
+        sleep=fake_sleep,
+        threaded_perception=False,
+    )
     summary = rt.run(duration_s=1.0)
     assert summary.deadline_misses == 0
     assert summary.ticks == pytest.approx(100, abs=2)
@@ -1064,34 +1161,50 @@ def test_run_without_missed_deadlines_counts_none(core: PilotCore) -> None:
 _specials = st.sampled_from([math.nan, math.inf, -math.inf])
 _number = st.one_of(st.floats(-50.0, 50.0), _specials)
 _vec3 = st.tuples(_number, _number, _number)
-_tick_input = st.fixed_dictionaries({
-    "position": st.one_of(st.just(START), _vec3),
-    "velocity": st.one_of(st.just((0.5, 0.0, 0.0)), _vec3),
-    "quat": st.one_of(st.just(None), st.tuples(_number, _number, _number, _number)),
-    "age_s": st.one_of(st.just(0.01), _number),
-    "valid": st.booleans(),
-    "latent_nan": st.booleans(),
-})
+_tick_input = st.fixed_dictionaries(
+    {
+        "position": st.one_of(st.just(START), _vec3),
+        "velocity": st.one_of(st.just((0.5, 0.0, 0.0)), _vec3),
+        "quat": st.one_of(st.just(None), st.tuples(_number, _number, _number, _number)),
+        "age_s": st.one_of(st.just(0.01), _number),
+        "valid": st.booleans(),
+        "latent_nan": st.booleans(),
+    }
+)
 
 
 @pytest.fixture(scope="module")
 def mission_rig(model_paths: tuple[Path, Path], geometry: LidarGeometry) -> Rig:
     # A goal out of reach and no escalation: every tick stays in the mission, and flies or brakes.
-    rig = Rig(PilotCore(load_models(*model_paths), geometry), RuntimeConfig(brake_before_hold_s=1e3),
-              goals=((500.0, 0.0, 1.5),))
+    rig = Rig(
+        PilotCore(load_models(*model_paths), geometry),
+        RuntimeConfig(brake_before_hold_s=1e3),
+        goals=((500.0, 0.0, 1.5),),
+    )
     rig.fly_to_mission()
     return rig
 
 
-@settings(max_examples=60, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=60,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(st.lists(_tick_input, min_size=1, max_size=25))
-def test_no_non_finite_number_ever_reaches_send_attitude_target(mission_rig: Rig, ticks: list[dict[str, Any]]) -> None:
+def test_no_non_finite_number_ever_reaches_send_attitude_target(
+    mission_rig: Rig, ticks: list[dict[str, Any]]
+) -> None:
     rig = mission_rig
     good_latent = rig.core.latent
     for inp in ticks:
-        rig.est.state = state(position=inp["position"], velocity=inp["velocity"], quat=inp["quat"],
-                              age_s=inp["age_s"], valid=inp["valid"])
+        rig.est.state = state(
+            position=inp["position"],
+            velocity=inp["velocity"],
+            quat=inp["quat"],
+            age_s=inp["age_s"],
+            valid=inp["valid"],
+        )
         scan_due = rig.now + DT >= rig.next_scan_s  # a scan in this tick replaces the latent
         latent_nan = inp["latent_nan"] and not scan_due
         if latent_nan:
@@ -1103,8 +1216,13 @@ def test_no_non_finite_number_ever_reaches_send_attitude_target(mission_rig: Rig
         sp = sent[0]
         assert sp.finite(), sp
         assert abs(np.linalg.norm(sp.q_ned_frd) - 1.0) < 1e-6 and 0.0 <= sp.thrust <= 1.0
-        bad = (not inp["valid"] or not (inp["age_s"] <= 0.2) or latent_nan
-               or not np.all(np.isfinite(inp["position"])) or not np.all(np.isfinite(inp["velocity"])))
+        bad = (
+            not inp["valid"]
+            or not (inp["age_s"] <= 0.2)
+            or latent_nan
+            or not np.all(np.isfinite(inp["position"]))
+            or not np.all(np.isfinite(inp["velocity"]))
+        )
         if bad:  # a brake: level-ish, at (about) hover thrust, at the held heading
             assert sp.tilt_rad <= BRAKE_TILT_MAX + 1e-9
             assert frames.wrap_pi(sp.yaw_enu - YAW0) == pytest.approx(0.0, abs=1e-6)

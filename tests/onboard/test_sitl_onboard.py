@@ -69,7 +69,9 @@ class GcsWatcher:
         end = time.monotonic() + timeout_s
         while not predicate():
             if time.monotonic() > end:
-                raise AssertionError(f"timed out waiting for {what}; mode {self.mode}, texts {self.onboard_text[-8:]}")
+                raise AssertionError(
+                    f"timed out waiting for {what}; mode {self.mode}, texts {self.onboard_text[-8:]}"
+                )
             self.pump(0.1)
 
     def close(self) -> None:
@@ -84,8 +86,13 @@ def stack(tmp_path: Path):
     build_go_to_goal_agent(agent, a_max_m_s2=3.0)
     meta = tmp_path / "os1.json"
     sitl_log = tmp_path / "sitl.log"
-    sitl = start_sitl("empty", 0, ports={"onboard": ob, "onboard_bind": ob_bind, "gcs": gcs, "gcs_bind": gcs_bind,
-                                         "lidar": sim_lidar}, extra=["--metadata", str(meta)], log_path=sitl_log)
+    sitl = start_sitl(
+        "empty",
+        0,
+        ports={"onboard": ob, "onboard_bind": ob_bind, "gcs": gcs, "gcs_bind": gcs_bind, "lidar": sim_lidar},
+        extra=["--metadata", str(meta)],
+        log_path=sitl_log,
+    )
     relay = UdpRelay(sim_lidar, onboard_lidar)
     gcs_watch = GcsWatcher(gcs)
     procs: list[subprocess.Popen[bytes]] = [sitl]
@@ -97,10 +104,32 @@ def stack(tmp_path: Path):
     def start_onboard(goals: str, extra: list[str] | None = None) -> tuple[subprocess.Popen[bytes], Path]:
         summary = tmp_path / "summary.json"
         log = open(tmp_path / "onboard.log", "wb")  # noqa: SIM115
-        cmd = [sys.executable, "-m", "onboard.cli", "--autopilot", f"udpin:127.0.0.1:{ob}", "--lidar-host",
-               "127.0.0.1", "--lidar-port", str(onboard_lidar), "--lidar-metadata", str(meta), "--encoder", str(enc),
-               "--agent", str(agent), "--goals", goals, "--lidar-clock", "autopilot", "--summary-json", str(summary),
-               "--duration", "90", *(extra or [])]
+        cmd = [
+            sys.executable,
+            "-m",
+            "onboard.cli",
+            "--autopilot",
+            f"udpin:127.0.0.1:{ob}",
+            "--lidar-host",
+            "127.0.0.1",
+            "--lidar-port",
+            str(onboard_lidar),
+            "--lidar-metadata",
+            str(meta),
+            "--encoder",
+            str(enc),
+            "--agent",
+            str(agent),
+            "--goals",
+            goals,
+            "--lidar-clock",
+            "autopilot",
+            "--summary-json",
+            str(summary),
+            "--duration",
+            "90",
+            *(extra or []),
+        ]
         p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         procs.append(p)
         return p, summary
