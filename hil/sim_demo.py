@@ -191,18 +191,27 @@ def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int:
 
 
 def _models(out: Path) -> tuple[Path, Path, Path, str]:
-    shipped = Path(__file__).resolve().parents[1] / "onboard" / "models"
-    names = ("encoder.onnx", "agent.onnx", "decoder.onnx")
-    if all((shipped / n).exists() for n in names):
-        return shipped / names[0], shipped / names[1], shipped / names[2], "shipped models"
+    """Returns (encoder, agent, decoder, description): the shipped models, test doubles where none ships."""
     from onboard.testing_models import build_go_to_goal_agent, build_test_decoder, build_test_encoder
 
+    shipped = Path(__file__).resolve().parents[1] / "onboard" / "models"
     d = out / "models"
     d.mkdir(parents=True, exist_ok=True)
-    build_test_encoder(d / names[0])
-    build_go_to_goal_agent(d / names[1])
-    build_test_decoder(d / names[2])
-    return d / names[0], d / names[1], d / names[2], "test doubles (no learned models shipped yet)"
+    used: list[str] = []
+    paths = []
+    for name, build in (
+        ("encoder.onnx", build_test_encoder),
+        ("agent.onnx", build_go_to_goal_agent),
+        ("decoder.onnx", build_test_decoder),
+    ):
+        if (shipped / name).exists():
+            paths.append(shipped / name)
+            used.append(f"{name} shipped")
+        else:
+            build(d / name)
+            paths.append(d / name)
+            used.append(f"{name} test double")
+    return paths[0], paths[1], paths[2], ", ".join(used)
 
 
 def fly_onboard_mission(world: str, seed: int, goals: str, out: Path) -> tuple[bool, str]:
