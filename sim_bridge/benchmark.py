@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import sys
@@ -32,6 +33,32 @@ def _realtime_factor(cfg: SimConfig, world: str, seed: int, sim_seconds: float) 
     return steps * 0.02 / wall
 
 
+def _bare_multiray_ms(world: str, seed: int, repeats: int = 20) -> float:
+    """Returns the best time of one bare mj_multiRay over a whole 64 x 512 frame in this world (the floor)."""
+    import mujoco
+    import numpy as np
+
+    sim = Simulator(SimConfig(lidar=LidarConfig(), emit_lidar_packets=False))
+    sim.reset(world, seed=seed, airborne=True)
+    m, d = sim.model, sim.data
+    cfg = LidarConfig()
+    alt = np.radians(cfg.altitude_angles_deg())
+    az = np.linspace(0.0, 2.0 * np.pi, cfg.columns, endpoint=False)
+    a, e = np.meshgrid(az, alt)
+    vec = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1)
+    n = cfg.beams * cfg.columns
+    geomid = np.zeros(n, np.int32)
+    dist = np.zeros(n)
+    pnt = d.site_xpos[m.site("lidar").id].copy()
+    body = m.body("quadrotor").id
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        mujoco.mj_multiRay(m, d, pnt, vec, None, 1, body, geomid, dist, None, n, cfg.max_range_m)
+        best = min(best, time.perf_counter() - t)
+    return best * 1e3
+
+
 def main(argv: list[str] | None = None) -> int:
     """Prints the real-time factors as a table and JSON; returns 0."""
     p = argparse.ArgumentParser(prog="latentpilot-sim-bench", description=__doc__)
@@ -53,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         runs = [_realtime_factor(cfg, args.world, args.seed, args.sim_seconds) for _ in range(args.repeats)]
         results[name] = statistics.median(runs)
     base = results["physics+control"]
+    bare_ms = _bare_multiray_ms(args.world, args.seed)
     print(
         f"world={args.world} seed={args.seed} sim_seconds={args.sim_seconds} repeats={args.repeats} "
         f"(median), one core"
@@ -60,7 +88,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'variant':<26}{'real-time factor':>18}{'vs physics only':>18}")
     for name, rtf in results.items():
         print(f"{name:<26}{rtf:>17.1f}x{rtf / base:>17.2f}")
-    print(json.dumps({"world": args.world, "realtime_factor": results}))
+    print(
+        f"bare mj_multiRay, one 64x512 frame: {bare_ms:.2f} ms -> at 10 Hz the LiDAR alone caps one core at "
+        f"{1000.0 / (10 * bare_ms):.1f}x real time"
+    )
+    print(json.dumps({"world": args.world, "realtime_factor": results, "bare_multiray_ms": bare_ms}))
     return 0
 
 
