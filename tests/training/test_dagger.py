@@ -1,0 +1,109 @@
+"""DAgger: labelled rollouts through the onboard core, aggregation, BC training, checkpoints, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard.contract import read_contract
+from onboard.policy import load_models
+from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
+from sim_bridge.worlds import make_world
+from training.agent.dagger import PRESETS, DaggerTrainer, load_shard, main, normalise_labels
+from training.agent.rollout import EpisodeSpec, RolloutConfig, RolloutEngine
+
+# Two 3 s episodes per iteration and one 2 s validation episode keep an iteration to a few seconds.
+TINY = dataclasses.replace(
+    PRESETS["small"],
+    iterations=1,
+    episodes_per_iteration=2,
+    val_layouts=1,
+    val_episodes_per_layout=1,
+    max_episode_s=3.0,
+    epochs_per_iteration=30,
+)
+
+
+@pytest.fixture(scope="module")
+def encoder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("enc") / "encoder.onnx"
+    build_test_encoder(path)
+    return path
+
+
+def test_normalised_labels_are_clipped_to_the_tanh_range() -> None:
+    y = normalise_labels([[6.0, -1.5, 0.0], [-9.0, 3.0, 0.3]], 3.0)
+    assert np.allclose(y, [[1.0, -0.5, 0.0], [-1.0, 1.0, 0.1]])
+
+
+def test_rollout_observations_come_from_the_onboard_builder_and_the_scans(
+    encoder: Path, tmp_path: Path
+) -> None:
+    # The go-to-goal agent flies (beta = 0) towards the pillar fixture's far side; the expert labels.
+    build_go_to_goal_agent(tmp_path / "agent.onnx")
+    policy = load_models(encoder, tmp_path / "agent.onnx")
+    engine = RolloutEngine(RolloutConfig(max_time_s=1.5))
+    spec = EpisodeSpec(make_world("pillar", 0), np.array([0.0, 0.0, 1.5]), np.array([0.0, 7.0, 1.5]), 1, 2)
+    rec = engine.fly(policy, spec, beta=0.0)
+    assert rec.outcome == "timeout" and rec.ticks == 75  # 1.5 s at 50 Hz
+    n = len(rec.observations)
+    assert n + rec.invalid_labels == rec.ticks and n > 60
+    assert not rec.expert_executed.any()
+    # Observation layout of the contract: goal slice is 0.1 * (goal - estimated position), near the truth.
+    goal_offset = rec.observations[:, 50:53] / 0.1
+    truth = spec.goal_enu_m - rec.positions_enu_m[: rec.ticks]
+    assert np.max(np.abs(goal_offset[:10] - truth[:10])) < 0.1
+    # The latent slice is the encoder's output of the scans: it changes once scans arrive (10 Hz).
+    latents = rec.observations[:, :50]
+    assert len({tuple(np.round(z, 4)) for z in latents}) >= 10
+    assert len(rec.tsdf_s) >= 13 and len(rec.encode_s) == len(rec.tsdf_s)
+    # The expert wants to go around the pillar, i.e. mostly +y, and its labels are finite and bounded.
+    assert np.all(np.linalg.norm(rec.labels_accel_enu_m_s2, axis=1) <= 3.0 + 1e-9)
+
+
+def test_one_iteration_aggregates_trains_checkpoints_and_resumes(encoder: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    first = DaggerTrainer(TINY, encoder, out).run()
+    (m0,) = first.history
+    assert m0.beta == 1.0 and m0.expert_fraction == 1.0  # iteration 0 is the expert's (algorithm 5)
+    assert m0.episodes == 2 and m0.new_samples > 200 and m0.dataset_samples == m0.new_samples
+    obs, labels = load_shard(out / "data" / "iter_000.npz")
+    assert obs.shape == (m0.new_samples, 56) and labels.shape == (m0.new_samples, 3)
+    assert np.all(np.abs(labels) <= 1.0)
+    # Training on D reduces the BC loss on D.
+    assert m0.train_loss_after < 0.5 * m0.train_loss_before
+    assert np.isfinite(m0.val_loss) and m0.val_episodes == 1
+    assert (out / "checkpoints" / "iter_000.pt").is_file()
+    assert json.loads((out / "latest.json").read_text())["iteration"] == 0
+    c = read_contract(out / "agent.onnx")
+    assert (
+        c.role == "agent" and "val_bc_loss" in c.metrics and c.training["dataset_samples"] == m0.new_samples
+    )
+
+    # Resume: a two-iteration run in the same directory continues at iteration 1 with D restored.
+    second = DaggerTrainer(dataclasses.replace(TINY, iterations=2), encoder, out).run()
+    assert second.resumed_from == 0
+    assert [h.iteration for h in second.history] == [0, 1]
+    m1 = second.history[1]
+    assert m1.beta == pytest.approx(TINY.beta_decay)
+    assert 0.0 < m1.expert_fraction < 1.0  # the mixture: some ticks flown by the student
+    assert m1.dataset_samples == m0.new_samples + m1.new_samples
+    assert second.history[0] == m0
+    assert (out / "checkpoints" / "iter_001.pt").is_file()
+    assert json.loads((out / "latest.json").read_text())["iteration"] == 1
+    # The student after iteration 1 loads onboard with the encoder.
+    load_models(encoder, out / "agents" / "iter_001.onnx")
+
+
+def test_cli_refuses_an_architecture_change_on_resume(encoder: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args = ["--encoder", str(encoder), "--out", str(out), "--iterations", "1", "--episodes", "1"]
+    args += ["--max-episode-s", "1.0", "--epochs", "2", "--val-layouts", "0"]
+    assert main(args) == 0
+    assert (out / "checkpoints" / "iter_000.pt").is_file()
+    with pytest.raises(ValueError, match="differs"):
+        main([*args, "--iterations", "2", "--architecture", "small"])

@@ -1,0 +1,150 @@
+"""The evaluation harness: the thesis 4.5.4 collision rule, outcome tables, timing, plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard.policy import load_models
+from onboard.testing_models import build_go_to_goal_agent, build_test_decoder, build_test_encoder
+from sim_bridge.worlds import make_world
+from training.agent.rollout import EpisodeSpec, RolloutConfig, RolloutEngine, ScanWindow, cut_window
+from training.evaluation.collisions import (
+    AGENT_COLLISION,
+    ENCODER_COLLISION,
+    classify_collision,
+    window_similarity,
+    xnor_similarity,
+)
+from training.evaluation.harness import EvalConfig, evaluate, main
+
+
+def _obstacle_window() -> np.ndarray:
+    """A (3, 10, 10) neighbourhood: free, with a 3 x 4 obstacle in front of the vehicle."""
+    w = np.zeros((3, 10, 10), np.uint8)
+    w[:, 7:10, 3:7] = 1
+    return w
+
+
+def test_identical_input_and_decoded_neighbourhoods_are_agent_caused() -> None:
+    windows = [_obstacle_window() for _ in range(5)]
+    sim = xnor_similarity(windows, [w.astype(np.float32) for w in windows])
+    assert sim == 1.0
+    assert classify_collision(sim) == AGENT_COLLISION
+
+
+def test_decoded_neighbourhood_missing_the_obstacle_is_encoder_caused() -> None:
+    inputs = [_obstacle_window() for _ in range(5)]
+    # The decoder reconstructs free space where the obstacle is (probabilities, not binary).
+    decoded = [np.full((3, 10, 10), 0.1, np.float32) for _ in range(5)]
+    sim = xnor_similarity(inputs, decoded)
+    # 36 of 300 voxels per step are the obstacle: 88 % agreement -> agent; a bigger miss is needed.
+    assert sim == pytest.approx(1 - 36 / 300)
+    assert classify_collision(sim) == AGENT_COLLISION
+    big = [np.zeros((3, 10, 10), np.uint8) for _ in range(5)]
+    for w in big:
+        w[:, 5:10, :] = 1  # a wall filling half the neighbourhood
+    sim = xnor_similarity(big, decoded)
+    assert sim == pytest.approx(0.5)
+    assert classify_collision(sim) == ENCODER_COLLISION
+    # The threshold is the thesis's 85 %: just above is agent-caused, just below encoder-caused.
+    assert classify_collision(0.851) == AGENT_COLLISION and classify_collision(0.849) == ENCODER_COLLISION
+
+
+def test_similarity_is_the_mean_over_all_steps_and_nan_without_steps() -> None:
+    good = _obstacle_window()
+    bad = 1 - good
+    assert xnor_similarity([good, good, good, good, bad], [good] * 5) == pytest.approx(0.8)
+    assert np.isnan(xnor_similarity([], []))
+    assert classify_collision(float("nan")) == ENCODER_COLLISION
+    with pytest.raises(ValueError):
+        xnor_similarity([good], [good, good])
+
+
+def test_cut_window_pads_outside_the_grid_as_occupied() -> None:
+    grid = np.zeros((16, 64, 64), np.uint8)
+    assert cut_window(grid, (6, 27, 27)).sum() == 0
+    corner = cut_window(grid, (-1, -5, -5))  # hangs over three faces of the grid
+    assert corner.shape == (3, 10, 10)
+    assert corner[0].all() and corner[:, :5].all() and corner[:, :, :5].all()
+    assert corner[1:, 5:, 5:].sum() == 0
+
+
+def test_window_similarity_decodes_each_latent_and_cuts_the_same_voxels(tmp_path: Path) -> None:
+    build_test_encoder(tmp_path / "e.onnx")
+    build_go_to_goal_agent(tmp_path / "a.onnx")
+    build_test_decoder(tmp_path / "d.onnx")
+    policy = load_models(tmp_path / "e.onnx", tmp_path / "a.onnx", tmp_path / "d.onnx")
+    assert policy.decoder is not None
+    z = np.random.default_rng(0).normal(size=50).astype(np.float32)
+    decoded = policy.decoder.decode(z)
+    corner = (6, 27, 27)
+    exact = (cut_window(decoded, corner) >= 0.5).astype(np.uint8)
+    window = ScanWindow(exact, z, corner)
+    assert window_similarity([window] * 5, policy.decoder) == 1.0
+    flipped = ScanWindow(1 - exact, z, corner)
+    assert window_similarity([flipped], policy.decoder) == 0.0
+
+
+def test_a_collision_in_flight_is_classified(tmp_path: Path) -> None:
+    # The go-to-goal agent ignores its latent and flies straight into the pillar (y = 3.5 m from the spawn).
+    build_test_encoder(tmp_path / "e.onnx")
+    build_go_to_goal_agent(tmp_path / "a.onnx", kp_1_s2=2.0, kd_1_s=1.0)
+    build_test_decoder(tmp_path / "d.onnx")
+    policy = load_models(tmp_path / "e.onnx", tmp_path / "a.onnx", tmp_path / "d.onnx")
+    assert policy.decoder is not None
+    engine = RolloutEngine(RolloutConfig(max_time_s=6.0))
+    spec = EpisodeSpec(make_world("pillar", 0), np.array([0.0, 0.0, 1.5]), np.array([0.0, 7.0, 1.5]), 3, 4)
+    rec = engine.fly(policy, spec, beta=0.0)
+    assert rec.outcome == "collision" and "pillar" in rec.collision_geoms
+    assert len(rec.windows) == 5
+    # At impact the pillar fills the front of the input neighbourhood (observed, not merely unknown).
+    assert all(w.occupancy.shape == (3, 10, 10) for w in rec.windows)
+    assert rec.windows[-1].occupancy[:, 7:, :].mean() > 0.3
+    sim = window_similarity(rec.windows, policy.decoder)
+    assert 0.0 <= sim <= 1.0
+    assert classify_collision(sim) in (AGENT_COLLISION, ENCODER_COLLISION)
+
+
+def test_harness_on_two_expert_episodes_writes_json_markdown_and_plots(tmp_path: Path) -> None:
+    build_test_encoder(tmp_path / "e.onnx")
+    build_test_decoder(tmp_path / "d.onnx")
+    config = EvalConfig(episodes_per_set=2, layouts_per_set=2, rollout=RolloutConfig(max_time_s=2.5))
+    out = tmp_path / "eval"
+    report = evaluate("expert", tmp_path / "e.onnx", out, decoder_path=tmp_path / "d.onnx", config=config)
+    saved = json.loads((out / "evaluation.json").read_text())
+    assert saved["outcomes"] == report["outcomes"]
+    assert set(saved["outcomes"]) == {"train", "test"}
+    for table in saved["outcomes"].values():
+        assert table["episodes"] == 2
+        assert sum(table["counts"].values()) == 2
+        assert sum(table["percent"].values()) == pytest.approx(100.0)
+        assert set(table["counts"]) == {"goal", "agent_collision", "encoder_collision", "timeout"}
+    # Train and test layouts come from disjoint seed ranges.
+    assert not set(saved["layout_seeds"]["train"]) & set(saved["layout_seeds"]["test"])
+    assert len(saved["episodes"]) == 4
+    # The four timing rows were all measured in this run.
+    for key in ("tsdf", "encoder", "agent", "expert_planning", "expert_tick"):
+        assert saved["timing"][key]["n"] > 0 and saved["timing"][key]["mean_ms"] > 0.0
+    md = (out / "evaluation.md").read_text()
+    assert "| Reached Goals | Agent-Caused Collisions | Encoder-Caused Collisions | Timeouts |" in md
+    assert "## Train layouts" in md and "## Test layouts" in md and "TSDF creation" in md
+    for s in ("train", "test"):
+        png = out / f"trajectories_{s}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"trajectories_{s}.png" in md
+
+
+def test_cli_evaluates_an_agent_without_a_decoder(tmp_path: Path) -> None:
+    build_test_encoder(tmp_path / "e.onnx")
+    build_go_to_goal_agent(tmp_path / "a.onnx")
+    out = tmp_path / "eval"
+    args = ["--policy", "agent", "--encoder", str(tmp_path / "e.onnx"), "--agent", str(tmp_path / "a.onnx")]
+    args += ["--out", str(out), "--episodes", "1", "--layouts", "1", "--sets", "test", "--max-time-s", "1.0"]
+    assert main(args) == 0
+    saved = json.loads((out / "evaluation.json").read_text())
+    assert saved["collisions_classified"] is False
+    assert set(saved["outcomes"]["test"]["counts"]) == {"goal", "collision", "timeout"}
+    assert "not classified" in (out / "evaluation.md").read_text()

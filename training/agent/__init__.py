@@ -1,0 +1,18 @@
+"""The agent of thesis 4.5.1 and its imitation learning (DAgger, thesis 4.4.5 and algorithm 5).
+
+* `training.agent.model`: the large (128-256-128) and small (256-128) tanh MLPs, their contract, ONNX export.
+* `training.agent.rollout`: closed-loop episodes flown by the onboard core in the in-process simulator.
+* `training.agent.dagger`: the DAgger run (aggregation, decaying beta, validation, checkpoints, resume) and
+  the ``latentpilot-train-dagger`` CLI (not imported here, so that ``python -m`` runs it cleanly).
+"""
+
+from training.agent.model import (
+    ARCHITECTURES,
+    AgentConfig,
+    AgentMLP,
+    ObservationScales,
+    agent_contract,
+    export_agent,
+)
+
+__all__ = ["ARCHITECTURES", "AgentConfig", "AgentMLP", "ObservationScales", "agent_contract", "export_agent"]

@@ -1,0 +1,629 @@
+"""DAgger (thesis algorithm 5, 4.4.5) for the agent of 4.5.1, with the 5.3.4 validation and 5.3.6 layouts.
+
+Each iteration i:
+
+1. the current student pi_i (the trained weights, exported to ``agent.onnx`` with its contract) flies
+   ``episodes_per_iteration`` episodes mixed with the expert: per control tick the executed action is the
+   expert's with probability ``beta_i = beta0 * beta_decay**i`` (thesis eq. 4.27; beta0 = 1 makes the first
+   iteration pure expert, as algorithm 5 starts), else the student's; one choice holds for ``mix_hold_s``
+   (0.5 s) so that the student's own drift is visited and labelled. Every episode is a *new* room layout
+   (train-split seeds, one per episode: thesis 5.3.6) with a spawn and goal drawn by the 4.5.2 rules;
+2. every visited state is labelled with the expert's command (invalid labels dropped) and the episode's
+   samples are aggregated into D (one shard file per iteration, so D is never rewritten);
+3. the student is trained on D: MSE between its tanh output and the normalised label
+   ``clip(a_expert / a_max, -1, 1)`` (warm-started from the previous weights);
+4. validation (thesis 5.3.4): the new student flies alone (beta = 0) on a fixed set of held-out validation
+   layouts (val-split seeds); the validation loss is the same BC loss on the states *it* visits, labelled by
+   the expert, and its closed-loop outcomes are recorded. The best iteration is chosen on validation only
+   (goal rate, then validation loss), never on test layouts;
+5. a checkpoint (weights, optimiser, history) is written atomically; ``resume`` continues after the latest.
+
+Rollouts run the onboard perception and policy code in-process (`training.agent.rollout`). Randomness is a
+pure function of (seed, iteration), so a resumed run draws what an uninterrupted one would have.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from onboard.contract import ModelContract, read_contract
+from onboard.policy import Policy, load_models
+from sim_bridge.worlds import make_world, seeds_for
+from training.agent.model import AgentConfig, AgentMLP, ObservationScales, agent_contract, export_agent
+from training.agent.rollout import EpisodeRecord, RolloutConfig, RolloutEngine, sample_episode
+
+FloatArray = npt.NDArray[np.float64]
+
+CHECKPOINT_DIR = "checkpoints"
+DATA_DIR = "data"
+AGENT_DIR = "agents"
+LATEST = "latest.json"
+BEST_AGENT = "agent.onnx"
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """A DAgger run.
+
+    Attributes:
+        iterations: DAgger iterations N.
+        episodes_per_iteration: rollouts per iteration (each on a new train layout).
+        val_layouts: held-out validation layouts (val-split seeds; fixed for the run).
+        val_episodes_per_layout: validation episodes per layout.
+        world_kind: layout family ("room": thesis 4.5.2).
+        beta0: beta of the first iteration (1: pure expert).
+        beta_decay: beta_i = beta0 * beta_decay**i.
+        architecture: "large" (128-256-128) or "small" (256-128).
+        a_max_m_s2: the action scale (the expert's acceleration bound).
+        epochs_per_iteration: passes over D after each aggregation.
+        batch_size: minibatch size.
+        learning_rate: Adam step size.
+        weight_decay: Adam weight decay.
+        max_episode_s: cap on each rollout (None: the 3 s/m timeout alone).
+        mix_hold_s: how long one expert-or-student choice holds in a rollout (see ``RolloutConfig``).
+        control_rate_hz: control rate of the rollouts and of the contract.
+        seed: the run's seed.
+        train_layout_offset: first train-split seed offset used for layouts.
+    """
+
+    iterations: int = 30
+    episodes_per_iteration: int = 20
+    val_layouts: int = 10
+    val_episodes_per_layout: int = 2
+    world_kind: str = "room"
+    beta0: float = 1.0
+    beta_decay: float = 0.7
+    architecture: str = "large"
+    a_max_m_s2: float = 3.0
+    epochs_per_iteration: int = 8
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    weight_decay: float = 0.0
+    max_episode_s: float | None = None
+    mix_hold_s: float = 0.5
+    control_rate_hz: float = 50.0
+    seed: int = 0
+    train_layout_offset: int = 0
+
+    def __post_init__(self) -> None:
+        """Validates."""
+        if self.iterations < 1 or self.episodes_per_iteration < 1:
+            raise ValueError("iterations and episodes_per_iteration must be >= 1")
+        if self.val_layouts < 0 or self.val_episodes_per_layout < 0:
+            raise ValueError("val_layouts and val_episodes_per_layout must be >= 0")
+        if not (0.0 <= self.beta0 <= 1.0 and 0.0 <= self.beta_decay <= 1.0):
+            raise ValueError("beta0 and beta_decay must be in [0, 1]")
+        if self.epochs_per_iteration < 1 or self.batch_size < 1 or not self.learning_rate > 0.0:
+            raise ValueError("epochs_per_iteration, batch_size and learning_rate must be positive")
+
+    def beta(self, iteration: int) -> float:
+        """beta_i of iteration i (0-based)."""
+        return self.beta0 * self.beta_decay**iteration
+
+
+PRESETS: dict[str, DaggerConfig] = {
+    # Tests and smoke runs: seconds on 2 cores.
+    "small": DaggerConfig(
+        iterations=2,
+        episodes_per_iteration=2,
+        val_layouts=1,
+        val_episodes_per_layout=1,
+        epochs_per_iteration=40,
+        batch_size=64,
+        max_episode_s=4.0,
+    ),
+    # The full recipe: 30 iterations x 20 room episodes (600 train layouts; ~260 labelled 50 Hz samples per
+    # episode measured, so ~0.15 M samples in D), 20 validation episodes per iteration on 10 held-out layouts.
+    # Measured rollout rate on the 2-core workstation: 150-220 samples/s (3-4x real time), so roughly 40 min
+    # for the whole recipe. ``latentpilot-train-dagger --encoder encoder.onnx --out runs/dagger --preset full``.
+    "full": DaggerConfig(),
+}
+
+
+@dataclass
+class IterationMetrics:
+    """What one iteration did (one row of the run's history)."""
+
+    iteration: int
+    beta: float
+    episodes: int
+    new_samples: int
+    dataset_samples: int
+    invalid_labels: int
+    expert_fraction: float
+    rollout_outcomes: dict[str, int]
+    rollout_wall_s: float
+    rollout_samples_per_s: float
+    train_loss_before: float
+    train_loss_after: float
+    train_wall_s: float
+    val_loss: float
+    val_episodes: int
+    val_outcomes: dict[str, int]
+    val_goal_rate: float
+    val_wall_s: float
+    agent_path: str
+
+
+@dataclass
+class DaggerResult:
+    """A finished (or resumed and finished) run."""
+
+    out_dir: Path
+    history: list[IterationMetrics]
+    best_iteration: int
+    best_agent_path: Path
+    resumed_from: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------------------------------- dataset
+
+
+@dataclass
+class Dataset:
+    """The aggregated dataset D: observations and normalised expert labels."""
+
+    observations: npt.NDArray[np.float32]
+    labels: npt.NDArray[np.float32]
+
+    @staticmethod
+    def empty(obs_size: int) -> Dataset:
+        """D = {} (algorithm 5, line 1)."""
+        return Dataset(np.zeros((0, obs_size), np.float32), np.zeros((0, 3), np.float32))
+
+    def __len__(self) -> int:
+        return int(self.observations.shape[0])
+
+    def extend(self, observations: npt.NDArray[np.float32], labels: npt.NDArray[np.float32]) -> None:
+        """D <- D u D_i."""
+        self.observations = np.concatenate([self.observations, observations.astype(np.float32)])
+        self.labels = np.concatenate([self.labels, labels.astype(np.float32)])
+
+
+def normalise_labels(accel_enu_m_s2: npt.ArrayLike, a_max_m_s2: float) -> npt.NDArray[np.float32]:
+    """The regression target in the network's output space: clip(a / a_max, -1, 1)."""
+    a = np.asarray(accel_enu_m_s2, dtype=np.float64).reshape(-1, 3)
+    return np.clip(a / a_max_m_s2, -1.0, 1.0).astype(np.float32)
+
+
+@contextlib.contextmanager
+def _single_thread() -> Iterator[None]:
+    """Runs torch on one thread: the MLP is tiny and, next to the simulator on 2 cores, intra-op threads
+    make each step ~50x slower (measured: 1.7 ms vs 128 ms per Adam step)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def bc_loss(model: AgentMLP, observations: npt.ArrayLike, labels: npt.ArrayLike, batch: int = 8192) -> float:
+    """Mean squared error of the model's tanh output against normalised labels (nan on no data)."""
+    obs = torch.as_tensor(np.asarray(observations, dtype=np.float32))
+    y = torch.as_tensor(np.asarray(labels, dtype=np.float32))
+    if obs.shape[0] == 0:
+        return math.nan
+    model.eval()
+    total = 0.0
+    with torch.no_grad(), _single_thread():
+        for i in range(0, obs.shape[0], batch):
+            total += float(torch.sum((model(obs[i : i + batch]) - y[i : i + batch]) ** 2))
+    return total / (obs.shape[0] * 3)
+
+
+def train_epochs(
+    model: AgentMLP,
+    optimizer: torch.optim.Optimizer,
+    data: Dataset,
+    epochs: int,
+    batch_size: int,
+    generator: torch.Generator,
+) -> None:
+    """Fits the student to D (algorithm 5, line 8): minibatch Adam on the BC loss."""
+    obs = torch.as_tensor(data.observations)
+    y = torch.as_tensor(data.labels)
+    n = obs.shape[0]
+    if n == 0:
+        return
+    model.train()
+    with _single_thread():
+        for _ in range(epochs):
+            order = torch.randperm(n, generator=generator)
+            for i in range(0, n, batch_size):
+                idx = order[i : i + batch_size]
+                optimizer.zero_grad(set_to_none=True)
+                loss = torch.mean((model(obs[idx]) - y[idx]) ** 2)
+                loss.backward()
+                optimizer.step()
+    model.eval()
+
+
+def _atomic_write_bytes(path: Path, write: Callable[[Any], None]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    _atomic_write_bytes(path, lambda h: h.write(text.encode()))
+
+
+def save_shard(path: Path, records: Sequence[EpisodeRecord], a_max_m_s2: float, obs_size: int) -> int:
+    """Writes one iteration's labelled samples (D_i) atomically; returns the sample count."""
+    obs = [r.observations for r in records]
+    labels = [normalise_labels(r.labels_accel_enu_m_s2, a_max_m_s2) for r in records]
+    episode = [np.full(len(r.observations), k, np.int32) for k, r in enumerate(records)]
+    arrays = {
+        "observations": np.concatenate(obs) if obs else np.zeros((0, obs_size), np.float32),
+        "labels": np.concatenate(labels) if labels else np.zeros((0, 3), np.float32),
+        "expert_executed": np.concatenate([r.expert_executed for r in records])
+        if records
+        else np.zeros(0, bool),
+        "episode": np.concatenate(episode) if episode else np.zeros(0, np.int32),
+    }
+    _atomic_write_bytes(path, lambda h: np.savez(h, **arrays))  # type: ignore[arg-type]
+    return int(arrays["observations"].shape[0])
+
+
+def load_shard(path: Path) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """Reads a shard's (observations, normalised labels)."""
+    with np.load(path) as z:
+        return z["observations"].astype(np.float32), z["labels"].astype(np.float32)
+
+
+# -------------------------------------------------------------------------------------------- the run
+
+
+def _outcomes(records: Sequence[EpisodeRecord]) -> dict[str, int]:
+    out = {"goal": 0, "collision": 0, "timeout": 0}
+    for r in records:
+        out[r.outcome] = out.get(r.outcome, 0) + 1
+    return out
+
+
+class DaggerTrainer:
+    """Runs (or resumes) a DAgger run into an output directory.
+
+    Layout of ``out_dir``: ``checkpoints/iter_NNN.pt`` (one per iteration), ``data/iter_NNN.npz`` (D_i),
+    ``agents/iter_NNN.onnx`` (the student after iteration NNN, with its contract), ``latest.json``,
+    ``history.json`` and ``agent.onnx`` (the best iteration by validation).
+
+    Args:
+        config: the run.
+        encoder_path: the encoder.onnx the agent is trained with (its contract fixes the perception and the
+            latent size; it is recorded in the agent's contract).
+        out_dir: output directory.
+        rollout: episode rules (the cap ``config.max_episode_s`` and the rate are applied on top).
+        log: progress sink (one line per event).
+    """
+
+    def __init__(
+        self,
+        config: DaggerConfig,
+        encoder_path: str | os.PathLike[str],
+        out_dir: str | os.PathLike[str],
+        rollout: RolloutConfig | None = None,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.encoder_path = Path(encoder_path)
+        self.out_dir = Path(out_dir)
+        self.log = log or (lambda msg: None)
+        base = rollout or RolloutConfig()
+        self.rollout_config = dataclasses.replace(
+            base,
+            max_time_s=config.max_episode_s,
+            control_rate_hz=config.control_rate_hz,
+            mix_hold_s=config.mix_hold_s,
+        )
+        self.encoder_contract: ModelContract = read_contract(self.encoder_path)
+        self.agent_config = AgentConfig(
+            architecture=config.architecture,
+            latent_size=self.encoder_contract.latent_size,
+            a_max_m_s2=config.a_max_m_s2,
+            scales=ObservationScales(),
+        )
+        torch.manual_seed(config.seed)
+        self.model = AgentMLP(self.agent_config)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+        )
+        self.engine = RolloutEngine(self.rollout_config)
+        self.history: list[IterationMetrics] = []
+        self.dataset = Dataset.empty(self.agent_config.observation_size)
+        self.best: tuple[float, float, int] | None = None  # (goal rate, -val loss, iteration)
+
+    # --------------------------------------------------------------------------------------- helpers
+
+    def contract(self, metrics: dict[str, float] | None = None) -> ModelContract:
+        """The contract exported with every student (one observation layout for training and flight)."""
+        cfg = self.config
+        return agent_contract(
+            self.encoder_contract,
+            self.agent_config,
+            control_rate_hz=cfg.control_rate_hz,
+            training={
+                "method": "DAgger (thesis algorithm 5), BC loss MSE on a / a_max",
+                "world_kind": cfg.world_kind,
+                "train_layouts": f"train split, offsets {cfg.train_layout_offset}.."
+                f"{cfg.train_layout_offset + cfg.iterations * cfg.episodes_per_iteration - 1}",
+                "val_layouts": f"val split, first {cfg.val_layouts}",
+                "encoder": self.encoder_path.name,
+                "encoder_revision": self.encoder_contract.code_revision,
+                "dagger": {k: v for k, v in asdict(cfg).items()},
+                "dataset_samples": len(self.dataset),
+            },
+            metrics=metrics,
+            revision=_revision(),
+        )
+
+    def _export(self, path: Path, metrics: dict[str, float] | None = None) -> Policy:
+        # A contract holds finite numbers only; a metric with no data (no validation layouts) is left out.
+        finite = {k: v for k, v in (metrics or {}).items() if math.isfinite(v)}
+        export_agent(self.model, path, self.contract(finite))
+        return load_models(self.encoder_path, path)
+
+    def _train_specs(self, iteration: int) -> list[Any]:
+        cfg = self.config
+        rng = np.random.default_rng([cfg.seed, iteration, 0])
+        first = cfg.train_layout_offset + iteration * cfg.episodes_per_iteration
+        specs = []
+        for seed in seeds_for("train", cfg.episodes_per_iteration, offset=first):
+            specs.append(sample_episode(make_world(cfg.world_kind, seed), rng))
+        return specs
+
+    def _val_specs(self) -> list[Any]:
+        cfg = self.config
+        rng = np.random.default_rng([cfg.seed, 1_000_003])
+        specs = []
+        for seed in seeds_for("val", cfg.val_layouts):
+            world = make_world(cfg.world_kind, seed)
+            specs += [sample_episode(world, rng) for _ in range(cfg.val_episodes_per_layout)]
+        return specs
+
+    def _checkpoint(self, iteration: int) -> Path:
+        path = self.out_dir / CHECKPOINT_DIR / f"iter_{iteration:03d}.pt"
+        state = {
+            "iteration": iteration,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "agent_config": self.agent_config.to_dict(),
+            "dagger_config": asdict(self.config),
+            "history": [asdict(h) for h in self.history],
+            "best": self.best,
+            "encoder": str(self.encoder_path),
+        }
+        _atomic_write_bytes(path, lambda h: torch.save(state, h))
+        _atomic_write_text(
+            self.out_dir / LATEST, json.dumps({"iteration": iteration, "checkpoint": str(path.name)}) + "\n"
+        )
+        _atomic_write_text(
+            self.out_dir / "history.json", json.dumps([asdict(h) for h in self.history], indent=2) + "\n"
+        )
+        return path
+
+    def _resume(self) -> int | None:
+        latest = self.out_dir / LATEST
+        if not latest.is_file():
+            return None
+        info = json.loads(latest.read_text())
+        path = self.out_dir / CHECKPOINT_DIR / info["checkpoint"]
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        saved = AgentConfig.from_dict(state["agent_config"])
+        if saved != self.agent_config:
+            raise ValueError(f"{path}: checkpoint agent {saved} differs from this run's {self.agent_config}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.history = [IterationMetrics(**h) for h in state["history"]]
+        best = state["best"]
+        self.best = None if best is None else (float(best[0]), float(best[1]), int(best[2]))
+        done = int(state["iteration"])
+        for i in range(done + 1):
+            obs, labels = load_shard(self.out_dir / DATA_DIR / f"iter_{i:03d}.npz")
+            self.dataset.extend(obs, labels)
+        self.log(f"resumed after iteration {done}: {len(self.dataset)} samples in D")
+        return done
+
+    # ------------------------------------------------------------------------------------------ run
+
+    def run(self, resume: bool = True) -> DaggerResult:
+        """Runs the remaining iterations; returns the history and the best agent.
+
+        Args:
+            resume: continue after the latest checkpoint in ``out_dir`` if there is one.
+        """
+        cfg = self.config
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        done = self._resume() if resume else None
+        start = 0 if done is None else done + 1
+        val_specs = self._val_specs()
+        a_max = cfg.a_max_m_s2
+        obs_size = self.agent_config.observation_size
+        for i in range(start, cfg.iterations):
+            beta = cfg.beta(i)
+            # pi_i: the current weights, flown through the exported ONNX by the onboard core.
+            policy = self._export(self.out_dir / AGENT_DIR / f"rollout_{i:03d}.onnx")
+            t0 = time.perf_counter()
+            records = [self.engine.fly(policy, spec, beta) for spec in self._train_specs(i)]
+            rollout_s = time.perf_counter() - t0
+            new = save_shard(self.out_dir / DATA_DIR / f"iter_{i:03d}.npz", records, a_max, obs_size)
+            obs, labels = load_shard(self.out_dir / DATA_DIR / f"iter_{i:03d}.npz")
+            self.dataset.extend(obs, labels)
+            executed = np.concatenate([r.expert_executed for r in records])
+            t1 = time.perf_counter()
+            before = bc_loss(self.model, self.dataset.observations, self.dataset.labels)
+            gen = torch.Generator().manual_seed(cfg.seed * 100_003 + i)
+            train_epochs(
+                self.model, self.optimizer, self.dataset, cfg.epochs_per_iteration, cfg.batch_size, gen
+            )
+            after = bc_loss(self.model, self.dataset.observations, self.dataset.labels)
+            train_s = time.perf_counter() - t1
+            # pi_{i+1} on held-out layouts, alone (beta = 0): the validation loss of thesis 5.3.4.
+            agent_path = self.out_dir / AGENT_DIR / f"iter_{i:03d}.onnx"
+            policy = self._export(agent_path, {"train_bc_loss": after})
+            t2 = time.perf_counter()
+            val_records = [self.engine.fly(policy, spec, 0.0) for spec in val_specs]
+            val_s = time.perf_counter() - t2
+            val_obs = [r.observations for r in val_records]
+            val_loss = (
+                bc_loss(
+                    self.model,
+                    np.concatenate(val_obs),
+                    np.concatenate([normalise_labels(r.labels_accel_enu_m_s2, a_max) for r in val_records]),
+                )
+                if val_records
+                else math.nan
+            )
+            val_outcomes = _outcomes(val_records)
+            goal_rate = val_outcomes["goal"] / len(val_records) if val_records else math.nan
+            metrics = IterationMetrics(
+                iteration=i,
+                beta=beta,
+                episodes=len(records),
+                new_samples=new,
+                dataset_samples=len(self.dataset),
+                invalid_labels=sum(r.invalid_labels for r in records),
+                expert_fraction=float(executed.mean()) if executed.size else math.nan,
+                rollout_outcomes=_outcomes(records),
+                rollout_wall_s=rollout_s,
+                rollout_samples_per_s=new / rollout_s if rollout_s > 0 else math.nan,
+                train_loss_before=before,
+                train_loss_after=after,
+                train_wall_s=train_s,
+                val_loss=val_loss,
+                val_episodes=len(val_records),
+                val_outcomes=val_outcomes,
+                val_goal_rate=goal_rate,
+                val_wall_s=val_s,
+                agent_path=str(agent_path.relative_to(self.out_dir)),
+            )
+            self.history.append(metrics)
+            score = (
+                -1.0 if math.isnan(goal_rate) else goal_rate,
+                -math.inf if math.isnan(val_loss) else -val_loss,
+                i,
+            )
+            if self.best is None or score[:2] > self.best[:2]:
+                self.best = score
+                # The shipped candidate carries its validation metrics in its contract.
+                self._export(
+                    self.out_dir / BEST_AGENT,
+                    {"train_bc_loss": after, "val_bc_loss": val_loss, "val_goal_rate": goal_rate},
+                )
+            self._checkpoint(i)
+            self.log(
+                f"iter {i}: beta {beta:.3f}, +{new} samples ({metrics.rollout_samples_per_s:.0f}/s), "
+                f"D {len(self.dataset)}, BC loss {before:.4f} -> {after:.4f}, val loss {val_loss:.4f}, "
+                f"val goal {val_outcomes['goal']}/{len(val_records)}"
+            )
+        if self.best is None:
+            raise RuntimeError("no iteration ran (the run was already complete and has no best record)")
+        best_it = self.best[2]
+        return DaggerResult(self.out_dir, self.history, best_it, self.out_dir / BEST_AGENT, resumed_from=done)
+
+
+def _revision() -> str:
+    # Imported lazily: it shells out to git, and only matters when a model is written.
+    from training.cvae.export import code_revision
+
+    return code_revision()
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI: ``latentpilot-train-dagger --encoder encoder.onnx --out runs/dagger [--preset small|full]``.
+
+    Without ``--encoder``, ``--test-encoder`` trains against the analytic test encoder of
+    ``onboard.testing_models`` (smoke runs; the agent is then only useful with that encoder).
+    """
+    parser = argparse.ArgumentParser(description="DAgger training of the agent (thesis algorithm 5)")
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--encoder", type=Path, help="encoder.onnx with its contract")
+    src.add_argument("--test-encoder", action="store_true", help="use the analytic test encoder")
+    parser.add_argument("--out", type=Path, required=True, help="run directory (resumed if it has a run)")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    parser.add_argument("--iterations", type=int)
+    parser.add_argument("--episodes", type=int, help="episodes per iteration")
+    parser.add_argument("--val-layouts", type=int)
+    parser.add_argument("--architecture", choices=["large", "small"])
+    parser.add_argument("--epochs", type=int, help="epochs per iteration")
+    parser.add_argument("--beta-decay", type=float)
+    parser.add_argument("--max-episode-s", type=float)
+    parser.add_argument("--mix-hold-s", type=float, help="how long one expert/student choice holds")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
+    args = parser.parse_args(argv)
+    overrides: dict[str, Any] = {
+        k: v
+        for k, v in {
+            "iterations": args.iterations,
+            "episodes_per_iteration": args.episodes,
+            "val_layouts": args.val_layouts,
+            "architecture": args.architecture,
+            "epochs_per_iteration": args.epochs,
+            "beta_decay": args.beta_decay,
+            "max_episode_s": args.max_episode_s,
+            "mix_hold_s": args.mix_hold_s,
+            "seed": args.seed,
+        }.items()
+        if v is not None
+    }
+    config = dataclasses.replace(PRESETS[args.preset], **overrides)
+    out: Path = args.out
+    if args.no_resume and out.exists():
+        for sub in (CHECKPOINT_DIR, DATA_DIR, AGENT_DIR):
+            shutil.rmtree(out / sub, ignore_errors=True)
+        (out / LATEST).unlink(missing_ok=True)
+    encoder = args.encoder
+    if args.test_encoder:
+        from onboard.testing_models import build_test_encoder
+
+        out.mkdir(parents=True, exist_ok=True)
+        encoder = out / "test_encoder.onnx"
+        build_test_encoder(encoder)
+    t0 = time.perf_counter()
+    trainer = DaggerTrainer(config, encoder, out, log=lambda m: print(m, flush=True))
+    result = trainer.run(resume=not args.no_resume)
+    summary = {
+        "best_iteration": result.best_iteration,
+        "best_agent": str(result.best_agent_path),
+        "iterations": len(result.history),
+        "dataset_samples": result.history[-1].dataset_samples if result.history else 0,
+        "wall_s": time.perf_counter() - t0,
+    }
+    json.dump(summary, sys.stdout, indent=2)
+    sys.stdout.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

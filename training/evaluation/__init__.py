@@ -1,0 +1,25 @@
+"""Evaluation of the expert and the agents (thesis 4.5.4, 4.7).
+
+* `training.evaluation.collisions`: the XNOR neighbourhood rule telling encoder- from agent-caused collisions.
+* `training.evaluation.harness`: N episodes per layout set, outcome tables in the thesis format, timings side
+  by side, trajectory plots; the ``latentpilot-evaluate`` CLI (not imported here, so ``python -m`` runs it
+  cleanly).
+"""
+
+from training.evaluation.collisions import (
+    AGENT_COLLISION,
+    ENCODER_COLLISION,
+    SIMILARITY_THRESHOLD,
+    classify_collision,
+    window_similarity,
+    xnor_similarity,
+)
+
+__all__ = [
+    "AGENT_COLLISION",
+    "ENCODER_COLLISION",
+    "SIMILARITY_THRESHOLD",
+    "classify_collision",
+    "window_similarity",
+    "xnor_similarity",
+]

@@ -1,0 +1,526 @@
+"""The evaluation harness (thesis 4.5.4, 4.7): outcomes per layout set, timings side by side, plots.
+
+For a policy (the privileged expert, or an ``agent.onnx`` with its ``encoder.onnx``), the harness flies N
+episodes on each layout set (``train`` and ``test`` layouts, disjoint seed ranges; ``val`` on request) with
+the in-process rollout engine, which runs the onboard core (TSDF, encoder, agent, accel -> attitude) exactly as
+it flies. Each episode ends as
+
+* ``goal``: within 1 m of the goal (thesis 4.5.4);
+* ``timeout``: 3 s per metre of spawn-goal distance elapsed (or the ``max_time_s`` cap);
+* ``agent_collision`` / ``encoder_collision``: a collision, classified with the thesis rule
+  (`training.evaluation.collisions`: XNOR similarity of the 10 x 10 x 3 neighbourhood over the last 5 scans,
+  85 % threshold) when a ``decoder.onnx`` is given; ``collision`` (unclassified) without one.
+
+When the expert flies there is no latent in its loop; a decoder still measures how well the encoder *would*
+have represented its collisions, and the report says so.
+
+Timing (thesis tables 4.2 and 4.3), measured in the same run on the same machine: the TSDF update and the
+encoder per scan, the agent per tick (observation + ONNX + accel -> attitude), and the expert, which runs
+alongside every episode (it labels and, for the expert policy, flies): fresh RRG plans, and its per-tick cost
+(tracking plus planning when due). With the expert policy and no agent given, the agent row times an untrained
+large MLP (architecture cost only).
+
+Outputs in ``out_dir``: ``evaluation.json``, ``evaluation.md`` (tables in the format of thesis tables
+4.4-4.11, plus the timing table) and ``trajectories_<set>.png`` (top view of each layout with its obstacles,
+paths coloured by outcome).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from onboard.contract import read_contract
+from onboard.policy import Policy, load_models
+from sim_bridge.worlds import Box, Cylinder, Sphere, World, make_world, seeds_for
+from training.agent.rollout import EpisodeRecord, RolloutConfig, RolloutEngine, sample_episode
+from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
+
+OUTCOMES: tuple[str, ...] = ("goal", "agent_collision", "encoder_collision", "timeout", "collision")
+"""Outcome classes; "collision" (unclassified) appears only when no decoder was given."""
+OUTCOME_TITLES: dict[str, str] = {
+    "goal": "Reached Goals",
+    "agent_collision": "Agent-Caused Collisions",
+    "encoder_collision": "Encoder-Caused Collisions",
+    "timeout": "Timeouts",
+    "collision": "Collisions (unclassified)",
+}
+OUTCOME_COLOURS: dict[str, str] = {
+    "goal": "tab:green",
+    "agent_collision": "tab:red",
+    "encoder_collision": "tab:purple",
+    "timeout": "tab:orange",
+    "collision": "tab:red",
+}
+SPLIT_INDEX = {"train": 0, "val": 1, "test": 2}
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """An evaluation run.
+
+    Attributes:
+        episodes_per_set: N, episodes on each layout set (thesis: 400).
+        layouts_per_set: distinct layouts per set (episodes cycle over them).
+        sets: layout sets, by seed split ("train", "val", "test").
+        world_kind: layout family.
+        layout_offset: offset of the first layout seed in each split's range.
+        seed: seeds spawns, goals and the simulator (a pure function of it).
+        rollout: episode rules (rate, goal radius, timeout, optional cap).
+        similarity_threshold: thesis 4.5.4 threshold (85 %).
+        max_plot_layouts: layouts drawn per set (one panel each).
+    """
+
+    episodes_per_set: int = 400
+    layouts_per_set: int = 20
+    sets: tuple[str, ...] = ("train", "test")
+    world_kind: str = "room"
+    layout_offset: int = 0
+    seed: int = 0
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    similarity_threshold: float = SIMILARITY_THRESHOLD
+    max_plot_layouts: int = 12
+
+    def __post_init__(self) -> None:
+        """Validates."""
+        if self.episodes_per_set < 1 or self.layouts_per_set < 1:
+            raise ValueError("episodes_per_set and layouts_per_set must be >= 1")
+        unknown = [s for s in self.sets if s not in SPLIT_INDEX]
+        if unknown or len(set(self.sets)) != len(self.sets):
+            raise ValueError(f"sets must be distinct names of {sorted(SPLIT_INDEX)}, got {self.sets}")
+
+
+@dataclass
+class EpisodeResult:
+    """One evaluated episode (what the JSON keeps)."""
+
+    set: str
+    layout_seed: int
+    spawn_enu_m: list[float]
+    goal_enu_m: list[float]
+    outcome: str
+    raw_outcome: str
+    time_s: float
+    timeout_s: float
+    distance_m: float
+    final_goal_distance_m: float
+    similarity: float | None
+    collision_geoms: list[str]
+    path_length_m: float
+    positions_enu_m: list[list[float]]
+
+
+def timing_stats(times_s: Sequence[float]) -> dict[str, float]:
+    """mean, std, p99 and max in milliseconds, and the count."""
+    if not times_s:
+        return {"n": 0, "mean_ms": math.nan, "std_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
+    t = 1e3 * np.asarray(times_s, dtype=np.float64)
+    return {
+        "n": int(t.size),
+        "mean_ms": float(t.mean()),
+        "std_ms": float(t.std()),
+        "p99_ms": float(np.percentile(t, 99)),
+        "max_ms": float(t.max()),
+    }
+
+
+def outcome_table(results: Sequence[EpisodeResult], classified: bool) -> dict[str, Any]:
+    """Counts and percentages per outcome (percentages sum to 100)."""
+    names = [o for o in OUTCOMES if o != "collision"] if classified else ["goal", "collision", "timeout"]
+    counts = {o: sum(r.outcome == o for r in results) for o in names}
+    n = len(results)
+    return {
+        "episodes": n,
+        "counts": counts,
+        "percent": {o: 100.0 * c / n if n else math.nan for o, c in counts.items()},
+    }
+
+
+def _placeholder_agent(encoder_path: Path, directory: Path) -> Path:
+    # The expert needs no agent, but the core is built around one and the timing table has an agent row:
+    # an untrained large MLP with the encoder's contract times the architecture.
+    from training.agent.model import AgentConfig, AgentMLP, agent_contract, export_agent
+
+    contract = read_contract(encoder_path)
+    cfg = AgentConfig(latent_size=contract.latent_size)
+    path = directory / "untrained_agent.onnx"
+    export_agent(
+        AgentMLP(cfg),
+        path,
+        agent_contract(contract, cfg, training={"kind": "untrained, timing placeholder for the expert run"}),
+    )
+    return path
+
+
+def _classify(
+    record: EpisodeRecord, policy: Policy, threshold: float, size_xyz: tuple[int, int, int]
+) -> tuple[str, float | None]:
+    if record.outcome != "collision":
+        return record.outcome, None
+    if policy.decoder is None:
+        return "collision", None
+    similarity = window_similarity(record.windows, policy.decoder, size_xyz)
+    return classify_collision(similarity, threshold), similarity
+
+
+def evaluate(
+    policy_kind: Literal["expert", "agent"],
+    encoder_path: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    agent_path: str | os.PathLike[str] | None = None,
+    decoder_path: str | os.PathLike[str] | None = None,
+    config: EvalConfig | None = None,
+    label: str | None = None,
+    log: Any = None,
+) -> dict[str, Any]:
+    """Flies the episodes, classifies them, and writes the JSON, the Markdown report and the plots.
+
+    Args:
+        policy_kind: "expert" (the privileged planner flies) or "agent" (the agent flies alone).
+        encoder_path: encoder.onnx (the TSDF and encoder run in every episode).
+        out_dir: output directory.
+        agent_path: agent.onnx (required for "agent").
+        decoder_path: decoder.onnx, for the collision classification.
+        config: the run.
+        label: name of the policy in the report.
+        log: optional callable taking one progress line.
+
+    Returns:
+        The report (what ``evaluation.json`` holds).
+
+    Raises:
+        ValueError: an agent evaluation without an agent.
+    """
+    cfg = config or EvalConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    say = log or (lambda msg: None)
+    if policy_kind not in ("expert", "agent"):
+        raise ValueError(f"policy_kind must be 'expert' or 'agent', got {policy_kind!r}")
+    if policy_kind == "agent" and agent_path is None:
+        raise ValueError("an agent evaluation needs agent_path")
+    encoder = Path(encoder_path)
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        agent = Path(agent_path) if agent_path is not None else _placeholder_agent(encoder, Path(tmp))
+        policy = load_models(encoder, agent, decoder_path)
+    beta = 1.0 if policy_kind == "expert" else 0.0
+    engine = RolloutEngine(cfg.rollout)
+    size = cfg.rollout.neighbourhood_xyz
+    classified = policy.decoder is not None
+    results: list[EpisodeResult] = []
+    worlds: dict[tuple[str, int], World] = {}
+    timings: dict[str, list[float]] = {
+        "tsdf": [],
+        "encoder": [],
+        "agent": [],
+        "planning": [],
+        "expert_tick": [],
+    }
+    for split in cfg.sets:
+        layout_seeds = list(seeds_for(split, cfg.layouts_per_set, offset=cfg.layout_offset))
+        for e in range(cfg.episodes_per_set):
+            seed = layout_seeds[e % len(layout_seeds)]
+            world = worlds.get((split, seed)) or make_world(cfg.world_kind, seed)
+            worlds[(split, seed)] = world
+            spec = sample_episode(world, np.random.default_rng([cfg.seed, SPLIT_INDEX[split], e]))
+            record = engine.fly(policy, spec, beta)
+            outcome, similarity = _classify(record, policy, cfg.similarity_threshold, size)
+            timings["tsdf"] += record.tsdf_s
+            timings["encoder"] += record.encode_s
+            timings["agent"] += record.agent_s
+            timings["planning"] += record.planning_s
+            timings["expert_tick"] += record.expert_tick_s
+            pos = record.positions_enu_m
+            results.append(
+                EpisodeResult(
+                    set=split,
+                    layout_seed=seed,
+                    spawn_enu_m=[float(v) for v in spec.spawn_enu_m],
+                    goal_enu_m=[float(v) for v in spec.goal_enu_m],
+                    outcome=outcome,
+                    raw_outcome=record.outcome,
+                    time_s=record.time_s,
+                    timeout_s=record.timeout_s,
+                    distance_m=record.distance_m,
+                    final_goal_distance_m=record.final_goal_distance_m,
+                    similarity=similarity,
+                    collision_geoms=record.collision_geoms,
+                    path_length_m=float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
+                    if len(pos)
+                    else 0.0,
+                    # Every 5th tick (10 Hz) is plenty for a plot and keeps the JSON small.
+                    positions_enu_m=[[round(float(c), 3) for c in p] for p in pos[::5]],
+                )
+            )
+            say(
+                f"{split} {e + 1}/{cfg.episodes_per_set}: layout {seed} -> {outcome} in {record.time_s:.1f} s"
+            )
+    wall_s = time.perf_counter() - t_start
+    agent_contract = policy.agent_contract
+    report: dict[str, Any] = {
+        "label": label or (policy_kind if agent_path is None else Path(agent).name),
+        "policy_kind": policy_kind,
+        "models": {
+            "encoder": str(encoder),
+            "encoder_revision": policy.encoder_contract.code_revision,
+            "agent": None if agent_path is None else str(agent_path),
+            "agent_revision": agent_contract.code_revision if agent_path is not None else None,
+            "agent_metrics": dict(agent_contract.metrics) if agent_path is not None else {},
+            "decoder": None if decoder_path is None else str(decoder_path),
+        },
+        "collisions_classified": classified,
+        "config": {
+            "episodes_per_set": cfg.episodes_per_set,
+            "layouts_per_set": cfg.layouts_per_set,
+            "sets": list(cfg.sets),
+            "world_kind": cfg.world_kind,
+            "layout_offset": cfg.layout_offset,
+            "seed": cfg.seed,
+            "similarity_threshold": cfg.similarity_threshold,
+            "rollout": {k: v for k, v in asdict(cfg.rollout).items() if k != "expert"},
+        },
+        "layout_seeds": {
+            s: list(seeds_for(s, cfg.layouts_per_set, offset=cfg.layout_offset)) for s in cfg.sets
+        },
+        "outcomes": {s: outcome_table([r for r in results if r.set == s], classified) for s in cfg.sets},
+        "timing": {
+            "tsdf": timing_stats(timings["tsdf"]),
+            "encoder": timing_stats(timings["encoder"]),
+            "agent": timing_stats(timings["agent"]),
+            "expert_planning": timing_stats(timings["planning"]),
+            "expert_tick": timing_stats(timings["expert_tick"]),
+        },
+        "wall_s": wall_s,
+        "episodes": [asdict(r) for r in results],
+    }
+    plots = {}
+    for s in cfg.sets:
+        path = out / f"trajectories_{s}.png"
+        plot_trajectories(
+            [r for r in results if r.set == s], worlds, s, path, cfg.max_plot_layouts, title=report["label"]
+        )
+        plots[s] = path.name
+    report["plots"] = plots
+    (out / "evaluation.json").write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
+    (out / "evaluation.md").write_text(markdown_report(report))
+    return report
+
+
+# ------------------------------------------------------------------------------------------- report
+
+
+def _pct(v: float) -> str:
+    return "-" if math.isnan(v) else f"{round(v):d} %"
+
+
+def _ms(v: float) -> str:
+    return "-" if math.isnan(v) else f"{v:.2f}"
+
+
+def markdown_report(report: dict[str, Any]) -> str:
+    """The report in the format of thesis tables 4.4-4.11 (one per layout set) and 4.2/4.3 (timing)."""
+    lines = [f"# Evaluation: {report['label']}", ""]
+    cfg = report["config"]
+    models = report["models"]
+    flier = (
+        "the privileged expert (RRG, committed)" if report["policy_kind"] == "expert" else "the agent alone"
+    )
+    lines += [
+        f"Flown by {flier}; {cfg['episodes_per_set']} episodes per layout set over {cfg['layouts_per_set']} "
+        f"`{cfg['world_kind']}` layouts each, seed {cfg['seed']}. Goal radius {cfg['rollout']['goal_radius_m']} m, "
+        f"timeout {cfg['rollout']['timeout_s_per_m']} s per metre"
+        + (f" (capped at {cfg['rollout']['max_time_s']} s)" if cfg["rollout"]["max_time_s"] else "")
+        + f", control at {cfg['rollout']['control_rate_hz']:g} Hz.",
+        "",
+        f"Models: encoder `{models['encoder']}` (revision {models['encoder_revision']})"
+        + (f", agent `{models['agent']}` (revision {models['agent_revision']})" if models["agent"] else "")
+        + (f", decoder `{models['decoder']}`" if models["decoder"] else "")
+        + ".",
+        "",
+    ]
+    if report["collisions_classified"]:
+        lines += [
+            "Collisions are classified with the thesis 4.5.4 rule: XNOR similarity of the 10 x 10 x 3 voxel "
+            "neighbourhood of the encoder's input and of the decoded latent over the last 5 scans; below "
+            f"{100 * cfg['similarity_threshold']:.0f} % the collision is encoder-caused."
+            + (
+                " The expert flies on the true geometry, so for it the split only says how well the encoder "
+                "would have represented the obstacle it hit."
+                if report["policy_kind"] == "expert"
+                else ""
+            ),
+            "",
+        ]
+    else:
+        lines += ["No decoder was given: collisions are not classified.", ""]
+    for s, table in report["outcomes"].items():
+        seeds = report["layout_seeds"][s]
+        lines += [
+            f"## {s.capitalize()} layouts",
+            "",
+            f"{table['episodes']} episodes, layout seeds {seeds[0]}..{seeds[-1]} ({s} split).",
+            "",
+        ]
+        names = list(table["counts"])
+        lines.append("| " + " | ".join(OUTCOME_TITLES[o] for o in names) + " |")
+        lines.append("|" + "---|" * len(names))
+        lines.append("| " + " | ".join(str(table["counts"][o]) for o in names) + " |")
+        lines.append("| " + " | ".join(_pct(table["percent"][o]) for o in names) + " |")
+        lines.append("")
+    t = report["timing"]
+    lines += [
+        "## Timing",
+        "",
+        "Measured side by side in this run, on this machine (wall clock per call).",
+        "",
+        "| Process | mean [ms] | std [ms] | p99 [ms] | calls |",
+        "|---|---|---|---|---|",
+    ]
+    rows = [
+        ("TSDF creation (per scan)", "tsdf"),
+        ("Encoder (per scan)", "encoder"),
+        ("Agent (per tick, incl. accel -> attitude)", "agent"),
+        ("Expert path planning (fresh RRG plans)", "expert_planning"),
+        ("Expert planning and control (per tick)", "expert_tick"),
+    ]
+    for title, key in rows:
+        s = t[key]
+        lines.append(
+            f"| {title} | {_ms(s['mean_ms'])} | {_ms(s['std_ms'])} | {_ms(s['p99_ms'])} | {s['n']} |"
+        )
+    if report["policy_kind"] == "expert" and report["models"]["agent"] is None:
+        lines += ["", "The agent row times an untrained large (128-256-128) MLP: the architecture's cost."]
+    lines += ["", "## Trajectories", ""]
+    for s, png in report.get("plots", {}).items():
+        lines += [f"![{s} layouts]({png})", ""]
+    lines += [f"Wall time of the evaluation: {report['wall_s']:.1f} s.", ""]
+    return "\n".join(lines)
+
+
+def _draw_world(ax: Any, world: World) -> None:
+    import matplotlib.patches as mpatches
+
+    for solid in (*world.walls, *world.obstacles):
+        if isinstance(solid, Box):
+            corners = np.asarray(solid.footprint_corners_enu_m())[:, :2]
+            ax.add_patch(mpatches.Polygon(corners, closed=True, color="0.35"))
+        elif isinstance(solid, Cylinder | Sphere):
+            c = solid.center_enu_m
+            ax.add_patch(mpatches.Circle((c[0], c[1]), solid.radius_m, color="0.35"))
+    lo, hi = world.interior_min_enu_m, world.interior_max_enu_m
+    ax.set_xlim(lo[0] - 0.5, hi[0] + 0.5)
+    ax.set_ylim(lo[1] - 0.5, hi[1] + 0.5)
+    ax.set_aspect("equal")
+
+
+def plot_trajectories(
+    results: Sequence[EpisodeResult],
+    worlds: dict[tuple[str, int], World],
+    split: str,
+    path: str | os.PathLike[str],
+    max_layouts: int = 12,
+    title: str = "",
+) -> Path:
+    """Top view of each layout (obstacles grey) with its episodes' paths coloured by outcome."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    seeds = list(dict.fromkeys(r.layout_seed for r in results))[:max_layouts]
+    n = max(len(seeds), 1)
+    cols = min(n, 6)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.2 * cols + 0.5, 5.0 * rows), squeeze=False)
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    for ax, seed in zip(axes.ravel(), seeds, strict=False):
+        _draw_world(ax, worlds[(split, seed)])
+        for r in (r for r in results if r.layout_seed == seed):
+            p = np.asarray(r.positions_enu_m).reshape(-1, 3)
+            colour = OUTCOME_COLOURS[r.outcome]
+            ax.plot(p[:, 0], p[:, 1], color=colour, lw=1.2)
+            ax.plot(*r.spawn_enu_m[:2], "o", color=colour, ms=3)
+            ax.plot(*r.goal_enu_m[:2], "*", color=colour, ms=7)
+            if r.outcome != "goal" and r.outcome != "timeout" and len(p):
+                ax.plot(p[-1, 0], p[-1, 1], "x", color="k", ms=5)
+        ax.set_title(f"seed {seed}", fontsize=8)
+        ax.tick_params(labelsize=6)
+    present = list(dict.fromkeys(r.outcome for r in results))
+    handles = [Line2D([], [], color=OUTCOME_COLOURS[o], label=OUTCOME_TITLES[o]) for o in present]
+    if handles:
+        fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
+    fig.suptitle(f"{title}: {split} layouts (o spawn, * goal, x collision)", fontsize=9)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.97))
+    out = Path(path)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI: ``latentpilot-evaluate --policy agent --encoder E --agent A [--decoder D] --out DIR``."""
+    parser = argparse.ArgumentParser(description="Evaluate a policy on train and test layouts (thesis 4.5.4)")
+    parser.add_argument("--policy", choices=["expert", "agent"], required=True)
+    parser.add_argument("--encoder", type=Path, help="encoder.onnx (default: the analytic test encoder)")
+    parser.add_argument("--agent", type=Path)
+    parser.add_argument("--decoder", type=Path)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--episodes", type=int, default=400, help="episodes per layout set")
+    parser.add_argument("--layouts", type=int, default=20, help="layouts per set")
+    parser.add_argument("--sets", nargs="+", default=["train", "test"], choices=sorted(SPLIT_INDEX))
+    parser.add_argument("--world", default="room")
+    parser.add_argument("--max-time-s", type=float, help="cap on each episode")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--label")
+    args = parser.parse_args(argv)
+    encoder = args.encoder
+    if encoder is None:
+        from onboard.testing_models import build_test_encoder
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        encoder = args.out / "test_encoder.onnx"
+        build_test_encoder(encoder)
+    config = EvalConfig(
+        episodes_per_set=args.episodes,
+        layouts_per_set=args.layouts,
+        sets=tuple(args.sets),
+        world_kind=args.world,
+        seed=args.seed,
+        rollout=RolloutConfig(max_time_s=args.max_time_s),
+    )
+    report = evaluate(
+        args.policy,
+        encoder,
+        args.out,
+        agent_path=args.agent,
+        decoder_path=args.decoder,
+        config=config,
+        label=args.label,
+        log=lambda m: print(m, file=sys.stderr, flush=True),
+    )
+    json.dump(
+        {s: t for s, t in report["outcomes"].items()} | {"timing": report["timing"]}, sys.stdout, indent=2
+    )
+    sys.stdout.write("\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
