@@ -26,7 +26,7 @@ from sim_bridge.estimator import Estimator, EstimatorConfig
 from sim_bridge.lidar import LidarConfig, SimLidarFrame, SimulatedOusterLidar
 from sim_bridge.px4.battery import Battery
 from sim_bridge.px4.commander import Commander
-from sim_bridge.px4.control import MulticopterController, apply_drag
+from sim_bridge.px4.control import MulticopterController, apply_drag, warm_up
 from sim_bridge.px4.params import Params
 from sim_bridge.state import AttitudeSetpoint, Setpoint, VehicleState
 from sim_bridge.worlds import World, make_world
@@ -83,6 +83,7 @@ class Simulator:
 
     def __init__(self, config: SimConfig | None = None) -> None:
         self.config = config or SimConfig()
+        warm_up()
         self.params = Params(self.config.param_overrides)
         self.world: World | None = None
         self.collisions: list[CollisionEvent] = []

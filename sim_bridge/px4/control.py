@@ -569,3 +569,55 @@ class MulticopterController:
 def _yaw_of(q: FloatArray) -> float:
     w, x, y, z = q
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+_WARM = False
+
+
+def warm_up() -> None:
+    """Compiles (or loads from numba's cache) every kernel of the cascade once.
+
+    numba compiles a kernel on its first call; unwarmed, the position loop would compile the first time a
+    client switches to Takeoff or Hold, stalling a wall-clock-paced SITL for seconds in mid-flight.
+    """
+    global _WARM
+    if _WARM:
+        return
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    z3 = np.zeros(3)
+    nan3 = np.full(3, np.nan)
+    attitude_law(q, q, math.nan, 0.4, np.ones(3), np.ones(3))
+    rate_law(z3, z3, z3, np.zeros(3), np.zeros((3, 4)), np.ones(3), 0.001, False)
+    mix = mixer_matrix(AirframeConfig())
+    allocate(z3, 0.5, mix)
+    rate_loop_step(
+        z3,
+        z3,
+        0.5,
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros((3, 4)),
+        np.ones(3),
+        mix,
+        0.001,
+        0.1,
+        False,
+        np.zeros(4),
+    )
+    apply_drag(np.zeros(6), np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), 0.1, 0.01, np.zeros(6))
+    position_law(
+        z3,
+        z3,
+        z3,
+        nan3,
+        nan3,
+        np.zeros(3),
+        np.zeros(3),
+        np.ones(8),
+        np.array([12.0, 3.0, 1.5, 0.5, 0.12, 1.0, 0.7]),
+        0.004,
+        False,
+    )
+    attitude_from_thrust_dir(np.array([0.0, 0.0, 1.0]), 0.0)
+    _WARM = True
