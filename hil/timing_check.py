@@ -1,4 +1,4 @@
-"""Benchmark: the onboard pipeline's scan-to-setpoint latency and the 50 Hz tick, on 2 cores and on 1.
+"""The timing check (thesis 4.7.1, table 4.2): the onboard pipeline's latency and tick on pinned cores.
 
 1. Records LiDAR frames by flying the in-process simulator through a room (cached in --cache).
 2. Replays them through the flying code (onboard.core.PilotCore: TSDF -> occupancy -> encoder -> agent ->
@@ -10,7 +10,10 @@
 Uses the shipped models in onboard/models when present, else the test models (fixed-weight encoder, analytic
 agent: the same graph shapes as the thesis's, so the timing is representative; it says which it used).
 
-    .venv/bin/python benchmarks/bench_onboard.py --cores 0,1 --scans 1000 --ticks 10000
+    latentpilot-timing-check --cores 0,1 --scans 1000 --ticks 10000 --budget-p99-ms 8
+
+Passes (exit 0) when the total scan-to-setpoint p99 is within --budget-p99-ms and no 50 Hz deadline was
+missed; fails (exit 1) otherwise. Output: a table and, with --json, the figures as JSON.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,7 +49,10 @@ def record(n_scans: int, cache: Path, seed: int) -> dict[str, np.ndarray]:
     world = sim.world
     assert world is not None
     rng = np.random.default_rng(seed)
-    ranges, positions, quats, velocities = [], [], [], []
+    ranges: list[np.ndarray] = []
+    positions: list[np.ndarray] = []
+    quats: list[np.ndarray] = []
+    velocities: list[np.ndarray] = []
     target = sim.true_state.position_enu_m.copy()
     while len(ranges) < n_scans:
         here = sim.true_state.position_enu_m
@@ -68,36 +75,40 @@ def record(n_scans: int, cache: Path, seed: int) -> dict[str, np.ndarray]:
         "positions": np.array(positions[:n_scans]),
         "quats": np.array(quats[:n_scans]),
         "velocities": np.array(velocities[:n_scans]),
-        "metadata": np.array(sim.lidar.metadata_json()),
+        "metadata": np.array(sim.lidar.metadata_json() if sim.lidar is not None else ""),
     }
     cache.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(cache, **data)
     return data
 
 
-def make_core(metadata_json: str, model_dir: Path, arch4: bool):
+def make_core(metadata_json: str, model_dir: Path, arch4: bool) -> tuple[Any, str]:
+    """Returns the PilotCore to time and what it runs: each shipped model where one exists, else a stand-in."""
     from onboard.core import PilotCore
     from onboard.perception.lidar_geometry import LidarGeometry
     from onboard.policy import load_models
     from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
 
     shipped = Path(__file__).resolve().parents[1] / "onboard" / "models"
-    if (shipped / "encoder.onnx").exists() and (shipped / "agent.onnx").exists():
-        enc, agent, which = shipped / "encoder.onnx", shipped / "agent.onnx", "shipped"
-    else:
-        enc, agent, which = model_dir / "encoder.onnx", model_dir / "agent.onnx", "test doubles"
-        build_go_to_goal_agent(agent)
-        if arch4:
-            # The thesis's encoder architecture #4 with untrained weights: the real graph's cost.
-            from training.cvae.export import export_encoder
-            from training.cvae.model import Cvae
+    if (shipped / "encoder.onnx").exists():
+        enc, enc_which = shipped / "encoder.onnx", "shipped encoder"
+    elif arch4:
+        # The thesis's encoder architecture #4 with untrained weights: the real graph's cost.
+        from training.cvae.export import export_encoder
+        from training.cvae.model import Cvae
 
-            export_encoder(Cvae(), enc)
-            which = "CVAE arch #4 encoder (untrained weights) + analytic test agent"
-        else:
-            build_test_encoder(enc)
+        enc, enc_which = model_dir / "encoder.onnx", "CVAE arch #4 encoder (untrained weights)"
+        export_encoder(Cvae(), enc)
+    else:
+        enc, enc_which = model_dir / "encoder.onnx", "test encoder"
+        build_test_encoder(enc)
+    if (shipped / "agent.onnx").exists():
+        agent, agent_which = shipped / "agent.onnx", "shipped agent"
+    else:
+        agent, agent_which = model_dir / "agent.onnx", "analytic test agent"
+        build_go_to_goal_agent(agent)
     core = PilotCore(load_models(enc, agent, threads=1), LidarGeometry.from_metadata_json(metadata_json))
-    return core, which
+    return core, f"{enc_which} + {agent_which}"
 
 
 def _stats(values_s: list[float]) -> dict[str, float]:
@@ -110,7 +121,7 @@ def _stats(values_s: list[float]) -> dict[str, float]:
     }
 
 
-def latency(core, data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+def latency(core: Any, data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
     """Replays every recorded scan through the pipeline and times each stage."""
     from pymavlink.dialects.v20 import common as mavlink2
 
@@ -143,7 +154,7 @@ def latency(core, data: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
     return {name: _stats(v) for name, v in stages.items()}
 
 
-def tick_loop(core, data: dict[str, np.ndarray], ticks: int, rate_hz: float) -> dict[str, float]:
+def tick_loop(core: Any, data: dict[str, np.ndarray], ticks: int, rate_hz: float) -> dict[str, Any]:
     """Runs the fixed-rate tick in real time with perception on a worker thread; counts missed deadlines."""
     from onboard.control.accel_to_attitude import attitude_command_to_mavlink
 
@@ -204,7 +215,11 @@ def tick_loop(core, data: dict[str, np.ndarray], ticks: int, rate_hz: float) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="latentpilot-timing-check",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--cores", default="0,1", help="comma-separated CPU cores to pin to")
     p.add_argument("--scans", type=int, default=1000)
     p.add_argument("--ticks", type=int, default=10000, help="0 skips the real-time tick loop")
@@ -212,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1_100_000)
     p.add_argument("--cache", type=Path, default=Path("out/bench/recorded_scans.npz"))
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--budget-p99-ms", type=float, default=8.0, help="pass/fail budget of the total p99")
+    p.add_argument("--max-deadline-misses", type=int, default=0)
     p.add_argument(
         "--arch4",
         action="store_true",
@@ -240,11 +257,26 @@ def main(argv: list[str] | None = None) -> int:
             f"tick start lateness p99 {ticks['start_lateness_ms']['p99']:.2f} ms, "
             f"tick work p99 {ticks['tick_work_ms']['p99']:.2f} ms"
         )
-    out = {"cores": sorted(cores), "models": which, "latency_ms": lat, "ticks": ticks}
+    total_p99 = lat["total"]["p99"]
+    misses = ticks["deadline_misses"] if ticks else 0
+    passed = total_p99 <= args.budget_p99_ms and misses <= args.max_deadline_misses
+    verdict = (
+        f"{'PASS' if passed else 'FAIL'}: total p99 {total_p99:.2f} ms (budget {args.budget_p99_ms:.2f} ms), "
+        f"{misses} missed deadlines (allowed {args.max_deadline_misses})"
+    )
+    print(verdict)
+    out = {
+        "cores": sorted(cores),
+        "models": which,
+        "latency_ms": lat,
+        "ticks": ticks,
+        "passed": passed,
+        "budget_p99_ms": args.budget_p99_ms,
+    }
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(out, indent=2))
-    return 0
+    return 0 if passed else 1
 
 
 if __name__ == "__main__":
