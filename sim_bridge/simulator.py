@@ -17,7 +17,6 @@ import numpy as np
 from sim_bridge.airframe import (
     GRAVITY_M_S2,
     LIDAR_SITE,
-    ROTOR_NAMES,
     VEHICLE_BODY,
     AirframeConfig,
     build_mjcf,
@@ -117,7 +116,6 @@ class Simulator:
         self.world = make_world(world, seed) if isinstance(world, str) else world
         cfg = self.config
         rng = np.random.default_rng(seed)
-        self._rng_physics = np.random.default_rng(rng.integers(2**63))
         spawn = np.asarray(
             spawn_enu_m if spawn_enu_m is not None else self.world.default_spawn_enu_m, dtype=float
         )
@@ -130,7 +128,6 @@ class Simulator:
         self._body_id = m.body(VEHICLE_BODY).id
         self._hull_geoms = {g for g in range(m.ngeom) if m.geom_bodyid[g] == self._body_id}
         self._floor_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
-        self._actuators = [m.actuator(n).id for n in ROTOR_NAMES]
         half = 0.5 * yaw_enu_rad
         d.qpos[3:7] = (math.cos(half), 0.0, 0.0, math.sin(half))
         if airborne:
