@@ -32,7 +32,6 @@ import math
 import os
 import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -48,6 +47,7 @@ from onboard.policy import Policy, load_models
 from sim_bridge.worlds import make_world, seeds_for
 from training.agent.model import AgentConfig, AgentMLP, ObservationScales, agent_contract, export_agent
 from training.agent.rollout import EpisodeRecord, RolloutConfig, RolloutEngine, sample_episode
+from training.atomic import atomic_write, atomic_write_bytes
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -257,22 +257,8 @@ def train_epochs(
     model.eval()
 
 
-def _atomic_write_bytes(path: Path, write: Callable[[Any], None]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _atomic_write_text(path: Path, text: str) -> None:
-    _atomic_write_bytes(path, lambda h: h.write(text.encode()))
+    atomic_write_bytes(path, text.encode())
 
 
 def save_shard(path: Path, records: Sequence[EpisodeRecord], a_max_m_s2: float, obs_size: int) -> int:
@@ -288,7 +274,7 @@ def save_shard(path: Path, records: Sequence[EpisodeRecord], a_max_m_s2: float, 
         else np.zeros(0, bool),
         "episode": np.concatenate(episode) if episode else np.zeros(0, np.int32),
     }
-    _atomic_write_bytes(path, lambda h: np.savez(h, **arrays))  # type: ignore[arg-type]
+    atomic_write(path, lambda h: np.savez(h, **arrays))  # type: ignore[arg-type]
     return int(arrays["observations"].shape[0])
 
 
@@ -420,7 +406,7 @@ class DaggerTrainer:
             "best": self.best,
             "encoder": str(self.encoder_path),
         }
-        _atomic_write_bytes(path, lambda h: torch.save(state, h))
+        atomic_write(path, lambda h: torch.save(state, h))
         _atomic_write_text(
             self.out_dir / LATEST, json.dumps({"iteration": iteration, "checkpoint": str(path.name)}) + "\n"
         )

@@ -40,6 +40,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from training.atomic import atomic_write
 from training.cvae.losses import FREE_WEIGHT, OCCUPIED_WEIGHT, cvae_loss
 from training.cvae.metrics import CvaeMetrics, MetricAccumulator
 from training.cvae.model import Cvae, CvaeConfig
@@ -323,14 +324,7 @@ def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> None
         path: destination.
         state: the checkpoint dictionary.
     """
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, p)
+    atomic_write(path, lambda f: torch.save(state, f))
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:

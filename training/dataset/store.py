@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from training.atomic import atomic_write_bytes
 from training.dataset.packing import GRID_SHAPE_ZYX, packed_size, unpack_grids
 
 MANIFEST = "manifest.json"
@@ -49,36 +50,9 @@ class DatasetConfigMismatch(ValueError):
 # ----------------------------------------------------------------------------------------------------
 
 
-def _fsync_dir(path: Path) -> None:
-    # Makes the rename itself durable; some filesystems do not support fsync on directories.
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def write_atomic(path: str | os.PathLike[str], data: bytes) -> None:
-    """Writes ``data`` to ``path`` so that a crash leaves either the old file or the complete new one.
-
-    Args:
-        path: destination.
-        data: the full content.
-    """
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, p)
-    _fsync_dir(p.parent)
+    """Writes ``data`` to ``path`` so that a crash leaves either the old file or the complete new one."""
+    atomic_write_bytes(path, data)
 
 
 def npy_bytes(array: npt.NDArray[Any]) -> bytes:
