@@ -15,7 +15,9 @@ Contract version 1:
 
 Observation: the agent's input vector is the concatenation, in the listed order, of named slices, each
 multiplied by its ``scale`` before the network (``network_input = raw * scale``). Known names and sizes:
-``latent`` (``latent_size``, frame "-"), ``goal_minus_position`` (3, ENU, metres), ``velocity`` (3, ENU, m/s).
+``latent`` (``latent_size``, frame "-"), ``goal_minus_position`` (3, ENU, metres), ``velocity`` (3, ENU, m/s),
+and the optional memory ``latent_history`` (``k * latent_size``, frame "-"): the latents of the k scans before
+the newest, newest first (thesis 5.3.2 and 5.3.5, stacked latents).
 
 Action: the agent graph outputs the *normalized* action ``u`` in [-1, 1] (a tanh); the runtime applies
 ``accel_enu_m_s2 = a_max_m_s2 * u``. The scaling lives in the contract and in the runtime, not in the graph,
@@ -46,7 +48,12 @@ ROLES: tuple[str, ...] = ("encoder", "agent", "decoder")
 
 # Observation slice names the runtime knows how to build, with their frame. Sizes: the latent's comes from the
 # contract; the others are 3-vectors.
-OBSERVATION_FRAMES: dict[str, str] = {"latent": "-", "goal_minus_position": "ENU", "velocity": "ENU"}
+OBSERVATION_FRAMES: dict[str, str] = {
+    "latent": "-",
+    "latent_history": "-",
+    "goal_minus_position": "ENU",
+    "velocity": "ENU",
+}
 ACTION_ACTIVATIONS: tuple[str, ...] = ("tanh",)
 
 # Float fields compare with this relative tolerance across files (JSON round trips are exact; this only
@@ -159,6 +166,14 @@ class ModelContract:
     def observation_size(self) -> int:
         """Total length of the agent's observation vector (0 for non-agent contracts)."""
         return sum(s.size for s in self.observation or ())
+
+    @property
+    def latent_history_length(self) -> int:
+        """How many previous latents the observation stacks (0: no memory, or not an agent contract)."""
+        for s in self.observation or ():
+            if s.name == "latent_history":
+                return s.size // self.latent_size
+        return 0
 
     def to_dict(self) -> dict[str, Any]:
         """Returns the JSON-ready dictionary form."""
@@ -484,10 +499,18 @@ def _validate(c: ModelContract) -> None:
             )
             _require(s.name not in seen, f"{where}.name: {s.name!r} appears twice")
             seen.add(s.name)
-            expected_size = c.latent_size if s.name == "latent" else 3
-            _require(
-                s.size == expected_size, f"{where}.size: {s.name!r} has size {expected_size}, got {s.size!r}"
-            )
+            if s.name == "latent_history":
+                _require(
+                    isinstance(s.size, int) and s.size > 0 and s.size % c.latent_size == 0,
+                    f"{where}.size: 'latent_history' holds whole latents (a positive multiple of "
+                    f"latent_size {c.latent_size}), got {s.size!r}",
+                )
+            else:
+                expected_size = c.latent_size if s.name == "latent" else 3
+                _require(
+                    s.size == expected_size,
+                    f"{where}.size: {s.name!r} has size {expected_size}, got {s.size!r}",
+                )
             _require(
                 math.isfinite(s.scale) and s.scale != 0.0,
                 f"{where}.scale: must be finite and non-zero, got {s.scale!r}",

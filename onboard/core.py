@@ -147,6 +147,11 @@ class PilotCore:
         self._latent_scratch = np.zeros(contract.latent_size, dtype=np.float32)
         # Until the first scan the vehicle knows nothing: everything unknown, i.e. occupied.
         self.latent: npt.NDArray[np.float32] = policy.encoder.encode(self._occupancy)
+        # The newest latent and the agent's memory (its contract's latent_history), newest first. Before k scans
+        # exist the missing rows repeat the oldest known latent, as frame stacking does at an episode start.
+        self.latents: npt.NDArray[np.float32] = np.repeat(
+            self.latent[None, :], 1 + policy.observation.history_length, axis=0
+        )
         self.scans_integrated = 0
         # Per-column poses undo the motion during the 100 ms revolution (0.2 m, one voxel, at 2 m/s) but double
         # the TSDF cost (the voxel is projected twice); off by default to keep scan-to-setpoint within budget.
@@ -205,7 +210,12 @@ class PilotCore:
         t1 = time.perf_counter()
         latent = self.policy.encoder.encode(self._occupancy)
         t2 = time.perf_counter()
-        # A new array each scan (the old one is never written) lets a control thread read it without a lock.
+        # New arrays each scan (the old ones are never written) let a control thread read them without a lock.
+        if self.scans_integrated == 0:
+            stack = np.repeat(latent[None, :], self.latents.shape[0], axis=0)
+        else:
+            stack = np.concatenate([latent[None, :], self.latents[:-1]])
+        self.latents = stack
         self.latent = latent
         self.scans_integrated += 1
         return ScanUpdate(latent, updated, t1 - t0, t2 - t1)
@@ -225,14 +235,16 @@ class PilotCore:
         goal_enu_m: npt.ArrayLike,
         latent: npt.NDArray[np.float32] | None = None,
     ) -> Action:
-        """Runs the agent on the newest latent and converts its acceleration into an attitude setpoint.
+        """Runs the agent on the newest latents and converts its acceleration into an attitude setpoint.
+
+        ``latent`` overrides ``self.latents`` (same shapes as :meth:`onboard.policy.ObservationBuilder.build`).
 
         Raises:
             onboard.policy.InferenceError: the agent failed or produced non-finite values (the flight loop
                 catches it and brakes).
         """
         t0 = time.perf_counter()
-        z = self.latent if latent is None else latent
+        z = self.latents if latent is None else latent
         accel = self.policy.act(z, goal_enu_m, position_enu_m, velocity_enu_m_s)
         if self._jerk is not None:
             accel = self._jerk.step(accel)

@@ -266,6 +266,7 @@ class ObservationBuilder:
             raise ValueError(f"a {contract.role} contract has no observation layout")
         self.contract = contract
         self.size = contract.observation_size
+        self.history_length = contract.latent_history_length
         self._buffer = np.zeros(self.size, dtype=np.float32)
         self._slices: dict[str, tuple[slice, float]] = {}
         offset = 0
@@ -291,7 +292,8 @@ class ObservationBuilder:
         """Fills the observation.
 
         Args:
-            latent: (latent_size,) encoder output.
+            latent: (latent_size,) encoder output; or the latent stack (1 + k, latent_size), newest scan
+                first, which a contract with a k-latent ``latent_history`` requires (``PilotCore.latents``).
             goal_enu_m: (3,) current goal, ENU.
             position_enu_m: (3,) vehicle position, ENU.
             velocity_enu_m_s: (3,) vehicle velocity, ENU.
@@ -306,9 +308,12 @@ class ObservationBuilder:
         raw: dict[str, npt.NDArray[np.float64]] = {}
         goal = _vec(goal_enu_m, 3, "goal_enu_m")
         position = _vec(position_enu_m, 3, "position_enu_m")
+        stack = self._latent_stack(latent)
         for name in self._slices:
             if name == "latent":
-                raw[name] = _vec(latent, self.contract.latent_size, "latent")
+                raw[name] = stack[0]
+            elif name == "latent_history":
+                raw[name] = stack[1:].reshape(-1)
             elif name == "goal_minus_position":
                 raw[name] = goal - position
             elif name == "velocity":
@@ -319,6 +324,20 @@ class ObservationBuilder:
             where, scale = self._slices[name]
             np.multiply(value, scale, out=self._buffer[where], casting="same_kind")
         return self._buffer
+
+    def _latent_stack(self, latent: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """(1 + k, latent_size) rows, newest first; a bare latent is accepted only without memory."""
+        arr = np.asarray(latent, dtype=np.float64)
+        n = self.contract.latent_size
+        if arr.shape == (n,) and self.history_length == 0:
+            return arr.reshape(1, n)
+        want = (1 + self.history_length, n)
+        if arr.shape != want:
+            raise ValueError(
+                f"latent must have shape {want} (the newest latent and {self.history_length} previous ones, "
+                f"newest first){' or (' + str(n) + ',)' if self.history_length == 0 else ''}, got {arr.shape}"
+            )
+        return arr
 
 
 def _vec(value: npt.ArrayLike, n: int, name: str) -> npt.NDArray[np.float64]:
@@ -413,7 +432,8 @@ def load_models(
     # Warm-up: the first run allocates and may hit unsupported kernels; better now than in the air.
     try:
         z = policy.encoder.encode(np.zeros(enc_contract.grid_shape, dtype=np.uint8))
-        policy.act(z, np.zeros(3), np.zeros(3), np.zeros(3))
+        stack = np.repeat(z[None, :], 1 + policy.observation.history_length, axis=0)
+        policy.act(stack, np.zeros(3), np.zeros(3), np.zeros(3))
         if policy.decoder is not None:
             policy.decoder.decode(z)
     except InferenceError as e:

@@ -71,6 +71,11 @@ class DaggerConfig:
         beta0: beta of the first iteration (1: pure expert).
         beta_decay: beta_i = beta0 * beta_decay**i.
         architecture: "large" (128-256-128) or "small" (256-128).
+        latent_history: the memory remedy (thesis 5.3.2, 5.3.5): previous scans' latents stacked into the
+            observation (0: the plain agent).
+        latent_noise_std: standard deviation of Gaussian noise added to the latent slices of each training
+            minibatch (units of z; 0 disables). A regulariser: with ~100 layouts the MLP otherwise memorises
+            the latents of the layouts it has seen.
         a_max_m_s2: the action scale (the expert's acceleration bound).
         epochs_per_iteration: passes over D after each aggregation.
         batch_size: minibatch size.
@@ -91,6 +96,8 @@ class DaggerConfig:
     beta0: float = 1.0
     beta_decay: float = 0.7
     architecture: str = "large"
+    latent_history: int = 0
+    latent_noise_std: float = 0.0
     a_max_m_s2: float = 3.0
     epochs_per_iteration: int = 8
     batch_size: int = 256
@@ -112,6 +119,8 @@ class DaggerConfig:
             raise ValueError("beta0 and beta_decay must be in [0, 1]")
         if self.epochs_per_iteration < 1 or self.batch_size < 1 or not self.learning_rate > 0.0:
             raise ValueError("epochs_per_iteration, batch_size and learning_rate must be positive")
+        if self.latent_history < 0 or not self.latent_noise_std >= 0.0:
+            raise ValueError("latent_history and latent_noise_std must be >= 0")
 
     def beta(self, iteration: int) -> float:
         """beta_i of iteration i (0-based)."""
@@ -237,8 +246,21 @@ def train_epochs(
     epochs: int,
     batch_size: int,
     generator: torch.Generator,
+    latent_columns: int = 0,
+    latent_noise_std: float = 0.0,
 ) -> None:
-    """Fits the student to D (algorithm 5, line 8): minibatch Adam on the BC loss."""
+    """Fits the student to D (algorithm 5, line 8): minibatch Adam on the BC loss.
+
+    Args:
+        model: the student.
+        optimizer: its optimiser.
+        data: D.
+        epochs: passes over D.
+        batch_size: minibatch size.
+        generator: shuffling and noise randomness.
+        latent_columns: the first this many observation columns are latents (noise goes there only).
+        latent_noise_std: Gaussian noise on those columns per minibatch (0: none).
+    """
     obs = torch.as_tensor(data.observations)
     y = torch.as_tensor(data.labels)
     n = obs.shape[0]
@@ -250,8 +272,13 @@ def train_epochs(
             order = torch.randperm(n, generator=generator)
             for i in range(0, n, batch_size):
                 idx = order[i : i + batch_size]
+                x = obs[idx]
+                if latent_noise_std > 0.0 and latent_columns > 0:
+                    x = x.clone()
+                    noise = torch.randn(x.shape[0], latent_columns, generator=generator)
+                    x[:, :latent_columns] += latent_noise_std * noise
                 optimizer.zero_grad(set_to_none=True)
-                loss = torch.mean((model(obs[idx]) - y[idx]) ** 2)
+                loss = torch.mean((model(x) - y[idx]) ** 2)
                 loss.backward()
                 optimizer.step()
     model.eval()
@@ -333,6 +360,7 @@ class DaggerTrainer:
         self.agent_config = AgentConfig(
             architecture=config.architecture,
             latent_size=self.encoder_contract.latent_size,
+            latent_history=config.latent_history,
             a_max_m_s2=config.a_max_m_s2,
             scales=ObservationScales(),
         )
@@ -467,7 +495,14 @@ class DaggerTrainer:
             before = bc_loss(self.model, self.dataset.observations, self.dataset.labels)
             gen = torch.Generator().manual_seed(cfg.seed * 100_003 + i)
             train_epochs(
-                self.model, self.optimizer, self.dataset, cfg.epochs_per_iteration, cfg.batch_size, gen
+                self.model,
+                self.optimizer,
+                self.dataset,
+                cfg.epochs_per_iteration,
+                cfg.batch_size,
+                gen,
+                latent_columns=self.agent_config.latent_size * (1 + self.agent_config.latent_history),
+                latent_noise_std=cfg.latent_noise_std,
             )
             after = bc_loss(self.model, self.dataset.observations, self.dataset.labels)
             train_s = time.perf_counter() - t1
@@ -561,6 +596,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, help="episodes per iteration")
     parser.add_argument("--val-layouts", type=int)
     parser.add_argument("--architecture", choices=["large", "small"])
+    parser.add_argument(
+        "--latent-history", type=int, help="memory: previous latents stacked into the observation"
+    )
+    parser.add_argument("--latent-noise", type=float, help="latent noise std in training minibatches")
+    parser.add_argument("--val-episodes", type=int, help="validation episodes per layout")
     parser.add_argument("--epochs", type=int, help="epochs per iteration")
     parser.add_argument("--beta-decay", type=float)
     parser.add_argument("--max-episode-s", type=float)
@@ -575,6 +615,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             "episodes_per_iteration": args.episodes,
             "val_layouts": args.val_layouts,
             "architecture": args.architecture,
+            "latent_history": args.latent_history,
+            "latent_noise_std": args.latent_noise,
+            "val_episodes_per_layout": args.val_episodes,
             "epochs_per_iteration": args.epochs,
             "beta_decay": args.beta_decay,
             "max_episode_s": args.max_episode_s,

@@ -10,7 +10,7 @@ the contract's ``a_max_m_s2`` (DESIGN.md "Models"). Keeping a_max out of the gra
 divided by a_max and lets the runtime check the range of what it receives.
 
 The observation is the one the contract lays out (``[latent, goal - position, velocity]``, each slice times its
-scale). Training never builds observations itself: the rollouts read them from
+scale; with memory, ``latent_history`` follows the latent: thesis 5.3.2/5.3.5, stacked latents). Training never builds observations itself: the rollouts read them from
 ``onboard.policy.ObservationBuilder`` of the very contract exported here, so train-time and fly-time inputs
 cannot drift.
 """
@@ -64,6 +64,8 @@ class AgentConfig:
         architecture: "large" or "small" (thesis 4.5.1), or "custom" with ``hidden`` given.
         hidden: hidden widths; derived from ``architecture`` unless it is "custom".
         latent_size: length of z (from the encoder's contract).
+        latent_history: memory (thesis 5.3.2, 5.3.5): how many previous scans' latents the observation stacks
+            after the newest (0: the plain agent of 4.5.1).
         a_max_m_s2: the action scale written into the contract.
         scales: observation scaling written into the contract.
     """
@@ -71,6 +73,7 @@ class AgentConfig:
     architecture: str = "large"
     hidden: tuple[int, ...] = ()
     latent_size: int = 50
+    latent_history: int = 0
     a_max_m_s2: float = 3.0
     scales: ObservationScales = field(default_factory=ObservationScales)
 
@@ -86,11 +89,13 @@ class AgentConfig:
             raise ValueError(f"hidden widths must be positive, got {self.hidden}")
         if self.latent_size < 1 or not self.a_max_m_s2 > 0.0:
             raise ValueError("latent_size must be >= 1 and a_max_m_s2 > 0")
+        if self.latent_history < 0:
+            raise ValueError(f"latent_history must be >= 0, got {self.latent_history}")
 
     @property
     def observation_size(self) -> int:
-        """[latent, goal - position (3), velocity (3)]."""
-        return self.latent_size + 6
+        """[latent, latent history (k latents), goal - position (3), velocity (3)]."""
+        return self.latent_size * (1 + self.latent_history) + 6
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (for checkpoints and the contract's training record)."""
@@ -98,6 +103,7 @@ class AgentConfig:
             "architecture": self.architecture,
             "hidden": list(self.hidden),
             "latent_size": self.latent_size,
+            "latent_history": self.latent_history,
             "a_max_m_s2": self.a_max_m_s2,
             "scales": {
                 "latent": self.scales.latent,
@@ -113,6 +119,8 @@ class AgentConfig:
             architecture=str(data["architecture"]),
             hidden=tuple(int(h) for h in data["hidden"]),
             latent_size=int(data["latent_size"]),
+            # Checkpoints written before the memory option had none.
+            latent_history=int(data.get("latent_history", 0)),
             a_max_m_s2=float(data["a_max_m_s2"]),
             scales=ObservationScales(**{k: float(v) for k, v in data["scales"].items()}),
         )
@@ -184,6 +192,15 @@ def agent_contract(
         latent_size=encoder_contract.latent_size,
         observation=(
             ObservationSlice("latent", config.latent_size, s.latent, "-"),
+            *(
+                (
+                    ObservationSlice(
+                        "latent_history", config.latent_size * config.latent_history, s.latent, "-"
+                    ),
+                )
+                if config.latent_history
+                else ()
+            ),
             ObservationSlice("goal_minus_position", 3, s.goal_minus_position_1_m, "ENU"),
             ObservationSlice("velocity", 3, s.velocity_s_m, "ENU"),
         ),
