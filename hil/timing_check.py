@@ -140,7 +140,7 @@ def latency(core: Any, data: dict[str, np.ndarray]) -> dict[str, dict[str, float
         t0 = time.perf_counter()
         upd = core.integrate_scan(data["ranges"][k], data["positions"][k], data["quats"][k])
         t1 = time.perf_counter()
-        accel = core.policy.act(upd.latent, goal, data["positions"][k], data["velocities"][k])
+        accel = core.policy.act(core.latents, goal, data["positions"][k], data["velocities"][k])
         t2 = time.perf_counter()
         cmd = accel_to_attitude(accel, 0.0, core.config.attitude)
         q, thrust, yaw_rate, mask = attitude_command_to_mavlink(cmd)
