@@ -324,7 +324,7 @@ class RolloutEngine:
             student_cmd: AttitudeCommand
             try:
                 obs = core.policy.observation.build(
-                    core.latent, goal, seen.position_enu_m, seen.velocity_enu_m_s
+                    core.latents, goal, seen.position_enu_m, seen.velocity_enu_m_s
                 ).copy()
                 action = core.act(seen.position_enu_m, seen.velocity_enu_m_s, yaw, goal)
                 student_cmd, student_accel = action.command, action.accel_enu_m_s2
