@@ -19,7 +19,7 @@ from types import FrameType
 
 from sim_bridge.estimator import EstimatorConfig
 from sim_bridge.lidar import LidarConfig, LidarUdpSender
-from sim_bridge.mavlink import MavlinkAutopilot, MavlinkConfig
+from sim_bridge.mavlink import MavlinkAutopilot, MavlinkConfig, load_signing_key
 from sim_bridge.simulator import SimConfig, Simulator
 from sim_bridge.worlds import WORLD_KINDS
 
@@ -127,6 +127,17 @@ def _parse_params(items: list[str]) -> dict[str, float]:
     return out
 
 
+def _xy(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    try:
+        x, y = (float(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'x,y' in metres, got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
+    return x, y
+
+
 def build_arg_parser() -> argparse.ArgumentParser:
     """Returns the command-line parser of ``latentpilot-sim``."""
     p = argparse.ArgumentParser(
@@ -141,9 +152,36 @@ def build_arg_parser() -> argparse.ArgumentParser:
         "--world", default="empty", choices=sorted(WORLD_KINDS), help="world kind (default: empty)"
     )
     p.add_argument("--seed", type=int, default=0, help="world and noise seed (default: 0)")
+    p.add_argument(
+        "--spawn",
+        type=_xy,
+        default=None,
+        metavar="X,Y",
+        help="home: where the vehicle boots on the floor, ENU m (default: the world's spawn; --spawn=-1,2 for a negative x)",
+    )
+    p.add_argument("--yaw-deg", type=float, default=0.0, help="initial heading, deg from east, CCW")
     p.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second (default: 1.0)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many sim seconds")
-    p.add_argument("--host", default="127.0.0.1", help="address the MAVLink and LiDAR traffic goes to")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address the MAVLink links bind to, and where MAVLink and LiDAR traffic goes unless overridden",
+    )
+    p.add_argument(
+        "--onboard-host",
+        default=None,
+        help="where the onboard link speaks first, the companion computer (PX4 'mavlink start -t'; default --host)",
+    )
+    p.add_argument("--gcs-host", default=None, help="where the GCS link speaks first (default --host)")
+    p.add_argument(
+        "--lidar-host", default=None, help="LiDAR destination, the OS1's udp_dest (default --host)"
+    )
+    p.add_argument(
+        "--onboard-serial",
+        default=None,
+        metavar="DEVICE[,BAUD]",
+        help="run the onboard link on a serial line instead of UDP, as PX4 on TELEM2 (baud default 921600)",
+    )
     p.add_argument("--onboard-bind-port", type=int, default=14580)
     p.add_argument("--onboard-port", type=int, default=14540, help="onboard/API link remote port")
     p.add_argument("--gcs-bind-port", type=int, default=18570)
@@ -177,6 +215,37 @@ def build_arg_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _build_autopilot(sim: Simulator, cfg: MavlinkConfig, args: argparse.Namespace) -> MavlinkAutopilot:
+    """Opens the MAVLink links the command line asks for: UDP as PX4 SITL, or the onboard link on a serial line.
+
+    Raises:
+        ValueError: a malformed ``--onboard-serial`` or a bad signing key / stream override.
+        OSError: a port cannot be bound or the serial device cannot be opened.
+        ImportError: a serial link without pyserial installed.
+    """
+    onboard_link = None
+    if args.onboard_serial is not None:
+        # Imported here: pyserial is needed only for a serial link.
+        from sim_bridge.mavlink.serial_link import SerialMavlinkLink, parse_serial_device
+
+        device, baud = parse_serial_device(args.onboard_serial)
+        key = load_signing_key(cfg.onboard_signing_key_path) if cfg.onboard_signing_key_path else None
+        onboard_link = SerialMavlinkLink("onboard", device, baud, cfg.sysid, cfg.compid, key, link_id=0)
+        _LOG.info("onboard link on serial %s at %d baud", device, baud)
+    try:
+        mavlink = MavlinkAutopilot(sim, cfg, onboard_link=onboard_link)
+    except BaseException:
+        if onboard_link is not None:
+            onboard_link.close()
+        raise
+    # Where each UDP link speaks first until a peer talks (PX4's -t partner address), when not --host.
+    if onboard_link is None and args.onboard_host:
+        mavlink.onboard.default_remote = (args.onboard_host, cfg.onboard_remote_port)
+    if mavlink.gcs is not None and args.gcs_host:
+        mavlink.gcs.default_remote = (args.gcs_host, cfg.gcs_remote_port)
+    return mavlink
+
+
 def main(argv: list[str] | None = None) -> int:
     """Runs the SITL server until Ctrl-C, SIGTERM or ``--duration``; returns the exit code."""
     args = build_arg_parser().parse_args(argv)
@@ -190,7 +259,9 @@ def main(argv: list[str] | None = None) -> int:
             param_overrides=_parse_params(args.param),
         )
         sim = Simulator(sim_cfg)
-        sim.reset(args.world, seed=args.seed)
+        # On the floor the vehicle rests below the spawn point, so only x, y matter (Simulator.reset).
+        spawn = None if args.spawn is None else (args.spawn[0], args.spawn[1], 0.0)
+        sim.reset(args.world, seed=args.seed, spawn_enu_m=spawn, yaw_enu_rad=math.radians(args.yaw_deg))
         mav_cfg = MavlinkConfig(
             host=args.host,
             onboard_bind_port=args.onboard_bind_port,
@@ -200,15 +271,18 @@ def main(argv: list[str] | None = None) -> int:
             onboard_signing_key_path=args.onboard_signing_key,
             gcs_signing_key_path=args.gcs_signing_key,
         )
-        mavlink = MavlinkAutopilot(sim, mav_cfg)
-    except (ValueError, OSError) as exc:
+        mavlink = _build_autopilot(sim, mav_cfg, args)
+    except (ValueError, OSError, ImportError) as exc:
         print(f"latentpilot-sim: {exc}", file=sys.stderr)
         return 2
     sender = None
     if sim.lidar is not None:
         sim.lidar.write_metadata(args.metadata)
-        sender = LidarUdpSender(args.host, args.lidar_port)
-        _LOG.info("LiDAR metadata written to %s; packets to %s:%d", args.metadata, args.host, args.lidar_port)
+        lidar_host = args.lidar_host or args.host
+        sender = LidarUdpSender(lidar_host, args.lidar_port)
+        _LOG.info(
+            "LiDAR metadata written to %s; packets to %s:%d", args.metadata, lidar_host, args.lidar_port
+        )
     server = SitlServer(sim, mavlink, sender, speed=args.speed)
 
     def _on_signal(signum: int, _frame: FrameType | None) -> None:

@@ -39,17 +39,41 @@ from sim_bridge.state import AttitudeSetpoint, BodyRateSetpoint, PositionSetpoin
 _LOG = logging.getLogger(__name__)
 
 COMP_ID_ONBOARD_COMPUTER = 191
-# Messages that must carry a valid signature on a link with a key (reference section 6, DESIGN.md).
+# Messages that must carry a valid signature on a link with a key (reference section 6, DESIGN.md): every
+# message that commands, steers, reconfigures or re-keys the vehicle, handled here or not (an unhandled one is
+# still counted as an attack rather than as an unknown message). Read-only requests (PARAM_REQUEST_*, PING,
+# MISSION_REQUEST_LIST) may stay unsigned: their answers go to the authenticated peer, never to the requester.
 _SIGNED_ONLY = frozenset(
     {
         M.MAVLINK_MSG_ID_COMMAND_LONG,
         M.MAVLINK_MSG_ID_COMMAND_INT,
         M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
         M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+        M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT,
+        M.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET,
         M.MAVLINK_MSG_ID_SET_MODE,
         M.MAVLINK_MSG_ID_PARAM_SET,
+        M.MAVLINK_MSG_ID_PARAM_MAP_RC,
+        M.MAVLINK_MSG_ID_MANUAL_CONTROL,
+        M.MAVLINK_MSG_ID_RC_CHANNELS_OVERRIDE,
+        M.MAVLINK_MSG_ID_MISSION_COUNT,
+        M.MAVLINK_MSG_ID_MISSION_ITEM,
+        M.MAVLINK_MSG_ID_MISSION_ITEM_INT,
+        M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL,
+        M.MAVLINK_MSG_ID_MISSION_SET_CURRENT,
+        M.MAVLINK_MSG_ID_MISSION_WRITE_PARTIAL_LIST,
+        M.MAVLINK_MSG_ID_SET_HOME_POSITION,
+        M.MAVLINK_MSG_ID_SET_GPS_GLOBAL_ORIGIN,
+        M.MAVLINK_MSG_ID_SETUP_SIGNING,
     }
 )
+# Counter of each signature verdict (MavlinkLink.verify_signature); "signature_rejected" is their sum.
+_SIGNATURE_COUNTERS = {
+    "unsigned": "signature_unsigned",
+    "bad_signature": "signature_bad",
+    "replay": "signature_replay",
+    "stale": "signature_stale",
+}
 # Known messages that need no answer from an autopilot (peers' heartbeats, telemetry, ACKs, RC).
 _IGNORED = frozenset(
     {
@@ -283,6 +307,8 @@ class MavlinkAutopilot:
     Args:
         sim: the simulator (see :class:`SimLike` for the attributes used).
         config: ports, ids, home, signing keys and rate overrides.
+        onboard_link: an open link to use as the onboard link instead of the UDP one the config describes
+            (a serial line: ``sim_bridge.mavlink.serial_link``); the autopilot owns it and closes it.
 
     Raises:
         OSError: a port cannot be bound, or a signing key file cannot be read or is too open.
@@ -290,7 +316,9 @@ class MavlinkAutopilot:
             stream.
     """
 
-    def __init__(self, sim: SimLike, config: MavlinkConfig | None = None) -> None:
+    def __init__(
+        self, sim: SimLike, config: MavlinkConfig | None = None, onboard_link: MavlinkLink | None = None
+    ) -> None:
         self._sim = sim
         self._cfg = config or MavlinkConfig()
         cfg = self._cfg
@@ -303,6 +331,7 @@ class MavlinkAutopilot:
                 "not_for_us",
                 "unsupported_cmd",
                 "signature_rejected",
+                *_SIGNATURE_COUNTERS.values(),
                 "forwarded",
                 "sent",
                 "send_errors",
@@ -353,7 +382,7 @@ class MavlinkAutopilot:
 
         onboard_key = load_signing_key(cfg.onboard_signing_key_path) if cfg.onboard_signing_key_path else None
         gcs_key = load_signing_key(cfg.gcs_signing_key_path) if cfg.gcs_signing_key_path else None
-        self.onboard = MavlinkLink(
+        self.onboard = onboard_link or MavlinkLink(
             "onboard",
             cfg.host,
             cfg.onboard_bind_port,
@@ -366,8 +395,19 @@ class MavlinkAutopilot:
         self.gcs: MavlinkLink | None = None
         if cfg.gcs_enabled:
             try:
+                # One key on both links (the usual set-up: one key per vehicle) means one replay table: a
+                # signed frame captured on one link must count as a replay on the other, not as a new stream.
+                shared = gcs_key is not None and self.onboard.has_key(gcs_key)
                 self.gcs = MavlinkLink(
-                    "gcs", cfg.host, cfg.gcs_bind_port, cfg.gcs_remote_port, cfg.sysid, cfg.compid, gcs_key, 1
+                    "gcs",
+                    cfg.host,
+                    cfg.gcs_bind_port,
+                    cfg.gcs_remote_port,
+                    cfg.sysid,
+                    cfg.compid,
+                    gcs_key,
+                    1,
+                    stream_timestamps=self.onboard.stream_timestamps if shared else None,
                 )
             except OSError:
                 self.onboard.close()
@@ -446,17 +486,20 @@ class MavlinkAutopilot:
                 self.counters["unknown_msg"] += 1
                 continue
             msg_id = msg.get_msgId()
+            authenticated = True
             if link.signing_enabled:
                 verdict = link.verify_signature(msg) if is_signed(msg) else "unsigned"
                 if verdict and (verdict != "unsigned" or msg_id in _SIGNED_ONLY):
                     self.counters["signature_rejected"] += 1
+                    self.counters[_SIGNATURE_COUNTERS[verdict]] += 1
                     continue
-                if not verdict:
-                    # With a key, only a correctly signed sender may redirect the link's replies.
-                    link.peer = source
-            else:
+                authenticated = not verdict
+            if authenticated:
+                # With a key, only a correctly signed sender may redirect the link's replies.
                 link.peer = source
-            self._forward(link, msg)
+                # Only authenticated traffic is forwarded: an unsigned frame must not reach the other side
+                # as if the autopilot had vouched for it.
+                self._forward(link, msg)
             try:
                 self._dispatch(link, msg)
             except Exception:
@@ -606,6 +649,8 @@ class MavlinkAutopilot:
             interval_us = (
                 -1 if stream is None or stream.interval_s is None else round(stream.interval_s * 1e6)
             )
+            # SET_MESSAGE_INTERVAL takes any float; the reply's interval_us is an int32 (pack would raise).
+            interval_us = min(interval_us, 0x7FFFFFFF)
             link.send(M.MAVLink_message_interval_message(_int_param(p[0]), interval_us))
         elif follow_up is not None:
             built = self._builders[follow_up]()

@@ -67,17 +67,25 @@ def load_signing_key(path: Path | str) -> bytes:
     Raises:
         PermissionError: the file's permissions are too open.
         ValueError: the file is not a regular file or does not hold a 32-byte key.
+        OSError: the file cannot be opened (missing, or a symbolic link).
     """
     path = Path(path)
-    st = os.stat(path)
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError(f"signing key {path} is not a regular file")
-    if st.st_mode & 0o077:
-        raise PermissionError(
-            f"signing key {path} has mode {stat.S_IMODE(st.st_mode):o}; it must not be accessible by "
-            "group or others (chmod 600)"
-        )
-    data = path.read_bytes()
+    # O_NOFOLLOW + fstat: the file whose mode is checked is the file read (no symlink swap in between);
+    # O_NONBLOCK: a FIFO put in the key's place cannot hang the start-up.
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"signing key {path} is not a regular file")
+        if st.st_mode & 0o077:
+            raise PermissionError(
+                f"signing key {path} has mode {stat.S_IMODE(st.st_mode):o}; it must not be accessible by "
+                "group or others (chmod 600)"
+            )
+        with os.fdopen(fd, "rb", closefd=False) as handle:
+            data = handle.read(1024)
+    finally:
+        os.close(fd)
     if len(data) == SIGNING_KEY_LEN:
         return data
     try:

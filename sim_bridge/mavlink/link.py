@@ -54,6 +54,8 @@ class MavlinkLink:
         compid: own component id.
         signing_key: 32-byte key, or None for an unsigned link.
         link_id: MAVLink 2 signing link id of this link's outgoing stream.
+        stream_timestamps: the table of last accepted timestamps per (link id, system, component) to use;
+            links that share a key must share it, or a frame captured on one is accepted once on the other.
     """
 
     def __init__(
@@ -66,6 +68,7 @@ class MavlinkLink:
         compid: int,
         signing_key: bytes | None = None,
         link_id: int = 0,
+        stream_timestamps: dict[tuple[int, int, int], int] | None = None,
     ) -> None:
         self.name = name
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -87,7 +90,9 @@ class MavlinkLink:
             self._tx.signing.sign_outgoing = True
             self._tx.signing.link_id = link_id & 0xFF
             self._tx.signing.timestamp = signing_timestamp_now()
-        self._stream_timestamps: dict[tuple[int, int, int], int] = {}
+        self._stream_timestamps: dict[tuple[int, int, int], int] = (
+            {} if stream_timestamps is None else stream_timestamps
+        )
         self.sent = 0
         self.send_errors = 0
 
@@ -95,6 +100,15 @@ class MavlinkLink:
     def signing_enabled(self) -> bool:
         """True when this link has a signing key (incoming commands must be signed; outgoing are)."""
         return self._key is not None
+
+    @property
+    def stream_timestamps(self) -> dict[tuple[int, int, int], int]:
+        """The replay table (last accepted timestamp per link id, system and component); shareable."""
+        return self._stream_timestamps
+
+    def has_key(self, key: bytes) -> bool:
+        """True when this link signs with ``key`` (compared in constant time)."""
+        return self._key is not None and hmac.compare_digest(self._key, key)
 
     @property
     def destination(self) -> tuple[str, int]:
