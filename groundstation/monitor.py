@@ -11,6 +11,10 @@ Use ``Monitor`` from Python (tests, the SITL demo) or the CLI::
     latentpilot-gcs                                  # live terminal view; keys a/t/o/h/l/r, D disarm, q quit
     latentpilot-gcs --plain --duration 60 --tlog out/gcs/flight.tlog
     latentpilot-gcs --plain --command arm --command takeoff --command land@15 --duration 30
+    latentpilot-gcs --signing-key ~/.latentpilot/mavlink.key       # MAVLink 2 signing (file mode 600)
+
+With a signing key every frame it sends is signed, and unsigned, wrongly signed or replayed frames are
+dropped and counted (``Monitor.rejected_signature``); see ``groundstation.signing``.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from groundstation.px4 import px4_mode_ids, result_name
+from groundstation.signing import PinnedUdpPeer, SignatureChecker, load_signing_key, refresh_signing_clock
 from groundstation.state import AUTOPILOT_COMPONENT, GcsState
 from groundstation.tlog import TlogWriter
 
@@ -54,6 +59,7 @@ KEYS: dict[str, str] = {
     "r": "rtl",
 }
 _MAV_RESULT_IN_PROGRESS = 5
+_RADIO_STATUS = 109
 
 
 @dataclass
@@ -148,6 +154,8 @@ class MonitorConfig:
         ack_timeout_s: wait per attempt before resending a command.
         command_attempts: sends per command before "NO_ACK" (QGroundControl retries 3 times).
         record_sent: also record what we send (MAVProxy does), so the log shows the operator's commands.
+        signing_key_path: MAVLink 2 signing key file (``groundstation.signing.load_signing_key``: mode 600,
+            32 raw bytes or 64 hex digits); None: no signing.
     """
 
     url: str = "udpin:0.0.0.0:14550"
@@ -158,6 +166,7 @@ class MonitorConfig:
     ack_timeout_s: float = 1.0
     command_attempts: int = 3
     record_sent: bool = True
+    signing_key_path: Path | None = None
 
 
 class Monitor:
@@ -183,6 +192,8 @@ class Monitor:
         self._clock = clock
         self._wall_clock = wall_clock
         self.state = GcsState(clock=clock, system_id=self.config.system_id, latent_size=latent_size)
+        # The key is read before the socket opens: a bad key file refuses the start, with nothing bound.
+        key = load_signing_key(self.config.signing_key_path) if self.config.signing_key_path else None
         self.conn: Any = mavutil.mavlink_connection(
             self.config.url,
             source_system=GCS_SYSTEM_ID,
@@ -190,6 +201,18 @@ class Monitor:
             dialect="common",
             autoreconnect=True,
         )
+        self.signing_enabled = key is not None
+        self._signature_checker: SignatureChecker | None = None
+        self._udp_peer: PinnedUdpPeer | None = None
+        if key is not None:
+            # Radios cannot sign; every other frame must carry a valid signature (PX4's rule).
+            self.conn.setup_signing(
+                key, sign_outgoing=True, allow_unsigned_callback=lambda _mav, msg_id: msg_id == _RADIO_STATUS
+            )
+            self._signature_checker = SignatureChecker(self.conn.mav, key)
+            self.conn.mav.check_signature = self._signature_checker
+            if isinstance(self.conn, mavutil.mavudp) and self.conn.udp_server:
+                self._udp_peer = PinnedUdpPeer(self.conn)
         self.tlog = TlogWriter(self.config.tlog_path, wall_clock) if self.config.tlog_path else None
         self.pending: list[CommandHandle] = []
         self.history: list[CommandHandle] = []
@@ -197,6 +220,8 @@ class Monitor:
         self.on_event: Callable[[str], None] | None = None
         self.received = 0
         self.sent = 0
+        self.rejected_signature = 0
+        self.params: dict[str, float] = {}
         self._next_heartbeat_s = -math.inf
         self._closed = False
 
@@ -208,7 +233,14 @@ class Monitor:
         # pymavlink's udpin socket answers every address it has heard from; before that it has none.
         return self.received > 0 or not self.config.url.startswith("udpin")
 
+    @property
+    def replayed(self) -> int:
+        """Correctly signed frames refused for an old timestamp (part of ``rejected_signature``)."""
+        return 0 if self._signature_checker is None else self._signature_checker.replayed
+
     def _send(self, msg: Any) -> None:
+        if self.signing_enabled:
+            refresh_signing_clock(self.conn.mav)
         try:
             self.conn.mav.send(msg)
         except OSError as exc:
@@ -260,7 +292,22 @@ class Monitor:
 
     def _on_message(self, msg: Any) -> None:
         if msg.get_type() == "BAD_DATA":
+            if "signature" in str(getattr(msg, "reason", "")).lower():
+                self.rejected_signature += 1
             return
+        if (
+            self._udp_peer is not None
+            and getattr(msg, "_signed", False)
+            and msg.get_srcSystem() == self.config.system_id
+        ):
+            self._udp_peer.authenticated()
+        if msg.get_type() == "PARAM_VALUE" and msg.get_srcSystem() == self.config.system_id:
+            name = (
+                msg.param_id
+                if isinstance(msg.param_id, str)
+                else bytes(msg.param_id).decode("ascii", "replace")
+            )
+            self.params[name.split("\x00", 1)[0]] = float(msg.param_value)
         self.received += 1
         if self.tlog is not None:
             self.tlog.write(msg.get_msgbuf(), self._wall_clock())
@@ -389,6 +436,27 @@ class Monitor:
         while not handle.done and self._clock() < end:
             self.poll(0.05)
         return handle
+
+    def read_param(self, name: str, timeout_s: float = 3.0) -> float | None:
+        """Asks the autopilot for one parameter (PARAM_REQUEST_READ) and waits for its PARAM_VALUE.
+
+        Returns:
+            The value as the wire carries it (INT32 parameters are bytewise-encoded floats, as PX4 sends
+            them), or None when no answer came within ``timeout_s``.
+        """
+        self.params.pop(name, None)
+        end = self._clock() + timeout_s
+        next_send = -math.inf
+        while name not in self.params and self._clock() < end:
+            if self._clock() >= next_send and self.peer_known:
+                self._send(
+                    self.conn.mav.param_request_read_encode(
+                        self.config.system_id, self.config.target_component, name.encode("ascii"), -1
+                    )
+                )
+                next_send = self._clock() + 0.5
+            self.poll(0.05)
+        return self.params.get(name)
 
     def run_command(
         self, name: str, timeout_s: float = 5.0, altitude_m: float | None = None
@@ -552,6 +620,12 @@ def build_arg_parser() -> argparse.ArgumentParser:
         "--takeoff-alt", type=float, default=None, help="takeoff height above home (default MIS_TAKEOFF_ALT)"
     )
     p.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
+    p.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        help="MAVLink 2 signing key file (mode 600; 32 raw bytes or 64 hex digits); default: no signing",
+    )
     return p
 
 
@@ -584,12 +658,20 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_tlog:
         tlog = args.tlog or Path("out/gcs") / time.strftime("flight-%Y%m%d-%H%M%S.tlog")
     cfg = MonitorConfig(
-        url=args.url or f"udpin:{args.host}:{args.port}", tlog_path=tlog, system_id=args.sysid
+        url=args.url or f"udpin:{args.host}:{args.port}",
+        tlog_path=tlog,
+        system_id=args.sysid,
+        signing_key_path=args.signing_key,
     )
     try:
         mon = Monitor(cfg, latent_size=decoder.info.latent_size if decoder else 50)
+    except (PermissionError, ValueError) as exc:
+        # The loader's messages name the file and the problem, never the key.
+        print(f"latentpilot-gcs: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:
-        print(f"latentpilot-gcs: cannot open {cfg.url}: {exc}", file=sys.stderr)
+        what = "signing key" if args.signing_key and exc.filename == str(args.signing_key) else cfg.url
+        print(f"latentpilot-gcs: cannot open {what}: {exc}", file=sys.stderr)
         return 2
 
     stop = threading.Event()
@@ -628,8 +710,14 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(signum, handler)
         mon.close()
     heard = mon.state.autopilot.last_heartbeat_s is not None
-    summary = f"[gcs] done: {mon.received} messages received, {mon.sent} sent" + (
-        f", tlog {tlog} ({mon.tlog.frames if mon.tlog else 0} frames)" if tlog else ""
+    summary = (
+        f"[gcs] done: {mon.received} messages received, {mon.sent} sent"
+        + (
+            f", {mon.rejected_signature} rejected by signing ({mon.replayed} replayed)"
+            if mon.signing_enabled
+            else ""
+        )
+        + (f", tlog {tlog} ({mon.tlog.frames if mon.tlog else 0} frames)" if tlog else "")
     )
     print(summary, file=out, flush=True)
     for h in [*script.done, *([script.current] if script.current else [])]:

@@ -26,6 +26,9 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import errno
+import hashlib
+import hmac
 import math
 import os
 import stat
@@ -144,6 +147,15 @@ _QUAT_NORM_TOL: Final = 0.05
 # Unsigned messages accepted even with signing on (PX4 does the same: radios cannot sign).
 _UNSIGNED_ALLOWED_IDS: Final = frozenset({mavlink2.MAVLINK_MSG_ID_RADIO_STATUS})
 _MAX_MESSAGES_PER_POLL: Final = 2000
+# MAVLink 2 signing timestamps count 10 us ticks since 2015-01-01 00:00:00 UTC.
+_SIGNING_EPOCH_UNIX_S: Final = 1420070400
+# A new signed stream is accepted when its timestamp is at most one minute behind ours (MAVLink spec).
+_NEW_STREAM_TOLERANCE_TICKS: Final = 6_000_000
+_MAX_SIGNING_STREAMS: Final = 256
+
+
+def _signing_timestamp_now() -> int:
+    return int((time.time() - _SIGNING_EPOCH_UNIX_S) * 100_000)
 
 
 class CommandState(enum.Enum):
@@ -253,7 +265,12 @@ class LinkStats:
     Attributes:
         received: MAVLink messages parsed (any source, including bad data).
         malformed: Bytes the parser could not turn into a message (bad CRC, bad prefix, unknown length...).
-        bad_signature: Messages rejected by MAVLink 2 signing (unsigned or wrongly signed) when a key is set.
+        bad_signature: Messages rejected by MAVLink 2 signing when a key is set: unsigned, wrongly signed or
+            replayed (``replayed`` counts the last kind separately).
+        replayed: Correctly signed messages rejected for their timestamp: not newer than the last one of their
+            stream (a captured frame sent again), or a new stream more than a minute old.
+        rejected_commands: COMMAND_LONG / COMMAND_INT addressed to this component by a sender that is neither
+            the autopilot nor an allowed ground station (also counted in ``ignored_source``).
         ignored_source: Messages from a system/component other than the autopilot (and not an accepted
             command).
         not_for_us: Targeted messages (ACKs, commands) addressed to another system/component.
@@ -274,6 +291,8 @@ class LinkStats:
     received: int = 0
     malformed: int = 0
     bad_signature: int = 0
+    replayed: int = 0
+    rejected_commands: int = 0
     ignored_source: int = 0
     not_for_us: int = 0
     non_finite: int = 0
@@ -307,8 +326,9 @@ def load_signing_key(path: str | os.PathLike[str]) -> bytes:
         ValueError: If the file is not a regular file or does not hold a 32-byte key.
         OSError: If it cannot be opened.
     """
-    # O_NOFOLLOW + fstat: the checked file is the file read (no symlink or swap between check and read).
-    fd = os.open(os.fspath(path), os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    # O_NOFOLLOW + fstat: the checked file is the file read (no symlink or swap between check and read);
+    # O_NONBLOCK: a FIFO put in the key's place cannot hang the start-up.
+    fd = os.open(os.fspath(path), os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
@@ -337,6 +357,44 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+class _PinnedUdpPeer:
+    """Makes a signed ``udpin`` connection answer only the address the autopilot's signed frames come from.
+
+    pymavlink's UDP server sends every message to every address it ever received a datagram from, so a third
+    process that sends one junk datagram to our port would get our whole stream (setpoints included) from
+    then on. Here the receive path records each datagram's source, and the send set is the single source of
+    the latest correctly signed autopilot frame whose origin is unambiguous.
+    """
+
+    def __init__(self, conn: Any) -> None:
+        self._conn = conn
+        self._port: Any = conn.port
+        self._source: tuple[str, int] | None = None
+        conn.clients = set()
+        conn.clients_last_alive = {}
+        conn.recv = self._recv
+
+    def _recv(self, n: int | None = None) -> bytes | str:
+        try:
+            data, source = self._port.recvfrom(65535)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                return ""
+            raise
+        if self._conn.mav.buf_len() == 0:
+            self._source = source
+        elif source != self._source:
+            # The parser still holds bytes of an earlier datagram: the next message's origin is ambiguous.
+            self._source = None
+        return bytes(data)
+
+    def authenticated(self) -> None:
+        """The message just parsed is a valid signed autopilot frame: answer its source from now on."""
+        if self._source is not None:
+            self._conn.clients = {self._source}
+            self._conn.clients_last_alive = {self._source: time.time()}
+
+
 class AutopilotLink:
     """The onboard computer's MAVLink connection to the autopilot. Single-threaded: one loop calls it."""
 
@@ -350,6 +408,7 @@ class AutopilotLink:
         signing_key_path: str | os.PathLike[str] | None = None,
         allowed_gcs_sysids: Iterable[int] = DEFAULT_GCS_SYSIDS,
         *,
+        allowed_gcs_compids: Iterable[int] | None = None,
         baud: int = 921600,
         command_timeout_s: float = 0.5,
         command_attempts: int = 3,
@@ -369,6 +428,8 @@ class AutopilotLink:
                 signing. With a key, outgoing messages are signed and unsigned/badly signed incoming ones are
                 rejected.
             allowed_gcs_sysids: Ground-station system ids whose commands to this component are accepted.
+            allowed_gcs_compids: If given, only these components of those systems (QGroundControl, MAVProxy
+                and MAVSDK use 190); None: any component.
             baud: Serial baud rate when ``url`` is a device without ``,baud``.
             command_timeout_s: Wait for an ACK per attempt.
             command_attempts: Sends of one command before it times out.
@@ -386,6 +447,7 @@ class AutopilotLink:
         self.autopilot_sysid = autopilot_sysid
         self.autopilot_compid = autopilot_compid
         self.allowed_gcs_sysids = frozenset(allowed_gcs_sysids)
+        self.allowed_gcs_compids = None if allowed_gcs_compids is None else frozenset(allowed_gcs_compids)
         self.stats = LinkStats()
         self.status: AutopilotStatus | None = None
         self.signing_enabled = False
@@ -416,9 +478,18 @@ class AutopilotLink:
         conn.first_byte = False
         self._conn = conn
         self._mav: mavlink2.MAVLink = conn.mav
+        self._signing_key = b""
+        self._stream_timestamps: dict[tuple[int, int, int], int] = {}
+        self._udp_peer: _PinnedUdpPeer | None = None
         if key is not None:
             conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=self._allow_unsigned)
+            # pymavlink's own check records a frame's timestamp before it checks the signature, so one forged
+            # frame with a far-future timestamp would make every later genuine frame of that stream "old".
+            setattr(self._mav, "check_signature", self._check_signature)  # noqa: B010 (method override)
+            self._signing_key = key
             self.signing_enabled = True
+            if isinstance(conn, mavutil.mavudp) and conn.udp_server:
+                self._udp_peer = _PinnedUdpPeer(conn)
 
     # ------------------------------------------------------------------------------------------ lifecycle
 
@@ -450,6 +521,37 @@ class AutopilotLink:
     @staticmethod
     def _allow_unsigned(_mav: Any, msg_id: int) -> bool:
         return msg_id in _UNSIGNED_ALLOWED_IDS
+
+    def _is_signed_autopilot_frame(self, msg: Any) -> bool:
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        return bool(getattr(msg, "_signed", False)) and src == (self.autopilot_sysid, self.autopilot_compid)
+
+    def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        """MAVLink 2 signature check that, unlike pymavlink's, lets only a valid signature move a stream on.
+
+        Returns:
+            True when the signature is right and the timestamp is newer than the stream's last one (or, for
+            a new stream, at most a minute older than our clock).
+        """
+        signing = self._mav.signing
+        expected = hashlib.sha256(self._signing_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
+            return False
+        timestamp = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+        stream = (int(msgbuf[-13]), src_system, src_component)
+        last = self._stream_timestamps.get(stream)
+        now = max(int(signing.timestamp), _signing_timestamp_now())
+        if (last is not None and timestamp <= last) or (
+            last is None and timestamp + _NEW_STREAM_TOLERANCE_TICKS < now
+        ):
+            self.stats.replayed += 1
+            return False
+        if last is None and len(self._stream_timestamps) >= _MAX_SIGNING_STREAMS:
+            self._stream_timestamps.pop(next(iter(self._stream_timestamps)))
+        self._stream_timestamps[stream] = timestamp
+        # Our next outgoing timestamp must not fall behind an accepted one (MAVLink signing rule).
+        signing.timestamp = max(int(signing.timestamp), timestamp)
+        return True
 
     def _now(self) -> float:
         return self._clock()
@@ -484,6 +586,8 @@ class AutopilotLink:
             if msg is None:
                 break
             self.stats.received += 1
+            if self._udp_peer is not None and self._is_signed_autopilot_frame(msg):
+                self._udp_peer.authenticated()
             try:
                 self._handle(msg, self._now(), result)
             except (ValueError, TypeError, AttributeError, OverflowError):
@@ -528,8 +632,12 @@ class AutopilotLink:
             self.stats.not_for_us += 1
             return
         from_autopilot = src == (self.autopilot_sysid, self.autopilot_compid)
-        if not from_autopilot and src[0] not in self.allowed_gcs_sysids:
+        from_gcs = src[0] in self.allowed_gcs_sysids and (
+            self.allowed_gcs_compids is None or src[1] in self.allowed_gcs_compids
+        )
+        if not (from_autopilot or from_gcs):
             self.stats.ignored_source += 1
+            self.stats.rejected_commands += 1
             return
         if msg.get_type() == "COMMAND_LONG":
             params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
@@ -698,6 +806,10 @@ class AutopilotLink:
         if self._conn is None:
             self.stats.send_errors += 1
             return False
+        if self.signing_enabled:
+            # pymavlink only adds 1 per frame sent; a link that waited long for its autopilot would otherwise
+            # sign with timestamps over a minute old, which the autopilot rejects for a new stream.
+            self._mav.signing.timestamp = max(int(self._mav.signing.timestamp), _signing_timestamp_now())
         try:
             fn(*args)
         except (OSError, ValueError, TypeError, OverflowError):
