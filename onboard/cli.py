@@ -24,7 +24,14 @@ from onboard.core import ConfigurationError, CoreConfig, PilotCore
 from onboard.estimation import EstimatorConfig, StateEstimator
 from onboard.io.autopilot_link import AutopilotLink
 from onboard.io.lidar_receiver import LidarMetadataError, LidarReceiver
-from onboard.mission import GoalSequencer, MissionError, load_mission, parse_goals
+from onboard.mission import (
+    GoalSequencer,
+    MissionError,
+    check_goals_in_map,
+    load_map,
+    load_mission,
+    parse_goals,
+)
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import ModelLoadError, load_models
 from onboard.runtime import OnboardRuntime, RuntimeConfig
@@ -65,6 +72,14 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="'autopilot' when LiDAR timestamps are the autopilot's boot clock (SITL)",
     )
     lidar.add_argument(
+        "--lidar-min-column-fraction",
+        type=float,
+        default=0.75,
+        metavar="F",
+        help="deliver a frame with lost packets when at least this fraction of its columns arrived (missing "
+        "columns as no return); 1.0: complete frames only",
+    )
+    lidar.add_argument(
         "--sensor-offset",
         type=_triple,
         default=(0.0, 0.0, 0.09),
@@ -85,6 +100,12 @@ def build_arg_parser() -> argparse.ArgumentParser:
     goals = mission.add_mutually_exclusive_group(required=True)
     goals.add_argument("--goals", help="goal positions, ENU metres from home: 'x,y,z;x,y,z'")
     goals.add_argument("--mission", type=Path, help="mission file (.json or .toml)")
+    mission.add_argument(
+        "--map",
+        type=Path,
+        default=None,
+        help="map file (.json/.toml: bounds_enu_m, keep_out boxes); goals outside it or in an obstacle are refused",
+    )
     mission.add_argument(
         "--reach-radius", type=float, default=1.0, help="a goal counts as reached within this, m"
     )
@@ -117,11 +138,13 @@ def main(argv: list[str] | None = None) -> int:
         geometry = LidarGeometry.from_metadata_json(args.lidar_metadata)
         if args.mission is not None:
             m = load_mission(args.mission)
+            goal_list = list(m.goals)
             goals = GoalSequencer.from_mission(m)
         else:
-            goals = GoalSequencer(
-                parse_goals(args.goals), args.reach_radius, "hover" if args.no_land else "land"
-            )
+            goal_list = parse_goals(args.goals)
+            goals = GoalSequencer(goal_list, args.reach_radius, "hover" if args.no_land else "land")
+        if args.map is not None:
+            check_goals_in_map(goal_list, load_map(args.map))
         rate = args.rate or policy.agent_contract.control_rate_hz or 50.0
         core_cfg = CoreConfig(
             attitude=AttitudeParams(
@@ -135,7 +158,12 @@ def main(argv: list[str] | None = None) -> int:
         rt_cfg = RuntimeConfig(rate_hz=rate, startup=args.startup, land_at_end=not args.no_land)
         estimator = StateEstimator(EstimatorConfig(lidar_clock=args.lidar_clock))
         link = AutopilotLink(args.autopilot, signing_key_path=args.signing_key)
-        lidar = LidarReceiver(args.lidar_metadata, host=args.lidar_host, port=args.lidar_port)
+        lidar = LidarReceiver(
+            args.lidar_metadata,
+            host=args.lidar_host,
+            port=args.lidar_port,
+            min_column_fraction=args.lidar_min_column_fraction,
+        )
     except (ModelLoadError, ConfigurationError, LidarMetadataError, MissionError, ValueError, OSError) as exc:
         print(f"latentpilot-onboard: refusing to start: {exc}", file=sys.stderr)
         return 2
@@ -170,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
         summary.ticks,
         summary.deadline_misses,
     )
+    # The link's counters (signature rejections, replays, commands from unconfigured ids) for the operator.
+    _LOG.info("autopilot link counters: %s", " ".join(f"{k}={v}" for k, v in asdict(link.stats).items()))
     return 0 if summary.ok else 1
 
 

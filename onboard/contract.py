@@ -232,7 +232,7 @@ class ModelContract:
         """
         try:
             data = json.loads(text, parse_constant=_reject_constant)
-        except (json.JSONDecodeError, ValueError) as e:
+        except (ValueError, RecursionError) as e:  # RecursionError: arrays/objects nested too deep
             raise ContractError(f"contract is not valid JSON: {e}") from e
         return ModelContract.from_dict(data)
 
@@ -391,9 +391,13 @@ def _as_int(value: object, where: str) -> int:
 def _as_float(value: object, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ContractError(f"{where}: expected a number, got {value!r}")
-    if not math.isfinite(value):
+    try:
+        number = float(value)
+    except OverflowError:  # a JSON integer too large for a float
+        number = math.inf
+    if not math.isfinite(number):
         raise ContractError(f"{where}: expected a finite number, got {value!r}")
-    return float(value)
+    return number
 
 
 def _as_str(value: object, where: str) -> str:
@@ -539,7 +543,7 @@ def _validate(c: ModelContract) -> None:
         )
     try:
         json.dumps(dict(c.training), allow_nan=False)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, RecursionError) as e:
         raise ContractError(f"training: must be JSON-serialisable without NaN/inf: {e}") from e
 
 

@@ -37,7 +37,7 @@ def _freeze(*arrays: npt.NDArray[np.generic]) -> None:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class LidarScan:
-    """One complete LiDAR revolution (every column of the frame arrived and is valid).
+    """One LiDAR revolution: complete, or with lost columns as no return (``LidarFrameAssembler``).
 
     Attributes:
         frame_id: The sensor's frame id (wraps at the packet format's ``max_frame_id + 1``).

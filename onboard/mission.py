@@ -10,6 +10,14 @@ Goals are ENU positions in metres in the local frame of the state estimate. File
     goals = [[0.0, 6.0, 1.5], [2.0, 12.0, 1.5]]
     reach_radius_m = 1.0        # optional
     on_complete = "hover"       # optional: "hover" or "land"
+
+A mission can carry a map (or one comes from ``--map``): the flyable bounds and keep-out boxes (known
+obstacles, inflated as the operator sees fit), same frame. A goal outside the bounds or inside a keep-out box
+is refused at start-up with a message that names the goal and the limit, before anything is armed:
+
+    [map]
+    bounds_enu_m = [[-9.5, -9.5, 0.5], [9.5, 9.5, 5.5]]
+    keep_out = [{name = "pillar", min_enu_m = [-0.9, 3.1, 0.0], max_enu_m = [0.9, 4.9, 6.0]}]
 """
 
 from __future__ import annotations
@@ -44,10 +52,19 @@ def _goal(values: Sequence[Any], where: str) -> FloatArray:
     for axis, v in zip("xyz", values, strict=True):
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise MissionError(f"{where}: {axis} is not a number: {v!r}")
-        if not math.isfinite(v):
+        # float(): a JSON integer too large for a float raises OverflowError, not a finite check's False.
+        if not math.isfinite(_as_float(v)):
             raise MissionError(f"{where}: {axis} is not finite: {v!r}")
         coords.append(float(v))
     return np.array(coords)
+
+
+def _as_float(v: int | float) -> float:
+    """``float(v)``, with an integer too large for a float (JSON has no limit) as infinity."""
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf
 
 
 def parse_goals(text: str) -> list[FloatArray]:
@@ -83,6 +100,124 @@ def parse_goals(text: str) -> list[FloatArray]:
 
 
 @dataclass(frozen=True)
+class KeepOut:
+    """An axis-aligned box no goal may lie in (a known obstacle with its margin), ENU metres.
+
+    Attributes:
+        name: what it is, for messages.
+        min_enu_m: lower corner.
+        max_enu_m: upper corner.
+    """
+
+    name: str
+    min_enu_m: FloatArray
+    max_enu_m: FloatArray
+
+    def contains(self, point_enu_m: FloatArray) -> bool:
+        """True when the point lies inside the box or on its faces."""
+        return bool(np.all(point_enu_m >= self.min_enu_m) and np.all(point_enu_m <= self.max_enu_m))
+
+
+@dataclass(frozen=True)
+class MissionMap:
+    """What is known of the space before the flight: flyable bounds and keep-out boxes.
+
+    Attributes:
+        bounds_min_enu_m: lower corner of the flyable box (None: unbounded).
+        bounds_max_enu_m: upper corner of the flyable box (None: unbounded).
+        keep_out: boxes no goal may lie in.
+    """
+
+    bounds_min_enu_m: FloatArray | None = None
+    bounds_max_enu_m: FloatArray | None = None
+    keep_out: tuple[KeepOut, ...] = ()
+
+
+def _corner_pair(value: object, where: str) -> tuple[FloatArray, FloatArray]:
+    if not isinstance(value, list) or len(value) != 2 or not all(isinstance(v, list) for v in value):
+        raise MissionError(f"{where}: expected [[x, y, z], [x, y, z]] (lower and upper corner)")
+    lo, hi = _goal(value[0], f"{where}[0]"), _goal(value[1], f"{where}[1]")
+    if not np.all(lo < hi):
+        raise MissionError(
+            f"{where}: the lower corner {lo.tolist()} must be below {hi.tolist()} on every axis"
+        )
+    return lo, hi
+
+
+def map_from_dict(data: object, source: str = "map") -> MissionMap:
+    """Validates a decoded map (``bounds_enu_m`` and/or ``keep_out``).
+
+    Args:
+        data: the decoded object/table.
+        source: what to call it in error messages.
+
+    Returns:
+        The map.
+
+    Raises:
+        MissionError: naming the field.
+    """
+    if not isinstance(data, dict):
+        raise MissionError(f"{source}: expected an object/table with 'bounds_enu_m' and/or 'keep_out'")
+    unknown = sorted(set(data) - {"bounds_enu_m", "keep_out"})
+    if unknown:
+        raise MissionError(f"{source}: unknown field(s) {', '.join(map(repr, unknown))}")
+    lo = hi = None
+    if "bounds_enu_m" in data:
+        lo, hi = _corner_pair(data["bounds_enu_m"], f"{source}: bounds_enu_m")
+    raw = data.get("keep_out", [])
+    if not isinstance(raw, list):
+        raise MissionError(f"{source}: keep_out must be a list of {{name, min_enu_m, max_enu_m}}")
+    boxes = []
+    for i, box in enumerate(raw):
+        where = f"{source}: keep_out[{i}]"
+        if not isinstance(box, dict) or set(box) - {"name", "min_enu_m", "max_enu_m"}:
+            raise MissionError(f"{where}: expected {{name, min_enu_m, max_enu_m}}")
+        if "min_enu_m" not in box or "max_enu_m" not in box:
+            raise MissionError(f"{where}: missing min_enu_m or max_enu_m")
+        bmin, bmax = _corner_pair([box["min_enu_m"], box["max_enu_m"]], where)
+        boxes.append(KeepOut(str(box.get("name", f"keep_out[{i}]")), bmin, bmax))
+    return MissionMap(lo, hi, tuple(boxes))
+
+
+def load_map(path: str | os.PathLike[str]) -> MissionMap:
+    """Reads a map file (``.json`` or ``.toml``; see the module docstring).
+
+    Raises:
+        MissionError: unreadable file, unknown extension, syntax error, or invalid content.
+    """
+    return map_from_dict(_read_document(Path(path), "map"), str(path))
+
+
+def _fmt(v: FloatArray) -> str:
+    return "(" + ", ".join(f"{x:.2f}" for x in v) + ")"
+
+
+def check_goals_in_map(goals: Sequence[FloatArray], mission_map: MissionMap) -> None:
+    """Refuses goals the vehicle cannot or must not reach according to the map.
+
+    Args:
+        goals: the mission's goals, ENU metres.
+        mission_map: bounds and keep-out boxes.
+
+    Raises:
+        MissionError: the first goal outside the bounds or inside a keep-out box, with the limit it breaks.
+    """
+    lo, hi = mission_map.bounds_min_enu_m, mission_map.bounds_max_enu_m
+    for i, g in enumerate(goals):
+        goal = np.asarray(g, dtype=np.float64)
+        if lo is not None and hi is not None and not (np.all(goal >= lo) and np.all(goal <= hi)):
+            limits = ", ".join(f"{a} in [{lo[k]:.2f}, {hi[k]:.2f}]" for k, a in enumerate("xyz"))
+            raise MissionError(f"goal {i + 1} {_fmt(goal)} m is outside the map ({limits} m); refusing it")
+        for box in mission_map.keep_out:
+            if box.contains(goal):
+                raise MissionError(
+                    f"goal {i + 1} {_fmt(goal)} m is inside the obstacle {box.name!r} (keep-out box "
+                    f"{_fmt(box.min_enu_m)} to {_fmt(box.max_enu_m)} m); refusing it"
+                )
+
+
+@dataclass(frozen=True)
 class Mission:
     """A parsed mission.
 
@@ -90,11 +225,13 @@ class Mission:
         goals: the goals in order, ENU metres.
         reach_radius_m: distance at which a goal counts as reached.
         on_complete: what to do after the last goal.
+        map: bounds and keep-out boxes the goals were checked against, if the file had them.
     """
 
     goals: tuple[FloatArray, ...]
     reach_radius_m: float = DEFAULT_REACH_RADIUS_M
     on_complete: OnComplete = "hover"
+    map: MissionMap | None = None
 
 
 def mission_from_dict(data: object, source: str = "mission") -> Mission:
@@ -112,7 +249,7 @@ def mission_from_dict(data: object, source: str = "mission") -> Mission:
     """
     if not isinstance(data, dict):
         raise MissionError(f"{source}: expected an object/table with 'goals'")
-    unknown = sorted(set(data) - {"goals", "reach_radius_m", "on_complete"})
+    unknown = sorted(set(data) - {"goals", "reach_radius_m", "on_complete", "map"})
     if unknown:
         raise MissionError(f"{source}: unknown field(s) {', '.join(map(repr, unknown))}")
     if "goals" not in data:
@@ -129,7 +266,7 @@ def mission_from_dict(data: object, source: str = "mission") -> Mission:
     if (
         isinstance(radius, bool)
         or not isinstance(radius, int | float)
-        or not (math.isfinite(radius) and radius > 0)
+        or not (math.isfinite(_as_float(radius)) and radius > 0)
     ):
         raise MissionError(f"{source}: reach_radius_m must be a number > 0, got {radius!r}")
     on_complete = data.get("on_complete", "hover")
@@ -137,7 +274,10 @@ def mission_from_dict(data: object, source: str = "mission") -> Mission:
         raise MissionError(
             f"{source}: on_complete must be one of {list(ON_COMPLETE_CHOICES)}, got {on_complete!r}"
         )
-    return Mission(goals=tuple(goals), reach_radius_m=float(radius), on_complete=on_complete)
+    mission_map = map_from_dict(data["map"], f"{source}: map") if "map" in data else None
+    if mission_map is not None:
+        check_goals_in_map(goals, mission_map)
+    return Mission(goals=tuple(goals), reach_radius_m=float(radius), on_complete=on_complete, map=mission_map)
 
 
 def load_mission(path: str | os.PathLike[str]) -> Mission:
@@ -153,18 +293,23 @@ def load_mission(path: str | os.PathLike[str]) -> Mission:
         MissionError: unreadable file, unknown extension, syntax error, or invalid content.
     """
     p = Path(path)
+    return mission_from_dict(_read_document(p), str(p))
+
+
+def _read_document(p: Path, kind: str = "mission") -> object:
     suffix = p.suffix.lower()
     if suffix not in (".json", ".toml"):
-        raise MissionError(f"{p}: mission files must be .json or .toml")
+        raise MissionError(f"{p}: {kind} files must be .json or .toml")
     try:
         text = p.read_text(encoding="utf-8")
-    except OSError as e:
+    except (OSError, UnicodeDecodeError) as e:
         raise MissionError(f"{p}: cannot read: {e}") from e
     try:
         data: object = json.loads(text) if suffix == ".json" else tomllib.loads(text)
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError) as e:
+    # ValueError also covers an integer past Python's int-string digit limit; RecursionError deep nesting.
+    except (ValueError, RecursionError) as e:
         raise MissionError(f"{p}: not valid {suffix[1:].upper()}: {e}") from e
-    return mission_from_dict(data, str(p))
+    return data
 
 
 @dataclass(frozen=True)

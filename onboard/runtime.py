@@ -6,7 +6,17 @@ frame is registered at its own timestamps here and integrated + encoded on a wor
 path (the TSDF kernels release the GIL, onnxruntime does too). Missed deadlines are counted, never absorbed.
 
 The loop never raises. Stale LiDAR or state, non-finite numbers and inference errors give a brake-and-hover
-setpoint and a STATUSTEXT; if that persists the autopilot is asked for Hold, and later for Land.
+setpoint and a STATUSTEXT; if that persists the autopilot is asked for Hold, and later for Land. Once the inputs
+are good again in that Hold, setpoints stream again (PX4 ignores them outside Offboard), so the operator can
+resume the mission with an Offboard switch; the runtime never takes the vehicle back by itself.
+
+Restarts (docs/reliability.md, "Fault injection"):
+
+* the onboard runtime started while the vehicle is already armed and in the air (a restart in flight) does not
+  arm or take off: it streams once its inputs are good and waits for the operator's Offboard switch;
+* the autopilot restarted (its boot clock went back): whatever the phase, the runtime stops commanding and
+  waits; it arms and flies again only when told, by a COMMAND_LONG MAV_CMD_MISSION_START addressed to this
+  component (answered with COMMAND_ACK), or follows an operator who arms, takes off and switches to Offboard.
 """
 
 from __future__ import annotations
@@ -19,7 +29,8 @@ import queue
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, is_dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -44,9 +55,19 @@ _SEV_INFO = 6
 # MAV_LANDED_STATE
 _ON_GROUND = 1
 _IN_AIR = 2
+# MAV_CMD / MAV_RESULT of the operator's "resume" after an autopilot restart.
+MAV_CMD_MISSION_START = 300
+_MAV_RESULT_ACCEPTED = 0
+_MAV_RESULT_TEMPORARILY_REJECTED = 1
+_MAV_RESULT_UNSUPPORTED = 3
+# PX4 modes in which arming is refused (px4_mavlink.md section 4): leave them for Hold before arming.
+_PREVENTS_ARMING = frozenset({"AUTO.LAND", "AUTO.RTL", "AUTO.PRECLAND", "AUTO.FOLLOW_TARGET", "TERMINATION"})
 # DEBUG_FLOAT_ARRAY array_id of the latent vector (ground-station contract).
 LATENT_ARRAY_ID = 1
 LATENT_ARRAY_NAME = "latent"
+# Samples behind the rolling latency health figures (tick_p50, tick_p99, s2l_p99).
+_HEALTH_TICK_WINDOW = 500
+_HEALTH_SCAN_WINDOW = 100
 
 
 class Phase(enum.Enum):
@@ -63,6 +84,9 @@ class Phase(enum.Enum):
     FAILSAFE_HOLD = "failsafe_hold"
     FAILSAFE_LAND = "failsafe_land"
     OPERATOR = "operator"
+    WAIT_OPERATOR = (
+        "wait_operator"  # the autopilot restarted: nothing is commanded until the operator says so
+    )
     DONE = "done"
 
 
@@ -101,6 +125,8 @@ class RuntimeConfig:
         offboard_stream_s: setpoints streamed before requesting Offboard (PX4 needs a live stream).
         health_rate_hz: NAMED_VALUE_FLOAT health figures to the ground station.
         ready_timeout_s: give up (exit non-zero) when telemetry or LiDAR never arrives.
+        heartbeat_gap_restart_s: a "disarmed" HEARTBEAT after a silence this long, following an "armed" one, is
+            an autopilot restart (PX4 sends HEARTBEAT at 1 Hz).
     """
 
     rate_hz: float = 50.0
@@ -114,6 +140,7 @@ class RuntimeConfig:
     offboard_stream_s: float = 0.5
     health_rate_hz: float = 2.0
     ready_timeout_s: float = 30.0
+    heartbeat_gap_restart_s: float = 2.5
 
     def __post_init__(self) -> None:
         if not (1.0 <= self.rate_hz <= 500.0):
@@ -128,6 +155,7 @@ class RuntimeConfig:
             "offboard_stream_s",
             "health_rate_hz",
             "ready_timeout_s",
+            "heartbeat_gap_restart_s",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -147,6 +175,17 @@ class _Ring:
 
     def values(self) -> npt.NDArray[np.float64]:
         return self._data[: min(self._n, self._data.shape[0])]
+
+    def recent_percentile_ms(self, n: int, q: float) -> float:
+        """The ``q``-th percentile of the newest ``n`` samples, ms (-1 before the first sample)."""
+        size = self._data.shape[0]
+        k = min(n, self._n, size)
+        if k == 0:
+            return -1.0
+        end = self._n % size
+        # The newest k samples end just before the write index; they wrap round the end of the buffer.
+        idx = np.arange(end - k, end) % size
+        return float(np.percentile(self._data[idx], q) * 1e3)
 
     def summary_ms(self) -> dict[str, float]:
         v = self.values() * 1e3
@@ -177,6 +216,9 @@ class RunSummary:
     scans_dropped_busy: int = 0
     scans_unregistered: int = 0
     fault_events: dict[str, int] = field(default_factory=dict)
+    autopilot_restarts: int = 0
+    lidar_stats: dict[str, int] = field(default_factory=dict)
+    link_stats: dict[str, int] = field(default_factory=dict)
     brake_ticks: int = 0
     tick_errors: int = 0
     timings_ms: dict[str, dict[str, float]] = field(default_factory=dict)
@@ -330,6 +372,15 @@ class OnboardRuntime:
         self._agent_s = _Ring()
         self._jitter_s = _Ring()
         self._fault_counts: dict[str, int] = {}
+        self._incoming: list[Any] = []
+        self._clock_resets = 0
+        self._last_heartbeat_s = math.inf
+        self._last_heartbeat_armed = False
+        self._hold_confirmed = False
+        self._hold_inputs_ok = False
+        self._hold_fault_since: float | None = (
+            None  # bad inputs in a failsafe Hold since (Land after a while)
+        )
 
     # --- public ---------------------------------------------------------------------------------------
 
@@ -388,6 +439,8 @@ class OnboardRuntime:
 
     def _tick(self, now: float) -> None:
         est = self._read_inputs(now)
+        self._check_autopilot_restart(now)
+        self._answer_commands(now)
         status = self.link.status
         if status is not None and self._yaw_enu_rad is None and est.valid:
             # Hold the initial heading for the whole flight (DESIGN.md: yaw fixed unless configured).
@@ -406,6 +459,7 @@ class OnboardRuntime:
             Phase.FAILSAFE_HOLD: self._failsafe_hold,
             Phase.FAILSAFE_LAND: self._landing,
             Phase.OPERATOR: self._operator,
+            Phase.WAIT_OPERATOR: self._wait_operator,
         }[self.phase]
         handler(now, est)
         if now >= self._next_health_s:
@@ -428,6 +482,7 @@ class OnboardRuntime:
             self.estimator.add_samples(res.attitude, res.position)
             for text in res.status_texts:
                 self.summary.events.append(f"autopilot: {text.text}")
+            self._incoming.extend(getattr(res, "incoming_commands", ()))
         except Exception as exc:
             errors.append(("autopilot link", exc))
         try:
@@ -469,6 +524,70 @@ class OnboardRuntime:
             return
         self._worker.submit(_ScanJob(scan, positions[mid], quats[mid], positions, quats, float(times[mid])))
 
+    # --- restarts and operator commands -------------------------------------------------------------------
+
+    def _check_autopilot_restart(self, now: float) -> None:
+        """Notices an autopilot reboot (its boot clock went back) and stops commanding until told."""
+        clock = getattr(self.estimator, "autopilot_clock", None)
+        resets = int(getattr(clock, "resets", 0))
+        clock_went_back = resets != self._clock_resets
+        self._clock_resets = resets
+        status = self.link.status
+        # A HEARTBEAT after a silence of several periods that says "disarmed" is a rebooted autopilot too (its
+        # first heartbeat can come before the first timestamped sample that shows the clock reset).
+        rebooted_quiet = False
+        if status is not None:
+            hb_s = status.heartbeat_monotonic_s
+            gap_s = hb_s - self._last_heartbeat_s
+            rebooted_quiet = (
+                gap_s > self.config.heartbeat_gap_restart_s
+                and not status.armed
+                and self._last_heartbeat_armed
+            )
+            if hb_s != self._last_heartbeat_s:
+                self._last_heartbeat_s = hb_s
+                self._last_heartbeat_armed = status.armed
+        if not (clock_went_back or rebooted_quiet):
+            return
+        self.summary.autopilot_restarts += 1
+        if self.phase in (Phase.WAIT_AUTOPILOT, Phase.WAIT_READY, Phase.WAIT_OPERATOR, Phase.DONE):
+            return
+        # The state history and clock offsets belong to the previous boot: start the estimate afresh.
+        if isinstance(self.estimator, StateEstimator):
+            self.estimator = StateEstimator(self.estimator.config)
+            self._clock_resets = 0
+        # Whatever was pending (a Hold, a Land) was meant for the autopilot that is gone.
+        self._pending = None
+        self._entered_offboard = False
+        self._took_off = False
+        self._stream_since = None
+        self._set_phase(
+            Phase.WAIT_OPERATOR,
+            now,
+            "autopilot restarted: not arming until told (MAV_CMD_MISSION_START to the onboard computer)",
+        )
+
+    def _answer_commands(self, now: float) -> None:
+        """Answers the COMMAND_LONGs addressed to this component; MISSION_START resumes after a restart."""
+        incoming, self._incoming = self._incoming, []
+        for cmd in incoming:
+            result = _MAV_RESULT_UNSUPPORTED
+            if cmd.command == MAV_CMD_MISSION_START:
+                if self.phase is Phase.WAIT_OPERATOR:
+                    result = _MAV_RESULT_ACCEPTED
+                    self._set_phase(Phase.WAIT_READY, now, "operator said resume: arming when ready")
+                else:
+                    result = _MAV_RESULT_TEMPORARILY_REJECTED
+            ack = getattr(self.link, "send_command_ack", None)
+            if ack is not None:
+                ack(cmd, result)
+
+    def _wait_operator(self, now: float, est: EstimatedState) -> None:
+        status = self.link.status
+        if status is not None and status.armed and status.landed_state == _IN_AIR:
+            # The operator armed and took off by hand: fly again only on their Offboard switch.
+            self._set_phase(Phase.OPERATOR, now, "operator flying after the autopilot restart")
+
     # --- phases ---------------------------------------------------------------------------------------
 
     def _set_phase(self, phase: Phase, now: float, why: str = "") -> None:
@@ -476,6 +595,9 @@ class OnboardRuntime:
             return
         self.phase = phase
         self._phase_since = now
+        self._hold_confirmed = False
+        self._hold_inputs_ok = False
+        self._hold_fault_since = None
         self._note(f"phase {phase.value}" + (f": {why}" if why else ""), _SEV_INFO)
 
     def _wait_autopilot(self, now: float, est: EstimatedState) -> None:
@@ -489,8 +611,18 @@ class OnboardRuntime:
         have_latent = (
             self._worker.integrated > 0 and now - self._worker.latent_time_s <= self.config.stale_lidar_s
         )
+        status = self.link.status
         if est.valid and have_latent:
-            if self.config.startup == "auto":
+            if status is not None and status.armed and status.landed_state == _IN_AIR:
+                # Started (or restarted) in flight: arming and a takeoff make no sense, and taking the vehicle
+                # from whoever flies it now would be fighting them. Stream and wait for the Offboard switch.
+                self._set_phase(
+                    Phase.OPERATOR,
+                    now,
+                    f"vehicle already airborne in {status.mode_name}: not arming or taking off; "
+                    "switch to Offboard to resume the mission",
+                )
+            elif self.config.startup == "auto":
                 self._set_phase(Phase.ARMING, now)
             else:
                 self._set_phase(
@@ -521,6 +653,13 @@ class OnboardRuntime:
             # not be taken for the takeoff's.
             self._pending = None
             self._set_phase(Phase.TAKEOFF, now, "armed")
+            return
+        if status is not None and status.mode_name in _PREVENTS_ARMING:
+            # E.g. a failsafe Land that reached a freshly restarted autopilot: PX4 refuses to arm in Land.
+            if self._pending is None:
+                self._pending = self.link.hold()
+            elif self._pending.done:
+                self._pending = None
             return
         self._command(self.link.arm, now, Phase.TAKEOFF, "arming")
 
@@ -558,6 +697,14 @@ class OnboardRuntime:
 
     def _enter_offboard(self, now: float, est: EstimatedState) -> None:
         self._fly(now, est)
+        status = self.link.status
+        if status is not None and status.mode_name == "OFFBOARD":
+            # In Offboard already (our request's ACK was lost, or the operator switched while we were still
+            # braking on bad inputs): we are flying the vehicle, so the mission's fault handling (brake, then
+            # Hold) must apply, not this phase's wait for good inputs.
+            self._pending = None
+            self._set_phase(Phase.MISSION, now, "Offboard")
+            return
         if self._stream_since is None or (self._fault is not Fault.NONE and self._pending is None):
             # Never hand the vehicle to a pilot that is braking on bad inputs: PX4 keeps holding meanwhile.
             self._stream_since = now
@@ -569,11 +716,6 @@ class OnboardRuntime:
             )
             return
         if now - self._stream_since < self.config.offboard_stream_s:
-            return
-        status = self.link.status
-        if status is not None and status.mode_name == "OFFBOARD":
-            self._pending = None
-            self._set_phase(Phase.MISSION, now, "Offboard")
             return
         self._command(lambda: self.link.set_mode_name("OFFBOARD"), now, Phase.MISSION, "Offboard")
 
@@ -657,16 +799,45 @@ class OnboardRuntime:
             # has the vehicle, and a Land from here would override them.
             self._hand_over(now, status, f"{status.mode_name} took over from the failsafe Hold")
             return
-        fault = self._faults(now, est)
-        if fault is Fault.NONE:
-            self._fault_since = None
+        if status is not None and status.mode_name == "AUTO.LOITER":
+            self._hold_confirmed = True
+        elif status is not None and status.mode_name == "OFFBOARD" and self._hold_confirmed:
+            # Offboard after the Hold was confirmed is the operator resuming the mission (our setpoints made it
+            # possible: they only stream while the inputs are good).
+            self._pending = None
+            self._entered_offboard = True
+            self._set_phase(Phase.MISSION, now, "operator resumed the mission in Offboard")
             return
-        if self._fault_since is None:
-            self._fault_since = now
-        if now - self._fault_since > self.config.hold_before_land_s:
-            self._note(f"fault persists in Hold ({fault.name}): landing", _SEV_CRITICAL)
-            self._pending = self.link.land()
-            self._set_phase(Phase.FAILSAFE_LAND, now, "fault persisted")
+        fault = self._faults(now, est)
+        if fault is not Fault.NONE:
+            # No setpoints while the inputs are bad (PX4 refuses an Offboard switch without a stream).
+            self._hold_inputs_ok = False
+            if self._hold_fault_since is None:
+                self._hold_fault_since = now
+            if now - self._hold_fault_since > self.config.hold_before_land_s:
+                self._note(f"fault persists in Hold ({fault.name}): landing", _SEV_CRITICAL)
+                self._pending = self.link.land()
+                self._set_phase(Phase.FAILSAFE_LAND, now, "fault persisted")
+            return
+        self._hold_fault_since = None
+        if status is None or not status.armed or status.landed_state != _IN_AIR:
+            return
+        cmd, agent_fault = self._agent_command(now, est)
+        if cmd is None:
+            # Good inputs, but the agent fails on them (a NaN, an inference error): still no stream, so the
+            # operator cannot resume into it; reported once. No Land: the vehicle holds, and the inputs are fine.
+            self._hold_inputs_ok = False
+            if agent_fault != self._fault:
+                self._fault = agent_fault
+                self._note(f"agent fails in Hold ({agent_fault.name}): not streaming", _SEV_WARNING)
+            return
+        if not self._hold_inputs_ok:
+            self._hold_inputs_ok = True
+            # The brake episode that led here is over: the mission resumes with a clean slate.
+            self._fault = Fault.NONE
+            self._fault_since = None
+            self._note("inputs recovered in Hold: switch to Offboard to resume the mission", _SEV_NOTICE)
+        self._send(cmd)
 
     # --- flying ---------------------------------------------------------------------------------------
 
@@ -686,6 +857,19 @@ class OnboardRuntime:
 
     def _fly(self, now: float, est: EstimatedState) -> None:
         """Sends the agent's setpoint, or brake-and-hover with escalation when the inputs are bad."""
+        cmd, fault = self._agent_command(now, est)
+        if fault is not Fault.NONE:
+            self._on_fault(now, fault, est)
+            return
+        if self._fault_since is not None:
+            self._note("inputs recovered", _SEV_NOTICE)
+            self._fault_since = None
+            self._fault = Fault.NONE
+        assert cmd is not None
+        self._send(cmd)
+
+    def _agent_command(self, now: float, est: EstimatedState) -> tuple[AttitudeCommand | None, Fault]:
+        """The agent's setpoint for this tick, or None and why not (bad inputs, a failing agent)."""
         fault = self._faults(now, est)
         cmd: AttitudeCommand | None = None
         if fault is Fault.NONE:
@@ -703,15 +887,7 @@ class OnboardRuntime:
                 if Fault.INFERENCE not in self._fault:  # once per episode, not at the tick rate
                     self.summary.events.append(f"inference error: {exc}")
             self._agent_s.add(self._clock() - t0)
-        if fault is not Fault.NONE:
-            self._on_fault(now, fault, est)
-            return
-        if self._fault_since is not None:
-            self._note("inputs recovered", _SEV_NOTICE)
-            self._fault_since = None
-            self._fault = Fault.NONE
-        assert cmd is not None
-        self._send(cmd)
+        return (cmd if fault is Fault.NONE else None), fault
 
     def _on_fault(self, now: float, fault: Fault, est: EstimatedState | None) -> None:
         if fault != self._fault or self._fault_since is None:
@@ -752,9 +928,30 @@ class OnboardRuntime:
             "scans": float(self._worker.integrated),
             "fault": float(self._fault.value),
             "goal_idx": float(self.goals.index),
+            # Rolling latency over the last ~10 s (500 ticks at 50 Hz, 100 scans at 10 Hz): an endurance run
+            # sees latency drift from the GCS link, where the end-of-run summary has only whole-run figures.
+            "tick_p50": self._tick_s.recent_percentile_ms(_HEALTH_TICK_WINDOW, 50.0),
+            "tick_p99": self._tick_s.recent_percentile_ms(_HEALTH_TICK_WINDOW, 99.0),
+            "s2l_p99": self._worker.scan_to_latent_s.recent_percentile_ms(_HEALTH_SCAN_WINDOW, 99.0),
+            "ticks": float(self.summary.ticks),
         }
         if est.valid:
             figures["goal_dist"] = float(np.linalg.norm(self.goals.goal_enu_m - est.position_enu_m))
+        # Dropped-and-counted input figures (DESIGN.md: malformed packets are counted, never crash anything).
+        lidar_stats = getattr(self.lidar, "stats", None)
+        for name, attr in (
+            ("lid_size", "wrong_size"),
+            ("lid_fid", "wrong_frame_id"),
+            ("lid_dup", "duplicates"),
+            ("lid_inc", "incomplete_frames"),
+            ("lid_part", "frames_partial"),
+        ):
+            if lidar_stats is not None and hasattr(lidar_stats, attr):
+                figures[name] = float(getattr(lidar_stats, attr))
+        link_stats = getattr(self.link, "stats", None)
+        for name, attr in (("mav_nonf", "non_finite"), ("mav_bad", "malformed")):
+            if link_stats is not None and hasattr(link_stats, attr):
+                figures[name] = float(getattr(link_stats, attr))
         for name, value in figures.items():
             self.link.send_named_value_float(name, value)
 
@@ -778,6 +975,10 @@ class OnboardRuntime:
         s.scans_integrated = self._worker.integrated
         s.scans_dropped_busy = self._worker.dropped_busy
         s.fault_events = dict(self._fault_counts)
+        for target, source in ((s.lidar_stats, self.lidar), (s.link_stats, self.link)):
+            stats = getattr(source, "stats", None)
+            if stats is not None and is_dataclass(stats) and not isinstance(stats, type):
+                target.update({k: int(v) for k, v in asdict(stats).items()})
         s.timings_ms = {
             "tick": self._tick_s.summary_ms(),
             "agent_and_convert": self._agent_s.summary_ms(),

@@ -1,4 +1,4 @@
-"""Ouster lidar UDP packets in, complete destaggered range frames out.
+"""Ouster lidar UDP packets in, destaggered range frames out (complete, or with a few packets missing).
 
 The sensor metadata JSON (what an OS1 serves at ``/api/v1/sensor/metadata``) is the only description of the
 sensor used here: packet size, profile, columns per packet, frame size and destagger shifts all come from it
@@ -11,6 +11,17 @@ splits the frame being filled (measured with ouster-sdk 1.0.1: the batcher start
 change). The assembler below keeps two frames open, so packets reordered across a frame boundary still land
 in the right frame, and it emits a frame the moment its last missing packet arrives.
 
+Lost packets. A frame that cannot be completed any more is delivered anyway when at least
+``min_column_fraction`` (default 0.75) of the columns the sensor measures (its azimuth window) are present and
+valid, as a real Ouster driver does: the missing columns are "no return" (range 0, which the TSDF treats as no
+information; do not combine this with ``TsdfConfig.clear_no_return``, which would carve them as free space) and
+their timestamps are the nominal column times of the frame. Such frames are counted in ``frames_partial`` and
+their absent packets in ``packets_missing``; frames with fewer columns are dropped (``incomplete_frames``).
+Without this, 10 % packet loss would leave 0.9^32 = 3 % of the 32-packet frames and ground the vehicle on a
+stale LiDAR. A frame is given up for completion (delivered partial or dropped) when a newer frame has received
+``reorder_packets`` packets (packets reordered across a boundary by fewer than that still land), when a frame
+two ids newer opens, or ``frame_timeout_periods`` after its first packet.
+
 Packet acceptance, in order (each rejection is counted in ``LidarReceiverStats`` and the packet dropped):
 
 1. size must equal ``PacketFormat.lidar_packet_size`` (this is also the profile check: no two supported
@@ -18,15 +29,17 @@ Packet acceptance, in order (each rejection is counted in ``LidarReceiverStats``
 2. measurement ids must be the consecutive columns of one packet slot of the frame, and for profiles with a
    packet header the init id and serial number must be the metadata's (another sensor's packets);
 3. the frame id must be consistent with the sensor clock: its frame start time (from the column timestamps)
-   must be ``delta_frame_id`` frame periods after the newest frame's, within half a period. A packet with a
-   corrupted frame id is rejected; a sensor restart (frame ids and clock both reset) is followed after
-   ``resync_packets`` mutually consistent packets.
+   must be ``delta_frame_id`` frame periods after the newest frame's, within half a period, and the frame no
+   older than the last few emitted. A packet with a corrupted frame id is rejected; a sensor restart (frame
+   ids and clock both reset, whether or not consistently with each other) is followed after
+   ``resync_packets`` mutually consistent packets (the frames still open are finished as they are).
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import socket
 import time
@@ -118,14 +131,18 @@ class LidarReceiverStats:
         wrong_size: Dropped: size differs from the metadata's lidar packet size (or another profile).
         malformed: Dropped: right size, but measurement ids are not one packet slot of the frame.
         wrong_sensor: Dropped: init id or serial number in the packet header differ from the metadata's.
-        wrong_frame_id: Dropped: frame id inconsistent with the sensor clock (corrupted, or a restart not yet
-            confirmed).
-        late_frames: Dropped: the packet's frame was already given up (its successor completed, or it timed
-            out) - a packet that arrived too late.
+        wrong_frame_id: Dropped: frame id inconsistent with the sensor clock, or older than any frame still
+            remembered (corrupted, or a restart not yet confirmed).
+        late_frames: Dropped: the packet's frame was already given up (its successor progressed, or it timed
+            out) - a packet that arrived too late, including a missing packet of a frame emitted partial.
         duplicates: Dropped: a packet already placed in its open frame, or one of a frame already emitted.
-        incomplete_frames: Frames given up without being emitted (lost packets, invalid columns; the
-            partial frame the stream is joined in counts too).
-        frames_out: Complete frames emitted.
+        incomplete_frames: Frames given up without being emitted: fewer than ``min_column_fraction`` of
+            their columns present (lost packets, invalid columns; the partial frame the stream is joined in
+            counts too when it is short).
+        frames_out: Frames emitted, complete or partial.
+        frames_partial: Frames emitted with missing or invalid columns (as no return); included in
+            ``frames_out``.
+        packets_missing: Packets absent from the frames emitted partial (summed over those frames).
         resyncs: Times the assembler followed a frame id / clock discontinuity (sensor restart).
         socket_errors: ``recv`` failures other than "nothing to read".
     """
@@ -139,6 +156,8 @@ class LidarReceiverStats:
     duplicates: int = 0
     incomplete_frames: int = 0
     frames_out: int = 0
+    frames_partial: int = 0
+    packets_missing: int = 0
     resyncs: int = 0
     socket_errors: int = 0
 
@@ -156,12 +175,20 @@ class _OpenFrame:
 
 
 class LidarFrameAssembler:
-    """Turns a stream of lidar packets into complete, destaggered frames (no socket; see ``LidarReceiver``).
+    """Turns a stream of lidar packets into destaggered frames (no socket; see ``LidarReceiver``).
 
     Not thread-safe: one thread feeds it.
     """
 
-    def __init__(self, info: core.SensorInfo, *, resync_packets: int = 4, frame_timeout_periods: float = 2.0):
+    def __init__(
+        self,
+        info: core.SensorInfo,
+        *,
+        resync_packets: int = 4,
+        frame_timeout_periods: float = 2.0,
+        min_column_fraction: float = 0.75,
+        reorder_packets: int = 4,
+    ):
         """Prepares the packet format and the frame buffers of one sensor.
 
         Args:
@@ -170,9 +197,18 @@ class LidarFrameAssembler:
                 which the assembler follows them (a sensor restart).
             frame_timeout_periods: An open frame is given up this many frame periods (local receive time)
                 after its first packet, so a stream that stops does not keep a partial frame forever.
+            min_column_fraction: A frame that can no longer be completed is still emitted (missing columns as
+                no return) when at least this fraction of the columns in the azimuth window are present and
+                valid; 1.0 emits complete frames only.
+            reorder_packets: An incomplete frame is given up once a newer frame has this many packets; a
+                packet reordered across the frame boundary by fewer still lands in its frame.
         """
         if resync_packets < 1:
             raise ValueError("resync_packets must be >= 1")
+        if not (0.0 < min_column_fraction <= 1.0):
+            raise ValueError(f"min_column_fraction must be in (0, 1], got {min_column_fraction}")
+        if reorder_packets < 1:
+            raise ValueError("reorder_packets must be >= 1")
         self.info = info
         self.packet_format = core.PacketFormat(info)
         self.stats = LidarReceiverStats()
@@ -191,11 +227,17 @@ class LidarFrameAssembler:
         self._timeout_s = frame_timeout_periods * self._period_ns / _NS_PER_S
         self._resync_packets = resync_packets
         self._required_columns = self._columns_in_window(info)
+        # ceil, with a little slack so that 0.75 of 512 columns is 384 and not 385 after rounding error.
+        self._min_columns = max(1, math.ceil(min_column_fraction * int(self._required_columns.sum()) - 1e-9))
+        self._reorder_packets = reorder_packets
+        self._column_index = np.arange(self._columns, dtype=np.float64)
         self._slot_mids = np.arange(self._cpp, dtype=np.int64)
         self._open: dict[int, _OpenFrame] = {}
         self._newest_id: int | None = None
         self._newest_start_ns = 0.0
-        self._emitted: deque[int] = deque(maxlen=_EMITTED_MEMORY)
+        # (frame id, slots received) of recently emitted frames: a packet for a slot a partial frame lacked is
+        # late, one for a slot it had is a duplicate.
+        self._emitted: deque[tuple[int, npt.NDArray[np.bool_]]] = deque(maxlen=_EMITTED_MEMORY)
         # Candidate discontinuity: (frame id, frame start ns, count of consistent rejected packets).
         self._candidate: tuple[int, float, int] | None = None
 
@@ -234,45 +276,61 @@ class LidarFrameAssembler:
             received_monotonic_s: Receive time to stamp them with; ``time.monotonic()`` when omitted.
 
         Returns:
-            Complete frames, oldest first.
+            Frames (complete or partial), oldest first.
         """
         now_s = time.monotonic() if received_monotonic_s is None else received_monotonic_s
         out: list[LidarScan] = []
         for payload in packets:
             data = np.frombuffer(payload, dtype=np.uint8)
-            scan = self.add_packet(data, now_s)
-            if scan is not None:
-                out.append(scan)
+            out.extend(self.add_packet_frames(data, now_s))
         return out
 
     def add_packet(self, data: npt.NDArray[np.uint8], received_monotonic_s: float) -> LidarScan | None:
-        """Adds one packet; returns the frame it completed, if any. Never raises on bad packet contents.
+        """Adds one packet; returns the newest frame it completed or gave up as partial, if any.
+
+        One packet finalises at most one frame unless frames are lost whole while another is short of
+        ``reorder_packets`` packets; ``add_packet_frames`` returns every frame in that case too.
 
         Args:
             data: The UDP payload as a uint8 array (it is not kept: the fields are copied out).
             received_monotonic_s: Local receive time.
 
         Returns:
-            The completed frame, or None.
+            The frame, or None.
         """
+        frames = self.add_packet_frames(data, received_monotonic_s)
+        return frames[-1] if frames else None
+
+    def add_packet_frames(self, data: npt.NDArray[np.uint8], received_monotonic_s: float) -> list[LidarScan]:
+        """Adds one packet; returns the frames it finalised, oldest first. Never raises on bad contents.
+
+        Args:
+            data: The UDP payload as a uint8 array (it is not kept: the fields are copied out).
+            received_monotonic_s: Local receive time.
+
+        Returns:
+            The frame the packet completed and/or older frames it made give up (emitted partial when enough
+            of their columns are present); usually empty.
+        """
+        out: list[LidarScan] = []
         self.stats.received += 1
         if data.shape[0] != self._packet_size:
             self.stats.wrong_size += 1
-            return None
+            return out
         try:
             fields = self._parse(data)
         except (ValueError, RuntimeError):  # the SDK refused the buffer: treat as malformed, never raise
             self.stats.malformed += 1
-            return None
+            return out
         if fields is None:
-            return None
+            return out
         frame_id, slot, start_ns, timestamps_ns, status_valid, range_mm = fields
-        frame = self._frame_for(frame_id, start_ns, received_monotonic_s)
+        frame = self._frame_for(frame_id, slot, start_ns, received_monotonic_s, out)
         if frame is None:
-            return None
+            return out
         if frame.slot_received[slot]:
             self.stats.duplicates += 1  # never overwrite: the first copy is already in place
-            return None
+            return out
         cols = slice(slot * self._cpp, (slot + 1) * self._cpp)
         # Columns the sensor marked invalid carry no measurement; keep them at "no return".
         range_mm[:, ~status_valid] = 0
@@ -281,19 +339,34 @@ class LidarFrameAssembler:
         frame.column_valid[cols] = status_valid
         frame.slot_received[slot] = True
         frame.slots_missing -= 1
-        if frame.slots_missing > 0:
-            return None
-        return self._finish(frame, received_monotonic_s)
+        if frame.slots_missing == 0:
+            self._close(frame.frame_id, received_monotonic_s, out)
+        elif self._slots - frame.slots_missing >= self._reorder_packets:
+            # The stream has moved on into this frame: older frames will not get their missing packets.
+            self._close_older_than(frame.frame_id, received_monotonic_s, out)
+        return out
 
-    def expire(self, now_monotonic_s: float) -> None:
+    def expire(self, now_monotonic_s: float) -> list[LidarScan]:
         """Gives up open frames older than the frame timeout (called by the receiver on every poll).
 
         Args:
             now_monotonic_s: Current local time.
+
+        Returns:
+            The timed-out frames that had enough columns to be emitted partial, oldest first.
         """
-        for fid, frame in list(self._open.items()):
-            if now_monotonic_s - frame.opened_monotonic_s > self._timeout_s:
-                self._abandon(fid)
+        out: list[LidarScan] = []
+        timed_out = [
+            fid
+            for fid, frame in self._open.items()
+            if now_monotonic_s - frame.opened_monotonic_s > self._timeout_s
+        ]
+        if timed_out:
+            # Frames go out in frame-id order: everything older than the newest timed-out frame goes too.
+            newest = max(timed_out, key=self._delta)
+            self._close_older_than(newest, now_monotonic_s, out)
+            self._close(newest, now_monotonic_s, out)
+        return out
 
     def pixel_timestamps_ns(self, scan: LidarScan) -> npt.NDArray[np.int64]:
         """Returns the (H, W) measurement time of every destaggered pixel of ``scan``.
@@ -343,30 +416,38 @@ class LidarFrameAssembler:
         m = self._frame_id_modulo
         return (frame_id - self._newest_id + m // 2) % m - m // 2
 
-    def _frame_for(self, frame_id: int, start_ns: float, now_s: float) -> _OpenFrame | None:
+    def _frame_for(
+        self, frame_id: int, slot: int, start_ns: float, now_s: float, out: list[LidarScan]
+    ) -> _OpenFrame | None:
         """Finds or opens the frame a packet belongs to, or counts why it is dropped."""
         if self._newest_id is None:
-            return self._open_frame(frame_id, start_ns, now_s)
+            return self._open_frame(frame_id, start_ns, now_s, out)
         delta = self._delta(frame_id)
         clock_delta = (start_ns - self._newest_start_ns) / self._period_ns
-        if abs(clock_delta - delta) > 0.5:
-            if self._confirms_discontinuity(frame_id, start_ns):
-                return self._open_frame(frame_id, start_ns, now_s)
+        # A packet far older than any frame still tracked is no late packet but a restarted sensor whose frame
+        # ids and clock both began again from zero (an OS1 counts both from power-up): consistent with each
+        # other, it would otherwise be taken for a late packet of a long-gone frame forever.
+        if abs(clock_delta - delta) > 0.5 or delta < -_EMITTED_MEMORY:
+            if self._confirms_discontinuity(frame_id, start_ns, now_s, out):
+                return self._open_frame(frame_id, start_ns, now_s, out)
             self.stats.wrong_frame_id += 1
             return None
         self._candidate = None
         if delta > 0:
-            return self._open_frame(frame_id, start_ns, now_s)
+            return self._open_frame(frame_id, start_ns, now_s, out)
         frame = self._open.get(frame_id)
         if frame is not None:
             return frame
-        if frame_id in self._emitted:
+        emitted = next((slots for fid, slots in self._emitted if fid == frame_id), None)
+        if emitted is not None and emitted[slot]:
             self.stats.duplicates += 1
         else:
             self.stats.late_frames += 1
         return None
 
-    def _confirms_discontinuity(self, frame_id: int, start_ns: float) -> bool:
+    def _confirms_discontinuity(
+        self, frame_id: int, start_ns: float, now_s: float, out: list[LidarScan]
+    ) -> bool:
         """Tracks runs of rejected packets that agree with each other; True (after a reset) once confirmed."""
         cand = self._candidate
         count = 1
@@ -381,18 +462,20 @@ class LidarFrameAssembler:
         # The earlier packets of the run were counted as wrong_frame_id; the stream continues from this one.
         self._candidate = None
         self.stats.resyncs += 1
-        for fid in list(self._open):
-            self._abandon(fid)
+        # The frames still open belong to the stream before the discontinuity: finished as they are (emitted
+        # partial when enough of them arrived, before any frame of the new stream).
+        for fid in sorted(self._open, key=self._delta):
+            self._close(fid, now_s, out)
         self._emitted.clear()
         return True
 
-    def _open_frame(self, frame_id: int, start_ns: float, now_s: float) -> _OpenFrame:
+    def _open_frame(self, frame_id: int, start_ns: float, now_s: float, out: list[LidarScan]) -> _OpenFrame:
         self._newest_id = frame_id
         self._newest_start_ns = start_ns
         # Keep only the frame just before the new one open; anything older can no longer be completed.
-        for fid in list(self._open):
+        for fid in sorted(self._open, key=self._delta):
             if self._delta(fid) < -(_OPEN_FRAMES - 1):
-                self._abandon(fid)
+                self._close(fid, now_s, out)
         frame = _OpenFrame(
             frame_id=frame_id,
             start_ns=start_ns,
@@ -406,32 +489,49 @@ class LidarFrameAssembler:
         self._open[frame_id] = frame
         return frame
 
-    def _abandon(self, frame_id: int) -> None:
-        if self._open.pop(frame_id, None) is not None:
-            self.stats.incomplete_frames += 1
+    def _close_older_than(self, frame_id: int, now_s: float, out: list[LidarScan]) -> None:
+        """Finalises every open frame older than ``frame_id``, oldest first."""
+        reference = self._delta(frame_id)
+        for fid in sorted(self._open, key=self._delta):
+            if self._delta(fid) < reference:
+                self._close(fid, now_s, out)
 
-    def _finish(self, frame: _OpenFrame, now_s: float) -> LidarScan | None:
-        self._open.pop(frame.frame_id, None)
-        if not np.all(frame.column_valid[self._required_columns]):
-            self.stats.incomplete_frames += 1
-            return None
+    def _close(self, frame_id: int, now_s: float, out: list[LidarScan]) -> None:
+        """Finalises an open frame: emitted (complete or partial) into ``out``, or dropped when too short."""
+        frame = self._open.get(frame_id)
+        if frame is None:
+            return
         # Frames go out in frame-id order: an older frame still open can no longer be emitted after this one.
-        for fid in list(self._open):
-            if self._delta(fid) < self._delta(frame.frame_id):
-                self._abandon(fid)
-        self._emitted.append(frame.frame_id)
+        self._close_older_than(frame_id, now_s, out)
+        del self._open[frame_id]
+        present = frame.column_valid & self._required_columns
+        if int(present.sum()) < self._min_columns:
+            self.stats.incomplete_frames += 1
+            return
+        if not np.array_equal(present, self._required_columns):
+            self.stats.frames_partial += 1
+            self.stats.packets_missing += frame.slots_missing
+        missing = ~frame.column_valid
+        if missing.any():
+            # Columns without a measurement (lost, invalid, outside the azimuth window) get the nominal column
+            # time of this frame, so it registers at its own timestamps; their ranges are 0: no information.
+            nominal = np.rint(frame.start_ns + self._column_index * self._column_period_ns).astype(np.int64)
+            frame.timestamps_ns[missing] = nominal[missing]
+        self._emitted.append((frame.frame_id, frame.slot_received))
         destaggered_mm = core.destagger(self.info, frame.range_mm)
         self.stats.frames_out += 1
-        return LidarScan(
-            frame_id=frame.frame_id,
-            timestamps_ns=frame.timestamps_ns,
-            range_m=np.asarray(destaggered_mm, dtype=np.float32) / np.float32(1000.0),
-            received_monotonic_s=now_s,
+        out.append(
+            LidarScan(
+                frame_id=frame.frame_id,
+                timestamps_ns=frame.timestamps_ns,
+                range_m=np.asarray(destaggered_mm, dtype=np.float32) / np.float32(1000.0),
+                received_monotonic_s=now_s,
+            )
         )
 
 
 class LidarReceiver:
-    """Receives an Ouster sensor's lidar packets on UDP and assembles complete frames.
+    """Receives an Ouster sensor's lidar packets on UDP and assembles frames (see ``LidarFrameAssembler``).
 
     Non-blocking: ``poll()`` reads whatever is pending and returns immediately; call it from the control loop
     or a dedicated thread (not both).
@@ -446,6 +546,7 @@ class LidarReceiver:
         rcvbuf_bytes: int = _DEFAULT_RCVBUF_BYTES,
         max_datagrams_per_poll: int = _DEFAULT_MAX_DATAGRAMS_PER_POLL,
         resync_packets: int = 4,
+        min_column_fraction: float = 0.75,
     ) -> None:
         """Reads the metadata and binds the UDP socket.
 
@@ -458,13 +559,17 @@ class LidarReceiver:
                 granted size is in ``rcvbuf_bytes``).
             max_datagrams_per_poll: Upper bound of datagrams read by one ``poll``.
             resync_packets: See ``LidarFrameAssembler``.
+            min_column_fraction: See ``LidarFrameAssembler``.
 
         Raises:
             LidarMetadataError: If the metadata is missing or invalid.
             OSError: If the socket cannot be bound.
+            ValueError: If ``min_column_fraction`` is not in (0, 1].
         """
         self.assembler = LidarFrameAssembler(
-            load_sensor_info(metadata_json_path), resync_packets=resync_packets
+            load_sensor_info(metadata_json_path),
+            resync_packets=resync_packets,
+            min_column_fraction=min_column_fraction,
         )
         self.info = self.assembler.info
         self._max_datagrams = max_datagrams_per_poll
@@ -493,7 +598,7 @@ class LidarReceiver:
         """Reads every pending datagram and returns the frames completed by them, oldest first.
 
         Returns:
-            Complete frames (possibly empty). Bad packets are dropped and counted in ``stats``.
+            Frames, complete or partial (possibly none). Bad packets are dropped and counted in ``stats``.
         """
         out: list[LidarScan] = []
         sock = self._sock
@@ -508,10 +613,8 @@ class LidarReceiver:
                 self.stats.socket_errors += 1
                 break
             now_s = time.monotonic()
-            scan = self.assembler.add_packet(np.frombuffer(self._view[:n], dtype=np.uint8), now_s)
-            if scan is not None:
-                out.append(scan)
-        self.assembler.expire(time.monotonic())
+            out.extend(self.assembler.add_packet_frames(np.frombuffer(self._view[:n], dtype=np.uint8), now_s))
+        out.extend(self.assembler.expire(time.monotonic()))
         return out
 
     def decode_packets(
@@ -524,7 +627,7 @@ class LidarReceiver:
             received_monotonic_s: Receive time to stamp them with (default now).
 
         Returns:
-            Complete frames, oldest first.
+            Frames, oldest first.
         """
         return self.assembler.decode_packets(packets, received_monotonic_s)
 

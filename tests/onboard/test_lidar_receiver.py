@@ -14,6 +14,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+import numpy.typing as npt
 import ouster.sdk.core as core
 import pytest
 
@@ -172,27 +173,118 @@ def test_loopback_garbage_is_dropped_and_counted(metadata_path: Path, sim: SimRu
 # -------------------------------------------------------------------------------------------- packet loss
 
 
-def test_missing_packet_makes_frame_incomplete(sim: SimRun) -> None:
+def _without_slots(info: core.SensorInfo, frame: SimLidarFrame, slots: list[int]) -> npt.NDArray[np.float32]:
+    """The simulated frame's destaggered ranges with the columns of ``slots`` as no return (range 0)."""
+    cpp = int(info.format.columns_per_packet)
+    staggered = frame.range_mm.copy()
+    for slot in slots:
+        staggered[:, slot * cpp : (slot + 1) * cpp] = 0
+    return np.asarray(core.destagger(info, staggered), dtype=np.float32) / np.float32(1000.0)
+
+
+def test_missing_packet_gives_a_partial_frame_with_no_return_columns(sim: SimRun) -> None:
     asm = LidarFrameAssembler(sim.info)
     frame0 = sim.packets[0][:5] + sim.packets[0][6:]
     assert asm.decode_packets(frame0) == []
-    scans = asm.decode_packets(sim.packets[1])
-    assert [s.frame_id for s in scans] == [sim.frames[1].frame_id]
-    _assert_same_frame(scans[0], sim.frames[1])
-    assert asm.stats.incomplete_frames == 1
-    assert asm.stats.frames_out == 1
+    # Frame 0 waits for its missing packet (it may be reordered) until frame 1 has 4 packets.
+    assert asm.decode_packets(sim.packets[1][:3]) == []
+    scans = asm.decode_packets(sim.packets[1][3:])
+    assert [s.frame_id for s in scans] == [sim.frames[0].frame_id, sim.frames[1].frame_id]
+    partial = scans[0]
+    np.testing.assert_array_equal(partial.range_m, _without_slots(sim.info, sim.frames[0], [5]))
+    assert np.count_nonzero(partial.range_m) < np.count_nonzero(sim.frames[0].range_m_destaggered)
+    # The missing columns get the frame's nominal column times (to the ns, rounding aside): the frame
+    # registers like a complete one.
+    np.testing.assert_allclose(
+        partial.timestamps_ns, sim.frames[0].timestamps_ns.astype(np.int64), rtol=0, atol=1
+    )
+    _assert_same_frame(scans[1], sim.frames[1])
+    assert asm.stats.frames_out == 2
+    assert asm.stats.frames_partial == 1
+    assert asm.stats.packets_missing == 1
+    assert asm.stats.incomplete_frames == 0
+    # The missing packet arriving after all is late (not a duplicate); a copy of one it had is a duplicate.
+    assert asm.decode_packets([sim.packets[0][5]]) == []
+    assert asm.stats.late_frames == 1
+    assert asm.decode_packets([sim.packets[0][4]]) == []
+    assert asm.stats.duplicates == 1
+
+
+@pytest.mark.parametrize(
+    ("kept", "min_fraction", "emitted"),
+    [
+        (24, 0.75, True),  # 24 of 32 packets = 75 % of the columns: just enough
+        (23, 0.75, False),  # 71.9 %: dropped
+        (31, 1.0, False),  # complete frames only
+        (10, 0.3, True),
+    ],
+)
+def test_partial_frame_threshold(sim: SimRun, kept: int, min_fraction: float, emitted: bool) -> None:
+    asm = LidarFrameAssembler(sim.info, min_column_fraction=min_fraction)
+    rng = np.random.default_rng(kept)
+    keep = sorted(rng.choice(len(sim.packets[0]), size=kept, replace=False).tolist())
+    scans = asm.decode_packets([sim.packets[0][i] for i in keep] + sim.packets[1])
+    assert [s.frame_id for s in scans] == ([sim.frames[0].frame_id] if emitted else []) + [
+        sim.frames[1].frame_id
+    ]
+    assert asm.stats.frames_partial == int(emitted)
+    assert asm.stats.packets_missing == (len(sim.packets[0]) - kept if emitted else 0)
+    assert asm.stats.incomplete_frames == int(not emitted)
+    if emitted:
+        lost = sorted(set(range(len(sim.packets[0]))) - set(keep))
+        np.testing.assert_array_equal(scans[0].range_m, _without_slots(sim.info, sim.frames[0], lost))
+
+
+def test_bad_min_column_fraction_is_refused(sim: SimRun) -> None:
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="min_column_fraction"):
+            LidarFrameAssembler(sim.info, min_column_fraction=bad)
+
+
+def test_steady_packet_loss(sim: SimRun) -> None:
+    """Every 10th packet lost (3-4 per frame): every frame arrives, partial; every 3rd: none does."""
+    stream = [p for frame in sim.packets for p in frame]
+    asm = LidarFrameAssembler(sim.info)
+    scans = asm.decode_packets([p for i, p in enumerate(stream) if i % 10 != 9], received_monotonic_s=10.0)
+    scans += asm.expire(10.0 + 0.25)  # the last frame has no successor: it goes out when it times out
+    assert [s.frame_id for s in scans] == [f.frame_id for f in sim.frames]
+    assert asm.stats.frames_partial == 3 and asm.stats.packets_missing == len(stream) // 10
+    asm = LidarFrameAssembler(sim.info)
+    scans = asm.decode_packets([p for i, p in enumerate(stream) if i % 3 != 2], received_monotonic_s=10.0)
+    scans += asm.expire(10.0 + 0.25)
+    assert scans == [] and asm.stats.incomplete_frames == 3 and asm.stats.frames_partial == 0
 
 
 def test_frame_never_completed_is_expired(sim: SimRun) -> None:
     asm = LidarFrameAssembler(sim.info)
     assert asm.decode_packets(sim.packets[0][:-1], received_monotonic_s=100.0) == []
-    asm.expire(100.05)
-    assert asm.stats.incomplete_frames == 0
-    asm.expire(100.0 + 2.5 * 0.1)  # more than two frame periods after its first packet
-    assert asm.stats.incomplete_frames == 1
+    assert asm.expire(100.05) == []
+    assert asm.stats.incomplete_frames == asm.stats.frames_out == 0
+    # More than two frame periods after its first packet: given up, and 31 of 32 packets are enough.
+    (scan,) = asm.expire(100.0 + 2.5 * 0.1)
+    assert scan.frame_id == sim.frames[0].frame_id and scan.received_monotonic_s == 100.25
+    assert asm.stats.frames_partial == 1
     # Its last packet now arrives too late.
     assert asm.decode_packets(sim.packets[0][-1:], received_monotonic_s=100.3) == []
     assert asm.stats.late_frames == 1
+    # A frame with too few packets times out without being emitted.
+    assert asm.decode_packets(sim.packets[1][:10], received_monotonic_s=100.4) == []
+    assert asm.expire(100.4 + 2.5 * 0.1) == []
+    assert asm.stats.incomplete_frames == 1
+
+
+@pytest.mark.network
+def test_loopback_partial_frames_come_out_of_poll(metadata_path: Path, sim: SimRun) -> None:
+    with (
+        LidarReceiver(metadata_path, host="127.0.0.1", port=0) as rx,
+        LidarUdpSender("127.0.0.1", rx.port) as tx,
+    ):
+        stream = [p for i, p in enumerate(p for frame in sim.packets for p in frame) if i % 10 != 9]
+        scans = _send_paced(tx, rx, stream)
+        # The last frame has no successor: poll's expiry gives it up, partial, after two frame periods.
+        scans += _poll_until(rx, lambda s: len(s) + len(scans) >= len(sim.frames))
+    assert [s.frame_id for s in scans] == [f.frame_id for f in sim.frames]
+    assert rx.stats.frames_partial == 3 and rx.stats.incomplete_frames == 0
 
 
 # ------------------------------------------------------------------------------------ order, duplicates
@@ -274,10 +366,27 @@ def test_sensor_restart_is_followed(sim: SimRun) -> None:
     scans = asm.decode_packets([p for f in restarted.packets for p in f])
     assert asm.stats.resyncs == 1
     assert asm.stats.wrong_frame_id == 3  # the packets before the fourth confirmed the discontinuity
-    # The frame during which the resync happened is incomplete; the following ones come out exact.
-    assert [s.frame_id for s in scans] == [501, 502]
-    _assert_same_frame(scans[0], restarted.frames[1])
-    _assert_same_frame(scans[1], restarted.frames[2])
+    # The frame during which the resync happened lacks the 3 packets that confirmed it (partial); the
+    # following ones come out exact.
+    assert [s.frame_id for s in scans] == [500, 501, 502]
+    np.testing.assert_array_equal(scans[0].range_m, _without_slots(sim.info, restarted.frames[0], [0, 1, 2]))
+    assert asm.stats.frames_partial == 1 and asm.stats.packets_missing == 3
+    _assert_same_frame(scans[1], restarted.frames[1])
+    _assert_same_frame(scans[2], restarted.frames[2])
+
+
+def test_sensor_restart_from_zero_is_followed() -> None:
+    """Frame ids and clock both start again from zero (as at power-up): consistent, but no late packets."""
+    before = _simulate(LidarConfig(initial_frame_id=300), n_frames=2, start_ns=30_000_000_000)
+    asm = LidarFrameAssembler(before.info, resync_packets=4)
+    assert [s.frame_id for s in asm.decode_packets([p for f in before.packets for p in f])] == [300, 301]
+    restarted = _simulate(LidarConfig(initial_frame_id=0), n_frames=3)
+    scans = asm.decode_packets([p for f in restarted.packets for p in f])
+    assert asm.stats.resyncs == 1 and asm.stats.late_frames == 0
+    assert asm.stats.wrong_frame_id == 3
+    assert [s.frame_id for s in scans] == [0, 1, 2]
+    _assert_same_frame(scans[1], restarted.frames[1])
+    _assert_same_frame(scans[2], restarted.frames[2])
 
 
 def test_frame_id_wraps(sim: SimRun) -> None:
