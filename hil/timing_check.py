@@ -12,6 +12,15 @@ agent: the same graph shapes as the thesis's, so the timing is representative; i
 
     latentpilot-timing-check --cores 0,1 --scans 1000 --ticks 10000 --budget-p99-ms 8
 
+Live mode (--live) times the runtime as it flies instead: ``latentpilot-onboard`` pinned to the cores
+(``hil.pin``), against a SITL it starts on free loopback ports (or a running one: --autopilot,
+--lidar-port, --lidar-metadata; or across a veth pair with --netns), for --live-seconds of a mission. The
+figures come from the runtime's own summary: TSDF, encoder, scan received -> latent (queueing + TSDF +
+encoder), agent + conversion, the whole tick, the tick-start jitter and the missed deadlines; the total is
+scan received -> latent plus the tick that sends the setpoint (each percentile added, an upper estimate).
+
+    latentpilot-timing-check --live --cores 0,1 --live-seconds 60 --json out/bench/timing_live.json
+
 Passes (exit 0) when the total scan-to-setpoint p99 is within --budget-p99-ms and no 50 Hz deadline was
 missed; fails (exit 1) otherwise. Output: a table and, with --json, the figures as JSON.
 """
@@ -214,7 +223,116 @@ def tick_loop(core: Any, data: dict[str, np.ndarray], ticks: int, rate_hz: float
     }
 
 
+def judge(
+    lat: dict[str, dict[str, float]], ticks: dict[str, Any] | None, budget_p99_ms: float, max_misses: int
+) -> tuple[bool, str]:
+    """Applies the budget: the total p99 within ``budget_p99_ms`` and at most ``max_misses`` missed deadlines.
+
+    Returns:
+        (passed, the verdict line).
+    """
+    total_p99 = lat["total"]["p99"]
+    misses = int(ticks["deadline_misses"]) if ticks else 0
+    passed = total_p99 <= budget_p99_ms and misses <= max_misses
+    verdict = (
+        f"{'PASS' if passed else 'FAIL'}: total p99 {total_p99:.2f} ms (budget {budget_p99_ms:.2f} ms), "
+        f"{misses} missed deadlines (allowed {max_misses})"
+    )
+    return passed, verdict
+
+
+def live_latency(summary: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """Per-stage latency of a flight from the onboard runtime's summary, and the scan-to-setpoint total.
+
+    Args:
+        summary: ``latentpilot-onboard --summary-json`` output.
+
+    Returns:
+        Stage name -> {"p50", "p99", "max", "mean"} in ms; "total" adds scan received -> latent and the tick
+        percentile by percentile (the sum of the p99s bounds the p99 of the sum from above in practice).
+
+    Raises:
+        ValueError: the flight integrated no scan or ran no tick, so there is nothing to time.
+    """
+    t = summary.get("timings_ms", {})
+    rows = {
+        "tsdf": t.get("tsdf", {}),
+        "encoder": t.get("encoder", {}),
+        "scan_to_latent": t.get("scan_received_to_latent", {}),
+        "agent_and_convert": t.get("agent_and_convert", {}),
+        "tick": t.get("tick", {}),
+    }
+    empty = [name for name, r in rows.items() if not r.get("n")]
+    if empty:
+        raise ValueError(
+            f"the flight gave no samples for {', '.join(empty)} (phase {summary.get('phase', '?')}: "
+            f"{summary.get('reason', '?')}); nothing to time"
+        )
+    out = {name: {k: float(r[k]) for k in ("p50", "p99", "max", "mean")} for name, r in rows.items()}
+    out["total"] = {k: out["scan_to_latent"][k] + out["tick"][k] for k in ("p50", "p99", "max", "mean")}
+    return out
+
+
+def _live(
+    args: argparse.Namespace, cores: list[int]
+) -> tuple[dict[str, dict[str, float]], dict[str, Any], str, dict[str, Any]]:
+    """Flies the onboard runtime for --live-seconds; returns (latency, ticks, models, flight)."""
+    from hil.hil_run import HilConfig, run_hil
+    from hil.sim_demo import prepare_models
+
+    attach = None
+    if args.autopilot is not None:
+        if args.lidar_metadata is None:
+            raise ValueError("--autopilot (a running SITL) needs --lidar-metadata and --lidar-port")
+        attach = {"autopilot": args.autopilot, "lidar_port": args.lidar_port, "metadata": args.lidar_metadata}
+    out = args.live_out
+    enc, agent, dec, which = prepare_models(out)
+    cfg = HilConfig(
+        out=out,
+        link="udp",
+        netns=args.netns,
+        cores=cores,
+        world=args.world,
+        seed=args.seed,
+        goals=args.goals,
+        no_land=True,
+        duration_s=args.live_seconds,
+        free_ports=True,
+        encoder=enc,
+        agent=agent,
+        decoder=dec,
+        onboard_args=["--rate", str(args.rate)],
+        attach=attach,
+    )
+    res = run_hil(cfg, log=lambda line: print(f"  {line}"))
+    summary = res.summary
+    if not summary:
+        raise ValueError(f"the live flight produced no summary: {res.reason} (logs in {out})")
+    lat = live_latency(summary)
+    t = summary["timings_ms"]
+    ticks = {
+        "ticks": int(summary.get("ticks", 0)),
+        "rate_hz": args.rate,
+        "deadline_misses": int(summary.get("deadline_misses", 0)),
+        "start_lateness_ms": t.get("tick_start_jitter", {}),
+        "tick_work_ms": t.get("tick", {}),
+    }
+    flight = {
+        "phase": summary.get("phase"),
+        "reason": summary.get("reason"),
+        "scans_received": summary.get("scans_received"),
+        "scans_integrated": summary.get("scans_integrated"),
+        "scans_dropped_busy": summary.get("scans_dropped_busy"),
+        "fault_events": summary.get("fault_events"),
+        "onboard_thread_cores": res.onboard_thread_cores,
+        "onboard_in_own_netns": res.onboard_in_own_netns,
+        "collisions": res.collisions,
+    }
+    return lat, ticks, which, flight
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Runs the timing check; 0 when it passes the budget, 1 when not, 2 on bad arguments."""
     p = argparse.ArgumentParser(
         prog="latentpilot-timing-check",
         description=__doc__,
@@ -234,40 +352,72 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="without shipped models, time the thesis's encoder architecture #4 (needs torch)",
     )
-    args = p.parse_args(argv)
-    data = record(args.scans, args.cache, args.seed)
-    data = {k: (v[: args.scans] if k != "metadata" else v) for k, v in data.items()}
-    cores = {int(c) for c in args.cores.split(",")}
-    os.sched_setaffinity(0, cores)
-    with tempfile.TemporaryDirectory() as tmp:
-        core, which = make_core(str(data["metadata"]), Path(tmp), args.arch4)
-        core.integrate_scan(data["ranges"][0], data["positions"][0], data["quats"][0])  # warm-up (numba)
-        lat = latency(core, data)
-        ticks = tick_loop(core, data, args.ticks, args.rate) if args.ticks else None
-    print(
-        f"onboard pipeline on cores {sorted(cores)}, {data['ranges'].shape[0]} recorded scans, models: {which}"
+    live = p.add_argument_group("live mode: the onboard runtime flying against SITL")
+    live.add_argument("--live", action="store_true", help="time a live flight instead of replayed scans")
+    live.add_argument("--live-seconds", type=float, default=30.0, help="how long the runtime flies, s")
+    live.add_argument("--world", default="empty", help="world of the self-started SITL")
+    live.add_argument("--goals", default="3,0,1.5;0,0,1.5", help="the mission flown (then hover)")
+    live.add_argument("--netns", action="store_true", help="run the runtime in its own network namespace")
+    live.add_argument(
+        "--autopilot", default=None, help="a running SITL's pymavlink URL (else one is started)"
     )
+    live.add_argument("--lidar-port", type=int, default=7502, help="with --autopilot: the LiDAR port")
+    live.add_argument("--lidar-metadata", type=Path, default=None, help="with --autopilot: its metadata JSON")
+    live.add_argument(
+        "--live-out", type=Path, default=Path("out/bench/timing_live"), help="logs of the flight"
+    )
+    args = p.parse_args(argv)
+    from hil.pin import parse_cores
+
+    try:
+        cores = parse_cores(args.cores)
+        if args.live and not (args.live_seconds > 0):
+            raise ValueError(f"--live-seconds must be positive, got {args.live_seconds}")
+    except ValueError as exc:
+        print(f"latentpilot-timing-check: {exc}", file=sys.stderr)
+        return 2
+    flight: dict[str, Any] | None = None
+    ticks: dict[str, Any] | None
+    if args.live:
+        try:
+            lat, ticks, which, flight = _live(args, cores)
+        except ValueError as exc:
+            print(f"latentpilot-timing-check: FAIL: {exc}", file=sys.stderr)
+            return 1
+        print(
+            f"onboard runtime live on cores {cores} for {args.live_seconds:.0f} s "
+            f"({flight['scans_integrated']} scans integrated, {flight['reason']}), models: {which}"
+        )
+    else:
+        data = record(args.scans, args.cache, args.seed)
+        data = {k: (v[: args.scans] if k != "metadata" else v) for k, v in data.items()}
+        os.sched_setaffinity(0, cores)
+        with tempfile.TemporaryDirectory() as tmp:
+            core, which = make_core(str(data["metadata"]), Path(tmp), args.arch4)
+            core.integrate_scan(data["ranges"][0], data["positions"][0], data["quats"][0])  # warm-up (numba)
+            lat = latency(core, data)
+            ticks = tick_loop(core, data, args.ticks, args.rate) if args.ticks else None
+        print(
+            f"onboard pipeline on cores {sorted(cores)}, {data['ranges'].shape[0]} recorded scans, models: {which}"
+        )
     print(f"{'stage':<22}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'thesis ms':>11}")
     for name, s in lat.items():
         thesis = THESIS_MS.get(name, math.nan)
         print(f"{name:<22}{s['p50']:>9.2f}{s['p99']:>9.2f}{s['max']:>9.2f}{thesis:>11.1f}")
     if ticks:
+        late = ticks["start_lateness_ms"]
         print(
             f"{ticks['ticks']} ticks at {ticks['rate_hz']:.0f} Hz: {ticks['deadline_misses']} missed deadlines; "
-            f"tick start lateness p99 {ticks['start_lateness_ms']['p99']:.2f} ms, "
-            f"tick work p99 {ticks['tick_work_ms']['p99']:.2f} ms"
+            f"tick start jitter p50/p99/max {late.get('p50', math.nan):.2f}/{late.get('p99', math.nan):.2f}/"
+            f"{late.get('max', math.nan):.2f} ms, tick work p99 {ticks['tick_work_ms'].get('p99', math.nan):.2f} ms"
         )
-    total_p99 = lat["total"]["p99"]
-    misses = ticks["deadline_misses"] if ticks else 0
-    passed = total_p99 <= args.budget_p99_ms and misses <= args.max_deadline_misses
-    verdict = (
-        f"{'PASS' if passed else 'FAIL'}: total p99 {total_p99:.2f} ms (budget {args.budget_p99_ms:.2f} ms), "
-        f"{misses} missed deadlines (allowed {args.max_deadline_misses})"
-    )
+    passed, verdict = judge(lat, ticks, args.budget_p99_ms, args.max_deadline_misses)
     print(verdict)
     out = {
+        "mode": "live" if args.live else "replay",
         "cores": sorted(cores),
         "models": which,
+        "flight": flight,
         "latency_ms": lat,
         "ticks": ticks,
         "passed": passed,
