@@ -141,15 +141,58 @@ class ShardRecord:
 
     @staticmethod
     def from_dict(d: Mapping[str, Any]) -> ShardRecord:
-        """Inverse of ``dataclasses.asdict``."""
-        data = dict(d)
-        data["occupancy"] = FileRecord(**data["occupancy"])
-        data["observed"] = None if data.get("observed") is None else FileRecord(**data["observed"])
-        return ShardRecord(**data)
+        """Inverse of ``dataclasses.asdict``.
+
+        Raises:
+            ValueError: a field is missing, unknown or of the wrong type, or a file path leaves the dataset.
+        """
+        try:
+            data = dict(d)
+            data["occupancy"] = _file_record(data["occupancy"])
+            data["observed"] = None if data.get("observed") is None else _file_record(data["observed"])
+            record = ShardRecord(**data)
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"malformed shard record: {e!r}") from e
+        # A record read back must be usable as written: summary() and the loader do arithmetic on it.
+        ints = (record.index, record.samples, record.episodes, record.collisions, record.frames)
+        if not (
+            isinstance(record.split, str)
+            and all(_is_int(v) for v in ints)
+            and all(_is_number(v) for v in (record.seconds, record.cpu_seconds))
+            and isinstance(record.code_revision, str)
+            and isinstance(record.world_seeds, list)
+            and all(_is_int(v) for v in record.world_seeds)
+            and isinstance(record.world_kinds, list)
+            and all(isinstance(v, str) for v in record.world_kinds)
+            and isinstance(record.episode_samples, list)
+            and all(_is_int(v) for v in record.episode_samples)
+            and len(record.world_kinds) == len(record.episode_samples)
+        ):
+            raise ValueError(f"malformed shard record {record.split!r}/{record.index!r}: wrong field types")
+        return record
 
     def files(self) -> list[FileRecord]:
         """The shard's files."""
         return [self.occupancy] if self.observed is None else [self.occupancy, self.observed]
+
+
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _file_record(d: Mapping[str, Any]) -> FileRecord:
+    """A FileRecord from the manifest, whose path must stay inside the dataset directory."""
+    f = FileRecord(**d)
+    if not (isinstance(f.path, str) and isinstance(f.sha256, str) and _is_int(f.bytes)):
+        raise ValueError(f"malformed file record {d!r}")
+    parts = Path(f.path).parts
+    if not parts or Path(f.path).is_absolute() or ".." in parts or len(f.path) > 255:
+        raise ValueError(f"shard file path {f.path[:80]!r} is not a relative path inside the dataset")
+    return f
 
 
 def shard_paths(split: str, index: int) -> tuple[str, str]:
@@ -264,7 +307,11 @@ class Manifest:
             ValueError: it is not a manifest of this format.
         """
         path = Path(root) / MANIFEST
-        return Manifest.from_dict(json.loads(path.read_text()))
+        try:
+            return Manifest.from_dict(json.loads(path.read_text()))
+        except (KeyError, TypeError, AttributeError, OverflowError, RecursionError) as e:
+            # A hand-edited or corrupted manifest: refused as "not a manifest", like a wrong format.
+            raise ValueError(f"{path}: malformed manifest: {e!r}") from e
 
 
 def verify_shard(root: str | os.PathLike[str], record: ShardRecord) -> str | None:
@@ -334,7 +381,15 @@ class ShardedOccupancyDataset:
             )
         if not self.records:
             raise DatasetIntegrityError(f"{self.root}: split {split!r} has no finished shard")
-        nz, ny, nx = (int(v) for v in self.manifest.identity.get("grid_shape_zyx", GRID_SHAPE_ZYX))
+        try:
+            nz, ny, nx = (int(v) for v in self.manifest.identity.get("grid_shape_zyx", GRID_SHAPE_ZYX))
+        except (TypeError, ValueError, OverflowError) as e:  # OverflowError: int(inf)
+            raise DatasetIntegrityError(f"{self.root}: manifest grid_shape_zyx is not 3 integers: {e}") from e
+        # The upper bound keeps packed_size's float division finite (no real grid comes near it).
+        if min(nz, ny, nx) <= 0 or nz * ny * nx > 1 << 40:
+            raise DatasetIntegrityError(
+                f"{self.root}: manifest grid_shape_zyx {[nz, ny, nx]} is not positive"
+            )
         self.grid_shape: tuple[int, int, int] = (nz, ny, nx)
         row = packed_size(self.grid_shape)
         if verify:
@@ -358,7 +413,12 @@ class ShardedOccupancyDataset:
             self._occ.append(occ)
             if self._obs is not None:
                 assert r.observed is not None
-                self._obs.append(np.load(self.root / r.observed.path, mmap_mode="r", allow_pickle=False))
+                obs = np.load(self.root / r.observed.path, mmap_mode="r", allow_pickle=False)
+                if obs.dtype != np.uint8 or obs.shape != occ.shape:
+                    raise DatasetIntegrityError(
+                        f"{r.observed.path}: expected uint8 {occ.shape}, got {obs.dtype} {obs.shape}"
+                    )
+                self._obs.append(obs)
         self._offsets = np.cumsum([0] + [r.samples for r in self.records], dtype=np.int64)
 
     def __len__(self) -> int:
