@@ -1,8 +1,9 @@
 """Closed-loop episodes in the in-process simulator, flown by the onboard perception and policy code.
 
-One engine serves DAgger (labelled rollouts of the mixture policy, thesis eq. 4.27) and the evaluation harness
-(outcomes, timings and the collision neighbourhoods of thesis 4.5.4). Nothing here re-implements the flying
-code (DESIGN.md, dependency rules):
+One engine serves DAgger (labelled rollouts of the mixture policy, thesis eq. 4.27), the evaluation harness
+(outcomes, timings and the collision neighbourhoods of thesis 4.5.4) and, through its per-tick API
+(:class:`Flight`: perceive and test the episode's ends, then apply one setpoint), the PPO environment. Nothing
+here re-implements the flying code (DESIGN.md, dependency rules):
 
 * every completed LiDAR frame goes through ``onboard.core.PilotCore.integrate_scan`` (the onboard TSDF,
   binarisation and encoder), with the true vehicle pose at the middle of the revolution (privileged pose);
@@ -31,7 +32,7 @@ import numpy.typing as npt
 
 from onboard import frames
 from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
-from onboard.core import CoreConfig, PilotCore
+from onboard.core import Action, CoreConfig, PilotCore
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import InferenceError, Policy
 from sim_bridge.lidar import LidarConfig, SimLidarFrame
@@ -268,6 +269,15 @@ class RolloutEngine:
         corner = neighbourhood_corner(vehicle_voxel_zyx(core, vehicle_pos), size)
         rec.windows.append(ScanWindow(cut_window(core.occupancy, corner, size), update.latent, corner))
 
+    def start(self, policy: Policy, spec: EpisodeSpec) -> Flight:
+        """Resets the simulator for an episode and returns it, ready to be stepped tick by tick.
+
+        Args:
+            policy: the loaded models (encoder + agent); the core perceives with them.
+            spec: layout, spawn, goal and seeds.
+        """
+        return Flight(self, policy, spec)
+
     def fly(self, policy: Policy, spec: EpisodeSpec, beta: float) -> EpisodeRecord:
         """Flies one episode of the mixture policy ``beta * expert + (1 - beta) * student``.
 
@@ -282,59 +292,25 @@ class RolloutEngine:
         """
         if not 0.0 <= beta <= 1.0:
             raise ValueError(f"beta must be in [0, 1], got {beta}")
-        wall0 = time.perf_counter()
         cfg = self.config
-        sim = self.sim
-        spawn = np.asarray(spec.spawn_enu_m, dtype=np.float64).reshape(3)
-        goal = np.asarray(spec.goal_enu_m, dtype=np.float64).reshape(3)
-        sim.reset(spec.world, seed=spec.sim_seed, spawn_enu_m=tuple(float(v) for v in spawn), airborne=True)  # type: ignore[arg-type]
-        if self._geometry is None:
-            assert sim.lidar is not None
-            self._geometry = LidarGeometry.from_metadata_json(sim.lidar.metadata_json())
-        sim.take_lidar_frames()  # a fresh episode starts with a fresh frame stream
-        core = self.make_core(policy)
+        flight = self.start(policy, spec)
         rng = np.random.default_rng(spec.policy_seed)
-        expert = Expert(spec.world, goal, cfg.expert, np.random.default_rng(rng.integers(2**63)))
-        distance_m = float(np.linalg.norm(goal - spawn))
-        timeout_s = cfg.timeout_s_per_m * distance_m
-        if cfg.max_time_s is not None:
-            timeout_s = min(timeout_s, cfg.max_time_s)
-        dt = 1.0 / cfg.control_rate_hz
-        yaw = 0.0  # reset() spawns at yaw 0 and the heading is held, as the onboard runtime does
-        rec = _Recorder(deque(maxlen=cfg.window_steps))
-        t0 = sim.time_s
-        outcome = "timeout"
+        expert = Expert(spec.world, flight.goal_enu_m, cfg.expert, np.random.default_rng(rng.integers(2**63)))
+        rec = flight.recorder
         use_expert = beta >= 1.0
         next_flip_s = 0.0
-        while True:
-            for frame in sim.take_lidar_frames():
-                self._integrate(core, frame, rec)
-            truth = sim.true_state
-            seen = truth if cfg.agent_state == "true" else sim.estimated_state
-            rec.positions.append(truth.position_enu_m.copy())
-            if sim.collisions:
-                outcome = "collision"
-                break
-            if float(np.linalg.norm(goal - truth.position_enu_m)) <= cfg.goal_radius_m:
-                outcome = "goal"
-                break
-            t = sim.time_s - t0
-            if t >= timeout_s - 1e-9:
-                break
+        while (outcome := flight.begin_tick()) is None:
+            truth, t = flight.truth, flight.elapsed_s
             student_cmd: AttitudeCommand
             try:
-                obs = core.policy.observation.build(
-                    core.latents, goal, seen.position_enu_m, seen.velocity_enu_m_s
-                ).copy()
-                action = core.act(seen.position_enu_m, seen.velocity_enu_m_s, yaw, goal)
+                obs = flight.observation()
+                action = flight.student_action()
                 student_cmd, student_accel = action.command, action.accel_enu_m_s2
-                rec.agent_s.append(action.agent_s)
                 ok = True
             except InferenceError:
                 # The flying loop brakes on an untrusted inference; so does the rollout.
-                student_cmd = core.brake(seen.velocity_enu_m_s, yaw)
+                student_cmd = flight.brake()
                 student_accel = np.zeros(3)
-                rec.inference_errors += 1
                 ok = False
             e0 = time.perf_counter()
             cmd = expert.act(truth.position_enu_m, truth.velocity_enu_m_s, t)
@@ -351,19 +327,149 @@ class RolloutEngine:
                 rec.executed.append(use_expert)
             elif not cmd.valid:
                 rec.invalid_labels += 1
-            if use_expert:
-                command = accel_to_attitude(cmd.accel_enu_m_s2, yaw, core.config.attitude)
-            else:
-                command = student_cmd
-            rec.ticks += 1
-            sim.step(AttitudeSetpoint(command.quat_enu_flu, command.thrust_norm), duration_s=dt)
-        obs_size = core.policy.observation.size
+            flight.apply(flight.command(cmd.accel_enu_m_s2) if use_expert else student_cmd)
+        return flight.record(outcome)
+
+    def fly_student(self, policy: Policy, spec: EpisodeSpec) -> EpisodeRecord:
+        """Flies one episode with the student alone and no expert alongside (no labels, no planning cost).
+
+        The same episode as ``fly(policy, spec, 0.0)`` (the expert never acts on the simulator when beta is 0),
+        for validation where labels are not needed; ``observations`` and the label arrays are empty.
+        """
+        flight = self.start(policy, spec)
+        while (outcome := flight.begin_tick()) is None:
+            try:
+                command = flight.student_action().command
+            except InferenceError:
+                command = flight.brake()
+            flight.apply(command)
+        return flight.record(outcome)
+
+
+class Flight:
+    """One episode in progress, stepped one control tick at a time (the engine's per-tick API).
+
+    The single home of the episode rules shared by DAgger, the evaluation harness and the PPO environment
+    (``training.ppo.env``): the reset at the spawn, every completed LiDAR frame through the onboard core, the
+    agent's observation from the core's ``ObservationBuilder``, and the ends (collision, goal radius, the
+    3 s/m timeout or its cap). A tick is ``begin_tick`` (perceive, then test the ends); if the episode goes
+    on, the caller decides a command (``student_action``, ``command`` of any acceleration, or ``brake``) and
+    ``apply``-s it for one control period. ``record`` closes the episode.
+
+    Args:
+        engine: the engine whose simulator flies (one flight at a time per engine).
+        policy: the loaded models.
+        spec: layout, spawn, goal and seeds.
+    """
+
+    def __init__(self, engine: RolloutEngine, policy: Policy, spec: EpisodeSpec) -> None:
+        self._wall0 = time.perf_counter()
+        self.engine = engine
+        self.spec = spec
+        cfg = engine.config
+        sim = engine.sim
+        spawn = np.asarray(spec.spawn_enu_m, dtype=np.float64).reshape(3)
+        self.goal_enu_m: FloatArray = np.asarray(spec.goal_enu_m, dtype=np.float64).reshape(3)
+        sim.reset(spec.world, seed=spec.sim_seed, spawn_enu_m=tuple(float(v) for v in spawn), airborne=True)  # type: ignore[arg-type]
+        if engine._geometry is None:
+            assert sim.lidar is not None
+            engine._geometry = LidarGeometry.from_metadata_json(sim.lidar.metadata_json())
+        sim.take_lidar_frames()  # a fresh episode starts with a fresh frame stream
+        self.core: PilotCore = engine.make_core(policy)
+        self.distance_m = float(np.linalg.norm(self.goal_enu_m - spawn))
+        timeout_s = cfg.timeout_s_per_m * self.distance_m
+        if cfg.max_time_s is not None:
+            timeout_s = min(timeout_s, cfg.max_time_s)
+        self.timeout_s = timeout_s
+        self.dt_s = 1.0 / cfg.control_rate_hz
+        self.yaw_enu_rad = 0.0  # reset() spawns at yaw 0 and the heading is held, as the onboard runtime does
+        self.recorder = _Recorder(deque(maxlen=cfg.window_steps))
+        self._t0 = sim.time_s
+        self.truth = sim.true_state
+        self.seen = self.truth
+
+    @property
+    def elapsed_s(self) -> float:
+        """Sim time since the episode's start."""
+        return self.engine.sim.time_s - self._t0
+
+    def begin_tick(self) -> str | None:
+        """Perceives the newest LiDAR frames and reads the state; returns the outcome if the episode ended.
+
+        Returns:
+            "collision", "goal" or "timeout" when the episode is over (checked in that order), else None.
+        """
+        sim = self.engine.sim
+        rec = self.recorder
+        for frame in sim.take_lidar_frames():
+            self.engine._integrate(self.core, frame, rec)
+        truth = sim.true_state
+        self.truth = truth
+        self.seen = truth if self.engine.config.agent_state == "true" else sim.estimated_state
+        rec.positions.append(truth.position_enu_m.copy())
+        if sim.collisions:
+            return "collision"
+        if float(np.linalg.norm(self.goal_enu_m - truth.position_enu_m)) <= self.engine.config.goal_radius_m:
+            return "goal"
+        if self.elapsed_s >= self.timeout_s - 1e-9:
+            return "timeout"
+        return None
+
+    def observation(self) -> npt.NDArray[np.float32]:
+        """The agent's observation at this tick (a copy), from the core's builder and the state the agent sees.
+
+        Raises:
+            onboard.policy.InferenceError: non-finite inputs.
+        """
+        seen = self.seen
+        return self.core.policy.observation.build(
+            self.core.latents, self.goal_enu_m, seen.position_enu_m, seen.velocity_enu_m_s
+        ).copy()
+
+    def student_action(self) -> Action:
+        """The onboard agent's decision at this tick (``PilotCore.act``), timed into the record.
+
+        Raises:
+            onboard.policy.InferenceError: the core refused the inference (the caller brakes).
+        """
+        seen = self.seen
+        action = self.core.act(seen.position_enu_m, seen.velocity_enu_m_s, self.yaw_enu_rad, self.goal_enu_m)
+        self.recorder.agent_s.append(action.agent_s)
+        return action
+
+    def command(self, accel_enu_m_s2: npt.ArrayLike) -> AttitudeCommand:
+        """An acceleration (ENU, m/s^2) as the attitude setpoint the core would send (same conversion)."""
+        return accel_to_attitude(
+            np.asarray(accel_enu_m_s2, dtype=np.float64), self.yaw_enu_rad, self.core.config.attitude
+        )
+
+    def brake(self) -> AttitudeCommand:
+        """The core's brake-and-hover setpoint, the fallback for an untrusted inference (counted as one)."""
+        self.recorder.inference_errors += 1
+        return self.core.brake(self.seen.velocity_enu_m_s, self.yaw_enu_rad)
+
+    def apply(self, command: AttitudeCommand) -> None:
+        """Sends a setpoint and advances the simulator by one control period."""
+        self.recorder.ticks += 1
+        self.engine.sim.step(
+            AttitudeSetpoint(command.quat_enu_flu, command.thrust_norm), duration_s=self.dt_s
+        )
+
+    def record(self, outcome: str) -> EpisodeRecord:
+        """Closes the episode into its record.
+
+        Args:
+            outcome: what ``begin_tick`` returned ("goal", "collision" or "timeout").
+        """
+        sim = self.engine.sim
+        rec = self.recorder
+        obs_size = self.core.policy.observation.size
         return EpisodeRecord(
             outcome=outcome,
-            time_s=sim.time_s - t0,
-            timeout_s=timeout_s,
-            distance_m=distance_m,
-            final_goal_distance_m=float(np.linalg.norm(goal - sim.true_state.position_enu_m)),
+            time_s=self.elapsed_s,
+            timeout_s=self.timeout_s,
+            distance_m=self.distance_m,
+            final_goal_distance_m=float(np.linalg.norm(self.goal_enu_m - sim.true_state.position_enu_m)),
             positions_enu_m=np.asarray(rec.positions),
             observations=np.asarray(rec.observations, dtype=np.float32).reshape(-1, obs_size),
             labels_accel_enu_m_s2=np.asarray(rec.labels, dtype=np.float64).reshape(-1, 3),
@@ -379,7 +485,7 @@ class RolloutEngine:
             expert_tick_s=rec.expert_tick_s,
             planning_s=rec.planning_s,
             windows=list(rec.windows),
-            wall_s=time.perf_counter() - wall0,
+            wall_s=time.perf_counter() - self._wall0,
         )
 
 

@@ -474,6 +474,13 @@ def train(
     start_epoch = 0
     ckpt_path = None if out_dir is None else Path(out_dir) / LAST_CHECKPOINT
 
+    if ckpt_path is not None and ckpt_path.parent.is_dir():
+        # A process killed inside save_checkpoint leaves its temporary next to last.pt (the rename never
+        # happened, so last.pt is still the previous epoch's, complete); nothing ever reads it, so remove it.
+        for stale in ckpt_path.parent.glob(f".{LAST_CHECKPOINT}.*.tmp"):
+            stale.unlink(missing_ok=True)
+            if log:
+                log(f"removed the temporary {stale.name} of an interrupted checkpoint write")
     if resume and ckpt_path is not None and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
         saved = state["train_config"]
@@ -707,7 +714,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "extrapolated_seconds_per_100k_epoch": per_grid * 100_000,
         "data": description,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    # Atomic like the checkpoint: a kill here must not leave a torn summary next to a finished run.
+    atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=2).encode()))
     print(
         f"best epoch {result.best_epoch}: val loss {result.best_val.get('loss', math.nan):.3f}, "
         f"F1 {result.best_val.get('f1', math.nan):.4f}; {1e3 * per_grid:.2f} ms/grid training -> "

@@ -23,6 +23,12 @@ large MLP (architecture cost only).
 Outputs in ``out_dir``: ``evaluation.json``, ``evaluation.md`` (tables in the format of thesis tables
 4.4-4.11, plus the timing table) and ``trajectories_<set>.png`` (top view of each layout with its obstacles,
 paths coloured by outcome).
+
+With ``wire_episodes = N`` (CLI ``--wire N``, agent policies only) the first N episodes of each layout set
+are flown again over the full SITL wire path (`training.evaluation.wire`: ``latentpilot-sim`` and
+``latentpilot-onboard`` as separate processes, same layout, spawn and goal), and the report gains a side by
+side comparison (outcomes, path lengths, times, the distance between the two paths, the onboard tick
+statistics) and ``wire_paths.png`` (both paths over each layout); process logs go to ``out_dir/wire/``.
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -46,6 +52,13 @@ from onboard.policy import Policy, load_models
 from sim_bridge.worlds import Box, Cylinder, Sphere, World, make_world, seeds_for
 from training.agent.rollout import EpisodeRecord, RolloutConfig, RolloutEngine, sample_episode
 from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
+from training.evaluation.wire import (
+    WireConfig,
+    compare,
+    fly_wire_episode,
+    plot_wire_comparison,
+    wire_markdown,
+)
 
 OUTCOMES: tuple[str, ...] = ("goal", "agent_collision", "encoder_collision", "timeout", "collision")
 """Outcome classes; "collision" (unclassified) appears only when no decoder was given."""
@@ -80,6 +93,8 @@ class EvalConfig:
         rollout: episode rules (rate, goal radius, timeout, optional cap).
         similarity_threshold: thesis 4.5.4 threshold (85 %).
         max_plot_layouts: layouts drawn per set (one panel each).
+        wire_episodes: the first this many episodes of each set are also flown over the SITL wire path.
+        wire: limits and ports of the wire episodes (goal radius, timeout rule and rate follow ``rollout``).
     """
 
     episodes_per_set: int = 400
@@ -91,11 +106,15 @@ class EvalConfig:
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     similarity_threshold: float = SIMILARITY_THRESHOLD
     max_plot_layouts: int = 12
+    wire_episodes: int = 0
+    wire: WireConfig = field(default_factory=WireConfig)
 
     def __post_init__(self) -> None:
         """Validates."""
         if self.episodes_per_set < 1 or self.layouts_per_set < 1:
             raise ValueError("episodes_per_set and layouts_per_set must be >= 1")
+        if self.wire_episodes < 0:
+            raise ValueError(f"wire_episodes must be >= 0, got {self.wire_episodes}")
         unknown = [s for s in self.sets if s not in SPLIT_INDEX]
         if unknown or len(set(self.sets)) != len(self.sets):
             raise ValueError(f"sets must be distinct names of {sorted(SPLIT_INDEX)}, got {self.sets}")
@@ -210,6 +229,9 @@ def evaluate(
         raise ValueError(f"policy_kind must be 'expert' or 'agent', got {policy_kind!r}")
     if policy_kind == "agent" and agent_path is None:
         raise ValueError("an agent evaluation needs agent_path")
+    if cfg.wire_episodes and policy_kind != "agent":
+        # The expert is privileged (it plans on the true geometry): there is no process to fly it over the wire.
+        raise ValueError("wire episodes fly the onboard runtime: they need the agent policy")
     encoder = Path(encoder_path)
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -221,6 +243,8 @@ def evaluate(
     classified = policy.decoder is not None
     results: list[EpisodeResult] = []
     worlds: dict[tuple[str, int], World] = {}
+    # (result, full-rate in-process positions) of the episodes to fly again over the wire.
+    wire_twins: list[tuple[EpisodeResult, np.ndarray]] = []
     timings: dict[str, list[float]] = {
         "tsdf": [],
         "encoder": [],
@@ -264,10 +288,15 @@ def evaluate(
                     positions_enu_m=[[round(float(c), 3) for c in p] for p in pos[::5]],
                 )
             )
+            if e < cfg.wire_episodes:
+                wire_twins.append((results[-1], pos))
             say(
                 f"{split} {e + 1}/{cfg.episodes_per_set}: layout {seed} -> {outcome} in {record.time_s:.1f} s"
             )
     wall_s = time.perf_counter() - t_start
+    # After every in-process episode, so that the wire processes never share the CPU with the timing rows.
+    wire_rows = _fly_wire_twins(wire_twins, cfg, encoder, Path(agent), decoder_path, out, say)
+    wire_wall_s = time.perf_counter() - t_start - wall_s
     agent_contract = policy.agent_contract
     report: dict[str, Any] = {
         "label": label or (policy_kind if agent_path is None else Path(agent).name),
@@ -313,9 +342,76 @@ def evaluate(
         )
         plots[s] = path.name
     report["plots"] = plots
+    if wire_rows:
+        png = out / "wire_paths.png"
+        plot_wire_comparison(wire_rows, worlds, png, title=report["label"])
+        report["wire"] = {
+            "episodes_per_set": cfg.wire_episodes,
+            "config": asdict(cfg.wire),
+            "same_outcome": sum(r["comparison"]["same_outcome"] for r in wire_rows),
+            "degraded": sum(bool(r["wire"]["degraded"]) for r in wire_rows),
+            "episodes": wire_rows,
+            "plot": png.name,
+            "wall_s": wire_wall_s,
+        }
     (out / "evaluation.json").write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
     (out / "evaluation.md").write_text(markdown_report(report))
     return report
+
+
+def _fly_wire_twins(
+    twins: Sequence[tuple[EpisodeResult, np.ndarray]],
+    cfg: EvalConfig,
+    encoder: Path,
+    agent: Path,
+    decoder: str | os.PathLike[str] | None,
+    out: Path,
+    say: Any,
+) -> list[dict[str, Any]]:
+    """Flies each episode again over the wire and compares; returns the report's rows."""
+    r = cfg.rollout
+    # The wire episode is judged by the same rules and flown at the same rate as the in-process one.
+    wire_cfg = replace(
+        cfg.wire,
+        goal_radius_m=r.goal_radius_m,
+        timeout_s_per_m=r.timeout_s_per_m,
+        max_time_s=r.max_time_s,
+        control_rate_hz=r.control_rate_hz,
+    )
+    rows = []
+    counters: dict[str, int] = {}
+    for res, positions in twins:
+        e = counters[res.set] = counters.get(res.set, -1) + 1
+        wire = fly_wire_episode(
+            cfg.world_kind,
+            res.layout_seed,
+            res.spawn_enu_m,
+            res.goal_enu_m,
+            encoder,
+            agent,
+            out / "wire" / f"{res.set}_{e:03d}",
+            wire_cfg,
+            decoder_path=decoder,
+            log=say,
+        )
+        cmp = compare(res.outcome, res.time_s, positions, r.control_rate_hz, wire)
+        rows.append(
+            {
+                "set": res.set,
+                "episode": e,
+                "layout_seed": res.layout_seed,
+                "spawn_enu_m": res.spawn_enu_m,
+                "goal_enu_m": res.goal_enu_m,
+                "positions_enu_m": res.positions_enu_m,
+                "wire": wire.as_dict(),
+                "comparison": asdict(cmp),
+            }
+        )
+        say(
+            f"{res.set} {e + 1}: in process {res.outcome} / wire {wire.outcome}; "
+            f"paths {cmp.max_path_distance_m:.2f} m apart at most"
+        )
+    return rows
 
 
 # ------------------------------------------------------------------------------------------- report
@@ -405,7 +501,12 @@ def markdown_report(report: dict[str, Any]) -> str:
     lines += ["", "## Trajectories", ""]
     for s, png in report.get("plots", {}).items():
         lines += [f"![{s} layouts]({png})", ""]
-    lines += [f"Wall time of the evaluation: {report['wall_s']:.1f} s.", ""]
+    if report.get("wire"):
+        lines += wire_markdown(report["wire"]["episodes"], report["wire"]["plot"])
+    wall = f"Wall time of the evaluation: {report['wall_s']:.1f} s"
+    if report.get("wire"):
+        wall += f" in process, {report['wire']['wall_s']:.1f} s over the wire"
+    lines += [wall + ".", ""]
     return "\n".join(lines)
 
 
@@ -489,7 +590,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--max-time-s", type=float, help="cap on each episode")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--label")
+    parser.add_argument(
+        "--wire",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also fly the first N episodes of each set over the SITL wire path (agent only), side by side",
+    )
+    parser.add_argument(
+        "--wire-nice",
+        type=int,
+        default=0,
+        metavar="INC",
+        help="niceness of the wire processes (-5 keeps them real-time on a loaded shared machine; needs root)",
+    )
     args = parser.parse_args(argv)
+    if args.wire and args.policy != "agent":
+        parser.error("--wire flies the onboard runtime: it needs --policy agent")
     encoder = args.encoder
     if encoder is None:
         from onboard.testing_models import build_test_encoder
@@ -504,6 +621,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         world_kind=args.world,
         seed=args.seed,
         rollout=RolloutConfig(max_time_s=args.max_time_s),
+        wire_episodes=args.wire,
+        wire=WireConfig(nice=args.wire_nice),
     )
     report = evaluate(
         args.policy,
@@ -516,7 +635,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         log=lambda m: print(m, file=sys.stderr, flush=True),
     )
     json.dump(
-        {s: t for s, t in report["outcomes"].items()} | {"timing": report["timing"]}, sys.stdout, indent=2
+        {s: t for s, t in report["outcomes"].items()}
+        | {"timing": report["timing"]}
+        | ({"wire": [r["comparison"] for r in report["wire"]["episodes"]]} if "wire" in report else {}),
+        sys.stdout,
+        indent=2,
     )
     sys.stdout.write("\n")
     return 0
