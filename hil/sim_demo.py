@@ -23,7 +23,10 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from hil.px4_client import PX4_AUTO_SUB, PX4_MAIN_MODE, Px4Client
+from sim_bridge.worlds import make_world
 
 _ACCEPTED = 0
 _ON_GROUND = 1
@@ -190,7 +193,7 @@ def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int:
     return proc.returncode
 
 
-def _models(out: Path) -> tuple[Path, Path, Path, str]:
+def prepare_models(out: Path) -> tuple[Path, Path, Path, str]:
     """Returns (encoder, agent, decoder, description): the shipped models, test doubles where none ships."""
     from onboard.testing_models import build_go_to_goal_agent, build_test_decoder, build_test_encoder
 
@@ -214,11 +217,71 @@ def _models(out: Path) -> tuple[Path, Path, Path, str]:
     return paths[0], paths[1], paths[2], ", ".join(used)
 
 
-def fly_onboard_mission(world: str, seed: int, goals: str, out: Path) -> tuple[bool, str]:
-    """Part 2: SITL + onboard runtime + ground station on PX4's default ports; returns (ok, summary text)."""
-    encoder, agent, decoder, which = _models(out)
+TEST_LAYOUT_SEED = 1_100_000
+"""The first test-split room layout (sim_bridge.worlds.SEED_RANGES): the demo's default world."""
+
+
+def test_episode(world_kind: str, seed: int, episode: int) -> tuple[np.ndarray, np.ndarray]:
+    """(spawn, goal) ENU m of the evaluation harness's test-set episode ``episode`` on this layout.
+
+    The harness (training/evaluation/harness.py) draws episode e of the test set with the generator
+    ``default_rng([0, 2, e])`` (its seed 0, split index 2) and the world's thesis 4.5.2 sampler; the demo draws
+    the same pair, so its flight can be read against that episode's in-process outcome.
+    """
+    world = make_world(world_kind, seed)
+    return world.sample_spawn_goal(np.random.default_rng([0, 2, episode]))
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """Returns ``n`` distinct UDP ports on 127.0.0.1 that were free a moment ago (OS-assigned)."""
+    import socket
+
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [int(s.getsockname()[1]) for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def demo_ports(free: bool) -> dict[str, int]:
+    """PX4 SITL's default ports, or free loopback ports (CI, or beside another SITL on the machine)."""
+    names = ("onboard", "onboard_bind", "gcs", "gcs_bind", "lidar")
+    if free:
+        return dict(zip(names, free_udp_ports(len(names)), strict=True))
+    return dict(zip(names, (14540, 14580, 14550, 18570, 7502), strict=True))
+
+
+def fly_onboard_mission(
+    world: str,
+    seed: int,
+    goals: str,
+    out: Path,
+    ports: dict[str, int] | None = None,
+    onboard_duration_s: float = 120.0,
+    spawn_xy_m: tuple[float, float] | None = None,
+) -> tuple[bool, str]:
+    """Part 2: SITL + onboard runtime + ground station; returns (ok, summary text).
+
+    Args:
+        world: world kind.
+        seed: world seed.
+        goals: the mission, ENU metres from home, 'x,y,z;x,y,z'.
+        out: directory for logs, the tlog, the summary and the report.
+        ports: the SITL's ports (``demo_ports``); None: PX4's defaults.
+        onboard_duration_s: the onboard runtime's time limit.
+        spawn_xy_m: where the vehicle boots (ENU, m); None: the world's default spawn.
+    """
+    ports = ports or demo_ports(free=False)
+    encoder, agent, decoder, which = prepare_models(out)
     meta = out / "os1_metadata.json"
-    sitl = start_sitl(world, seed, extra=["--metadata", str(meta)], log_path=out / "sitl_mission.log")
+    meta.unlink(missing_ok=True)
+    extra = ["--metadata", str(meta)]
+    if spawn_xy_m is not None:
+        extra.append(f"--spawn={spawn_xy_m[0]:.3f},{spawn_xy_m[1]:.3f}")  # '=': x may be negative
+    sitl = start_sitl(world, seed, ports=ports, extra=extra, log_path=out / "sitl_mission.log")
     procs: list[subprocess.Popen[bytes]] = [sitl]
     try:
         deadline = time.monotonic() + 30
@@ -232,8 +295,10 @@ def fly_onboard_mission(world: str, seed: int, goals: str, out: Path) -> tuple[b
             "-m",
             "groundstation.monitor",
             "--plain",
+            "--port",
+            str(ports["gcs"]),
             "--duration",
-            "150",
+            str(onboard_duration_s + 30),
             "--tlog",
             str(tlog),
             "--decoder",
@@ -245,8 +310,12 @@ def fly_onboard_mission(world: str, seed: int, goals: str, out: Path) -> tuple[b
             sys.executable,
             "-m",
             "onboard.cli",
+            "--autopilot",
+            f"udpin:127.0.0.1:{ports['onboard']}",
             "--lidar-host",
             "127.0.0.1",
+            "--lidar-port",
+            str(ports["lidar"]),
             "--lidar-metadata",
             str(meta),
             "--lidar-clock",
@@ -257,24 +326,25 @@ def fly_onboard_mission(world: str, seed: int, goals: str, out: Path) -> tuple[b
             str(agent),
             "--decoder",
             str(decoder),
-            "--goals",
-            goals,
+            f"--goals={goals}",  # '=': a goal may start with a minus
             "--summary-json",
             str(summary_path),
             "--duration",
-            "120",
+            str(onboard_duration_s),
         ]
         onboard = spawn(onboard_cmd, out / "onboard.log")
         procs.append(onboard)
+        # Model loading and start-up come before the runtime's own --duration clock starts.
+        limit_s = onboard_duration_s + 30
         try:
-            code = onboard.wait(150)
+            code = onboard.wait(limit_s)
         except subprocess.TimeoutExpired:
-            return False, "the onboard runtime did not finish in 150 s"
+            return False, f"the onboard runtime did not finish in {limit_s:.0f} s"
     finally:
         for proc in reversed(procs):
             stop_process(proc)
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    collisions = _collisions_in(out / "sitl_mission.log")
+    collisions = collisions_in(out / "sitl_mission.log")
     from groundstation.report import build_report
 
     report = build_report(tlog, out / "report", world_kind=world, world_seed=seed, decoder=decoder)
@@ -291,7 +361,8 @@ def fly_onboard_mission(world: str, seed: int, goals: str, out: Path) -> tuple[b
     return ok, text
 
 
-def _collisions_in(log: Path) -> int:
+def collisions_in(log: Path) -> int:
+    """Returns the collision count the SITL logged at shutdown, or -1 when its log has none (it crashed)."""
     import re
 
     m = re.search(r"collisions: (\d+)", log.read_text()) if log.exists() else None
@@ -303,19 +374,63 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="latentpilot-demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--world", default="empty")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--goals", default="6,0,1.5;6,6,2.0;0,4,1.5", help="part 2's mission, ENU metres")
+    p.add_argument(
+        "--world", default=None, help="world kind (default: room, a test-split layout; --short: empty)"
+    )
+    p.add_argument("--seed", type=int, default=None, help=f"world seed (default: room {TEST_LAYOUT_SEED})")
+    p.add_argument(
+        "--episode",
+        type=int,
+        default=0,
+        help="room/corridor without --goals: fly the evaluation harness's test episode with this index "
+        "(its spawn and goal by the thesis 4.5.2 rules)",
+    )
+    p.add_argument(
+        "--goals",
+        default=None,
+        help="part 2's mission, ENU metres (default: the test episode's goal; fixtures: 3 goals; --short: 1)",
+    )
     p.add_argument("--skip-client-checks", action="store_true", help="run part 2 only")
+    p.add_argument(
+        "--short",
+        action="store_true",
+        help="CI mode: a shorter hover in part 1, one goal 3 m away in part 2, bounded time, free ports",
+    )
+    p.add_argument(
+        "--free-ports", action="store_true", help="free loopback ports instead of PX4's (implied by --short)"
+    )
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.world is None:
+        args.world = "empty" if args.short else "room"
+    if args.seed is None:
+        args.seed = TEST_LAYOUT_SEED if args.world in ("room", "corridor") else 0
+    spawn_xy: tuple[float, float] | None = None
+    if args.goals is None and args.world in ("room", "corridor"):
+        spawn_enu, goal_enu = test_episode(args.world, args.seed, args.episode)
+        spawn_xy = (float(spawn_enu[0]), float(spawn_enu[1]))
+        goals = ",".join(f"{v:.3f}" for v in goal_enu)
+        print(
+            f"{args.world} layout {args.seed}, test episode {args.episode}: spawn "
+            f"({spawn_enu[0]:.2f}, {spawn_enu[1]:.2f}) m, goal ({goals}) m"
+        )
+    else:
+        goals = args.goals or ("3,0,1.5" if args.short else "6,0,1.5;6,6,2.0;0,4,1.5")
     if not args.skip_client_checks:
         code = _client_checks(args)
         if code:
             return code
     print("part 2: the onboard runtime flies a mission over the wire, the ground station records")
-    ok, text = fly_onboard_mission(args.world, args.seed, args.goals, args.out)
+    ok, text = fly_onboard_mission(
+        args.world,
+        args.seed,
+        goals,
+        args.out,
+        ports=demo_ports(free=args.short or args.free_ports),
+        onboard_duration_s=60.0 if args.short else 120.0,
+        spawn_xy_m=spawn_xy,
+    )
     print(text)
     print("demo OK" if ok else f"demo FAILED (logs in {args.out})")
     return 0 if ok else 1
@@ -323,18 +438,20 @@ def main(argv: list[str] | None = None) -> int:
 
 def _client_checks(args: argparse.Namespace) -> int:
     print("part 1: a plain pymavlink client flies the SITL")
+    ports = demo_ports(free=args.short or args.free_ports)
     sitl = start_sitl(
         args.world,
         args.seed,
+        ports=ports,
         extra=["--metadata", str(args.out / "os1_metadata.json")],
         log_path=args.out / "sitl.log",
     )
-    client = Px4Client()
+    client = Px4Client(port=ports["onboard"])
     client.abort_reason = lambda: (
         f"the SITL exited with code {sitl.returncode}" if sitl.poll() is not None else None
     )
     try:
-        report = fly_attitude_demo(client)
+        report = fly_attitude_demo(client, hover_s=2.0 if args.short else 5.0)
     finally:
         client.close()
         code = stop_process(sitl)

@@ -39,3 +39,30 @@ def test_model_card_lists_the_shipped_files_and_their_metrics(path: Path) -> Non
     assert hashlib.sha256(path.read_bytes()).hexdigest() in card, f"{path.name} changed but the card did not"
     metrics = read_contract(path).metrics
     assert f"{metrics['f1']:.4f}" in card and f"{metrics['precision']:.4f}" in card
+
+
+AGENT = MODELS / "agent.onnx"
+
+
+@pytest.mark.skipif(not AGENT.exists(), reason="no shipped agent")
+def test_shipped_agent_passes_the_gate_with_the_shipped_encoder_and_its_card_describes_it() -> None:
+    policy = load_models(MODELS / "encoder.onnx", AGENT, MODELS / "decoder.onnx")
+    c = policy.agent_contract
+    assert c.control_rate_hz == 50.0 and c.action is not None and c.action.activation == "tanh"
+    # Trained on the shipped encoder: the agent records which encoder revision produced its latents.
+    assert c.training["encoder_revision"] == policy.encoder_contract.code_revision
+    card = CARD.read_text()
+    assert hashlib.sha256(AGENT.read_bytes()).hexdigest() in card, "agent.onnx changed but the card did not"
+    # The card states the validation figures the agent was chosen by (never test figures).
+    assert f"{c.metrics['val_goal_rate']:.3f}" in card and f"{c.metrics['val_bc_loss']:.4f}" in card
+    # Hovering in observed free space with a goal 5 m away on each side: a finite command within a_max whose
+    # horizontal part has a positive component towards the goal.
+    stack = np.repeat(
+        policy.encoder.encode(np.zeros(c.grid_shape, np.uint8))[None], 1 + c.latent_history_length, 0
+    )
+    here = np.array([0.0, 0.0, 1.5])
+    for direction in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]):
+        d = np.array(direction)
+        accel = policy.act(stack, here + 5.0 * d, here, np.zeros(3))
+        assert np.all(np.isfinite(accel)) and float(np.max(np.abs(accel))) <= c.action.a_max_m_s2 + 1e-9
+        assert float(accel[:2] @ d[:2]) > 0.5, (direction, accel)
