@@ -131,9 +131,24 @@ def _assert_manifest_never_points_at_a_bad_file(root: Path) -> None:
             assert verify_shard(root, rec) is None, (split, rec.index)
 
 
+def _timed_generation(out_dir: Path) -> tuple[int, str, float]:
+    """Runs a whole generation; returns (exit code, output, seconds from 'generating' to the exit)."""
+    proc = _start("training.dataset", ["--out", str(out_dir), *_GEN_ARGS])
+    assert proc.stdout is not None
+    seen = []
+    t0 = time.monotonic()
+    for line in proc.stdout:
+        seen.append(line)
+        if "generating" in line:
+            t0 = time.monotonic()
+            break
+    out, _ = proc.communicate(timeout=240)
+    return proc.returncode, "".join(seen) + out, time.monotonic() - t0
+
+
 def test_dataset_generation_survives_sigkill_and_repairs_corrupted_shards(tmp_path: Path) -> None:
-    ref, crash = tmp_path / "ref", tmp_path / "crash"
-    code, out = _run("training.dataset", ["--out", str(ref), *_GEN_ARGS])
+    ref, crash, fresh = tmp_path / "ref", tmp_path / "crash", tmp_path / "fresh"
+    code, out, generation_s = _timed_generation(ref)
     assert code == 0, out[-3000:]
     reference = _checksums(ref)
     assert len(reference) == 5  # 3 train shards, 1 val shard with its observed mask
@@ -153,17 +168,24 @@ def test_dataset_generation_survives_sigkill_and_repairs_corrupted_shards(tmp_pa
     assert sorted(r.index for r in Manifest.load(crash).records("train")) == [0, 1]
     assert (crash / "train" / "shard-00002.occ.npy").exists()  # a file without a record: not a shard yet
 
+    code, out = _run("training.dataset", ["--out", str(crash), *_GEN_ARGS])
+    assert code == 0, out[-3000:]
+    assert _checksums(crash) == reference
+
+    # Kills at seeded random times, on a generation from nothing: each run is killed a random fraction of
+    # the way through the time a whole generation takes on this machine (measured above), so the kills land
+    # mid-work however fast or loaded the machine is.
     rng = random.Random(20240611)
     kills = 0
     for _ in range(2):
-        proc = _start("training.dataset", ["--out", str(crash), *_GEN_ARGS])
-        killed, out = _kill_after(proc, "generating", rng.uniform(0.2, 4.0))
+        proc = _start("training.dataset", ["--out", str(fresh), *_GEN_ARGS])
+        killed, out = _kill_after(proc, "generating", rng.uniform(0.1, 0.8) * generation_s)
         kills += killed
-        _assert_manifest_never_points_at_a_bad_file(crash)
-    code, out = _run("training.dataset", ["--out", str(crash), *_GEN_ARGS])
+        _assert_manifest_never_points_at_a_bad_file(fresh)
+    assert kills >= 1, "no random kill landed while shards were being generated"
+    code, out = _run("training.dataset", ["--out", str(fresh), *_GEN_ARGS])
     assert code == 0, out[-3000:]
-
-    assert _checksums(crash) == reference
+    assert _checksums(fresh) == reference and _files_on_disk(fresh) == set(reference)
     assert _files_on_disk(crash) == set(reference)  # each planned shard once, no orphan, no temporary
     m = Manifest.load(crash)
     assert m.is_complete() and m.samples("train") == 18 and m.samples("val") == 6
@@ -191,7 +213,6 @@ def test_dataset_generation_survives_sigkill_and_repairs_corrupted_shards(tmp_pa
     assert report["generated_shards"] == 2 and sorted(report["regenerated"]) == ["train/0", "val/0"]
     assert _checksums(crash) == reference and _files_on_disk(crash) == set(reference)
     assert len(ShardedOccupancyDataset(crash, "train")) == 18
-    assert kills >= 1, "no random kill landed while shards were being generated"
 
 
 # ----------------------------------------------------------------------------------------------------
