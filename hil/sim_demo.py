@@ -375,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
         prog="latentpilot-demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument(
-        "--world", default=None, help="world kind (default: room, a test-split layout; --short: empty)"
+        "--world", default=None, help="world kind (default: empty; room: a test-split layout and episode)"
     )
     p.add_argument("--seed", type=int, default=None, help=f"world seed (default: room {TEST_LAYOUT_SEED})")
     p.add_argument(
@@ -403,7 +403,9 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.world is None:
-        args.world = "empty" if args.short else "room"
+        # The empty room by default: the shipped agent reaches a room test episode's goal only about 6 times in
+        # 10 (MODEL_CARD.md), and a demo that fails 4 times in 10 shows nothing; `--world room` flies one.
+        args.world = "empty"
     if args.seed is None:
         args.seed = TEST_LAYOUT_SEED if args.world in ("room", "corridor") else 0
     spawn_xy: tuple[float, float] | None = None
