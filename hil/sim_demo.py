@@ -6,8 +6,8 @@ client-side altitude loop, fly a roll manoeuvre, stop streaming and watch the of
 (Hold), land and see the auto-disarm, then check arming is refused in Land.
 
 Part 2 is the product's wire path: a fresh SITL, the onboard runtime (``latentpilot-onboard``) with the models
-in onboard/models (or, until learned ones ship, the test doubles: a fixed-weight encoder and an analytic
-go-to-goal agent) flying a mission of goals, the ground station recording a tlog, and its post-flight report.
+in onboard/models (test doubles for any that is missing: a fixed-weight encoder, an analytic go-to-goal agent)
+flying a mission of goals, the ground station recording a tlog, and its post-flight report.
 Every process is stopped at the end; the exit code says whether everything passed.
 """
 
@@ -221,7 +221,7 @@ TEST_LAYOUT_SEED = 1_100_000
 """The first test-split room layout (sim_bridge.worlds.SEED_RANGES): the demo's default world."""
 
 
-def test_episode(world_kind: str, seed: int, episode: int) -> tuple[np.ndarray, np.ndarray]:
+def evaluation_test_episode(world_kind: str, seed: int, episode: int) -> tuple[np.ndarray, np.ndarray]:
     """(spawn, goal) ENU m of the evaluation harness's test-set episode ``episode`` on this layout.
 
     The harness (training/evaluation/harness.py) draws episode e of the test set with the generator
@@ -377,7 +377,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--world", default=None, help="world kind (default: empty; room: a test-split layout and episode)"
     )
-    p.add_argument("--seed", type=int, default=None, help=f"world seed (default: room {TEST_LAYOUT_SEED})")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help=f"world seed (default: {TEST_LAYOUT_SEED} for room/corridor, else 0)",
+    )
     p.add_argument(
         "--episode",
         type=int,
@@ -410,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         args.seed = TEST_LAYOUT_SEED if args.world in ("room", "corridor") else 0
     spawn_xy: tuple[float, float] | None = None
     if args.goals is None and args.world in ("room", "corridor"):
-        spawn_enu, goal_enu = test_episode(args.world, args.seed, args.episode)
+        spawn_enu, goal_enu = evaluation_test_episode(args.world, args.seed, args.episode)
         spawn_xy = (float(spawn_enu[0]), float(spawn_enu[1]))
         goals = ",".join(f"{v:.3f}" for v in goal_enu)
         print(
