@@ -232,14 +232,14 @@ def evaluation_test_episode(world_kind: str, seed: int, episode: int) -> tuple[n
     return world.sample_spawn_goal(np.random.default_rng([0, 2, episode]))
 
 
-def free_udp_ports(n: int) -> list[int]:
-    """Returns ``n`` distinct UDP ports on 127.0.0.1 that were free a moment ago (OS-assigned)."""
+def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """Returns ``n`` distinct UDP ports on ``host`` that were free a moment ago (OS-assigned)."""
     import socket
 
     socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
     try:
         for s in socks:
-            s.bind(("127.0.0.1", 0))
+            s.bind((host, 0))
         return [int(s.getsockname()[1]) for s in socks]
     finally:
         for s in socks:

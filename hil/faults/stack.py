@@ -35,7 +35,7 @@ from typing import Any
 
 from hil.faults.proxy import UdpFaultProxy
 from hil.pin import pin_command
-from hil.sim_demo import spawn, stop_process
+from hil.sim_demo import free_udp_ports, spawn, stop_process
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
@@ -48,22 +48,6 @@ _ONBOARD_STARTUP_PHASES = frozenset({"arming", "takeoff", "enter_offboard"})
 MAV_CMD_MISSION_START = 300
 _COLLISION_RE = re.compile(r"collision at t=([0-9.]+) s with (\S+)")
 _COLLISIONS_RE = re.compile(r"collisions: (\d+)")
-
-
-def free_udp_ports(n: int) -> list[int]:
-    """Returns ``n`` distinct loopback UDP ports that were free a moment ago."""
-    import socket
-
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 @dataclass

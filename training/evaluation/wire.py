@@ -33,7 +33,6 @@ import json
 import math
 import os
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -50,7 +49,7 @@ from pymavlink import mavutil
 
 from hil.pin import pin_command
 from hil.px4_client import px4_mode_name
-from hil.sim_demo import spawn, stop_process
+from hil.sim_demo import free_udp_ports, spawn, stop_process
 from onboard.frames import ned_to_enu
 from sim_bridge.airframe import AirframeConfig
 
@@ -297,20 +296,6 @@ def compare(
 
 
 # ------------------------------------------------------------------------------------------- flying
-
-
-def free_udp_ports(n: int, host: str = "127.0.0.1") -> tuple[int, ...]:
-    """``n`` distinct UDP ports on ``host`` that were free a moment ago (the OS picks them)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind((host, 0))
-            socks.append(s)
-        return tuple(s.getsockname()[1] for s in socks)
-    finally:
-        for s in socks:
-            s.close()
 
 
 class _GcsRecorder:
