@@ -486,19 +486,18 @@ class OnboardHarness:
     def check(self) -> None:
         """The autopilot's HEARTBEAT and ATTITUDE_QUATERNION must get through again.
 
-        pymavlink parses a connection as a byte stream (as PX4 and MAVSDK do), so a partial frame at the end
-        of a junk datagram may swallow the next few frames until its claimed length is reached; the probe is
-        therefore retried a few times before it counts as lost (at most 280 bytes can be swallowed).
+        The link parses each UDP datagram from its first byte, so the very first probe after any junk must
+        get through (a byte-stream reader let a truncated frame at the end of a junk datagram swallow the
+        probes that followed: the finding this property caught).
         """
-        for _ in range(32):
-            hb, att, custom_mode = self._probe_frames()
-            self._queue.append(hb)
-            self._queue.append(att + _telemetry_frame(self._probe))
-            self.now += 0.001
-            result = self.link.poll()
-            status = self.link.status
-            if status is not None and status.custom_mode == custom_mode and result.attitude:
-                return
+        hb, att, custom_mode = self._probe_frames()
+        self._queue.append(hb)
+        self._queue.append(att + _telemetry_frame(self._probe))
+        self.now += 0.001
+        result = self.link.poll()
+        status = self.link.status
+        if status is not None and status.custom_mode == custom_mode and result.attitude:
+            return
         raise FuzzFailure(f"the autopilot's traffic is no longer accepted (stats {self.link.stats})")
 
     def close(self) -> None:
@@ -610,16 +609,15 @@ class GroundStationHarness:
         st.setpoint_rate_hz(self.now)
 
     def check(self) -> None:
-        """The autopilot's HEARTBEAT must still update the mode (stream parser: a few retries, see onboard)."""
-        for _ in range(32):
-            self._probe += 1
-            custom_mode = (6 << 16) | (self._probe & 0xFFFF)
-            hb = fm.pack(M.MAVLink_heartbeat_message(2, 12, 157, custom_mode, 4, 3), 1, 1, self._probe)
-            self._queue.append(hb + _telemetry_frame(self._probe))
-            self.now += 0.001
-            self.mon._drain()
-            if self.mon.state.custom_mode == custom_mode:
-                return
+        """The autopilot's next HEARTBEAT must update the mode (datagrams are parsed alone, see onboard)."""
+        self._probe += 1
+        custom_mode = (6 << 16) | (self._probe & 0xFFFF)
+        hb = fm.pack(M.MAVLink_heartbeat_message(2, 12, 157, custom_mode, 4, 3), 1, 1, self._probe)
+        self._queue.append(hb + _telemetry_frame(self._probe))
+        self.now += 0.001
+        self.mon._drain()
+        if self.mon.state.custom_mode == custom_mode:
+            return
         raise FuzzFailure("the autopilot's HEARTBEAT is no longer taken")
 
     def close(self) -> None:

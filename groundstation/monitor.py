@@ -38,6 +38,7 @@ from typing import Any, TextIO
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
 
 from groundstation.px4 import px4_mode_ids, result_name
 from groundstation.signing import PinnedUdpPeer, SignatureChecker, load_signing_key, refresh_signing_clock
@@ -278,17 +279,48 @@ class Monitor:
     def _drain(self, limit: int = 2000) -> int:
         n = 0
         # Bounded, so a flood cannot starve heartbeats and the display.
-        while n < limit:
+        for _ in range(limit):
             try:
-                msg = self.conn.recv_msg()
+                msgs = self._read()
             except OSError:
                 # A UDP error (e.g. ICMP port unreachable echoed back) must not stop the station.
                 return n
-            if msg is None:
+            if msgs is None:
                 return n
-            self._on_message(msg)
-            n += 1
+            for msg in msgs:
+                self._on_message(msg)
+            n += len(msgs)
         return n
+
+    def _read(self) -> list[Any] | None:
+        """The messages of the next datagram (UDP) or the next message (a stream); None when nothing waits.
+
+        Each UDP datagram is parsed from its first byte, and what is left at its end (a truncated frame) is
+        dropped: pymavlink's own reader keeps it, and the false frame start it holds swallows the next
+        datagrams (MAVLink senders never split a frame across datagrams).
+        """
+        conn = self.conn
+        if not isinstance(conn, mavutil.mavudp):
+            msg = conn.recv_msg()
+            return None if msg is None else [msg]
+        data = conn.recv()
+        if not data:
+            return None
+        mav = conn.mav
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except Exception:  # hostile bytes can make pymavlink raise more than MAVError
+            msgs = []
+            self.state.ignored_messages += 1
+        if mav.buf_len() > 0:
+            self.state.ignored_messages += 1
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
+        for msg in msgs:
+            conn.post_message(msg)
+        return msgs
 
     def _on_message(self, msg: Any) -> None:
         if msg.get_type() == "BAD_DATA":

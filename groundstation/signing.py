@@ -147,10 +147,8 @@ class PinnedUdpPeer:
             if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
                 return ""
             raise
-        if self._conn.mav.buf_len() == 0:
-            self._source = source
-        elif source != self._source:
-            self._source = None
+        # The monitor parses each datagram on its own (Monitor._read): its messages are all its sender's.
+        self._source = source
         return bytes(data)
 
     @property

@@ -32,6 +32,10 @@ LATENT_ARRAY_NAME = "latent"
 HEALTH_NAMES = ("lidar_age", "state_age", "dl_miss", "scans", "fault", "goal_idx", "goal_dist")
 # MAVLink 2 STATUSTEXT carries 50 characters; a shorter chunk is the last of a chunked text.
 _STATUSTEXT_LEN = 50
+# chunk_seq is a uint8, so no genuine text has more chunks; a few texts in flight at once is plenty. Both bound
+# what a peer streaming full-length chunks can make the station hold.
+_STATUSTEXT_MAX_CHUNKS = 256
+_STATUSTEXT_MAX_OPEN = 16
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _MAV_AUTOPILOT_INVALID = 8
 
@@ -241,9 +245,14 @@ class GcsState:
             self._add_text(StatusText(t, comp, int(msg.severity), text))
             return
         key = (comp, chunk_id)
+        if key not in self._text_chunks and len(self._text_chunks) >= _STATUSTEXT_MAX_OPEN:
+            # The oldest unfinished text is shown as it stands rather than kept forever.
+            oldest = next(iter(self._text_chunks))
+            old_severity, old_parts = self._text_chunks.pop(oldest)
+            self._add_text(StatusText(t, oldest[0], old_severity, "".join(old_parts)))
         severity, parts = self._text_chunks.get(key, (int(msg.severity), []))
         parts.append(text)
-        if len(text) < _STATUSTEXT_LEN:
+        if len(text) < _STATUSTEXT_LEN or len(parts) >= _STATUSTEXT_MAX_CHUNKS:
             # The short chunk closes the text (MAVLink 2 chunking).
             self._text_chunks.pop(key, None)
             self._add_text(StatusText(t, comp, severity, "".join(parts)))

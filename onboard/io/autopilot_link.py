@@ -33,7 +33,7 @@ import math
 import os
 import stat
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Final
 
@@ -139,6 +139,10 @@ _NAMED_VALUE_NAME_LEN: Final = 10
 _DEBUG_FLOAT_ARRAY_LEN: Final = 58
 _HEARTBEAT_PERIOD_S: Final = 1.0
 _STATUSTEXT_CHUNK_TIMEOUT_S: Final = 2.0
+# chunk_seq is a uint8, so no genuine text has more chunks; and a few texts in flight at once is plenty. Both
+# bound what a peer streaming full-length chunks can make us hold.
+_STATUSTEXT_MAX_CHUNKS: Final = 256
+_STATUSTEXT_MAX_OPEN: Final = 16
 # ATTITUDE_TARGET_TYPEMASK bits.
 _IGNORE_BODY_RATES: Final = 1 | 2 | 4
 _IGNORE_ROLL_PITCH_RATES: Final = 1 | 2
@@ -381,11 +385,8 @@ class _PinnedUdpPeer:
             if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
                 return ""
             raise
-        if self._conn.mav.buf_len() == 0:
-            self._source = source
-        elif source != self._source:
-            # The parser still holds bytes of an earlier datagram: the next message's origin is ambiguous.
-            self._source = None
+        # The link parses each datagram on its own (AutopilotLink._receive), so its messages are all its sender's.
+        self._source = source
         return bytes(data)
 
     def authenticated(self) -> None:
@@ -572,19 +573,53 @@ class AutopilotLink:
         result.merge(self._poll_once())
         return result
 
+    def _receive(self, conn: Any) -> Iterator[Any]:
+        """Yields the waiting messages, at most ``_MAX_MESSAGES_PER_POLL`` (a flood cannot stall the loop).
+
+        UDP is parsed one datagram at a time, each from its first byte: a MAVLink sender never splits a frame
+        across datagrams, so bytes left over at a datagram's end are a truncated frame (counted as
+        malformed and dropped). pymavlink's own UDP reader keeps them, and the false frame start they hold
+        then swallows the next datagrams, which a junk datagram per tick could do for ever (found by
+        fuzzing). Serial and TCP links are byte streams and stay with pymavlink's reader.
+        """
+        budget = _MAX_MESSAGES_PER_POLL
+        mav = self._mav
+        stream = not isinstance(conn, mavutil.mavudp)
+        while budget > 0:
+            try:
+                data = conn.recv_msg() if stream else conn.recv()
+            except Exception:  # pymavlink raises many exception types on I/O and parse trouble
+                self.stats.link_errors += 1
+                return
+            if data is None or (not stream and not data):
+                return
+            if stream:
+                budget -= 1
+                yield data  # already a message: pymavlink's reader parsed it
+                continue
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except Exception:  # hostile bytes can make pymavlink raise more than MAVError
+                msgs = []
+                self.stats.malformed += 1
+            if mav.buf_len() > 0:
+                self.stats.malformed += 1
+            # The next datagram starts with a clean parser (as sim_bridge's links do).
+            mav.buf = bytearray()
+            mav.buf_index = 0
+            mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            mav.have_prefix_error = False
+            budget -= max(1, len(msgs))
+            for msg in msgs:
+                conn.post_message(msg)  # what recv_msg does: per-type bookkeeping, sequence tracking
+                yield msg
+
     def _poll_once(self) -> PollResult:
         result = PollResult()
         conn = self._conn
         if conn is None:
             return result
-        for _ in range(_MAX_MESSAGES_PER_POLL):
-            try:
-                msg = conn.recv_msg()
-            except Exception:  # pymavlink raises many exception types on I/O and parse trouble
-                self.stats.link_errors += 1
-                break
-            if msg is None:
-                break
+        for msg in self._receive(conn):
             self.stats.received += 1
             if self._udp_peer is not None and self._is_signed_autopilot_frame(msg):
                 self._udp_peer.authenticated()
@@ -755,14 +790,19 @@ class AutopilotLink:
         if chunk_id == 0:
             result.status_texts.append(StatusText(int(msg.severity), text, now))
             return
-        severity, parts, _ = self._text_chunks.get(chunk_id, (int(msg.severity), [], now))
+        if chunk_id not in self._text_chunks and len(self._text_chunks) >= _STATUSTEXT_MAX_OPEN:
+            oldest = next(iter(self._text_chunks))
+            severity, parts, _ = self._text_chunks.pop(oldest)
+            result.status_texts.append(StatusText(severity, "".join(parts), now))
+        # The start time stays that of the first chunk, so a never-ending text still expires.
+        severity, parts, started = self._text_chunks.get(chunk_id, (int(msg.severity), [], now))
         parts.append(text)
         # MAVLink 2 chunking: every chunk but the last fills all 50 characters.
-        if len(text) < _STATUSTEXT_LEN:
+        if len(text) < _STATUSTEXT_LEN or len(parts) >= _STATUSTEXT_MAX_CHUNKS:
             self._text_chunks.pop(chunk_id, None)
             result.status_texts.append(StatusText(severity, "".join(parts), now))
         else:
-            self._text_chunks[chunk_id] = (severity, parts, now)
+            self._text_chunks[chunk_id] = (severity, parts, started)
 
     def _expire_text_chunks(self, now: float, result: PollResult) -> None:
         for chunk_id, (severity, parts, t) in list(self._text_chunks.items()):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import socket
 import subprocess
 import sys
@@ -319,3 +320,20 @@ def test_plain_line_and_live_view_show_the_state(tmp_path: Path) -> None:
         screen = console.export_text()
         assert "OFFBOARD" in screen and "goal_dist" in screen and "LIDAR_STALE" in screen
         assert "latent top view (max)" in screen and "\u2580" in screen
+
+
+def test_a_datagram_ending_in_a_partial_frame_does_not_hold_back_the_queue() -> None:
+    # pymavlink's UDP reader answers None for a datagram that ends inside a frame; the drain must go on
+    # reading what is queued behind it rather than wait for the next poll.
+    (port,) = free_udp_ports(1)
+    with Monitor(MonitorConfig(url=f"udpin:127.0.0.1:{port}")) as mon:
+        ap = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.sendto(bytes.fromhex("fd08000000010100"), ("127.0.0.1", port))
+            for t_ms in range(6):
+                frame = ap.local_position_ned_encode(t_ms, 1.0, 2.0, -1.5, 0.0, 0.0, 0.0).pack(ap)
+                sock.sendto(frame, ("127.0.0.1", port))
+        fd = mon.conn.port.fileno()
+        assert select.select([fd], [], [], 2.0)[0], "nothing arrived on loopback"
+        n = mon.poll(timeout_s=0.0)  # one drain: everything already queued must be read
+        assert n >= 5 and mon.state.message_counts.get("LOCAL_POSITION_NED", 0) >= 5, mon.state.message_counts

@@ -153,6 +153,20 @@ def test_onboard_health_goal_and_statustext() -> None:
     assert st.statustext_count == 3
 
 
+def test_statustext_reassembly_is_bounded() -> None:
+    # A peer that streams full-length chunks without ever closing a text must not grow the station's memory.
+    st = GcsState()
+    for seq in range(300):
+        st.update(OB("statustext", 6, b"x" * 50, 9, seq % 256), now=1.0 + seq * 0.001)
+    assert st.statustext_count == 1 and len(st.statustexts[0].text) == 256 * 50
+    assert all(len(parts) < 256 for _, parts in st._text_chunks.values())
+    for chunk_id in range(1, 41):
+        st.update(OB("statustext", 6, b"y" * 50, 1000 + chunk_id, 0), now=2.0)
+    assert len(st._text_chunks) <= 16
+    # The texts pushed out are shown as they stood, oldest first.
+    assert st.statustext_count == 1 + 41 - 16 and st.statustexts[1].text == "x" * 50 * (300 - 256)
+
+
 def test_latent_from_debug_float_array_with_age() -> None:
     st = GcsState(latent_size=50)
     z = np.linspace(-1.0, 1.0, 50, dtype=np.float32)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import socket
 import threading
 import time
@@ -282,12 +283,62 @@ def test_garbage_bytes_are_counted_not_fatal(link: AutopilotLink, fake: FakeAuto
     assert link.stats.malformed >= 2
 
 
+def test_a_datagram_ending_in_a_partial_frame_does_not_hold_back_the_queue(
+    link: AutopilotLink, fake: FakeAutopilot
+) -> None:
+    # Found by fuzzing: pymavlink reads one UDP datagram per recv_msg() and answers None when it ends inside a
+    # frame, which used to end the poll; one such datagram per tick would starve the autopilot's telemetry.
+    fake.send_raw(bytes.fromhex("fd08000000010100"))  # a MAVLink 2 header cut short: "more to come"
+    sent_ms = list(range(10, 16))
+    for t_ms in sent_ms:
+        fake.send(mavlink2.MAVLink_local_position_ned_message(t_ms, 1.0, 0.0, 0.0, 0, 0, 0))
+    fd = link._conn.port.fileno()  # type: ignore[union-attr]
+    assert select.select([fd], [], [], 2.0)[0], "nothing arrived on loopback"
+    res = link.poll()  # one tick's poll: everything already queued must be read
+    got_ms = [round(p.time_s * 1000) for p in res.position]
+    # The cut header swallows the start of the next datagram (a byte stream parser cannot know better).
+    assert set(got_ms) <= set(sent_ms) and len(got_ms) >= len(sent_ms) - 1, got_ms
+
+
 def test_multi_chunk_statustext_is_reassembled(link: AutopilotLink, fake: FakeAutopilot) -> None:
     text = "A" * 50 + "B" * 50 + "tail"
     for seq, i in enumerate(range(0, len(text), 50)):
         fake.send(mavlink2.MAVLink_statustext_message(4, text[i : i + 50].encode(), 7, seq))
     res = _pump(link, lambda r: bool(r.status_texts))
     assert res.status_texts[0].text == text and res.status_texts[0].severity == 4
+
+
+def test_statustext_reassembly_is_bounded() -> None:
+    # A peer streaming full-length chunks that never close a text: bounded in length, count and time.
+    now = [100.0]
+    lk = AutopilotLink("udpin:127.0.0.1:0", clock=lambda: now[0])
+    addr = lk.local_address
+    assert addr is not None
+    fk = FakeAutopilot(addr[1])
+    try:
+
+        def send_and_poll(chunk: bytes, chunk_id: int, seq: int, dt_s: float) -> list[str]:
+            received = lk.stats.received
+            fk.send(mavlink2.MAVLink_statustext_message(6, chunk, chunk_id, seq))
+            now[0] += dt_s
+            res = _pump(lk, lambda r: lk.stats.received > received)
+            assert lk.stats.received == received + 1
+            return [t.text for t in res.status_texts]
+
+        texts: list[str] = []
+        for seq in range(300):  # 0.3 s in all: the 2 s expiry alone would not end it
+            texts += send_and_poll(b"x" * 50, 9, seq % 256, 0.001)
+        assert texts == ["x" * 50 * 256]
+        for chunk_id in range(1, 41):
+            send_and_poll(b"y" * 50, 1000 + chunk_id, 0, 0.0)
+        assert len(lk._text_chunks) == 16
+        # A text that keeps coming expires 2 s after its first chunk, not after its latest one.
+        for _ in range(30):
+            send_and_poll(b"z" * 50, 7, 0, 0.1)
+        assert len(lk._text_chunks[7][1]) <= 20
+    finally:
+        fk.close()
+        lk.close()
 
 
 # -------------------------------------------------------------------------------------------- what we send
