@@ -20,6 +20,7 @@ from types import FrameType
 import numpy as np
 
 from onboard.control.accel_to_attitude import AttitudeParams
+from onboard.control.collision_guard import CollisionGuardConfig
 from onboard.core import ConfigurationError, CoreConfig, PilotCore
 from onboard.estimation import EstimatorConfig, StateEstimator
 from onboard.io.autopilot_link import AutopilotLink
@@ -123,6 +124,11 @@ def build_arg_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--hover-thrust", type=float, default=0.5, help="MPC_THR_HOVER of the airframe")
     ctl.add_argument("--max-tilt-deg", type=float, default=35.0)
     ctl.add_argument("--max-jerk", type=float, default=None, help="ruckig jerk limit, m/s^3 (default off)")
+    ctl.add_argument(
+        "--no-collision-guard",
+        action="store_true",
+        help="fly the agent's raw acceleration, without the guard against the observed obstacles of the TSDF",
+    )
     p.add_argument("--duration", type=float, default=None, help="give up after this many seconds")
     p.add_argument("--summary-json", type=Path, default=None, help="write the run summary here")
     p.add_argument("--log-level", default="INFO")
@@ -153,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
             sensor_offset_flu_m=args.sensor_offset,
             max_jerk_m_s3=args.max_jerk,
             control_dt_s=1.0 / rate,
+            collision_guard=None if args.no_collision_guard else CollisionGuardConfig(),
         )
         core = PilotCore(policy, geometry, core_cfg)
         rt_cfg = RuntimeConfig(rate_hz=rate, startup=args.startup, land_at_end=not args.no_land)

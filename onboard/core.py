@@ -17,6 +17,7 @@ import numpy.typing as npt
 from onboard import frames
 from onboard.contract import ModelContract
 from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
+from onboard.control.collision_guard import CollisionGuard, CollisionGuardConfig
 from onboard.control.jerk_limiter import JerkLimiter
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.perception.tsdf import LocalTsdf, TsdfConfig
@@ -44,6 +45,8 @@ class CoreConfig:
         control_dt_s: control tick period, for the jerk limiter.
         brake_gain_1_s: the brake-and-hover fallback commands ``-brake_gain * velocity``.
         brake_accel_max_m_s2: bound of the brake acceleration.
+        collision_guard: the guard on the agent's acceleration against the observed obstacles of the TSDF
+            (``onboard.control.collision_guard``); None flies the agent's output unguarded.
     """
 
     attitude: AttitudeParams = field(default_factory=AttitudeParams)
@@ -53,6 +56,7 @@ class CoreConfig:
     control_dt_s: float = 0.02
     brake_gain_1_s: float = 1.5
     brake_accel_max_m_s2: float = 3.0
+    collision_guard: CollisionGuardConfig | None = field(default_factory=CollisionGuardConfig)
 
     def __post_init__(self) -> None:
         q = np.asarray(self.sensor_quat_flu, dtype=float)
@@ -117,11 +121,19 @@ class ScanUpdate:
 
 @dataclass(frozen=True, slots=True)
 class Action:
-    """One control decision: the agent's acceleration and the attitude setpoint it becomes."""
+    """One control decision: the acceleration flown (the agent's, after the guard) and its attitude setpoint.
+
+    Attributes:
+        accel_enu_m_s2: the acceleration the setpoint is made from.
+        command: the attitude setpoint.
+        agent_s: time the agent, the guard and the conversion took.
+        guarded: the collision guard changed the agent's acceleration this tick.
+    """
 
     accel_enu_m_s2: FloatArray
     command: AttitudeCommand
     agent_s: float
+    guarded: bool = False
 
 
 class PilotCore:
@@ -163,6 +175,9 @@ class PilotCore:
         if self.config.max_jerk_m_s3 is not None:
             a_max = policy.agent.a_max_m_s2
             self._jerk = JerkLimiter(self.config.max_jerk_m_s3, a_max, self.config.control_dt_s)
+        self.guard: CollisionGuard | None = None
+        if self.config.collision_guard is not None:
+            self.guard = CollisionGuard(self.config.collision_guard, contract.voxel_size_m)
 
     # --- perception (per LiDAR frame) ------------------------------------------------------------------
 
@@ -207,6 +222,8 @@ class PilotCore:
             )
         updated = self.tsdf.integrate(range_m, self.geometry, sensor_pos, sensor_quat, col_pos, col_quat)
         self.tsdf.occupancy(out=self._occupancy)
+        if self.guard is not None:
+            self.guard.update(self._observed_obstacles_enu_m(), vehicle_position_enu_m)
         t1 = time.perf_counter()
         latent = self.policy.encoder.encode(self._occupancy)
         t2 = time.perf_counter()
@@ -219,6 +236,14 @@ class PilotCore:
         self.latent = latent
         self.scans_integrated += 1
         return ScanUpdate(latent, updated, t1 - t0, t2 - t1)
+
+    def _observed_obstacles_enu_m(self) -> FloatArray:
+        # Observed and occupied only: unknown space counts as occupied for the encoder, not for the guard.
+        cfg = self.tsdf.config
+        mask = (self.tsdf.weights() > 0.0) & (self.tsdf.distances_m() < cfg.occupancy_threshold_m)
+        k, j, i = np.nonzero(mask)
+        idx = np.stack([i, j, k], axis=1) + np.asarray(self.tsdf.origin_index)
+        return (idx + 0.5) * cfg.voxel_size_m
 
     @property
     def occupancy(self) -> npt.NDArray[np.uint8]:
@@ -248,8 +273,14 @@ class PilotCore:
         accel = self.policy.act(z, goal_enu_m, position_enu_m, velocity_enu_m_s)
         if self._jerk is not None:
             accel = self._jerk.step(accel)
+        guarded = False
+        if self.guard is not None:
+            # After the jerk limiter: a brake must not wait for a smooth ramp.
+            accel, guarded = self.guard.filter(
+                accel, position_enu_m, velocity_enu_m_s, self.policy.agent.a_max_m_s2
+            )
         cmd = accel_to_attitude(accel, yaw_enu_rad, self.config.attitude)
-        return Action(np.asarray(accel, dtype=np.float64), cmd, time.perf_counter() - t0)
+        return Action(np.asarray(accel, dtype=np.float64), cmd, time.perf_counter() - t0, guarded)
 
     def brake(self, velocity_enu_m_s: npt.ArrayLike, yaw_enu_rad: float) -> AttitudeCommand:
         """Returns the brake-and-hover setpoint: decelerate towards zero velocity, level out, hover thrust.

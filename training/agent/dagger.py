@@ -86,6 +86,8 @@ class DaggerConfig:
         control_rate_hz: control rate of the rollouts and of the contract.
         seed: the run's seed.
         train_layout_offset: first train-split seed offset used for layouts.
+        collision_guard: the student flies through the core's collision guard (as on the vehicle), in the
+            training rollouts and the validation episodes; the expert's labels are the same either way.
     """
 
     iterations: int = 30
@@ -108,6 +110,7 @@ class DaggerConfig:
     control_rate_hz: float = 50.0
     seed: int = 0
     train_layout_offset: int = 0
+    collision_guard: bool = True
 
     def __post_init__(self) -> None:
         """Validates."""
@@ -355,6 +358,7 @@ class DaggerTrainer:
             max_time_s=config.max_episode_s,
             control_rate_hz=config.control_rate_hz,
             mix_hold_s=config.mix_hold_s,
+            collision_guard=config.collision_guard,
         )
         self.encoder_contract: ModelContract = read_contract(self.encoder_path)
         self.agent_config = AgentConfig(
@@ -606,6 +610,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--max-episode-s", type=float)
     parser.add_argument("--mix-hold-s", type=float, help="how long one expert/student choice holds")
     parser.add_argument("--seed", type=int)
+    parser.add_argument(
+        "--no-collision-guard",
+        action="store_true",
+        help="the student flies its raw output (the v1/v2 agents were trained so, before the guard existed)",
+    )
     parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
     args = parser.parse_args(argv)
     overrides: dict[str, Any] = {
@@ -623,6 +632,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "max_episode_s": args.max_episode_s,
             "mix_hold_s": args.mix_hold_s,
             "seed": args.seed,
+            "collision_guard": False if args.no_collision_guard else None,
         }.items()
         if v is not None
     }

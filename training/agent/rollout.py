@@ -32,6 +32,7 @@ import numpy.typing as npt
 
 from onboard import frames
 from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
+from onboard.control.collision_guard import CollisionGuardConfig
 from onboard.core import Action, CoreConfig, PilotCore
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import InferenceError, Policy
@@ -68,6 +69,8 @@ class RolloutConfig:
             what DAgger labels.
         window_steps: how many scans of collision neighbourhood to keep.
         neighbourhood_xyz: neighbourhood size in voxels (x, y, z).
+        collision_guard: the core's collision guard on the agent (the onboard runtime's default settings);
+            False flies the agent's raw output, as the thesis did.
     """
 
     control_rate_hz: float = 50.0
@@ -79,6 +82,7 @@ class RolloutConfig:
     mix_hold_s: float = 0.0
     window_steps: int = WINDOW_STEPS
     neighbourhood_xyz: tuple[int, int, int] = NEIGHBOURHOOD_XYZ
+    collision_guard: bool = True
 
     def __post_init__(self) -> None:
         """Validates the rates and limits."""
@@ -252,6 +256,7 @@ class RolloutEngine:
             attitude=AttitudeParams(hover_thrust_norm=float(self.sim.params["MPC_THR_HOVER"])),
             sensor_offset_flu_m=tuple(float(v) for v in self._sensor_offset_flu_m),  # type: ignore[arg-type]
             control_dt_s=1.0 / self.config.control_rate_hz,
+            collision_guard=CollisionGuardConfig() if self.config.collision_guard else None,
         )
         return PilotCore(policy, self._geometry, cfg)
 

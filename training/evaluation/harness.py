@@ -377,6 +377,7 @@ def _fly_wire_twins(
         timeout_s_per_m=r.timeout_s_per_m,
         max_time_s=r.max_time_s,
         control_rate_hz=r.control_rate_hz,
+        collision_guard=r.collision_guard,
     )
     rows = []
     counters: dict[str, int] = {}
@@ -591,6 +592,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--label")
     parser.add_argument(
+        "--no-collision-guard",
+        action="store_true",
+        help="fly the agent's raw output, without the onboard collision guard (the thesis's setting)",
+    )
+    parser.add_argument(
         "--wire",
         type=int,
         default=0,
@@ -620,7 +626,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sets=tuple(args.sets),
         world_kind=args.world,
         seed=args.seed,
-        rollout=RolloutConfig(max_time_s=args.max_time_s),
+        rollout=RolloutConfig(max_time_s=args.max_time_s, collision_guard=not args.no_collision_guard),
         wire_episodes=args.wire,
         wire=WireConfig(nice=args.wire_nice),
     )
