@@ -232,6 +232,22 @@ def evaluation_test_episode(world_kind: str, seed: int, episode: int) -> tuple[n
     return world.sample_spawn_goal(np.random.default_rng([0, 2, episode]))
 
 
+def evaluation_test_mission(
+    world_kind: str, seed: int, episode: int, n_goals: int
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """(spawn, goals) of a mission: the test episode, then goals drawn from each previous goal (thesis 4.5.2).
+
+    The first leg is exactly the evaluation harness's test episode ``episode``; every later goal is sampled
+    from the one before by the same distance and clearance rules, with its own seeded generator.
+    """
+    world = make_world(world_kind, seed)
+    spawn, goal = evaluation_test_episode(world_kind, seed, episode)
+    goals = [goal]
+    for leg in range(1, n_goals):
+        goals.append(world.sample_next_goal(np.random.default_rng([0, 2, episode, leg]), goals[-1]))
+    return spawn, goals
+
+
 def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
     """Returns ``n`` distinct UDP ports on ``host`` that were free a moment ago (OS-assigned)."""
     import socket
@@ -375,7 +391,9 @@ def main(argv: list[str] | None = None) -> int:
         prog="latentpilot-demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument(
-        "--world", default=None, help="world kind (default: empty; room: a test-split layout and episode)"
+        "--world",
+        default=None,
+        help="world kind (default: room, a test-split layout; empty with --short)",
     )
     p.add_argument(
         "--seed",
@@ -395,6 +413,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="part 2's mission, ENU metres (default: the test episode's goal; fixtures: 3 goals; --short: 1)",
     )
+    p.add_argument(
+        "--mission-goals",
+        type=int,
+        default=3,
+        help="room/corridor without --goals: goals in the mission (the test episode, then legs from each goal)",
+    )
     p.add_argument("--skip-client-checks", action="store_true", help="run part 2 only")
     p.add_argument(
         "--short",
@@ -408,19 +432,20 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.world is None:
-        # The empty room by default: the shipped agent reaches a room test episode's goal only about 6 times in
-        # 10 (MODEL_CARD.md), and a demo that fails 4 times in 10 shows nothing; `--world room` flies one.
-        args.world = "empty"
+        # CI's short mode keeps the empty room: it tests the plumbing in bounded time, not the policy.
+        args.world = "empty" if args.short else "room"
     if args.seed is None:
         args.seed = TEST_LAYOUT_SEED if args.world in ("room", "corridor") else 0
     spawn_xy: tuple[float, float] | None = None
     if args.goals is None and args.world in ("room", "corridor"):
-        spawn_enu, goal_enu = evaluation_test_episode(args.world, args.seed, args.episode)
+        spawn_enu, goal_list = evaluation_test_mission(
+            args.world, args.seed, args.episode, args.mission_goals
+        )
         spawn_xy = (float(spawn_enu[0]), float(spawn_enu[1]))
-        goals = ",".join(f"{v:.3f}" for v in goal_enu)
+        goals = ";".join(",".join(f"{v:.3f}" for v in g) for g in goal_list)
         print(
-            f"{args.world} layout {args.seed}, test episode {args.episode}: spawn "
-            f"({spawn_enu[0]:.2f}, {spawn_enu[1]:.2f}) m, goal ({goals}) m"
+            f"{args.world} layout {args.seed} (test split), test episode {args.episode} and "
+            f"{len(goal_list) - 1} more legs: spawn ({spawn_enu[0]:.2f}, {spawn_enu[1]:.2f}) m, goals {goals}"
         )
     else:
         goals = args.goals or ("3,0,1.5" if args.short else "6,0,1.5;6,6,2.0;0,4,1.5")

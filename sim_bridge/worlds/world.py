@@ -382,11 +382,8 @@ class World:
             goal = spawn + distance_m[:, None] * np.column_stack(
                 [np.cos(heading_rad), np.sin(heading_rad), np.zeros(k)]
             )
-            ok = (
-                self.is_free(spawn, spawn_clearance_m)
-                & self.is_free(goal, spawn_clearance_m)
-                & (self.wall_distance_m(goal) >= goal_wall_clearance_m)
-                & (self.obstacle_distance_m(goal) >= goal_obstacle_clearance_m)
+            ok = self.is_free(spawn, spawn_clearance_m) & self._goal_ok(
+                goal, spawn_clearance_m, goal_wall_clearance_m, goal_obstacle_clearance_m
             )
             take = np.flatnonzero(ok)[: n - accepted]
             spawns.append(spawn[take])
@@ -401,6 +398,50 @@ class World:
                 f"everything; interior {self.interior_min_enu_m} .. {self.interior_max_enu_m}"
             )
         return np.concatenate(spawns), np.concatenate(goals)
+
+    def _goal_ok(
+        self, goal: FloatArray, clearance_m: float, wall_clearance_m: float, obstacle_clearance_m: float
+    ) -> npt.NDArray[np.bool_]:
+        return (
+            self.is_free(goal, clearance_m)
+            & (self.wall_distance_m(goal) >= wall_clearance_m)
+            & (self.obstacle_distance_m(goal) >= obstacle_clearance_m)
+        )
+
+    def sample_next_goal(
+        self,
+        rng: np.random.Generator,
+        start_enu_m: npt.ArrayLike,
+        min_distance_m: float = 6.0,
+        max_distance_m: float = 7.0,
+        goal_wall_clearance_m: float = 1.0,
+        goal_obstacle_clearance_m: float = 0.5,
+        spawn_clearance_m: float = DEFAULT_SPAWN_CLEARANCE_M,
+        max_tries: int = 5000,
+    ) -> FloatArray:
+        """Samples the next goal of a mission from where the last one was, by the rules of `sample_spawn_goal`.
+
+        Thesis 4.5.2: a run starts where the previous goal was; the goal lies at a uniform heading and
+        distance from it, at its altitude, with the same wall and obstacle clearances.
+
+        Raises:
+            SpawnGoalSamplingError: If no valid goal was found within max_tries.
+        """
+        start = np.asarray(start_enu_m, dtype=np.float64).reshape(3)
+        distance_m = rng.uniform(min_distance_m, max_distance_m, size=max_tries)
+        heading_rad = rng.uniform(0.0, 2.0 * math.pi, size=max_tries)
+        goal = start + distance_m[:, None] * np.column_stack(
+            [np.cos(heading_rad), np.sin(heading_rad), np.zeros(max_tries)]
+        )
+        ok = np.flatnonzero(
+            self._goal_ok(goal, spawn_clearance_m, goal_wall_clearance_m, goal_obstacle_clearance_m)
+        )
+        if ok.size == 0:
+            raise SpawnGoalSamplingError(
+                f"no goal {min_distance_m}-{max_distance_m} m from {start.tolist()} in world {self.kind!r} "
+                f"(seed {self.seed}) after {max_tries} candidates"
+            )
+        return np.asarray(goal[ok[0]])
 
     def fraction_blocked(
         self,

@@ -325,6 +325,22 @@ def test_sampled_spawn_goal_pairs_meet_the_thesis_constraints(kind: str) -> None
         _check_pairs(world, spawn[None], goal[None])
 
 
+def test_mission_goals_from_the_previous_goal_meet_the_thesis_constraints() -> None:
+    # Thesis 4.5.2: a run starts where the previous goal was; each leg obeys the spawn-goal rules.
+    for seed in range(6):
+        world = make_world("room", seed)
+        _, goal = world.sample_spawn_goal(np.random.default_rng(seed))
+        legs = [goal]
+        for leg in range(5):
+            legs.append(world.sample_next_goal(np.random.default_rng([seed, leg]), legs[-1]))
+        starts, ends = np.array(legs[:-1]), np.array(legs[1:])
+        _check_pairs(world, starts, ends)
+        again = world.sample_next_goal(np.random.default_rng([seed, 0]), legs[0])
+        assert np.array_equal(again, legs[1])
+    with pytest.raises(SpawnGoalSamplingError):
+        make_world("room", 0).sample_next_goal(np.random.default_rng(0), (0.0, 0.0, 1.5), 30.0, 31.0)
+
+
 def test_sampler_honours_non_default_clearances() -> None:
     world = make_world("room", 3)
     spawns, goals = world.sample_spawn_goals(
