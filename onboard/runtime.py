@@ -220,6 +220,7 @@ class RunSummary:
     lidar_stats: dict[str, int] = field(default_factory=dict)
     link_stats: dict[str, int] = field(default_factory=dict)
     brake_ticks: int = 0
+    guarded_ticks: int = 0
     tick_errors: int = 0
     timings_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     events: list[str] = field(default_factory=list)
@@ -879,6 +880,7 @@ class OnboardRuntime:
                     est.position_enu_m, est.velocity_enu_m_s, self._yaw(), self.goals.goal_enu_m
                 )
                 cmd = action.command
+                self.summary.guarded_ticks += action.guarded
                 if not cmd.valid:
                     fault |= Fault.NON_FINITE
                     cmd = None
@@ -934,6 +936,7 @@ class OnboardRuntime:
             "tick_p99": self._tick_s.recent_percentile_ms(_HEALTH_TICK_WINDOW, 99.0),
             "s2l_p99": self._worker.scan_to_latent_s.recent_percentile_ms(_HEALTH_SCAN_WINDOW, 99.0),
             "ticks": float(self.summary.ticks),
+            "guard": float(self.summary.guarded_ticks),
         }
         if est.valid:
             figures["goal_dist"] = float(np.linalg.norm(self.goals.goal_enu_m - est.position_enu_m))
