@@ -142,6 +142,7 @@ def latency(core: Any, data: dict[str, np.ndarray]) -> dict[str, dict[str, float
         "tsdf": [],
         "encoder": [],
         "agent": [],
+        "guard": [],
         "convert_and_encode": [],
         "total": [],
     }
@@ -151,6 +152,11 @@ def latency(core: Any, data: dict[str, np.ndarray]) -> dict[str, dict[str, float
         t1 = time.perf_counter()
         accel = core.policy.act(core.latents, goal, data["positions"][k], data["velocities"][k])
         t2 = time.perf_counter()
+        if core.guard is not None:
+            accel, _ = core.guard.filter(
+                accel, data["positions"][k], data["velocities"][k], core.policy.agent.a_max_m_s2
+            )
+        t2g = time.perf_counter()
         cmd = accel_to_attitude(accel, 0.0, core.config.attitude)
         q, thrust, yaw_rate, mask = attitude_command_to_mavlink(cmd)
         mav.set_attitude_target_encode(0, 1, 1, mask, q, 0.0, 0.0, yaw_rate, thrust).pack(mav)
@@ -158,7 +164,8 @@ def latency(core: Any, data: dict[str, np.ndarray]) -> dict[str, dict[str, float
         stages["tsdf"].append(upd.tsdf_s)
         stages["encoder"].append(upd.encode_s)
         stages["agent"].append(t2 - t1)
-        stages["convert_and_encode"].append(t3 - t2)
+        stages["guard"].append(t2g - t2)
+        stages["convert_and_encode"].append(t3 - t2g)
         stages["total"].append(t3 - t0)
     return {name: _stats(v) for name, v in stages.items()}
 

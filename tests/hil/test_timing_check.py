@@ -24,9 +24,9 @@ def test_timing_check_reports_every_stage_and_applies_the_budget(tmp_path: Path)
     report = json.loads(out.read_text())
     assert report["passed"] is True
     lat = report["latency_ms"]
-    assert set(lat) == {"tsdf", "encoder", "agent", "convert_and_encode", "total"}
+    assert set(lat) == {"tsdf", "encoder", "agent", "guard", "convert_and_encode", "total"}
     # The total is the sum of its parts (plus a little bookkeeping), never less.
-    parts = sum(lat[k]["p50"] for k in ("tsdf", "encoder", "agent", "convert_and_encode"))
+    parts = sum(lat[k]["p50"] for k in ("tsdf", "encoder", "agent", "guard", "convert_and_encode"))
     assert lat["total"]["p50"] >= 0.9 * parts
     assert report["ticks"]["ticks"] == 50
     # ...and an impossible one fails, from the same recorded scans (cached, not re-flown).
