@@ -223,7 +223,9 @@ class PilotCore:
         updated = self.tsdf.integrate(range_m, self.geometry, sensor_pos, sensor_quat, col_pos, col_quat)
         self.tsdf.occupancy(out=self._occupancy)
         if self.guard is not None:
-            self.guard.update(self._observed_obstacles_enu_m(), vehicle_position_enu_m)
+            self.guard.update(
+                self._observed_obstacles_enu_m(self.guard.config.range_m + 0.5), vehicle_position_enu_m
+            )
         t1 = time.perf_counter()
         latent = self.policy.encoder.encode(self._occupancy)
         t2 = time.perf_counter()
@@ -237,12 +239,19 @@ class PilotCore:
         self.scans_integrated += 1
         return ScanUpdate(latent, updated, t1 - t0, t2 - t1)
 
-    def _observed_obstacles_enu_m(self) -> FloatArray:
+    def _observed_obstacles_enu_m(self, guard_range_m: float) -> FloatArray:
         # Observed and occupied only: unknown space counts as occupied for the encoder, not for the guard.
+        # The grid was just recentred on the vehicle, so only a central block can be within the guard's range
+        # (a sixth of the grid: this runs on every scan).
         cfg = self.tsdf.config
-        mask = (self.tsdf.weights() > 0.0) & (self.tsdf.distances_m() < cfg.occupancy_threshold_m)
+        nz, ny, nx = cfg.grid_shape_zyx
+        half = math.ceil(guard_range_m / cfg.voxel_size_m) + 1
+        y0, x0 = max(0, ny // 2 - half), max(0, nx // 2 - half)
+        y1, x1 = min(ny, ny // 2 + half), min(nx, nx // 2 + half)
+        block = (slice(None), slice(y0, y1), slice(x0, x1))
+        mask = (self.tsdf.weights()[block] > 0.0) & (self.tsdf.distances_m()[block] < cfg.occupancy_threshold_m)
         k, j, i = np.nonzero(mask)
-        idx = np.stack([i, j, k], axis=1) + np.asarray(self.tsdf.origin_index)
+        idx = np.stack([i + x0, j + y0, k], axis=1) + np.asarray(self.tsdf.origin_index)
         return (idx + 0.5) * cfg.voxel_size_m
 
     @property

@@ -125,6 +125,33 @@ def _fly_at_the_wall(models: tuple[Path, Path], tmp_path: Path, guard: bool) -> 
     return False, closest, guarded
 
 
+def test_the_core_hands_the_guard_every_observed_obstacle_in_range(models, tmp_path: Path) -> None:
+    from sim_bridge.estimator import EstimatorConfig
+    from sim_bridge.lidar import LidarConfig
+
+    sim = sim_mod.Simulator(sim_mod.SimConfig(lidar=LidarConfig(), estimator=EstimatorConfig.perfect()))
+    sim.reset("pillar", seed=0, spawn_enu_m=(0.3, 2.0, 1.5), yaw_enu_rad=math.pi / 2, airborne=True)
+    meta = tmp_path / "meta.json"
+    sim.lidar.write_metadata(meta)
+    core = PilotCore(load_models(*models), LidarGeometry.from_metadata_json(meta), CoreConfig())
+    frames = []
+    while not frames:
+        sim.step(sim.hover_setpoint(), duration_s=0.02)
+        frames = sim.take_lidar_frames()
+    s = sim.true_state
+    core.integrate_scan(frames[0].range_m_destaggered, s.position_enu_m, s.quat_enu_flu)
+    # Reference: the whole grid's observed occupied voxels within the kept radius (range + 0.5 m).
+    cfg = core.tsdf.config
+    observed_occupied = (core.tsdf.weights() > 0) & (core.tsdf.distances_m() < cfg.occupancy_threshold_m)
+    centres = core.tsdf.voxel_centers_enu_m()[observed_occupied]
+    assert core.guard is not None
+    r = core.guard.config.range_m + 0.5
+    want = centres[np.linalg.norm(centres - s.position_enu_m, axis=1) <= r]
+    got = core.guard._points_enu_m
+    assert len(want) > 50  # the pillar, 1.5 m ahead, and the floor
+    assert sorted(map(tuple, np.round(got, 6))) == sorted(map(tuple, np.round(want, 6)))
+
+
 @pytest.mark.slow
 def test_the_guarded_core_stops_at_the_wall_the_unguarded_one_hits(models, tmp_path: Path) -> None:
     hit, closest, guarded = _fly_at_the_wall(models, tmp_path, guard=True)

@@ -431,9 +431,13 @@ def markdown_report(report: dict[str, Any]) -> str:
     lines = [f"# Evaluation: {report['label']}", ""]
     cfg = report["config"]
     models = report["models"]
-    flier = (
-        "the privileged expert (RRG, committed)" if report["policy_kind"] == "expert" else "the agent alone"
-    )
+    if report["policy_kind"] == "expert":
+        flier = "the privileged expert (RRG, committed)"
+    elif cfg["rollout"].get("collision_guard", False):
+        flier = "the agent through the onboard collision guard (onboard/control/collision_guard.py)"
+    else:
+        flier = "the agent alone (no collision guard)"
+
     lines += [
         f"Flown by {flier}; {cfg['episodes_per_set']} episodes per layout set over {cfg['layouts_per_set']} "
         f"`{cfg['world_kind']}` layouts each, seed {cfg['seed']}. Goal radius {cfg['rollout']['goal_radius_m']} m, "
