@@ -244,12 +244,14 @@ class PilotCore:
         # The grid was just recentred on the vehicle, so only a central block can be within the guard's range
         # (a sixth of the grid: this runs on every scan).
         cfg = self.tsdf.config
-        nz, ny, nx = cfg.grid_shape_zyx
+        _, ny, nx = cfg.grid_shape_zyx
         half = math.ceil(guard_range_m / cfg.voxel_size_m) + 1
         y0, x0 = max(0, ny // 2 - half), max(0, nx // 2 - half)
         y1, x1 = min(ny, ny // 2 + half), min(nx, nx // 2 + half)
         block = (slice(None), slice(y0, y1), slice(x0, x1))
-        mask = (self.tsdf.weights()[block] > 0.0) & (self.tsdf.distances_m()[block] < cfg.occupancy_threshold_m)
+        mask = (self.tsdf.weights()[block] > 0.0) & (
+            self.tsdf.distances_m()[block] < cfg.occupancy_threshold_m
+        )
         k, j, i = np.nonzero(mask)
         idx = np.stack([i + x0, j + y0, k], axis=1) + np.asarray(self.tsdf.origin_index)
         return (idx + 0.5) * cfg.voxel_size_m
