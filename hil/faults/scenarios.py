@@ -156,6 +156,13 @@ def _in_flight(
         time.sleep(0.05)
     clear()
     t1 = time.monotonic()
+    if expect != "tolerate":
+        # A Hold asked for near the end of the fault shows up in the next 1 Hz HEARTBEAT, which may come after
+        # the fault is cleared: wait for it up to the limit rather than judge on what has arrived so far.
+        obs.wait(
+            lambda: obs.first_mode(("AUTO.LOITER", "AUTO.LAND"), t0) is not None,
+            max(0.0, t0 + SAFE_LIMIT_S - time.monotonic()),
+        )
     brake = obs.first_text(_BRAKE_RE, t0)
     failsafe = obs.first_text(r"Failsafe", t0, onboard=False)
     hold = obs.first_mode(("AUTO.LOITER", "AUTO.LAND"), t0)
