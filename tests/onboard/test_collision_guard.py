@@ -12,7 +12,6 @@ from onboard.control.collision_guard import CollisionGuard, CollisionGuardConfig
 from onboard.core import CoreConfig, PilotCore
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import load_models
-from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
 
 VOXEL_M = 0.1
 
@@ -83,14 +82,6 @@ def test_a_point_mass_pushed_at_a_wall_stops_short_of_it() -> None:
 
 
 sim_mod = pytest.importorskip("sim_bridge.simulator")
-
-
-@pytest.fixture(scope="module")
-def models(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    d = tmp_path_factory.mktemp("models")
-    build_test_encoder(d / "encoder.onnx")
-    build_go_to_goal_agent(d / "agent.onnx", a_max_m_s2=3.0)
-    return d / "encoder.onnx", d / "agent.onnx"
 
 
 def _fly_at_the_wall(models: tuple[Path, Path], tmp_path: Path, guard: bool) -> tuple[bool, float, int]:

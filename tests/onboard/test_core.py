@@ -12,17 +12,8 @@ from onboard.control.accel_to_attitude import AttitudeParams
 from onboard.core import ConfigurationError, CoreConfig, PilotCore, check_lidar_matches_contract
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import load_models
-from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
 
 sim_mod = pytest.importorskip("sim_bridge.simulator")
-
-
-@pytest.fixture(scope="module")
-def models(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    d = tmp_path_factory.mktemp("models")
-    build_test_encoder(d / "encoder.onnx")
-    build_go_to_goal_agent(d / "agent.onnx", a_max_m_s2=3.0)
-    return d / "encoder.onnx", d / "agent.onnx"
 
 
 def _wall_frame(tmp_path: Path):
