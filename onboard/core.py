@@ -242,7 +242,7 @@ class PilotCore:
     def _observed_obstacles_enu_m(self, guard_range_m: float) -> FloatArray:
         # Observed and occupied only: unknown space counts as occupied for the encoder, not for the guard.
         # The grid was just recentred on the vehicle, so only a central block can be within the guard's range
-        # (a sixth of the grid: this runs on every scan).
+        # (about a fifth of the grid: this runs on every scan).
         cfg = self.tsdf.config
         _, ny, nx = cfg.grid_shape_zyx
         half = math.ceil(guard_range_m / cfg.voxel_size_m) + 1

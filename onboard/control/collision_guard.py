@@ -1,18 +1,19 @@
 """A collision guard on the agent's acceleration: PX4's Collision Prevention, in acceleration space, on the TSDF.
 
-The learned agent sees the world only through a 50-number latent, which loses thin or small obstacles (an
-encoder-caused collision, thesis 4.8.3). The TSDF it is computed from is still here, so every control tick the
-guard checks the commanded acceleration against the *observed* occupied voxels near the vehicle (unknown space
-is not an obstacle here: the guard would freeze the vehicle in front of every unscanned corner) and removes the
-part that would close in on one faster than the vehicle can stop.
+The learned agent sees the world only through a 50-number latent, which loses thin or small obstacles (the
+encoder-caused collisions of the thesis's rule, 4.5.4). The TSDF it is computed from is still here, so every
+control tick the guard checks the commanded acceleration against the *observed* occupied voxels near the vehicle
+(unknown space is not an obstacle here: the guard would freeze the vehicle in front of every unscanned corner)
+and removes the part that would close in on one faster than the vehicle can stop.
 
 For an obstacle voxel at distance ``r`` in unit direction ``u`` the clearance is ``d = r - vehicle_radius -
-voxel/2``; the allowed closing speed is the one from which a ``brake_accel`` deceleration stops ``margin``
-short of it, ``v_allow = sqrt(2 brake_accel max(0, d - margin))``, and turns negative (move away) inside the
-margin. Each voxel bounds the acceleration towards it, ``a . u <= gain (v_allow - v . u)``: a proportional
-speed controller that is inactive while the vehicle is slow or far and brakes harder the more it is too fast.
-The acceleration is projected onto these half-spaces (the most violated first, a few passes), which keeps its
-component along the obstacle: the vehicle slides along a wall instead of stopping at it, as PX4's guard does.
+voxel/2 - reaction_time * max(0, v . u)`` (where the vehicle will be once a new setpoint acts); the allowed
+closing speed is the one from which a ``brake_accel`` deceleration stops ``margin`` short of it,
+``v_allow = sqrt(2 brake_accel max(0, d - margin))``, and turns negative (move away) inside the margin. Each
+voxel bounds the acceleration towards it, ``a . u <= gain (v_allow - v . u)``: a proportional speed controller
+that is inactive while the vehicle is slow or far and brakes harder the more it is too fast. The acceleration
+is projected onto these half-spaces (the most violated first, a few passes), which keeps its component along
+the obstacle: the vehicle slides along a wall instead of stopping at it, as PX4's guard does.
 """
 
 from __future__ import annotations
