@@ -80,6 +80,17 @@ class MavlinkLink:
             raise
         self.local_address: tuple[str, int] = self._sock.getsockname()
         self.default_remote: tuple[str, int] = (host, remote_port)
+        self._init_protocol(sysid, compid, signing_key, link_id, stream_timestamps)
+
+    def _init_protocol(
+        self,
+        sysid: int,
+        compid: int,
+        signing_key: bytes | None,
+        link_id: int,
+        stream_timestamps: dict[tuple[int, int, int], int] | None,
+    ) -> None:
+        # The MAVLink state of a link, whatever carries its bytes (UDP here, a serial line in serial_link.py).
         self.peer: tuple[str, int] | None = None
         self._rx = mavlink2.MAVLink(None)
         self._rx.robust_parsing = True

@@ -14,7 +14,7 @@ import os
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sim_bridge.mavlink.link import Datagram, MavlinkLink, signing_timestamp_now
+from sim_bridge.mavlink.link import Datagram, MavlinkLink
 
 _READ_CHUNK_BYTES = 4096
 # Reads per receive() call: bounds the time one service() spends on a flooded line.
@@ -93,19 +93,7 @@ class SerialMavlinkLink(MavlinkLink):
         # The "address" of the peer on a point-to-point line: constant, so replies always go down the line.
         self.local_address = (device, baud)
         self.default_remote = (device, baud)
-        self.peer: tuple[str, int] | None = None
-        self._rx = mavlink2.MAVLink(None)
-        self._rx.robust_parsing = True
-        self._tx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-        self._key = signing_key
-        if signing_key is not None:
-            self._tx.signing.secret_key = signing_key
-            self._tx.signing.sign_outgoing = True
-            self._tx.signing.link_id = link_id & 0xFF
-            self._tx.signing.timestamp = signing_timestamp_now()
-        self._stream_timestamps: dict[tuple[int, int, int], int] = {}
-        self.sent = 0
-        self.send_errors = 0
+        self._init_protocol(sysid, compid, signing_key, link_id, None)
         self.bytes_received = 0
         self.bytes_sent = 0
         self._tx_pending = bytearray()
