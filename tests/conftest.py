@@ -2,23 +2,36 @@
 
 from __future__ import annotations
 
-import socket
+import time
+from typing import Any
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from hil.sim_demo import free_udp_ports
+
+__all__ = ["free_udp_ports", "signed_encoder", "signing_ticks"]
+
+# MAVLink 2 signing timestamps count 10 us ticks since 2015-01-01 00:00:00 UTC.
+_SIGNING_EPOCH_UNIX_S = 1420070400
 
 
-def free_udp_ports(n: int) -> list[int]:
-    """Returns ``n`` distinct UDP ports on 127.0.0.1 that were free a moment ago."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+def signing_ticks(offset_s: float = 0.0) -> int:
+    """The MAVLink 2 signing timestamp of now (plus ``offset_s``), from the wall clock."""
+    return int((time.time() + offset_s - _SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+def signed_encoder(
+    sysid: int, compid: int, key: bytes | None, link_id: int = 1, offset_s: float = 0.0
+) -> Any:
+    """A pymavlink encoder for (sysid, compid) that signs with ``key`` on ``link_id`` (None: unsigned)."""
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.link_id = link_id
+        mav.signing.timestamp = signing_ticks(offset_s)
+        mav.signing.sign_outgoing = True
+    return mav
 
 
 @pytest.fixture

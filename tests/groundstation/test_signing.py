@@ -19,20 +19,16 @@ from groundstation.monitor import Monitor, MonitorConfig
 from groundstation.signing import load_signing_key as gcs_loader
 from onboard.io.autopilot_link import load_signing_key as onboard_loader
 from sim_bridge.mavlink.config import load_signing_key as sim_loader
+from tests.conftest import signing_ticks
 
 pytestmark = pytest.mark.network
 
 KEY = bytes(range(200, 232))
-_EPOCH = 1420070400
 LOADERS: dict[str, Callable[[Path], bytes]] = {
     "sim": sim_loader,
     "onboard": onboard_loader,
     "gcs": gcs_loader,
 }
-
-
-def _ticks(offset_s: float = 0.0) -> int:
-    return int((time.time() + offset_s - _EPOCH) * 100_000)
 
 
 def _write(path: Path, content: bytes, mode: int = 0o600) -> Path:
@@ -81,7 +77,7 @@ class FakeVehicle:
         self.mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
         self.mav.signing.secret_key = KEY
         self.mav.signing.link_id = 1
-        self.mav.signing.timestamp = _ticks()
+        self.mav.signing.timestamp = signing_ticks()
         self.mav.signing.sign_outgoing = True
 
     def frame(self, msg: Any) -> bytes:

@@ -18,26 +18,12 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from onboard.io.autopilot_link import AutopilotLink
+from tests.conftest import signed_encoder, signing_ticks
 from tests.onboard.test_autopilot_link import FakeAutopilot, _fake_wait, _key_file, _pump
 
 pytestmark = pytest.mark.network
 
 _KEY = bytes(range(7, 39))
-_EPOCH = 1420070400
-
-
-def _ticks(offset_s: float = 0.0) -> int:
-    return int((time.time() + offset_s - _EPOCH) * 100_000)
-
-
-def _encoder(sysid: int, compid: int, key: bytes | None, link_id: int = 1, offset_s: float = 0.0) -> Any:
-    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-    if key is not None:
-        mav.signing.secret_key = key
-        mav.signing.link_id = link_id
-        mav.signing.timestamp = _ticks(offset_s)
-        mav.signing.sign_outgoing = True
-    return mav
 
 
 def _position(t_ms: int) -> Any:
@@ -66,7 +52,7 @@ def test_a_forged_far_future_frame_does_not_lock_out_the_autopilot(signed: Any) 
     dest = fake.dest
     # Same stream as the autopilot's (link id 1, system 1, component 1), timestamp at the end of time, wrong
     # key: pymavlink's own check would store that timestamp and refuse every genuine frame after it.
-    forged = _encoder(1, 1, bytes(32), link_id=1)
+    forged = signed_encoder(1, 1, bytes(32), link_id=1)
     forged.signing.timestamp = (1 << 48) - 10
     attacker.sendto(_position(1).pack(forged), dest)
     _pump(link, lambda r: link.stats.bad_signature >= 1)
@@ -84,7 +70,7 @@ def test_replayed_and_stale_frames_are_refused_and_counted(signed: Any) -> None:
     # The same datagram again, from another address: the stream's timestamp has moved on.
     attacker.sendto(captured, fake.dest)
     # A correctly signed frame of a stream never seen, two minutes old: a capture from an earlier session.
-    attacker.sendto(_position(11).pack(_encoder(1, 1, _KEY, link_id=9, offset_s=-120.0)), fake.dest)
+    attacker.sendto(_position(11).pack(signed_encoder(1, 1, _KEY, link_id=9, offset_s=-120.0)), fake.dest)
     res = _pump(link, lambda r: link.stats.replayed >= 2, timeout_s=1.0)
     assert not res.position
     assert link.stats.replayed == 2 and link.stats.bad_signature == 2
@@ -94,11 +80,13 @@ def test_replayed_and_stale_frames_are_refused_and_counted(signed: Any) -> None:
 
 def test_the_stream_goes_only_to_the_signed_autopilot_address(signed: Any) -> None:
     link, fake, attacker = signed
-    attacker.sendto(_position(1).pack(_encoder(1, 1, None)), fake.dest)  # unsigned junk from a third process
+    attacker.sendto(
+        _position(1).pack(signed_encoder(1, 1, None)), fake.dest
+    )  # unsigned junk from a third process
     fake.send(fake.heartbeat())
     _pump(link, lambda r: r.status is not None)
     attacker.sendto(
-        mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(_encoder(255, 190, None)), fake.dest
+        mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(signed_encoder(255, 190, None)), fake.dest
     )
     for _ in range(5):
         assert link.send_attitude_target([1.0, 0.0, 0.0, 0.0], 0.5)
@@ -116,7 +104,7 @@ def test_commands_from_unconfigured_ids_are_dropped_and_counted(signed: Any) -> 
 
     def command(sysid: int, compid: int, cmd: int) -> None:
         # Correctly signed: the sender holds the key, so only the id check can refuse it.
-        mav = _encoder(sysid, compid, _KEY, link_id=3)
+        mav = signed_encoder(sysid, compid, _KEY, link_id=3)
         fake.send(mavlink2.MAVLink_command_long_message(1, 191, cmd, 0, 0, 0, 0, 0, 0, 0, 0), mav)
 
     command(77, 190, mavlink2.MAV_CMD_DO_REPOSITION)  # unknown system
@@ -134,9 +122,9 @@ def test_the_signing_clock_follows_the_wall_clock(signed: Any) -> None:
     fake.send(fake.heartbeat())
     _pump(link, lambda r: r.status is not None)
     # As after a long wait for the autopilot: pymavlink adds only 1 per frame to its start-up timestamp.
-    link._mav.signing.timestamp = _ticks(-600.0)
+    link._mav.signing.timestamp = signing_ticks(-600.0)
     fake.drain()
-    before = _ticks()
+    before = signing_ticks()
     assert link.send_heartbeat()
     hb = _fake_wait(fake, "HEARTBEAT", link=link)
     timestamp = int.from_bytes(hb._raw[-12:-6], "little")

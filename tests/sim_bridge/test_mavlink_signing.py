@@ -4,7 +4,6 @@ forged timestamps, unsigned frames neither handled nor forwarded (OS-assigned lo
 from __future__ import annotations
 
 import socket
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -12,25 +11,10 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
+from tests.conftest import signed_encoder
 from tests.sim_bridge.test_mavlink_autopilot import KEY, OTHER_KEY, Harness
 
 pytestmark = pytest.mark.network
-
-_EPOCH = 1420070400
-
-
-def _ticks(offset_s: float = 0.0) -> int:
-    return int((time.time() + offset_s - _EPOCH) * 100_000)
-
-
-def _mav(sysid: int, compid: int, key: bytes | None, link_id: int = 5, offset_s: float = 0.0) -> Any:
-    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-    if key is not None:
-        mav.signing.secret_key = key
-        mav.signing.link_id = link_id
-        mav.signing.timestamp = _ticks(offset_s)
-        mav.signing.sign_outgoing = True
-    return mav
 
 
 def _arm(mav: Any) -> bytes:
@@ -63,16 +47,18 @@ def shared_key(tmp_path: Path) -> Iterator[Harness]:
 def test_each_refusal_is_counted_by_kind(shared_key: Harness, attacker: socket.socket) -> None:
     h = shared_key
     dest = h.ap_address("onboard")
-    attacker.sendto(_arm(_mav(1, 191, None)), dest)  # unsigned
-    attacker.sendto(_arm(_mav(1, 191, OTHER_KEY)), dest)  # wrong key
-    good = _mav(1, 191, KEY)
+    attacker.sendto(_arm(signed_encoder(1, 191, None, link_id=5)), dest)  # unsigned
+    attacker.sendto(_arm(signed_encoder(1, 191, OTHER_KEY, link_id=5)), dest)  # wrong key
+    good = signed_encoder(1, 191, KEY, link_id=5)
     captured = _arm(good)
     attacker.sendto(captured, dest)  # genuine (the test holds the key): arms
     h.pump(0.02)
     assert h.sim.commander.armed
     h.sim.commander.disarm(h.sim.time_s)
     attacker.sendto(captured, dest)  # the same frame again
-    attacker.sendto(_arm(_mav(1, 191, KEY, link_id=6, offset_s=-120.0)), dest)  # a two-minute-old capture
+    attacker.sendto(
+        _arm(signed_encoder(1, 191, KEY, link_id=6, offset_s=-120.0)), dest
+    )  # a two-minute-old capture
     h.pump(0.02)
     assert not h.sim.commander.armed
     assert _signature_counters(h) == {
@@ -88,7 +74,7 @@ def test_a_frame_captured_on_one_link_is_a_replay_on_the_other(
     shared_key: Harness, attacker: socket.socket
 ) -> None:
     h = shared_key
-    captured = _arm(_mav(255, 190, KEY))
+    captured = _arm(signed_encoder(255, 190, KEY, link_id=5))
     attacker.sendto(captured, h.ap_address("gcs"))
     h.pump(0.02)
     assert h.sim.commander.armed
@@ -102,7 +88,7 @@ def test_a_frame_captured_on_one_link_is_a_replay_on_the_other(
 def test_links_with_different_keys_refuse_each_others_frames(tmp_path: Path, attacker: socket.socket) -> None:
     h = Harness(tmp_path, onboard_key=KEY, gcs_key=OTHER_KEY)
     try:
-        attacker.sendto(_arm(_mav(255, 190, OTHER_KEY)), h.ap_address("onboard"))
+        attacker.sendto(_arm(signed_encoder(255, 190, OTHER_KEY, link_id=5)), h.ap_address("onboard"))
         h.pump(0.02)
         assert not h.sim.commander.armed and h.ap.counters["signature_bad"] == 1
     finally:
@@ -114,10 +100,10 @@ def test_a_forged_future_timestamp_does_not_poison_the_stream(
 ) -> None:
     h = shared_key
     dest = h.ap_address("onboard")
-    forged = _mav(1, 191, OTHER_KEY, link_id=5)
+    forged = signed_encoder(1, 191, OTHER_KEY, link_id=5)
     forged.signing.timestamp = (1 << 48) - 10
     attacker.sendto(_arm(forged), dest)
-    attacker.sendto(_arm(_mav(1, 191, KEY, link_id=5)), dest)  # same stream, genuine
+    attacker.sendto(_arm(signed_encoder(1, 191, KEY, link_id=5)), dest)  # same stream, genuine
     h.pump(0.02)
     assert h.sim.commander.armed
     assert h.ap.counters["signature_bad"] == 1 and h.ap.counters["signature_replay"] == 0
@@ -127,7 +113,7 @@ def test_unsigned_control_messages_are_refused_and_nothing_unsigned_is_forwarded
     shared_key: Harness, attacker: socket.socket
 ) -> None:
     h = shared_key
-    mav = _mav(1, 191, None)
+    mav = signed_encoder(1, 191, None, link_id=5)
     for msg in (
         mavlink2.MAVLink_manual_control_message(1, 0, 0, 1000, 0, 0),
         mavlink2.MAVLink_setup_signing_message(1, 1, [0] * 32, 0),
