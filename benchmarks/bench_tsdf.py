@@ -1,27 +1,25 @@
-"""Single-core timing of the local TSDF: integrate (fast and reference), recenter, binarize.
+"""Timing of the local TSDF: integrate (fast on 1 and N threads, and reference), recenter, binarize.
 
 Usage:
-    .venv/bin/python benchmarks/bench_tsdf.py [--runs 500] [--cpu 0] [--reference-runs 3] [--json out.json]
+    .venv/bin/python benchmarks/bench_tsdf.py [--runs 500] [--cpus 0,1] [--reference-runs 3] [--json out.json]
 
 One 64 x 512 scan (the simulator's +-22.5 deg OS1 geometry, from ouster-sdk metadata) of an analytic room with
 pillars, integrated into the default 64 x 64 x 16 grid. The pose changes every run (yaw sweep plus a little
-roll/pitch), so the full per-voxel projection is redone each time, as in flight.
+roll/pitch), so the full per-voxel projection is redone each time, as in flight. The fast integration is timed
+on one thread and on every allowed core in the same run, interleaved scan by scan so that a change in the
+machine's load affects both alike; the speed-up is their ratio.
 """
 
 from __future__ import annotations
 
-import os
-
-# Single-threaded numba, set before numba is imported (the kernels are serial anyway; this rules out
-# any threading layer being initialised by other code in the process).
-os.environ.setdefault("NUMBA_NUM_THREADS", "1")
-
 import argparse
 import json
 import math
+import os
 import platform
 import time
 
+import numba
 import numpy as np
 import ouster.sdk.core as core
 
@@ -87,11 +85,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=500)
     parser.add_argument("--reference-runs", type=int, default=3)
-    parser.add_argument("--cpu", type=int, default=None, help="pin the process to this core")
+    parser.add_argument("--cpus", type=str, default=None, help="pin the process to these cores, e.g. 0,1")
     parser.add_argument("--json", type=str, default=None, help="also write the results here")
     args = parser.parse_args()
-    if args.cpu is not None:
-        os.sched_setaffinity(0, {args.cpu})
+    if args.cpus is not None:
+        os.sched_setaffinity(0, {int(c) for c in args.cpus.split(",")})
 
     geom = _sim_geometry()
     cfg = TsdfConfig()
@@ -102,25 +100,33 @@ def main() -> None:
         rot, quat = _rot(0.05 * math.sin(n), 0.04 * math.cos(n), 2 * math.pi * n / n_poses)
         poses.append((pos, quat, _room_scan(geom, pos, rot)))
 
-    tsdf = LocalTsdf(cfg)
+    tsdf = LocalTsdf(cfg, threads=1)
     t0 = time.perf_counter()
     tsdf.integrate(poses[0][2], geom, poses[0][0], poses[0][1])  # compile or load the numba cache
     first_call_s = time.perf_counter() - t0
+    parallel = LocalTsdf(cfg)
+    parallel.integrate(poses[0][2], geom, poses[0][0], poses[0][1])  # start numba's thread pool
 
     results: dict[str, object] = {
         "machine": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "affinity": sorted(os.sched_getaffinity(0)),
-        "numba_num_threads": os.environ.get("NUMBA_NUM_THREADS"),
+        "numba_threading_layer": numba.threading_layer(),
         "first_call_s": first_call_s,
     }
     samples: list[float] = []
+    samples_parallel: list[float] = []
     for n in range(args.runs):
         pos, quat, scan = poses[n % n_poses]
         t0 = time.perf_counter()
         tsdf.integrate(scan, geom, pos, quat)
-        samples.append(time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        parallel.integrate(scan, geom, pos, quat)
+        samples_parallel.append(time.perf_counter() - t1)
+        samples.append(t1 - t0)
     results["integrate_fast"] = _stats_ms(samples)
+    results[f"integrate_fast_{parallel.threads}_threads"] = _stats_ms(samples_parallel)
+    results["parallel_speedup_median"] = float(np.median(samples) / np.median(samples_parallel))
 
     # De-skew: per-column poses (a 0.5 m / 10 deg sweep across the scan).
     frac = (np.arange(geom.columns) + 0.5) / geom.columns

@@ -88,6 +88,12 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="LiDAR sensor-frame origin in the body FLU frame, m",
     )
     lidar.add_argument(
+        "--tsdf-threads",
+        type=int,
+        default=None,
+        help="threads of the TSDF integration (default: every core this process may use)",
+    )
+    lidar.add_argument(
         "--deskew",
         action="store_true",
         help="integrate each column at its own pose (motion de-skew; about twice the TSDF cost)",
@@ -160,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             max_jerk_m_s3=args.max_jerk,
             control_dt_s=1.0 / rate,
             collision_guard=None if args.no_collision_guard else CollisionGuardConfig(),
+            tsdf_threads=args.tsdf_threads,
         )
         core = PilotCore(policy, geometry, core_cfg)
         rt_cfg = RuntimeConfig(rate_hz=rate, startup=args.startup, land_at_end=not args.no_land)

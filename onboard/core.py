@@ -47,6 +47,8 @@ class CoreConfig:
         brake_accel_max_m_s2: bound of the brake acceleration.
         collision_guard: the guard on the agent's acceleration against the observed obstacles of the TSDF
             (``onboard.control.collision_guard``); None flies the agent's output unguarded.
+        tsdf_threads: numba threads of the TSDF integration (``LocalTsdf``); None: every core the process may
+            use, up to ``NUMBA_NUM_THREADS``.
     """
 
     attitude: AttitudeParams = field(default_factory=AttitudeParams)
@@ -57,6 +59,7 @@ class CoreConfig:
     brake_gain_1_s: float = 1.5
     brake_accel_max_m_s2: float = 3.0
     collision_guard: CollisionGuardConfig | None = field(default_factory=CollisionGuardConfig)
+    tsdf_threads: int | None = None
 
     def __post_init__(self) -> None:
         q = np.asarray(self.sensor_quat_flu, dtype=float)
@@ -154,7 +157,10 @@ class PilotCore:
         self.geometry = geometry
         contract = policy.encoder_contract
         check_lidar_matches_contract(contract, geometry)
-        self.tsdf = LocalTsdf(tsdf_config_from_contract(contract))
+        try:
+            self.tsdf = LocalTsdf(tsdf_config_from_contract(contract), threads=self.config.tsdf_threads)
+        except ValueError as exc:
+            raise ConfigurationError(str(exc)) from exc
         self._occupancy = np.ones(contract.grid_shape, dtype=np.uint8)
         self._latent_scratch = np.zeros(contract.latent_size, dtype=np.float32)
         # Until the first scan the vehicle knows nothing: everything unknown, i.e. occupied.

@@ -10,8 +10,8 @@ plainly and is the specification this module is tested against.
 Storage layout (the model contract's): ``distances_m()[k, j, i]`` is the voxel whose centre is at world
 ``(origin_index + (i, j, k) + 0.5) * voxel_size_m`` (ENU, m), i.e. axes (z, y, x).
 
-Performance: one 64 x 512 scan into the 64 x 64 x 16 grid takes about 3 ms on one core (see
-``benchmarks/bench_tsdf.py``); no allocation per scan beyond a few small validation temporaries.
+Performance: one 64 x 512 scan into the 64 x 64 x 16 grid takes about 3-4 ms on one thread and about 1.8 times
+less on two (see ``benchmarks/bench_tsdf.py``); no allocation per scan beyond a few small validation temporaries.
 The kernels are compiled with ``cache=True``. Numba's on-disk cache tracks only the defining file, so after
 editing ``lidar_geometry.project_lidar_vector`` (inlined here) delete ``onboard/perception/__pycache__/*.nb*``.
 """
@@ -19,6 +19,7 @@ editing ``lidar_geometry.project_lidar_vector`` (inlined here) delete ``onboard/
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numba
@@ -27,6 +28,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from onboard.perception.lidar_geometry import LidarGeometry, project_lidar_vector
 from onboard.perception.occupancy import binarize
+
+# Numba's OpenMP threads sleep between scans instead of spinning: a spinning worker took the core from the tick
+# and the encoder (measured on 2 cores: scan -> setpoint p99 17.5 ms spinning, 6.9 ms passive, 7.4 single-threaded).
+# libgomp reads this when numba starts its pool at the first parallel call, after this import; a user's setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "passive")
 
 __all__ = ["LocalTsdf", "TsdfConfig", "recenter_origin_index"]
 
@@ -162,16 +168,35 @@ def recenter_origin_index(config: TsdfConfig, position_enu_m: ArrayLike) -> tupl
 
 
 class LocalTsdf:
-    """Vehicle-centred, world-axis-aligned projective TSDF (numba, single-threaded, no per-scan allocation).
+    """Vehicle-centred, world-axis-aligned projective TSDF (numba, no per-scan allocation).
+
+    The integration splits the grid's z-slices over ``threads`` numba threads; every voxel is updated by
+    exactly one thread, so the result does not depend on the thread count.
 
     Args:
         config: grid and integration parameters.
         origin_index: initial integer voxel index of the grid's corner in the world; default centres the grid
             on the world origin. Use :meth:`recenter` to follow the vehicle.
+        threads: numba threads for the integration; default: every core this process may use, up to numba's
+            pool size (``NUMBA_NUM_THREADS``). Use 1 where processes are the parallelism (dataset workers).
+
+    Raises:
+        ValueError: on a bad origin or thread count.
     """
 
-    def __init__(self, config: TsdfConfig | None = None, origin_index: tuple[int, int, int] | None = None):
+    def __init__(
+        self,
+        config: TsdfConfig | None = None,
+        origin_index: tuple[int, int, int] | None = None,
+        threads: int | None = None,
+    ):
         self._config = config if config is not None else TsdfConfig()
+        pool = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
+        if threads is None:
+            threads = min(pool, len(os.sched_getaffinity(0)))
+        if not 1 <= threads <= pool:
+            raise ValueError(f"threads must be in [1, {pool}] (NUMBA_NUM_THREADS), got {threads}")
+        self._threads = int(threads)
         shape = self._config.grid_shape_zyx
         self._dist = np.zeros(shape, dtype=np.float32)
         self._weight = np.zeros(shape, dtype=np.float32)
@@ -186,6 +211,11 @@ class LocalTsdf:
         self._poses = np.zeros((1, 12), dtype=np.float64)
 
     # ------------------------------------------------------------------ state access
+
+    @property
+    def threads(self) -> int:
+        """Numba threads the integration runs on."""
+        return self._threads
 
     @property
     def config(self) -> TsdfConfig:
@@ -340,6 +370,11 @@ class LocalTsdf:
             if bad >= 0:
                 raise ValueError(f"per-column pose {bad} must be finite with a non-zero quaternion")
         cfg = self._config
+        # Both settings are per calling thread in numba, so they are set on every call (a few microseconds).
+        # One z-slice per chunk, handed out dynamically: a thread that the tick (or anything else) preempts
+        # holds up the scan by at most its current slice, not by a fixed half of the grid.
+        numba.set_num_threads(self._threads)
+        numba.set_parallel_chunksize(1)
         return int(
             _integrate_kernel(
                 self._dist,
@@ -439,7 +474,7 @@ def _write_column_poses(
     return -1
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _integrate_kernel(
     dist: NDArray[np.float32],
     weight: NDArray[np.float32],
@@ -469,7 +504,8 @@ def _integrate_kernel(
 
     The per-voxel work is written out in this one loop on purpose: numba does not reliably inline helper
     functions that take arrays, and the reference-count traffic of calling one per voxel costs more than
-    the whole update (measured ~4x slower).
+    the whole update (measured ~4x slower). The z-slices are shared out between the threads (``prange``);
+    nothing is written outside a thread's own slices except the reduction ``n_updated``.
     """
     nz, ny, nx = dist.shape
     max_range2 = max_range_m * max_range_m
@@ -479,7 +515,7 @@ def _integrate_kernel(
     a10, a11, a12, b1 = poses[p, 3], poses[p, 4], poses[p, 5], poses[p, 10]
     a20, a21, a22, b2 = poses[p, 6], poses[p, 7], poses[p, 8], poses[p, 11]
     n_updated = 0
-    for k in range(nz):
+    for k in numba.prange(nz):
         vz = (origin[2] + k + 0.5) * voxel_m
         for j in range(ny):
             vy = (origin[1] + j + 0.5) * voxel_m

@@ -109,3 +109,12 @@ def test_constant_column_poses_equal_the_single_pose(models, tmp_path: Path) -> 
     )
     np.testing.assert_allclose(a.tsdf.distances_m(), b.tsdf.distances_m(), atol=1e-6)
     np.testing.assert_array_equal(a.occupancy, b.occupancy)
+
+
+def test_a_tsdf_thread_count_beyond_numba_pool_is_refused(models, tmp_path: Path) -> None:
+    _, _, meta = _wall_frame(tmp_path)
+    geometry = LidarGeometry.from_metadata_json(meta)
+    policy = load_models(*models)
+    assert PilotCore(policy, geometry, CoreConfig(tsdf_threads=1)).tsdf.threads == 1
+    with pytest.raises(ConfigurationError, match="NUMBA_NUM_THREADS"):
+        PilotCore(policy, geometry, CoreConfig(tsdf_threads=100_000))

@@ -11,6 +11,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import ouster.sdk.core as core
 import pytest
@@ -451,6 +452,33 @@ def test_full_grid_room_scene_matches_reference(sim_geom: LidarGeometry) -> None
     ref.recenter(pos)
     assert fast.integrate(rng_img, sim_geom, pos, quat) == ref.integrate(rng_img, sim_geom, pos, quat)
     _assert_same(fast, ref)
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba's thread pool has one thread here")
+def test_threaded_integration_equals_single_threaded(sim_geom: LidarGeometry) -> None:
+    scene: list[Plane | Cylinder] = [Cylinder(1.5, 0.5, 0.6), Plane((1.0, 0.0, 0.0), 3.0),
+             Plane((0.0, 1.0, 0.0), -4.5), Plane((0.0, 0.0, 1.0), -1.0)]  # fmt: skip
+    serial, threaded = LocalTsdf(threads=1), LocalTsdf(threads=2)
+    assert (serial.threads, threaded.threads) == (1, 2)
+    for n in range(4):
+        # A flight across voxel boundaries with some yaw and tilt, so recentring and the projection both vary.
+        pos = np.array([0.1 + 0.3 * n, -0.2 * n, 0.1])
+        rot = _rpy_to_matrix(0.05 * n, -0.03 * n, 0.4 * n)
+        quat = _rpy_to_quat(0.05 * n, -0.03 * n, 0.4 * n)
+        rng_img = _cast(sim_geom, pos, rot, scene)
+        assert serial.recenter(pos) == threaded.recenter(pos)
+        updated = serial.integrate(rng_img, sim_geom, pos, quat)
+        assert updated > 10_000
+        assert threaded.integrate(rng_img, sim_geom, pos, quat) == updated
+        # Each voxel is fused by one thread in the same order of operations: the grids are identical.
+        np.testing.assert_array_equal(threaded.distances_m(), serial.distances_m())
+        np.testing.assert_array_equal(threaded.weights(), serial.weights())
+
+
+@pytest.mark.parametrize("threads", [0, -1, 10_000])
+def test_bad_thread_count_is_refused(threads: int) -> None:
+    with pytest.raises(ValueError, match="threads"):
+        LocalTsdf(threads=threads)
 
 
 SMALL = (20, 18, 10)
