@@ -374,6 +374,8 @@ class DaggerTrainer:
             self.model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
         )
         self.engine = RolloutEngine(self.rollout_config)
+        # The code that runs this process's iterations, read once: a run outlives commits made meanwhile.
+        self.revision = _revision()
         self.history: list[IterationMetrics] = []
         self.dataset = Dataset.empty(self.agent_config.observation_size)
         self.best: tuple[float, float, int] | None = None  # (goal rate, -val loss, iteration)
@@ -399,7 +401,7 @@ class DaggerTrainer:
                 "dataset_samples": len(self.dataset),
             },
             metrics=metrics,
-            revision=_revision(),
+            revision=self.revision,
         )
 
     def _export(self, path: Path, metrics: dict[str, float] | None = None) -> Policy:

@@ -448,6 +448,8 @@ class PpoTrainer:
         self.out_dir = Path(out_dir)
         self.reference_agents = [Path(p) for p in reference_agents]
         self.log = log or (lambda msg: None)
+        # The code that runs this process's training, read once: a run outlives commits made meanwhile.
+        self.revision = _revision()
         self.rollout_config = dataclasses.replace(rollout or RolloutConfig(), max_time_s=config.max_episode_s)
         self.env_config = EnvConfig(
             world_kind=config.world_kind,
@@ -487,7 +489,7 @@ class PpoTrainer:
                 "env_steps": steps,
             },
             metrics={k: v for k, v in (metrics or {}).items() if math.isfinite(v)},
-            revision=_revision(),
+            revision=self.revision,
         )
 
     def export(
