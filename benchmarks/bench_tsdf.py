@@ -104,7 +104,7 @@ def main() -> None:
     t0 = time.perf_counter()
     tsdf.integrate(poses[0][2], geom, poses[0][0], poses[0][1])  # compile or load the numba cache
     first_call_s = time.perf_counter() - t0
-    parallel = LocalTsdf(cfg)
+    parallel = LocalTsdf(cfg, threads=min(int(numba.config.NUMBA_NUM_THREADS), len(os.sched_getaffinity(0))))
     parallel.integrate(poses[0][2], geom, poses[0][0], poses[0][1])  # start numba's thread pool
 
     results: dict[str, object] = {

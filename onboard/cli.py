@@ -90,8 +90,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
     lidar.add_argument(
         "--tsdf-threads",
         type=int,
-        default=None,
-        help="threads of the TSDF integration (default: every core this process may use)",
+        default=1,
+        help="threads of the TSDF integration (more only where cores are not shared with other work)",
     )
     lidar.add_argument(
         "--deskew",

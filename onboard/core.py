@@ -47,8 +47,7 @@ class CoreConfig:
         brake_accel_max_m_s2: bound of the brake acceleration.
         collision_guard: the guard on the agent's acceleration against the observed obstacles of the TSDF
             (``onboard.control.collision_guard``); None flies the agent's output unguarded.
-        tsdf_threads: numba threads of the TSDF integration (``LocalTsdf``); None: every core the process may
-            use, up to ``NUMBA_NUM_THREADS``.
+        tsdf_threads: numba threads of the TSDF integration (``LocalTsdf``; one by default, see there).
     """
 
     attitude: AttitudeParams = field(default_factory=AttitudeParams)
@@ -59,7 +58,7 @@ class CoreConfig:
     brake_gain_1_s: float = 1.5
     brake_accel_max_m_s2: float = 3.0
     collision_guard: CollisionGuardConfig | None = field(default_factory=CollisionGuardConfig)
-    tsdf_threads: int | None = None
+    tsdf_threads: int = 1
 
     def __post_init__(self) -> None:
         q = np.asarray(self.sensor_quat_flu, dtype=float)
@@ -294,7 +293,7 @@ class PilotCore:
         if self.guard is not None:
             # After the jerk limiter: a brake must not wait for a smooth ramp.
             accel, guarded = self.guard.filter(
-                accel, position_enu_m, velocity_enu_m_s, self.policy.agent.a_max_m_s2
+                accel, position_enu_m, velocity_enu_m_s, self.policy.agent.a_max_m_s2, goal_enu_m
             )
         cmd = accel_to_attitude(accel, yaw_enu_rad, self.config.attitude)
         return Action(np.asarray(accel, dtype=np.float64), cmd, time.perf_counter() - t0, guarded)

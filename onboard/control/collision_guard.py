@@ -14,6 +14,12 @@ voxel bounds the acceleration towards it, ``a . u <= gain (v_allow - v . u)``: a
 that is inactive while the vehicle is slow or far and brakes harder the more it is too fast. The acceleration
 is projected onto these half-spaces (the most violated first, a few passes), which keeps its component along
 the obstacle: the vehicle slides along a wall instead of stopping at it, as PX4's guard does.
+
+PX4's guard stops where the command points straight at an obstacle, and an agent that keeps pushing there
+hovers in front of it until its time runs out (about half of the guarded timeouts of the shipped agent). So
+where the guard blocks most of a command while the vehicle is nearly stopped, it adds an acceleration along the
+obstacle, towards the goal's side (or the agent's lean when the goal is straight behind), and keeps that side
+until the block has been over for a while; the sum is projected like the agent's own command.
 """
 
 from __future__ import annotations
@@ -44,6 +50,13 @@ class CollisionGuardConfig:
         reaction_time_s: how long a new acceleration setpoint takes to act (attitude loop, motors); the
             clearance is taken where the vehicle will be by then.
         range_m: obstacles farther from the vehicle centre than this are ignored (cost per tick).
+        slide_accel_m_s2: when the guard blocks most of a command while the vehicle is slow, it adds this much
+            acceleration along the blocking obstacle, towards the goal's side, so that an agent pushing straight
+            at an obstacle goes round it instead of hovering in front of it until its time runs out; 0 turns
+            this off (PX4's behaviour: stop). The default, the agent's a_max, was picked on 100 validation
+            episodes of the shipped agent: 87 % goals against 83 % with 0 and 85 % with 1.5 m/s^2.
+        slide_release_ticks: the side chosen at the start of a block is kept until the guard has not blocked
+            for this many ticks (so that it does not flip from tick to tick in front of a symmetric obstacle).
     """
 
     vehicle_radius_m: float = 0.21
@@ -52,16 +65,22 @@ class CollisionGuardConfig:
     gain_1_s: float = 8.0
     reaction_time_s: float = 0.25
     range_m: float = 2.0
+    slide_accel_m_s2: float = 3.0
+    slide_release_ticks: int = 25
 
     def __post_init__(self) -> None:
         for name in ("vehicle_radius_m", "brake_accel_m_s2", "gain_1_s", "range_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"collision guard {name} must be positive, got {value}")
-        for name in ("margin_m", "reaction_time_s"):
+        for name in ("margin_m", "reaction_time_s", "slide_accel_m_s2"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"collision guard {name} must be >= 0, got {value}")
+        if self.slide_release_ticks < 1:
+            raise ValueError(
+                f"collision guard slide_release_ticks must be >= 1, got {self.slide_release_ticks}"
+            )
         if self.range_m <= self.vehicle_radius_m + self.margin_m:
             raise ValueError("collision guard range_m must exceed vehicle_radius_m + margin_m")
 
@@ -79,6 +98,9 @@ class CollisionGuard:
         self._surface_offset_m = config.vehicle_radius_m + 0.5 * voxel_size_m
         self._points_enu_m: FloatArray = np.zeros((0, 3))
         self.active_ticks = 0
+        self.slide_ticks = 0
+        self._slide_side = 0.0  # +1 / -1 along z x normal of the blocking obstacle, 0 before a block
+        self._ticks_since_block = 0
 
     @property
     def obstacle_count(self) -> int:
@@ -99,8 +121,9 @@ class CollisionGuard:
         self._points_enu_m = pts[keep]
 
     def clear(self) -> None:
-        """Forgets the obstacles (a reset TSDF)."""
+        """Forgets the obstacles (a reset TSDF) and any slide in progress."""
         self._points_enu_m = np.zeros((0, 3))
+        self._slide_side = 0.0
 
     def filter(
         self,
@@ -108,6 +131,7 @@ class CollisionGuard:
         position_enu_m: npt.ArrayLike,
         velocity_enu_m_s: npt.ArrayLike,
         accel_max_m_s2: float,
+        goal_enu_m: npt.ArrayLike | None = None,
     ) -> tuple[FloatArray, bool]:
         """Returns the acceleration with what would close in on an obstacle too fast removed.
 
@@ -116,6 +140,8 @@ class CollisionGuard:
             position_enu_m: vehicle position now, ENU, m.
             velocity_enu_m_s: vehicle velocity now, ENU, m/s.
             accel_max_m_s2: per-axis bound of the result (the agent's own limit, ``a_max * tanh`` per axis).
+            goal_enu_m: the goal, which picks the side of a slide (``slide_accel_m_s2``); without it the
+                agent's own lean picks it.
 
         Returns:
             The filtered acceleration (a new array) and whether the guard changed it.
@@ -147,15 +173,63 @@ class CollisionGuard:
             cfg.gain_1_s * clearance,  # inside the margin: recede at a speed proportional to the intrusion
         )
         bound = cfg.gain_1_s * (v_allow - closing_m_s)
-        changed = False
-        for _ in range(_MAX_PROJECTIONS):
-            excess = u @ a - bound
-            i = int(np.argmax(excess))
-            if excess[i] <= 1e-9:
-                break
-            a -= excess[i] * u[i]
-            changed = True
+        raw = a.copy()
+        blocking = _project(a, u, bound)
+        changed = blocking >= 0
+        self._ticks_since_block += 1
+        if changed and cfg.slide_accel_m_s2 > 0.0:
+            slide = self._slide(raw, a, u[blocking], p, v, goal_enu_m)
+            if slide is not None:
+                # The slide is added before a second projection, so it is bounded like the agent's command.
+                a = raw + slide
+                _project(a, u, bound)
+                self.slide_ticks += 1
+        if self._ticks_since_block > cfg.slide_release_ticks:
+            self._slide_side = 0.0
         if changed:
             np.clip(a, -accel_max_m_s2, accel_max_m_s2, out=a)
             self.active_ticks += 1
         return a, changed
+
+    def _slide(
+        self,
+        raw: FloatArray,
+        projected: FloatArray,
+        normal: FloatArray,
+        p: FloatArray,
+        v: FloatArray,
+        goal_enu_m: npt.ArrayLike | None,
+    ) -> FloatArray | None:
+        """The acceleration along the blocking obstacle, or None where the command is not blocked."""
+        raw_norm = float(np.linalg.norm(raw))
+        # Blocked: the agent asks for something, most of it was removed, and the vehicle is (nearly) stopped.
+        if raw_norm < 0.5 or np.linalg.norm(raw - projected) < 0.5 * raw_norm or np.hypot(v[0], v[1]) > 0.5:
+            return None
+        tangent = np.array([-normal[1], normal[0], 0.0])  # horizontal, at right angles to the obstacle
+        t_norm = float(np.linalg.norm(tangent))
+        if t_norm < 1e-6:  # the obstacle is straight above or below: no side to go round by
+            return None
+        tangent /= t_norm
+        self._ticks_since_block = 0
+        if self._slide_side == 0.0:
+            lean = float(raw @ tangent)
+            if goal_enu_m is not None:
+                to_goal = np.asarray(goal_enu_m, dtype=np.float64) - p
+                if abs(float(to_goal @ tangent)) > 0.1 * float(np.linalg.norm(to_goal)):
+                    lean = float(to_goal @ tangent)
+            self._slide_side = 1.0 if lean >= 0.0 else -1.0
+        return self._slide_side * self.config.slide_accel_m_s2 * tangent
+
+
+def _project(a: FloatArray, u: FloatArray, bound: FloatArray) -> int:
+    """Projects ``a`` in place onto ``u_i . a <= bound_i``, most violated first; the first one hit, or -1."""
+    first = -1
+    for _ in range(_MAX_PROJECTIONS):
+        excess = u @ a - bound
+        i = int(np.argmax(excess))
+        if excess[i] <= 1e-9:
+            break
+        a -= excess[i] * u[i]
+        if first < 0:
+            first = i
+    return first

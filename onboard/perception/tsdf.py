@@ -177,8 +177,10 @@ class LocalTsdf:
         config: grid and integration parameters.
         origin_index: initial integer voxel index of the grid's corner in the world; default centres the grid
             on the world origin. Use :meth:`recenter` to follow the vehicle.
-        threads: numba threads for the integration; default: every core this process may use, up to numba's
-            pool size (``NUMBA_NUM_THREADS``). Use 1 where processes are the parallelism (dataset workers).
+        threads: numba threads for the integration, at most numba's pool size (``NUMBA_NUM_THREADS``). The
+            default is one: on 2 cores shared with the simulator, two TSDF threads made the control tick miss
+            128 of 2 388 deadlines in the SITL demo (5 of 1 925 with one). More pays where the companion
+            computer has cores to spare.
 
     Raises:
         ValueError: on a bad origin or thread count.
@@ -188,12 +190,10 @@ class LocalTsdf:
         self,
         config: TsdfConfig | None = None,
         origin_index: tuple[int, int, int] | None = None,
-        threads: int | None = None,
+        threads: int = 1,
     ):
         self._config = config if config is not None else TsdfConfig()
         pool = int(numba.config.NUMBA_NUM_THREADS)  # type: ignore[attr-defined]
-        if threads is None:
-            threads = min(pool, len(os.sched_getaffinity(0)))
         if not 1 <= threads <= pool:
             raise ValueError(f"threads must be in [1, {pool}] (NUMBA_NUM_THREADS), got {threads}")
         self._threads = int(threads)

@@ -26,7 +26,14 @@ def _wall_points(y_face_m: float = 1.0) -> np.ndarray:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"vehicle_radius_m": 0.0}, {"margin_m": -0.1}, {"gain_1_s": math.nan}, {"range_m": 0.3}],
+    [
+        {"vehicle_radius_m": 0.0},
+        {"margin_m": -0.1},
+        {"gain_1_s": math.nan},
+        {"range_m": 0.3},
+        {"slide_accel_m_s2": -1.0},
+        {"slide_release_ticks": 0},
+    ],
 )
 def test_bad_settings_are_refused(kwargs: dict[str, float]) -> None:
     with pytest.raises(ValueError, match="collision guard"):
@@ -60,22 +67,81 @@ def test_closing_in_too_fast_brakes_and_keeps_the_sliding_part() -> None:
     assert not changed and out[0] == 2.0
 
 
-def test_a_point_mass_pushed_at_a_wall_stops_short_of_it() -> None:
-    # The worst agent: full acceleration at the wall, every tick. The guard must stop it outside its radius.
-    cfg = CollisionGuardConfig()
+@pytest.mark.parametrize("slide_accel_m_s2", [0.0, 3.0])
+def test_a_point_mass_pushed_at_a_wall_stops_short_of_it(slide_accel_m_s2: float) -> None:
+    # The worst agent: full acceleration at the wall, every tick. The guard must stop it outside its radius;
+    # with the slide it then moves along the wall (2 m wide, pushed at its middle) and round its end, never
+    # into it.
+    cfg = CollisionGuardConfig(slide_accel_m_s2=slide_accel_m_s2)
     guard = CollisionGuard(cfg, VOXEL_M)
     wall = _wall_points(y_face_m=3.0)
     p, v, dt = np.zeros(3), np.zeros(3), 0.02
-    closest = math.inf
+    closest = math.inf  # to the wall's surface (a voxel centre is half a voxel behind it)
     for _ in range(500):  # 10 s
         guard.update(wall, p)
         a, _ = guard.filter(np.array([0.0, 3.0, 0.0]), p, v, 3.0)
         v = v + a * dt
         p = p + v * dt
-        closest = min(closest, 3.0 - p[1])
+        closest = min(closest, float(np.min(np.linalg.norm(wall - p, axis=1))) - 0.5 * VOXEL_M)
     assert closest > cfg.vehicle_radius_m  # never touched
     assert closest < cfg.vehicle_radius_m + cfg.margin_m + 0.2  # and it did not stop far away either
-    assert abs(v[1]) < 0.05  # at rest in front of it
+    if slide_accel_m_s2 == 0.0:
+        assert abs(v[1]) < 0.05 and abs(p[0]) < 0.05  # at rest in front of it
+    else:
+        assert guard.slide_ticks > 0 and p[1] > 3.5  # round the end of the wall and on
+
+
+def _pillar_points(centre_y_m: float = 2.0, radius_m: float = 0.3) -> np.ndarray:
+    """Voxel centres filling a vertical cylinder at (0, centre_y), z in [-1, 1] m."""
+    xs = np.arange(-1.0, 1.0, VOXEL_M) + 0.5 * VOXEL_M
+    xx, yy, zz = np.meshgrid(xs, xs + centre_y_m, xs, indexing="ij")
+    inside = xx**2 + (yy - centre_y_m) ** 2 <= radius_m**2
+    return np.stack([xx[inside], yy[inside], zz[inside]], axis=1)
+
+
+def _push_at_pillar(cfg: CollisionGuardConfig, goal: np.ndarray) -> tuple[np.ndarray, float, list[float]]:
+    """A point mass commanded straight at the goal (through a pillar at y = 2 m) for 10 s at 50 Hz.
+
+    Returns the final position, the closest approach to the pillar's axis and the x of every tick.
+    """
+    guard = CollisionGuard(cfg, VOXEL_M)
+    pillar = _pillar_points()
+    p, v, dt = np.zeros(3), np.zeros(3), 0.02
+    closest, xs = math.inf, []
+    for tick in range(500):
+        if tick % 5 == 0:  # a scan every 0.1 s
+            guard.update(pillar, p)
+        to_goal = goal - p
+        # The worst agent for a pillar: full acceleration straight at the goal, braking only near it.
+        command = np.clip(2.0 * to_goal - 2.0 * v, -3.0, 3.0)
+        a, _ = guard.filter(command, p, v, 3.0, goal)
+        v = v + a * dt
+        p = p + v * dt
+        closest = min(closest, math.hypot(p[0], p[1] - 2.0))
+        xs.append(float(p[0]))
+    return p, closest, xs
+
+
+def test_without_a_slide_the_guard_holds_an_agent_in_front_of_a_pillar() -> None:
+    # A goal dead behind the pillar: the command has no part along it to keep.
+    cfg = CollisionGuardConfig(slide_accel_m_s2=0.0)  # PX4's behaviour
+    p, closest, _ = _push_at_pillar(cfg, goal=np.array([0.0, 4.0, 0.0]))
+    assert closest > 0.3 + cfg.vehicle_radius_m
+    assert p[1] < 1.5  # still in front of the pillar after 10 s
+
+
+# 0.6 m off the axis at 4 m, the straight line still meets the pillar (it passes 0.3 m from its axis at y = 2).
+@pytest.mark.parametrize("goal_x_m", [0.6, -0.6, 0.0])
+def test_the_slide_takes_an_agent_round_a_pillar_on_the_goal_side(goal_x_m: float) -> None:
+    cfg = CollisionGuardConfig()  # the slide is on by default
+    p, closest, xs = _push_at_pillar(cfg, goal=np.array([goal_x_m, 4.0, 0.0]))
+    assert closest > 0.3 + cfg.vehicle_radius_m  # round it, never into it
+    assert p[1] > 3.0 and abs(p[0] - goal_x_m) < 0.5  # past the pillar, near the goal
+    # It went round by one side and stayed on it: the goal's side, or for a goal dead behind, any one side.
+    widest = max(xs, key=abs)
+    if goal_x_m != 0.0:
+        assert math.copysign(1.0, widest) == math.copysign(1.0, goal_x_m)
+    assert all(x * widest >= -0.05 for x in xs)
 
 
 # --- in the core, closed loop with the simulator ----------------------------------------------------------

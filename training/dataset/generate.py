@@ -315,8 +315,7 @@ class ShardGenerator:
         if self._geometry is None:
             assert sim.lidar is not None
             self._geometry = LidarGeometry.from_metadata_json(sim.lidar.metadata_json())
-        # One TSDF thread: the generation's parallelism is its worker processes.
-        tsdf = LocalTsdf(self.tsdf_config, threads=1)
+        tsdf = LocalTsdf(self.tsdf_config)
         tsdf.recenter(spawn)
         shape = self.tsdf_config.grid_shape_zyx
         grids = np.empty((max_samples, *shape), dtype=np.uint8)
