@@ -147,6 +147,10 @@ class CollisionGuard:
             The filtered acceleration (a new array) and whether the guard changed it.
         """
         a = np.array(accel_enu_m_s2, dtype=np.float64)
+        # Counted on every tick, obstacles near or not, so that a slide's side is not carried to the next one.
+        self._ticks_since_block += 1
+        if self._ticks_since_block > self.config.slide_release_ticks:
+            self._slide_side = 0.0
         pts = self._points_enu_m
         p = np.asarray(position_enu_m, dtype=np.float64)
         v = np.asarray(velocity_enu_m_s, dtype=np.float64)
@@ -176,7 +180,6 @@ class CollisionGuard:
         raw = a.copy()
         blocking = _project(a, u, bound)
         changed = blocking >= 0
-        self._ticks_since_block += 1
         if changed and cfg.slide_accel_m_s2 > 0.0:
             slide = self._slide(raw, a, u[blocking], p, v, goal_enu_m)
             if slide is not None:
@@ -184,8 +187,6 @@ class CollisionGuard:
                 a = raw + slide
                 _project(a, u, bound)
                 self.slide_ticks += 1
-        if self._ticks_since_block > cfg.slide_release_ticks:
-            self._slide_side = 0.0
         if changed:
             np.clip(a, -accel_max_m_s2, accel_max_m_s2, out=a)
             self.active_ticks += 1
