@@ -183,6 +183,15 @@ class PilotCore:
         self.guard: CollisionGuard | None = None
         if self.config.collision_guard is not None:
             self.guard = CollisionGuard(self.config.collision_guard, contract.voxel_size_m)
+        # Compile (or load from numba's cache) the TSDF kernel now, before arming: compiling on the first scan
+        # in flight holds the GIL for seconds, and the control tick with it. A scratch grid keeps this one empty.
+        scratch = LocalTsdf(self.tsdf.config, threads=self.config.tsdf_threads)
+        scratch.integrate(
+            np.zeros((geometry.rows, geometry.columns), dtype=np.float32),
+            geometry,
+            np.zeros(3),
+            (1.0, 0.0, 0.0, 0.0),
+        )
 
     # --- perception (per LiDAR frame) ------------------------------------------------------------------
 

@@ -178,9 +178,8 @@ class LocalTsdf:
         origin_index: initial integer voxel index of the grid's corner in the world; default centres the grid
             on the world origin. Use :meth:`recenter` to follow the vehicle.
         threads: numba threads for the integration, at most numba's pool size (``NUMBA_NUM_THREADS``). The
-            default is one: on 2 cores shared with the simulator, two TSDF threads made the control tick miss
-            128 of 2 388 deadlines in the SITL demo (5 of 1 925 with one). More pays where the companion
-            computer has cores to spare.
+            default is one, the conservative choice where the cores are shared (the SITL on 2 cores); more
+            pays where the companion computer has cores to spare.
 
     Raises:
         ValueError: on a bad origin or thread count.
