@@ -10,7 +10,7 @@ plainly and is the specification this module is tested against.
 Storage layout (the model contract's): ``distances_m()[k, j, i]`` is the voxel whose centre is at world
 ``(origin_index + (i, j, k) + 0.5) * voxel_size_m`` (ENU, m), i.e. axes (z, y, x).
 
-Performance: one 64 x 512 scan into the 64 x 64 x 16 grid takes about 3-4 ms on one thread and about 1.8 times
+Performance: one 64 x 512 scan into the 64 x 64 x 16 grid takes about 3-4 ms on one thread and about 1.5 times
 less on two (see ``benchmarks/bench_tsdf.py``); no allocation per scan beyond a few small validation temporaries.
 The kernels are compiled with ``cache=True``. Numba's on-disk cache tracks only the defining file, so after
 editing ``lidar_geometry.project_lidar_vector`` (inlined here) delete ``onboard/perception/__pycache__/*.nb*``.
