@@ -34,7 +34,6 @@ from onboard.mission import GoalSequencer
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import InferenceError, load_models
 from onboard.runtime import OnboardRuntime, Phase, RuntimeConfig, _PerceptionWorker, _ScanJob
-from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
 
 sim_lidar = pytest.importorskip("sim_bridge.lidar")
 
@@ -350,21 +349,13 @@ def make_scan(end_local_s: float, sensor_minus_local_s: float = 0.0) -> LidarSca
 
 
 @pytest.fixture(scope="module")
-def model_paths(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    d = tmp_path_factory.mktemp("runtime_models")
-    build_test_encoder(d / "encoder.onnx")
-    build_go_to_goal_agent(d / "agent.onnx", a_max_m_s2=3.0)
-    return d / "encoder.onnx", d / "agent.onnx"
-
-
-@pytest.fixture(scope="module")
 def geometry() -> LidarGeometry:
     return LidarGeometry.from_metadata_json(sim_lidar.metadata_json(sim_lidar.make_sensor_info()))
 
 
 @pytest.fixture
-def core(model_paths: tuple[Path, Path], geometry: LidarGeometry) -> PilotCore:
-    return PilotCore(load_models(*model_paths), geometry)
+def core(models: tuple[Path, Path], geometry: LidarGeometry) -> PilotCore:
+    return PilotCore(load_models(*models), geometry)
 
 
 class Rig:
@@ -1174,10 +1165,10 @@ _tick_input = st.fixed_dictionaries(
 
 
 @pytest.fixture(scope="module")
-def mission_rig(model_paths: tuple[Path, Path], geometry: LidarGeometry) -> Rig:
+def mission_rig(models: tuple[Path, Path], geometry: LidarGeometry) -> Rig:
     # A goal out of reach and no escalation: every tick stays in the mission, and flies or brakes.
     rig = Rig(
-        PilotCore(load_models(*model_paths), geometry),
+        PilotCore(load_models(*models), geometry),
         RuntimeConfig(brake_before_hold_s=1e3),
         goals=((500.0, 0.0, 1.5),),
     )
