@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -39,6 +40,17 @@ def udp_ports() -> dict[str, int]:
     """Free loopback ports for one SITL instance (onboard, GCS, LiDAR and the bound sides)."""
     ports = free_udp_ports(5)
     return dict(zip(("onboard", "onboard_bind", "gcs", "gcs_bind", "lidar"), ports, strict=True))
+
+
+@pytest.fixture(scope="session")
+def models(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(encoder.onnx, agent.onnx): the fixed-weight test encoder and the analytic go-to-goal agent (3 m/s^2)."""
+    from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
+
+    d = tmp_path_factory.mktemp("models")
+    build_test_encoder(d / "encoder.onnx")
+    build_go_to_goal_agent(d / "agent.onnx", a_max_m_s2=3.0)
+    return d / "encoder.onnx", d / "agent.onnx"
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -42,11 +42,10 @@ from tests.onboard.test_runtime import (
     Rig,
     core,
     geometry,
-    model_paths,
     state,
 )
 
-__all__ = ["core", "geometry", "model_paths"]  # fixtures re-used from the runtime tests
+__all__ = ["core", "geometry"]  # fixtures re-used from the runtime tests
 
 sim_lidar = pytest.importorskip("sim_bridge.lidar")
 
