@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from onboard.contract import read_contract
 from onboard.policy import load_models
@@ -107,3 +108,39 @@ def test_cli_refuses_an_architecture_change_on_resume(encoder: Path, tmp_path: P
     assert (out / "checkpoints" / "iter_000.pt").is_file()
     with pytest.raises(ValueError, match="differs"):
         main([*args, "--iterations", "2", "--architecture", "small"])
+
+
+def test_a_run_continues_from_an_earlier_one_with_its_data_and_best_weights(
+    encoder: Path, tmp_path: Path
+) -> None:
+    earlier = tmp_path / "earlier"
+    first = DaggerTrainer(TINY, encoder, earlier).run()
+    prior_samples = first.history[0].dataset_samples
+    cont = dataclasses.replace(TINY, continue_from=(str(earlier),), beta0=0.0, train_layout_offset=50)
+
+    # Before its first iteration the student is the earlier run's best and D holds the earlier data.
+    trainer = DaggerTrainer(cont, encoder, tmp_path / "later")
+    trainer._load_prior_runs(load_weights=True)
+    assert len(trainer.dataset) == prior_samples
+    best = torch.load(earlier / "checkpoints" / "iter_000.pt", weights_only=False)["model"]
+    assert all(torch.equal(v, trainer.model.state_dict()[k]) for k, v in best.items())
+
+    result = DaggerTrainer(cont, encoder, tmp_path / "later").run()
+    (m0,) = result.history
+    assert m0.beta == 0.0 and m0.expert_fraction == 0.0  # the continued student flies from the start
+    assert m0.dataset_samples == prior_samples + m0.new_samples
+    # Resuming the continued run restores the earlier data too.
+    again = DaggerTrainer(dataclasses.replace(cont, iterations=2), encoder, tmp_path / "later").run()
+    assert again.history[1].dataset_samples == m0.dataset_samples + again.history[1].new_samples
+
+
+def test_continuing_refuses_a_run_of_another_observation_layout(encoder: Path, tmp_path: Path) -> None:
+    earlier = tmp_path / "earlier"
+    DaggerTrainer(dataclasses.replace(TINY, val_layouts=0), encoder, earlier).run()
+    other = dataclasses.replace(TINY, continue_from=(str(earlier),), latent_history=1)
+    with pytest.raises(ValueError, match="differs"):
+        DaggerTrainer(other, encoder, tmp_path / "later").run()
+    with pytest.raises(ValueError, match="not a DAgger run"):
+        DaggerTrainer(
+            dataclasses.replace(TINY, continue_from=(str(tmp_path),)), encoder, tmp_path / "x"
+        ).run()

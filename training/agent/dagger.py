@@ -88,6 +88,11 @@ class DaggerConfig:
         train_layout_offset: first train-split seed offset used for layouts.
         collision_guard: the student flies through the core's collision guard (as on the vehicle), in the
             training rollouts and the validation episodes; the expert's labels are the same either way.
+        continue_from: earlier DAgger run directories (same encoder, same observation layout) this run
+            continues: all their data shards join D before iteration 0, and the student starts from the
+            weights of the *first* one's best iteration (by its own validation). Pair it with a
+            ``train_layout_offset`` past their layouts and a ``beta0`` below 1: the student is no longer
+            untrained, so pure-expert iterations would only relabel states the earlier runs visited.
     """
 
     iterations: int = 30
@@ -111,6 +116,7 @@ class DaggerConfig:
     seed: int = 0
     train_layout_offset: int = 0
     collision_guard: bool = True
+    continue_from: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         """Validates."""
@@ -124,6 +130,8 @@ class DaggerConfig:
             raise ValueError("epochs_per_iteration, batch_size and learning_rate must be positive")
         if self.latent_history < 0 or not self.latent_noise_std >= 0.0:
             raise ValueError("latent_history and latent_noise_std must be >= 0")
+        if self.train_layout_offset < 0:
+            raise ValueError("train_layout_offset must be >= 0")
 
     def beta(self, iteration: int) -> float:
         """beta_i of iteration i (0-based)."""
@@ -465,11 +473,52 @@ class DaggerTrainer:
         best = state["best"]
         self.best = None if best is None else (float(best[0]), float(best[1]), int(best[2]))
         done = int(state["iteration"])
+        self._load_prior_runs(load_weights=False)
         for i in range(done + 1):
             obs, labels = load_shard(self.out_dir / DATA_DIR / f"iter_{i:03d}.npz")
             self.dataset.extend(obs, labels)
         self.log(f"resumed after iteration {done}: {len(self.dataset)} samples in D")
         return done
+
+    def _load_prior_runs(self, load_weights: bool) -> None:
+        """Aggregates the ``continue_from`` runs' shards into D; optionally loads the first one's best weights.
+
+        Raises:
+            ValueError: a run that is not a DAgger run directory, or whose observation layout or encoder
+                differs from this run's (its latents would mean something else).
+        """
+        for k, prior in enumerate(Path(p) for p in self.config.continue_from):
+            latest = prior / LATEST
+            if not latest.is_file():
+                raise ValueError(f"continue_from {prior}: no {LATEST}, not a DAgger run directory")
+            info = json.loads(latest.read_text())
+            state = torch.load(
+                prior / CHECKPOINT_DIR / info["checkpoint"], map_location="cpu", weights_only=False
+            )
+            saved = AgentConfig.from_dict(state["agent_config"])
+            if saved != self.agent_config:
+                raise ValueError(
+                    f"continue_from {prior}: its agent {saved} differs from this run's {self.agent_config}"
+                )
+            their_encoder = Path(state["encoder"])
+            if their_encoder.is_file() and their_encoder.read_bytes() != self.encoder_path.read_bytes():
+                raise ValueError(
+                    f"continue_from {prior}: trained with encoder {their_encoder}, which differs from "
+                    f"{self.encoder_path}: its observations' latents would not match this run's"
+                )
+            shards = [prior / DATA_DIR / f"iter_{i:03d}.npz" for i in range(int(state["iteration"]) + 1)]
+            for shard in shards:
+                self.dataset.extend(*load_shard(shard))
+            if load_weights and k == 0:
+                if state["best"] is None:
+                    raise ValueError(f"continue_from {prior}: the run has no best iteration to start from")
+                best = int(state["best"][2])
+                best_state = torch.load(
+                    prior / CHECKPOINT_DIR / f"iter_{best:03d}.pt", map_location="cpu", weights_only=False
+                )
+                self.model.load_state_dict(best_state["model"])
+                self.log(f"continuing from {prior}: student = its best iteration {best}")
+            self.log(f"continuing from {prior}: {len(shards)} shards, D {len(self.dataset)} samples")
 
     # ------------------------------------------------------------------------------------------ run
 
@@ -482,6 +531,8 @@ class DaggerTrainer:
         cfg = self.config
         self.out_dir.mkdir(parents=True, exist_ok=True)
         done = self._resume() if resume else None
+        if done is None:
+            self._load_prior_runs(load_weights=True)
         start = 0 if done is None else done + 1
         val_specs = self._val_specs()
         a_max = cfg.a_max_m_s2
@@ -608,7 +659,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--latent-noise", type=float, help="latent noise std in training minibatches")
     parser.add_argument("--val-episodes", type=int, help="validation episodes per layout")
     parser.add_argument("--epochs", type=int, help="epochs per iteration")
+    parser.add_argument("--beta0", type=float, help="beta of the first iteration (1: pure expert)")
     parser.add_argument("--beta-decay", type=float)
+    parser.add_argument(
+        "--train-layout-offset", type=int, help="first train-split layout (past a continued run's layouts)"
+    )
+    parser.add_argument(
+        "--continue-from",
+        type=Path,
+        action="append",
+        metavar="RUN_DIR",
+        help="an earlier run whose data joins D (repeatable; the first one's best weights start the student)",
+    )
     parser.add_argument("--max-episode-s", type=float)
     parser.add_argument("--mix-hold-s", type=float, help="how long one expert/student choice holds")
     parser.add_argument("--seed", type=int)
@@ -630,7 +692,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             "latent_noise_std": args.latent_noise,
             "val_episodes_per_layout": args.val_episodes,
             "epochs_per_iteration": args.epochs,
+            "beta0": args.beta0,
             "beta_decay": args.beta_decay,
+            "train_layout_offset": args.train_layout_offset,
+            "continue_from": tuple(str(p) for p in args.continue_from) if args.continue_from else None,
             "max_episode_s": args.max_episode_s,
             "mix_hold_s": args.mix_hold_s,
             "seed": args.seed,
