@@ -10,7 +10,7 @@ import pytest
 
 from onboard.policy import load_models
 from onboard.testing_models import build_go_to_goal_agent, build_test_decoder, build_test_encoder
-from sim_bridge.worlds import make_world
+from sim_bridge.worlds import make_world, seeds_for
 from training.agent.rollout import EpisodeSpec, RolloutConfig, RolloutEngine, ScanWindow, cut_window
 from training.evaluation.collisions import (
     AGENT_COLLISION,
@@ -143,8 +143,12 @@ def test_cli_evaluates_an_agent_without_a_decoder(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     args = ["--policy", "agent", "--encoder", str(tmp_path / "e.onnx"), "--agent", str(tmp_path / "a.onnx")]
     args += ["--out", str(out), "--episodes", "1", "--layouts", "1", "--sets", "test", "--max-time-s", "1.0"]
-    assert main(args) == 0
+    assert main([*args, "--layout-offset", "7"]) == 0
     saved = json.loads((out / "evaluation.json").read_text())
+    # --layout-offset moves the layouts along the split's range: the 8th test layout, not the first.
+    assert saved["layout_seeds"]["test"] == list(seeds_for("test", 1, offset=7))
+    assert saved["layout_seeds"]["test"] != list(seeds_for("test", 1))
+    assert saved["episodes"][0]["layout_seed"] == saved["layout_seeds"]["test"][0]
     assert saved["collisions_classified"] is False
     assert set(saved["outcomes"]["test"]["counts"]) == {"goal", "collision", "timeout"}
     assert "not classified" in (out / "evaluation.md").read_text()

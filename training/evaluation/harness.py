@@ -593,6 +593,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--sets", nargs="+", default=["train", "test"], choices=sorted(SPLIT_INDEX))
     parser.add_argument("--world", default="room")
     parser.add_argument("--max-time-s", type=float, help="cap on each episode")
+    parser.add_argument(
+        "--layout-offset",
+        type=int,
+        default=0,
+        help="first layout of each split's range (e.g. validation layouts that no training run selected on)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--label")
     parser.add_argument(
@@ -629,6 +635,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         layouts_per_set=args.layouts,
         sets=tuple(args.sets),
         world_kind=args.world,
+        layout_offset=args.layout_offset,
         seed=args.seed,
         rollout=RolloutConfig(max_time_s=args.max_time_s, collision_guard=not args.no_collision_guard),
         wire_episodes=args.wire,
