@@ -485,7 +485,8 @@ class DaggerTrainer:
 
         Raises:
             ValueError: a run that is not a DAgger run directory, or whose observation layout or encoder
-                differs from this run's (its latents would mean something else).
+                differs from this run's (its latents would mean something else). A checkpoint records its
+                encoder by path, so the encoder is compared only where that file still exists.
         """
         for k, prior in enumerate(Path(p) for p in self.config.continue_from):
             latest = prior / LATEST
