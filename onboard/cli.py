@@ -21,6 +21,7 @@ import numpy as np
 
 from onboard.control.accel_to_attitude import AttitudeParams
 from onboard.control.collision_guard import CollisionGuardConfig
+from onboard.control.progress_recovery import ProgressRecoveryConfig
 from onboard.core import ConfigurationError, CoreConfig, PilotCore
 from onboard.estimation import EstimatorConfig, StateEstimator
 from onboard.io.autopilot_link import AutopilotLink
@@ -135,6 +136,12 @@ def build_arg_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="fly the agent's raw acceleration, without the guard against the observed obstacles of the TSDF",
     )
+    ctl.add_argument(
+        "--no-progress-recovery",
+        action="store_true",
+        help="never take over from the agent: without this, a vehicle that stops getting closer to its goal "
+        "flies straight at it (through the guard) for a few seconds",
+    )
     p.add_argument("--duration", type=float, default=None, help="give up after this many seconds")
     p.add_argument("--summary-json", type=Path, default=None, help="write the run summary here")
     p.add_argument("--log-level", default="INFO")
@@ -166,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
             max_jerk_m_s3=args.max_jerk,
             control_dt_s=1.0 / rate,
             collision_guard=None if args.no_collision_guard else CollisionGuardConfig(),
+            progress_recovery=None if args.no_progress_recovery else ProgressRecoveryConfig(),
             tsdf_threads=args.tsdf_threads,
         )
         core = PilotCore(policy, geometry, core_cfg)

@@ -19,6 +19,7 @@ from onboard.contract import ModelContract
 from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
 from onboard.control.collision_guard import CollisionGuard, CollisionGuardConfig
 from onboard.control.jerk_limiter import JerkLimiter
+from onboard.control.progress_recovery import ProgressRecovery, ProgressRecoveryConfig
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.perception.tsdf import LocalTsdf, TsdfConfig
 from onboard.policy import Policy
@@ -47,6 +48,8 @@ class CoreConfig:
         brake_accel_max_m_s2: bound of the brake acceleration.
         collision_guard: the guard on the agent's acceleration against the observed obstacles of the TSDF
             (``onboard.control.collision_guard``); None flies the agent's output unguarded.
+        progress_recovery: the stuck recovery that flies towards the goal where the agent has stopped making
+            progress (``onboard.control.progress_recovery``), before the guard; None leaves the agent alone.
         tsdf_threads: numba threads of the TSDF integration (``LocalTsdf``; one by default, see there).
     """
 
@@ -58,6 +61,7 @@ class CoreConfig:
     brake_gain_1_s: float = 1.5
     brake_accel_max_m_s2: float = 3.0
     collision_guard: CollisionGuardConfig | None = field(default_factory=CollisionGuardConfig)
+    progress_recovery: ProgressRecoveryConfig | None = field(default_factory=ProgressRecoveryConfig)
     tsdf_threads: int = 1
 
     def __post_init__(self) -> None:
@@ -130,12 +134,14 @@ class Action:
         command: the attitude setpoint.
         agent_s: time the agent, the guard and the conversion took.
         guarded: the collision guard changed the agent's acceleration this tick.
+        recovering: the stuck recovery, not the agent, decided the acceleration this tick.
     """
 
     accel_enu_m_s2: FloatArray
     command: AttitudeCommand
     agent_s: float
     guarded: bool = False
+    recovering: bool = False
 
 
 class PilotCore:
@@ -183,6 +189,9 @@ class PilotCore:
         self.guard: CollisionGuard | None = None
         if self.config.collision_guard is not None:
             self.guard = CollisionGuard(self.config.collision_guard, contract.voxel_size_m)
+        self.recovery: ProgressRecovery | None = None
+        if self.config.progress_recovery is not None:
+            self.recovery = ProgressRecovery(self.config.progress_recovery, self.config.control_dt_s)
         # Compile (or load from numba's cache) the TSDF kernel now, before arming: compiling on the first scan
         # in flight holds the GIL for seconds, and the control tick with it. A scratch grid keeps this one empty.
         scratch = LocalTsdf(self.tsdf.config, threads=self.config.tsdf_threads)
@@ -296,6 +305,11 @@ class PilotCore:
         t0 = time.perf_counter()
         z = self.latents if latent is None else latent
         accel = self.policy.act(z, goal_enu_m, position_enu_m, velocity_enu_m_s)
+        recovering = False
+        if self.recovery is not None:
+            accel, recovering = self.recovery.step(
+                accel, position_enu_m, velocity_enu_m_s, goal_enu_m, self.policy.agent.a_max_m_s2
+            )
         if self._jerk is not None:
             accel = self._jerk.step(accel)
         guarded = False
@@ -305,7 +319,7 @@ class PilotCore:
                 accel, position_enu_m, velocity_enu_m_s, self.policy.agent.a_max_m_s2, goal_enu_m
             )
         cmd = accel_to_attitude(accel, yaw_enu_rad, self.config.attitude)
-        return Action(np.asarray(accel, dtype=np.float64), cmd, time.perf_counter() - t0, guarded)
+        return Action(np.asarray(accel, dtype=np.float64), cmd, time.perf_counter() - t0, guarded, recovering)
 
     def brake(self, velocity_enu_m_s: npt.ArrayLike, yaw_enu_rad: float) -> AttitudeCommand:
         """Returns the brake-and-hover setpoint: decelerate towards zero velocity, level out, hover thrust.

@@ -221,6 +221,7 @@ class RunSummary:
     link_stats: dict[str, int] = field(default_factory=dict)
     brake_ticks: int = 0
     guarded_ticks: int = 0
+    recovery_ticks: int = 0
     tick_errors: int = 0
     timings_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     events: list[str] = field(default_factory=list)
@@ -881,6 +882,7 @@ class OnboardRuntime:
                 )
                 cmd = action.command
                 self.summary.guarded_ticks += action.guarded
+                self.summary.recovery_ticks += action.recovering
                 if not cmd.valid:
                     fault |= Fault.NON_FINITE
                     cmd = None
@@ -937,6 +939,7 @@ class OnboardRuntime:
             "s2l_p99": self._worker.scan_to_latent_s.recent_percentile_ms(_HEALTH_SCAN_WINDOW, 99.0),
             "ticks": float(self.summary.ticks),
             "guard": float(self.summary.guarded_ticks),
+            "recover": float(self.summary.recovery_ticks),
         }
         if est.valid:
             figures["goal_dist"] = float(np.linalg.norm(self.goals.goal_enu_m - est.position_enu_m))

@@ -26,6 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from onboard import frames
+from onboard.control.progress_recovery import ProgressRecoveryConfig
 from onboard.core import CoreConfig, PilotCore, ScanUpdate
 from onboard.estimation import EstimatedState, StateEstimator
 from onboard.io.autopilot_link import CommandHandle, CommandState, PollResult
@@ -353,9 +354,15 @@ def geometry() -> LidarGeometry:
     return LidarGeometry.from_metadata_json(sim_lidar.metadata_json(sim_lidar.make_sensor_info()))
 
 
+# These rigs hold the vehicle still and compare what the runtime sent with a second call of ``core.act``; the
+# stuck recovery would take over after its window and a second call would advance its state, so it is off here
+# (test_recovery_ticks_are_counted_and_reported flies it).
+NO_RECOVERY = CoreConfig(progress_recovery=None)
+
+
 @pytest.fixture
 def core(models: tuple[Path, Path], geometry: LidarGeometry) -> PilotCore:
-    return PilotCore(load_models(*models), geometry)
+    return PilotCore(load_models(*models), geometry, NO_RECOVERY)
 
 
 class Rig:
@@ -585,6 +592,20 @@ def test_auto_startup_with_a_px4_like_autopilot_reaches_the_mission(core: PilotC
     # Health figures for the ground station, all named within MAVLink's 10 characters (the fake checks).
     names = {n for n, _ in rig.link.named}
     assert {"lidar_age", "state_age", "dl_miss", "fault"} <= names
+
+
+def test_recovery_ticks_are_counted_and_reported(models: tuple[Path, Path], geometry: LidarGeometry) -> None:
+    # The default core, with its stuck recovery; the fake vehicle never moves, so it never gets closer.
+    window_s = ProgressRecoveryConfig().window_s
+    rig = Rig(PilotCore(load_models(*models), geometry), goals=((500.0, 0.0, 1.5),))
+    rig.fly_to_mission()
+    rig.step_until(lambda: rig.rt.summary.recovery_ticks > 0, window_s + 0.1, "recovery")
+    first = rig.rt.summary.recovery_ticks
+    rig.step_for(1.0)
+    assert rig.rt.phase is Phase.MISSION
+    assert rig.rt.summary.recovery_ticks == first + round(1.0 / DT)  # every tick of it, within its duration
+    reported = [v for n, v in rig.link.named if n == "recover"]
+    assert reported and reported[-1] > 0 and reported == sorted(reported)
 
 
 def test_arm_refused_stops_with_the_reason(core: PilotCore) -> None:
@@ -1168,7 +1189,7 @@ _tick_input = st.fixed_dictionaries(
 def mission_rig(models: tuple[Path, Path], geometry: LidarGeometry) -> Rig:
     # A goal out of reach and no escalation: every tick stays in the mission, and flies or brakes.
     rig = Rig(
-        PilotCore(load_models(*models), geometry),
+        PilotCore(load_models(*models), geometry, NO_RECOVERY),
         RuntimeConfig(brake_before_hold_s=1e3),
         goals=((500.0, 0.0, 1.5),),
     )

@@ -144,3 +144,19 @@ def test_continuing_refuses_a_run_of_another_observation_layout(encoder: Path, t
         DaggerTrainer(
             dataclasses.replace(TINY, continue_from=(str(tmp_path),)), encoder, tmp_path / "x"
         ).run()
+
+
+def test_the_students_rollouts_fly_without_the_stuck_recovery_unless_asked(
+    encoder: Path, tmp_path: Path
+) -> None:
+    # DAgger labels the states the student gets itself into; the recovery would fly it out of them unlabelled.
+    agent = tmp_path / "a.onnx"
+    build_go_to_goal_agent(agent)
+    policy = load_models(encoder, agent)
+    spec = EpisodeSpec(make_world("empty", 0), np.array([0.0, 0.0, 1.5]), np.array([0.0, 5.0, 1.5]), 0, 0)
+    for enabled in (False, True):
+        trainer = DaggerTrainer(
+            dataclasses.replace(TINY, progress_recovery=enabled), encoder, tmp_path / str(enabled)
+        )
+        core = trainer.engine.start(policy, spec).core
+        assert (core.recovery is not None) is enabled

@@ -152,3 +152,28 @@ def test_cli_evaluates_an_agent_without_a_decoder(tmp_path: Path) -> None:
     assert saved["collisions_classified"] is False
     assert set(saved["outcomes"]["test"]["counts"]) == {"goal", "collision", "timeout"}
     assert "not classified" in (out / "evaluation.md").read_text()
+
+
+def test_the_report_counts_what_the_stuck_recovery_flew(tmp_path: Path) -> None:
+    # An agent that only ever brakes (no pull to the goal): stuck wherever it spawns.
+    build_test_encoder(tmp_path / "e.onnx")
+    build_go_to_goal_agent(tmp_path / "a.onnx", kp_1_s2=0.0, kd_1_s=2.0)
+    args = ["--policy", "agent", "--encoder", str(tmp_path / "e.onnx"), "--agent", str(tmp_path / "a.onnx")]
+    args += ["--episodes", "1", "--layouts", "1", "--sets", "test", "--max-time-s", "5.0"]
+    reports = {}
+    for name, extra in (("on", []), ("off", ["--no-progress-recovery"])):
+        assert main([*args, "--out", str(tmp_path / name), *extra]) == 0
+        reports[name] = json.loads((tmp_path / name / "evaluation.json").read_text())
+    on, off = reports["on"], reports["off"]
+    assert on["config"]["rollout"]["progress_recovery"] is True
+    assert off["config"]["rollout"]["progress_recovery"] is False
+    episode = on["episodes"][0]
+    # The recovery took over after its 3 s window, and flew until the episode ended (goal, collision or cap).
+    assert 0 < episode["recovery_ticks"] < episode["ticks"]
+    table = on["recovery"]["test"]
+    assert table["recovery_ticks"] == episode["recovery_ticks"] and table["episodes_with_recovery"] == 1
+    assert table["tick_share"] == pytest.approx(episode["recovery_ticks"] / episode["ticks"])
+    assert "stuck recovery, not the agent, flew" in (tmp_path / "on" / "evaluation.md").read_text()
+    assert off["episodes"][0]["recovery_ticks"] == 0 and off["episodes"][0]["outcome"] == "timeout"
+    assert off["recovery"]["test"]["episodes_with_recovery"] == 0
+    assert "no stuck recovery" in (tmp_path / "off" / "evaluation.md").read_text()

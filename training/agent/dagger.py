@@ -88,6 +88,9 @@ class DaggerConfig:
         train_layout_offset: first train-split seed offset used for layouts.
         collision_guard: the student flies through the core's collision guard (as on the vehicle), in the
             training rollouts and the validation episodes; the expert's labels are the same either way.
+        progress_recovery: the core's stuck recovery flies where the student stops making progress, in the
+            rollouts and the validation episodes. Off by default: DAgger is there to label the states the
+            student gets itself into, and validation should score the student, not the fallback.
         continue_from: earlier DAgger run directories (same encoder, same observation layout) this run
             continues: all their data shards join D before iteration 0, and the student starts from the
             weights of the *first* one's best iteration (by its own validation). Pair it with a
@@ -116,6 +119,7 @@ class DaggerConfig:
     seed: int = 0
     train_layout_offset: int = 0
     collision_guard: bool = True
+    progress_recovery: bool = False
     continue_from: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
@@ -367,6 +371,7 @@ class DaggerTrainer:
             control_rate_hz=config.control_rate_hz,
             mix_hold_s=config.mix_hold_s,
             collision_guard=config.collision_guard,
+            progress_recovery=config.progress_recovery,
         )
         self.encoder_contract: ModelContract = read_contract(self.encoder_path)
         self.agent_config = AgentConfig(
@@ -680,6 +685,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="the student flies its raw output (the v1/v2 agents were trained so, before the guard existed)",
     )
+    parser.add_argument(
+        "--progress-recovery",
+        action="store_true",
+        help="the core's stuck recovery flies where the student stops making progress (off: DAgger labels them)",
+    )
     parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
     args = parser.parse_args(argv)
     overrides: dict[str, Any] = {
@@ -701,6 +711,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "mix_hold_s": args.mix_hold_s,
             "seed": args.seed,
             "collision_guard": False if args.no_collision_guard else None,
+            "progress_recovery": True if args.progress_recovery else None,
         }.items()
         if v is not None
     }

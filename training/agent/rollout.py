@@ -33,6 +33,7 @@ import numpy.typing as npt
 from onboard import frames
 from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
 from onboard.control.collision_guard import CollisionGuardConfig
+from onboard.control.progress_recovery import ProgressRecoveryConfig
 from onboard.core import Action, CoreConfig, PilotCore
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import InferenceError, Policy
@@ -71,6 +72,8 @@ class RolloutConfig:
         neighbourhood_xyz: neighbourhood size in voxels (x, y, z).
         collision_guard: the core's collision guard on the agent (the onboard runtime's default settings);
             False flies the agent's raw output, as the thesis did.
+        progress_recovery: the core's stuck recovery (``onboard.control.progress_recovery``, the onboard
+            runtime's default settings) flies towards the goal where the student stops making progress.
     """
 
     control_rate_hz: float = 50.0
@@ -83,6 +86,7 @@ class RolloutConfig:
     window_steps: int = WINDOW_STEPS
     neighbourhood_xyz: tuple[int, int, int] = NEIGHBOURHOOD_XYZ
     collision_guard: bool = True
+    progress_recovery: bool = True
 
     def __post_init__(self) -> None:
         """Validates the rates and limits."""
@@ -148,6 +152,7 @@ class EpisodeRecord:
         ticks: control ticks flown.
         invalid_labels: ticks where the expert had no route (labels dropped).
         inference_errors: ticks where the onboard core refused an inference (braked).
+        recovery_ticks: ticks the core's stuck recovery, not the student, decided the acceleration.
         collision_geoms: names of the geoms hit.
         tsdf_s: per-scan TSDF update times (recentre + integrate + binarise).
         encode_s: per-scan encoder times.
@@ -179,6 +184,7 @@ class EpisodeRecord:
     planning_s: list[float]
     windows: list[ScanWindow]
     wall_s: float
+    recovery_ticks: int = 0
 
 
 def vehicle_voxel_zyx(core: PilotCore, position_enu_m: npt.ArrayLike) -> tuple[int, int, int]:
@@ -257,6 +263,7 @@ class RolloutEngine:
             sensor_offset_flu_m=tuple(float(v) for v in self._sensor_offset_flu_m),  # type: ignore[arg-type]
             control_dt_s=1.0 / self.config.control_rate_hz,
             collision_guard=CollisionGuardConfig() if self.config.collision_guard else None,
+            progress_recovery=ProgressRecoveryConfig() if self.config.progress_recovery else None,
         )
         return PilotCore(policy, self._geometry, cfg)
 
@@ -491,6 +498,7 @@ class Flight:
             planning_s=rec.planning_s,
             windows=list(rec.windows),
             wall_s=time.perf_counter() - self._wall0,
+            recovery_ticks=self.core.recovery.recovery_ticks if self.core.recovery is not None else 0,
         )
 
 

@@ -138,6 +138,22 @@ class EpisodeResult:
     collision_geoms: list[str]
     path_length_m: float
     positions_enu_m: list[list[float]]
+    ticks: int = 0
+    recovery_ticks: int = 0
+
+
+def recovery_table(results: Sequence[EpisodeResult]) -> dict[str, Any]:
+    """How much the stuck recovery flew: its share of the ticks, and the episodes it took over in."""
+    ticks = sum(r.ticks for r in results)
+    recovery_ticks = sum(r.recovery_ticks for r in results)
+    used = [r for r in results if r.recovery_ticks > 0]
+    return {
+        "ticks": ticks,
+        "recovery_ticks": recovery_ticks,
+        "tick_share": recovery_ticks / ticks if ticks else math.nan,
+        "episodes_with_recovery": len(used),
+        "goals_with_recovery": sum(r.outcome == "goal" for r in used),
+    }
 
 
 def timing_stats(times_s: Sequence[float]) -> dict[str, float]:
@@ -286,6 +302,8 @@ def evaluate(
                     else 0.0,
                     # Every 5th tick (10 Hz) is plenty for a plot and keeps the JSON small.
                     positions_enu_m=[[round(float(c), 3) for c in p] for p in pos[::5]],
+                    ticks=record.ticks,
+                    recovery_ticks=record.recovery_ticks,
                 )
             )
             if e < cfg.wire_episodes:
@@ -324,6 +342,7 @@ def evaluate(
             s: list(seeds_for(s, cfg.layouts_per_set, offset=cfg.layout_offset)) for s in cfg.sets
         },
         "outcomes": {s: outcome_table([r for r in results if r.set == s], classified) for s in cfg.sets},
+        "recovery": {s: recovery_table([r for r in results if r.set == s]) for s in cfg.sets},
         "timing": {
             "tsdf": timing_stats(timings["tsdf"]),
             "encoder": timing_stats(timings["encoder"]),
@@ -378,6 +397,7 @@ def _fly_wire_twins(
         max_time_s=r.max_time_s,
         control_rate_hz=r.control_rate_hz,
         collision_guard=r.collision_guard,
+        progress_recovery=r.progress_recovery,
     )
     rows = []
     counters: dict[str, int] = {}
@@ -437,6 +457,13 @@ def markdown_report(report: dict[str, Any]) -> str:
         flier = "the agent through the onboard collision guard (onboard/control/collision_guard.py)"
     else:
         flier = "the agent alone (no collision guard)"
+    if report["policy_kind"] != "expert" and cfg["rollout"].get("progress_recovery", False):
+        flier += (
+            ", with the stuck recovery (onboard/control/progress_recovery.py) flying towards the goal where "
+            "the agent stops making progress"
+        )
+    elif report["policy_kind"] != "expert":
+        flier += ", no stuck recovery"
 
     lines += [
         f"Flown by {flier}; {cfg['episodes_per_set']} episodes per layout set over {cfg['layouts_per_set']} "
@@ -480,6 +507,14 @@ def markdown_report(report: dict[str, Any]) -> str:
         lines.append("| " + " | ".join(str(table["counts"][o]) for o in names) + " |")
         lines.append("| " + " | ".join(_pct(table["percent"][o]) for o in names) + " |")
         lines.append("")
+        rec = report.get("recovery", {}).get(s)
+        if rec and rec["ticks"] and report["policy_kind"] != "expert":
+            lines += [
+                f"The stuck recovery, not the agent, flew {rec['recovery_ticks']} of {rec['ticks']} control "
+                f"ticks ({100 * rec['tick_share']:.1f} %); it took over in {rec['episodes_with_recovery']} "
+                f"episodes, {rec['goals_with_recovery']} of which reached the goal.",
+                "",
+            ]
     t = report["timing"]
     lines += [
         "## Timing",
@@ -607,6 +642,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="fly the agent's raw output, without the onboard collision guard (the thesis's setting)",
     )
     parser.add_argument(
+        "--no-progress-recovery",
+        action="store_true",
+        help="fly without the onboard stuck recovery (the agent alone decides every tick)",
+    )
+    parser.add_argument(
         "--wire",
         type=int,
         default=0,
@@ -637,7 +677,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         world_kind=args.world,
         layout_offset=args.layout_offset,
         seed=args.seed,
-        rollout=RolloutConfig(max_time_s=args.max_time_s, collision_guard=not args.no_collision_guard),
+        rollout=RolloutConfig(
+            max_time_s=args.max_time_s,
+            collision_guard=not args.no_collision_guard,
+            progress_recovery=not args.no_progress_recovery,
+        ),
         wire_episodes=args.wire,
         wire=WireConfig(nice=args.wire_nice),
     )

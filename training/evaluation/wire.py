@@ -80,6 +80,7 @@ class WireConfig:
             before the episode is called stalled: a SITL far below real time is a wire error, not a timeout.
         control_rate_hz: onboard tick rate (None: the agent contract's).
         collision_guard: the onboard runtime's collision guard on (its default) or off.
+        progress_recovery: the onboard runtime's stuck recovery on (its default) or off.
         threads: onnxruntime intra-op threads per model in the onboard runtime.
         host: loopback address of every link.
         ports: (onboard, onboard_bind, gcs, gcs_bind, lidar) UDP ports; None picks free ones per episode.
@@ -105,6 +106,7 @@ class WireConfig:
     stall_factor: float = 3.0
     control_rate_hz: float | None = None
     collision_guard: bool = True
+    progress_recovery: bool = True
     threads: int = 1
     host: str = "127.0.0.1"
     ports: tuple[int, int, int, int, int] | None = None
@@ -540,6 +542,8 @@ def _fly_once(
             onboard_cmd += ["--rate", str(cfg.control_rate_hz)]
         if not cfg.collision_guard:
             onboard_cmd.append("--no-collision-guard")
+        if not cfg.progress_recovery:
+            onboard_cmd.append("--no-progress-recovery")
         procs["onboard"] = spawn(_niced(onboard_cmd, cfg.nice), out / "onboard.log")
         say(f"wire: {world_kind} {layout_seed}: SITL and onboard runtime started, waiting for Offboard")
         while recorder.mission_start_s is None:
