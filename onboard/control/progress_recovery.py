@@ -1,11 +1,13 @@
 """Stuck recovery: when the vehicle stops getting closer to its goal, fly straight at the goal for a while.
 
-Over 400 guarded test episodes the shipped agent times out in 13 % of them, and in about half of those it hovers
-in one spot, 2-5 m from the goal, for the rest of the episode: the agent's observation stops changing (same
+On 120 validation episodes the shipped agent, guarded, times out in 18, and in 10 of those it hovers in one
+spot, 2-5 m from the goal, for the rest of the episode (the test runs show the same share): the agent's observation stops changing (same
 latent, same relative goal, zero velocity), so its output stops changing either, a small dithering push that the
 collision guard keeps from reaching the obstacle. Nothing in the learned loop leaves such a fixed point.
 
-This monitor watches the distance to the goal. Where it has not shrunk by ``min_progress_m`` within
+This monitor watches the distance to the goal (a straight-line measure: a route that must lead away from the
+goal for longer than ``window_s`` is interrupted by it, so a mission through a winding corridor should give
+waypoints along it, as a mission does). Where it has not shrunk by ``min_progress_m`` within
 ``window_s``, it replaces the agent's acceleration by a velocity controller towards the goal (``speed_m_s``)
 until the vehicle is ``exit_progress_m`` closer than where recovery began, or ``duration_s`` has passed. It runs
 before the collision guard, so the guard still bounds every command against the observed obstacles, and the
@@ -37,13 +39,18 @@ class ProgressRecoveryConfig:
             ``a_max`` per axis, as the agent's own is).
         duration_s: the longest one recovery lasts.
         exit_progress_m: recovery ends early once the vehicle is this much closer to the goal than at its start.
+
+    The defaults were picked on 120 episodes of 40 validation layouts that no training run selected on
+    (``latentpilot-evaluate ... --episodes 120 --layouts 40 --layout-offset 20 --sets val``), shipped agent
+    and guard: goals 102 without the recovery; window 3 s / duration 3 s: 114; 3 s / 5 s: 115;
+    2 s / 5 s: 117; 3 s / 5 s at 1.5 m/s: 114 (0 collisions in all five).
     """
 
-    window_s: float = 3.0
+    window_s: float = 2.0
     min_progress_m: float = 0.5
     speed_m_s: float = 1.0
     gain_1_s: float = 2.0
-    duration_s: float = 3.0
+    duration_s: float = 5.0
     exit_progress_m: float = 1.0
 
     def __post_init__(self) -> None:

@@ -37,12 +37,13 @@ def test_a_bad_tick_period_is_refused() -> None:
 
 
 def test_a_vehicle_that_keeps_closing_in_is_never_taken_over() -> None:
-    # 0.25 m/s towards a goal 20 m away: 0.5 m of progress every 2 s, inside the 3 s window.
-    rec = ProgressRecovery(ProgressRecoveryConfig(), DT_S)
+    # 0.4 m/s towards a goal 20 m away: 0.5 m of progress every 1.25 s, inside the 2 s window.
+    cfg = ProgressRecoveryConfig(window_s=2.0, min_progress_m=0.5)
+    rec = ProgressRecovery(cfg, DT_S)
     goal = np.array([20.0, 0.0, 1.5])
-    p, v = np.array([0.0, 0.0, 1.5]), np.array([0.25, 0.0, 0.0])
+    p, v = np.array([0.0, 0.0, 1.5]), np.array([0.4, 0.0, 0.0])
     agent = np.array([0.0, 0.3, 0.0])
-    for _ in range(1500):  # 30 s
+    for _ in range(2000):  # 40 s, 16 m
         out, recovering = rec.step(agent, p, v, goal, A_MAX)
         assert not recovering and out is agent
         p = p + v * DT_S
