@@ -151,10 +151,12 @@ def run_pipeline(
 
     from training.cvae.export import code_revision, export_decoder, export_encoder, make_contract
     from training.cvae.model import CvaeConfig, count_parameters
-    from training.cvae.train import LAST_CHECKPOINT, TRAIN_PRESETS, train
+    from training.cvae.train import LAST_CHECKPOINT, TRAIN_PRESETS, resolve_device, train
 
     say = log or (lambda _msg: None)
     p = PIPELINE_PRESETS[preset] if isinstance(preset, str) else preset
+    # Refused before the data stage, which takes minutes to hours: not after it.
+    resolve_device(dict(train_overrides or {}).get("device", TRAIN_PRESETS[p.train_preset].device))
     data_preset = data or p.data
     n_plots = p.plots if plots is None else plots
     out = Path(out_dir)
@@ -394,6 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--patience", type=int)
     p.add_argument("--max-steps", type=int, help="cap on training steps per epoch (smoke runs)")
     p.add_argument("--threads", type=int, help="torch threads (default: the preset's, 2)")
+    p.add_argument("--device", help="where the CVAE trains: cpu (default), cuda, cuda:N or auto")
     p.add_argument("--seed", type=int, help="training seed")
     p.add_argument("--plots", type=int, help="reconstruction PNGs (default: the preset's)")
     return p
@@ -417,11 +420,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("patience", args.patience),
         ("max_steps_per_epoch", args.max_steps),
         ("threads", args.threads),
+        ("device", args.device),
         ("seed", args.seed),
     ):
         if value is not None:
             overrides[name] = value
     argv_list = list(sys.argv[1:] if argv is None else argv)
+    if args.device is not None:
+        from training.cvae.train import resolve_device
+
+        try:
+            resolve_device(args.device)
+        except ValueError as exc:
+            raise SystemExit(f"latentpilot-train-pipeline: {exc}") from exc
     result = run_pipeline(
         args.out,
         args.preset,

@@ -23,6 +23,7 @@ from training.cvae.train import (
     load_checkpoint,
     load_model,
     main,
+    resolve_device,
     synthetic_grids,
     train,
 )
@@ -186,6 +187,54 @@ def test_resume_refuses_a_different_configuration(
     train(_tiny_config(epochs=1), *data, tmp_path, log=None)
     with pytest.raises(ValueError, match="learning_rate"):
         train(_tiny_config(epochs=2, learning_rate=0.01), *data, tmp_path, log=None)
+
+
+def test_devices_are_resolved_or_refused_with_the_reason() -> None:
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match="unknown training device"):
+        resolve_device("gpu")
+    with pytest.raises(ValueError, match="unsupported training device"):
+        resolve_device("meta")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="sees no CUDA device"):
+            resolve_device("cuda")
+
+
+def test_training_on_an_unusable_device_is_refused_before_any_step(
+    data: tuple[ArrayDataset, ArrayDataset], tmp_path: Path
+) -> None:
+    with pytest.raises(ValueError, match="training device"):
+        train(_tiny_config(device="cuda:99"), *data, tmp_path, log=None)
+    assert not (tmp_path / LAST_CHECKPOINT).exists()
+    with pytest.raises(SystemExit, match="training device"):
+        main(
+            [
+                "--preset",
+                "small",
+                "--synthetic-train",
+                "8",
+                "--synthetic-val",
+                "4",
+                "--device",
+                "cuda:99",
+                "--out",
+                str(tmp_path / "cli"),
+            ]
+        )
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_training_matches_cpu_training_and_resumes_on_the_cpu(
+    data: tuple[ArrayDataset, ArrayDataset], tmp_path: Path
+) -> None:
+    # Same seed, same data order; the noise streams differ by device, so compare loosely.
+    cpu = train(_tiny_config(epochs=2), *data, log=None)
+    gpu = train(_tiny_config(epochs=1, device="cuda"), *data, tmp_path, log=None)
+    assert next(gpu.model.parameters()).device.type == "cpu"  # handed back on the CPU, ready to export
+    resumed = train(_tiny_config(epochs=2, device="cpu"), *data, tmp_path, log=None)
+    assert [r.epoch for r in resumed.history] == [1, 2]
+    assert resumed.history[-1].val["loss"] == pytest.approx(cpu.history[-1].val["loss"], rel=0.05)
 
 
 def test_early_stopping_returns_the_best_epoch(

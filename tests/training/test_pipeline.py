@@ -77,3 +77,9 @@ def test_pipeline_presets_match_the_thesis_scale() -> None:
     assert full.samples("train") == 100_000 and full.samples("val") == 20_000
     small = PIPELINE_PRESETS["small"].data
     assert small.shards["train"] == 2 and small.generation.samples_per_shard == 64
+
+
+def test_an_unusable_training_device_is_refused_before_the_data_stage(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="training device"):
+        run_pipeline(tmp_path / "run", "small", train_overrides={"device": "cuda:99"}, log=None)
+    assert not (tmp_path / "run" / "data").exists()

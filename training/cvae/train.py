@@ -217,6 +217,8 @@ class TrainConfig:
         max_steps_per_epoch: cap on training steps per epoch (None: full epochs); for smoke runs.
         channels_last: run in torch's channels-last-3d memory layout (same maths; on CPU oneDNN is ~2x
             faster with it for this model, mostly in the full-resolution transposed convolutions).
+        device: where the model trains: "cpu", "cuda" (or "cuda:N"), or "auto" (CUDA when torch sees a
+            device). Not a fixed field of a resumed run: a run may start on a GPU and go on on a CPU.
     """
 
     model: CvaeConfig = field(default_factory=CvaeConfig)
@@ -234,6 +236,7 @@ class TrainConfig:
     object_recall: bool = True
     max_steps_per_epoch: int | None = None
     channels_last: bool = True
+    device: str = "cpu"
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (stored in checkpoints and the contract)."""
@@ -360,19 +363,54 @@ def load_model(path: str | os.PathLike[str], best: bool = True) -> Cvae:
 # ----------------------------------------------------------------------------------------------------
 
 
+def resolve_device(name: str) -> torch.device:
+    """The torch device a ``TrainConfig.device`` names.
+
+    Raises:
+        ValueError: an unknown name, or CUDA asked for where torch sees no CUDA device.
+    """
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as exc:
+        raise ValueError(f"unknown training device {name!r} (cpu, cuda, cuda:N or auto)") from exc
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"unsupported training device {name!r} (cpu, cuda, cuda:N or auto)")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            build = f"CUDA {torch.version.cuda}" if torch.version.cuda else "a CPU-only build"
+            raise ValueError(
+                f"training device {name!r}: torch {torch.__version__} ({build}) sees no CUDA device"
+            )
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ValueError(f"training device {name!r}: only {torch.cuda.device_count()} CUDA device(s)")
+    return device
+
+
 def _batch_tensor(
-    data: OccupancyDataset, index: npt.NDArray[np.intp], channels_last: bool = False
+    data: OccupancyDataset,
+    index: npt.NDArray[np.intp],
+    channels_last: bool = False,
+    device: torch.device | None = None,
 ) -> torch.Tensor:
     grids = np.ascontiguousarray(data[np.sort(index)])
-    x = torch.from_numpy(grids).unsqueeze(1).to(torch.float32)
+    x = torch.from_numpy(grids).unsqueeze(1)
+    # uint8 over the bus, float on the device: a quarter of the bytes to copy.
+    x = (x if device is None else x.to(device, non_blocking=True)).to(torch.float32)
     return x.contiguous(memory_format=torch.channels_last_3d) if channels_last else x
 
 
-def _epoch_generators(seed: int, epoch: int) -> tuple[np.random.Generator, torch.Generator]:
+def _epoch_generators(
+    seed: int, epoch: int, device: torch.device | None = None
+) -> tuple[np.random.Generator, torch.Generator]:
     # (seed, epoch) -> independent streams: an epoch's randomness does not depend on the path to it.
     ss = np.random.SeedSequence([seed, epoch])
     shuffle_ss, noise_ss = ss.spawn(2)
-    noise = torch.Generator().manual_seed(int(noise_ss.generate_state(1, dtype=np.uint64)[0] >> 1))
+    # The reparameterisation noise is drawn where the model runs (a CUDA generator for a CUDA model).
+    noise = torch.Generator(device=device or "cpu").manual_seed(
+        int(noise_ss.generate_state(1, dtype=np.uint64)[0] >> 1)
+    )
     return np.random.default_rng(shuffle_ss), noise
 
 
@@ -388,6 +426,7 @@ def evaluate(
     object_recall: bool = True,
     threshold: float = 0.5,
     channels_last: bool = False,
+    device: torch.device | None = None,
 ) -> CvaeMetrics:
     """Validation metrics of a model on a dataset, with z = posterior mean.
 
@@ -402,6 +441,7 @@ def evaluate(
         object_recall: compute the object recall.
         threshold: occupancy threshold of the reconstruction.
         channels_last: feed channels-last-3d batches (speed only).
+        device: where the model is (None: the CPU).
 
     Returns:
         The metrics.
@@ -413,14 +453,14 @@ def evaluate(
     n = len(data)
     for start in range(0, n, batch_size):
         index = np.arange(start, min(start + batch_size, n), dtype=np.intp)
-        x = _batch_tensor(data, index, channels_last)
+        x = _batch_tensor(data, index, channels_last, device)
         out = model(x, sample=False)
         loss = cvae_loss(out.logits, x, out.mean, out.log_var, beta, occupied_weight, free_weight)
         prob = torch.sigmoid(out.logits)
         observed = data.observed_mask(index) if has_mask else None  # type: ignore[attr-defined]
         acc.add(
-            x[:, 0].contiguous().numpy(),
-            prob[:, 0].contiguous().numpy(),
+            x[:, 0].contiguous().cpu().numpy(),
+            prob[:, 0].contiguous().cpu().numpy(),
             observed,
             float(loss.total),
             float(loss.reconstruction),
@@ -450,17 +490,20 @@ def train(
         log: called with one line per epoch (None: silent).
 
     Returns:
-        The best model and the history.
+        The best model (on the CPU, whatever it trained on) and the history.
 
     Raises:
-        ValueError: empty data, or a checkpoint whose configuration differs in a fixed field.
+        ValueError: empty data, an unusable device, or a checkpoint whose configuration differs in a fixed
+            field.
     """
     if len(train_data) == 0 or len(val_data) == 0:
         raise ValueError("training and validation data must not be empty")
+    device = resolve_device(config.device)
     if config.threads is not None:
         torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
-    model = Cvae(config.model)
+    # Initialised on the CPU (the same weights for a seed on any device), then moved.
+    model = Cvae(config.model).to(device)
     if config.channels_last:
         # Module.to accepts memory_format at runtime; torch's type stubs do not list it.
         model = model.to(memory_format=torch.channels_last_3d)  # type: ignore[call-overload]
@@ -509,7 +552,7 @@ def train(
     for epoch in range(start_epoch + 1, config.epochs + 1):
         if stopped_early:
             break
-        shuffle, noise = _epoch_generators(config.seed, epoch)
+        shuffle, noise = _epoch_generators(config.seed, epoch, device)
         order = shuffle.permutation(n)
         steps = math.ceil(n / config.batch_size)
         if config.max_steps_per_epoch is not None:
@@ -520,7 +563,7 @@ def train(
         t0 = time.perf_counter()
         for step in range(steps):
             index = order[step * config.batch_size : (step + 1) * config.batch_size]
-            x = _batch_tensor(train_data, index, config.channels_last)
+            x = _batch_tensor(train_data, index, config.channels_last, device)
             out = model(x, sample=True, generator=noise)
             loss = cvae_loss(
                 out.logits, x, out.mean, out.log_var, config.beta, config.occupied_weight, config.free_weight
@@ -542,6 +585,7 @@ def train(
             free_weight=config.free_weight,
             object_recall=config.object_recall,
             channels_last=config.channels_last,
+            device=device,
         )
         val_seconds = time.perf_counter() - t1
         record = EpochRecord(
@@ -591,7 +635,7 @@ def train(
             )
 
     model.load_state_dict(best_state)
-    model.eval()
+    model = model.to("cpu").eval()
     return TrainResult(model, history, best_epoch, best_metrics, stopped_early, config)
 
 
@@ -630,6 +674,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--max-steps", type=int, help="cap on steps per epoch (timing runs)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (0: torch default)")
+    p.add_argument(
+        "--device", default="cpu", help="cpu, cuda, cuda:N or auto (CUDA where torch sees one); default cpu"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--beta", type=float)
     p.add_argument("--patience", type=int)
@@ -656,6 +703,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "seed": args.seed,
         "threads": None if args.threads == 0 else args.threads,
         "object_recall": not args.no_object_recall,
+        "device": args.device,
     }
     for name, value in (
         ("epochs", args.epochs),
@@ -698,9 +746,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    try:
+        device = resolve_device(config.device)
+    except ValueError as exc:
+        raise SystemExit(f"latentpilot-train-cvae: {exc}") from exc
     print(
         f"training {config.model.name} on {len(train_data)} grids, validating on {len(val_data)}, "
-        f"threads {torch.get_num_threads() if config.threads is None else config.threads}",
+        f"on {device}, threads {torch.get_num_threads() if config.threads is None else config.threads}",
         flush=True,
     )
     result = train(config, train_data, val_data, out, resume=not args.no_resume)
