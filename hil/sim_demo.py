@@ -371,7 +371,7 @@ def fly_onboard_mission(
         f"{summary.get('scans_integrated', 0)} scans integrated, {summary.get('ticks', 0)} ticks, "
         f"{summary.get('deadline_misses', '?')} missed deadlines, tick p50/p99 {tick.get('p50', float('nan')):.2f}/"
         f"{tick.get('p99', float('nan')):.2f} ms; collision guard active on {summary.get('guarded_ticks', 0)} "
-        f"ticks; collisions: {collisions}\n"
+        f"ticks, stuck recovery on {summary.get('recovery_ticks', 0)}; collisions: {collisions}\n"
         f"report: {out / 'report' / 'report.md'} ({len(report.figures)} figures), tlog: {tlog}"
     )
     ok = code == 0 and collisions == 0 and summary.get("ok", False)
