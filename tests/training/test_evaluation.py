@@ -177,3 +177,23 @@ def test_the_report_counts_what_the_stuck_recovery_flew(tmp_path: Path) -> None:
     assert off["episodes"][0]["recovery_ticks"] == 0 and off["episodes"][0]["outcome"] == "timeout"
     assert off["recovery"]["test"]["episodes_with_recovery"] == 0
     assert "no stuck recovery" in (tmp_path / "off" / "evaluation.md").read_text()
+
+
+def test_the_go_to_goal_baseline_flies_like_an_agent_without_a_trained_model(tmp_path: Path) -> None:
+    build_test_encoder(tmp_path / "e.onnx")
+    out = tmp_path / "gtg"
+    args = ["--policy", "go-to-goal", "--encoder", str(tmp_path / "e.onnx"), "--out", str(out)]
+    args += ["--episodes", "1", "--layouts", "1", "--sets", "test", "--max-time-s", "4.0"]
+    assert main(args) == 0
+    saved = json.loads((out / "evaluation.json").read_text())
+    assert saved["policy_kind"] == "go-to-goal" and saved["label"] == "go-to-goal"
+    assert saved["models"]["agent"] == str(out / "go_to_goal_agent.onnx")
+    load_models(
+        tmp_path / "e.onnx", out / "go_to_goal_agent.onnx"
+    )  # a valid agent with the encoder's contract
+    episode = saved["episodes"][0]
+    # Blind to the obstacles, pulled to the goal: in 4 s it closes most of the 6-7 m (or reaches the goal).
+    assert episode["outcome"] == "goal" or episode["final_goal_distance_m"] < episode["distance_m"] - 2.0
+    assert "non-learned go-to-goal baseline" in (out / "evaluation.md").read_text()
+    with pytest.raises(SystemExit):
+        main(["--policy", "expert", "--out", str(tmp_path / "x"), "--wire", "1"])

@@ -209,8 +209,15 @@ def _classify(
     return classify_collision(similarity, threshold), similarity
 
 
+# The non-learned baseline (``--policy go-to-goal``): a = a_max tanh((kp (goal - p) - kd v) / a_max), blind to
+# the latent. Through the guard and the recovery it measures what the safety layers do without the agent.
+GO_TO_GOAL_KP_1_S2 = 1.0
+GO_TO_GOAL_KD_1_S = 2.0
+POLICY_KINDS: tuple[str, ...] = ("expert", "agent", "go-to-goal")
+
+
 def evaluate(
-    policy_kind: Literal["expert", "agent"],
+    policy_kind: Literal["expert", "agent", "go-to-goal"],
     encoder_path: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
     agent_path: str | os.PathLike[str] | None = None,
@@ -222,7 +229,9 @@ def evaluate(
     """Flies the episodes, classifies them, and writes the JSON, the Markdown report and the plots.
 
     Args:
-        policy_kind: "expert" (the privileged planner flies) or "agent" (the agent flies alone).
+        policy_kind: "expert" (the privileged planner flies), "agent" (the agent flies alone) or
+            "go-to-goal" (the non-learned baseline, a PD controller on the goal that ignores the latent, flies
+            like an agent: through the guard and the recovery where they are on).
         encoder_path: encoder.onnx (the TSDF and encoder run in every episode).
         out_dir: output directory.
         agent_path: agent.onnx (required for "agent").
@@ -241,15 +250,27 @@ def evaluate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     say = log or (lambda msg: None)
-    if policy_kind not in ("expert", "agent"):
-        raise ValueError(f"policy_kind must be 'expert' or 'agent', got {policy_kind!r}")
+    if policy_kind not in POLICY_KINDS:
+        raise ValueError(f"policy_kind must be one of {', '.join(POLICY_KINDS)}, got {policy_kind!r}")
     if policy_kind == "agent" and agent_path is None:
         raise ValueError("an agent evaluation needs agent_path")
-    if cfg.wire_episodes and policy_kind != "agent":
+    if cfg.wire_episodes and policy_kind == "expert":
         # The expert is privileged (it plans on the true geometry): there is no process to fly it over the wire.
         raise ValueError("wire episodes fly the onboard runtime: they need the agent policy")
     encoder = Path(encoder_path)
     t_start = time.perf_counter()
+    if policy_kind == "go-to-goal":
+        from onboard.testing_models import build_go_to_goal_agent
+
+        # Kept in the run directory: the wire episodes hand the file to the onboard runtime.
+        agent_path = out / "go_to_goal_agent.onnx"
+        build_go_to_goal_agent(
+            agent_path,
+            kp_1_s2=GO_TO_GOAL_KP_1_S2,
+            kd_1_s=GO_TO_GOAL_KD_1_S,
+            latent_size=read_contract(encoder).latent_size,
+            control_rate_hz=cfg.rollout.control_rate_hz,
+        )
     with tempfile.TemporaryDirectory() as tmp:
         agent = Path(agent_path) if agent_path is not None else _placeholder_agent(encoder, Path(tmp))
         policy = load_models(encoder, agent, decoder_path)
@@ -317,7 +338,8 @@ def evaluate(
     wire_wall_s = time.perf_counter() - t_start - wall_s
     agent_contract = policy.agent_contract
     report: dict[str, Any] = {
-        "label": label or (policy_kind if agent_path is None else Path(agent).name),
+        "label": label
+        or (policy_kind if agent_path is None or policy_kind == "go-to-goal" else Path(agent).name),
         "policy_kind": policy_kind,
         "models": {
             "encoder": str(encoder),
@@ -453,6 +475,12 @@ def markdown_report(report: dict[str, Any]) -> str:
     models = report["models"]
     if report["policy_kind"] == "expert":
         flier = "the privileged expert (RRG, committed)"
+    elif report["policy_kind"] == "go-to-goal":
+        flier = (
+            f"the non-learned go-to-goal baseline (a = a_max tanh((kp (goal - p) - kd v) / a_max), kp "
+            f"{GO_TO_GOAL_KP_1_S2:g}, kd {GO_TO_GOAL_KD_1_S:g}, blind to the latent)"
+            + (" through the onboard collision guard" if cfg["rollout"].get("collision_guard", False) else "")
+        )
     elif cfg["rollout"].get("collision_guard", False):
         flier = "the agent through the onboard collision guard (onboard/control/collision_guard.py)"
     else:
@@ -618,7 +646,12 @@ def plot_trajectories(
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``latentpilot-evaluate --policy agent --encoder E --agent A [--decoder D] --out DIR``."""
     parser = argparse.ArgumentParser(description="Evaluate a policy on train and test layouts (thesis 4.5.4)")
-    parser.add_argument("--policy", choices=["expert", "agent"], required=True)
+    parser.add_argument(
+        "--policy",
+        choices=POLICY_KINDS,
+        required=True,
+        help="expert (privileged), agent (--agent), or go-to-goal (the non-learned baseline, flown like an agent)",
+    )
     parser.add_argument("--encoder", type=Path, help="encoder.onnx (default: the analytic test encoder)")
     parser.add_argument("--agent", type=Path)
     parser.add_argument("--decoder", type=Path)
@@ -661,8 +694,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="niceness of the wire processes (-5 keeps them real-time on a loaded shared machine; needs root)",
     )
     args = parser.parse_args(argv)
-    if args.wire and args.policy != "agent":
-        parser.error("--wire flies the onboard runtime: it needs --policy agent")
+    if args.wire and args.policy == "expert":
+        parser.error("--wire flies the onboard runtime: it needs --policy agent or go-to-goal")
     encoder = args.encoder
     if encoder is None:
         from onboard.testing_models import build_test_encoder
