@@ -26,6 +26,10 @@ import numpy.typing as npt
 
 FloatArray = npt.NDArray[np.float64]
 
+# Within this distance of the goal the recovery's speed tapers off linearly, so that it settles on a goal (a
+# mission's reach radius may be smaller than a metre) instead of flying through it at full speed.
+_TAPER_M = 1.0
+
 
 @dataclass(frozen=True, slots=True)
 class ProgressRecoveryConfig:
@@ -145,5 +149,6 @@ class ProgressRecovery:
         self._recovering_s += self._dt_s
         self.recovery_ticks += 1
         direction = to_goal / dist_m if dist_m > 1e-6 else np.zeros(3)
-        accel = cfg.gain_1_s * (cfg.speed_m_s * direction - v)
+        speed_m_s = cfg.speed_m_s * min(1.0, dist_m / _TAPER_M)
+        accel = cfg.gain_1_s * (speed_m_s * direction - v)
         return np.clip(accel, -accel_max_m_s2, accel_max_m_s2), True

@@ -96,6 +96,24 @@ def test_recovery_ends_early_once_the_vehicle_has_closed_in() -> None:
     assert moved * DT_S * cfg.speed_m_s == pytest.approx(cfg.exit_progress_m, abs=0.05)
 
 
+def test_near_the_goal_the_recovery_slows_down_instead_of_flying_through_it() -> None:
+    cfg = ProgressRecoveryConfig(window_s=0.5)
+    rec = ProgressRecovery(cfg, DT_S)
+    goal = np.array([0.0, 0.5, 1.5])  # 0.5 m away: a mission with a reach radius below that
+    p, v = np.array([0.0, 0.0, 1.5]), np.zeros(3)
+    for _ in range(100):
+        out, recovering = rec.step(np.zeros(3), p, v, goal, A_MAX)
+        if recovering:
+            break
+    assert recovering
+    # Half the distance of the 1 m taper: half the speed.
+    np.testing.assert_allclose(out, cfg.gain_1_s * 0.5 * cfg.speed_m_s * np.array([0.0, 1.0, 0.0]))
+    # At the goal itself the recovery asks for nothing but to stop.
+    out, recovering = rec.step(np.zeros(3), goal, np.array([0.2, 0.0, 0.0]), goal, A_MAX)
+    assert recovering
+    np.testing.assert_allclose(out, -cfg.gain_1_s * np.array([0.2, 0.0, 0.0]))
+
+
 def test_a_new_goal_restarts_the_window() -> None:
     cfg = ProgressRecoveryConfig(window_s=1.0)
     rec = ProgressRecovery(cfg, DT_S)
