@@ -183,10 +183,23 @@ def test_the_go_to_goal_baseline_flies_like_an_agent_without_a_trained_model(tmp
     build_test_encoder(tmp_path / "e.onnx")
     out = tmp_path / "gtg"
     args = ["--policy", "go-to-goal", "--encoder", str(tmp_path / "e.onnx"), "--out", str(out)]
-    args += ["--episodes", "1", "--layouts", "1", "--sets", "test", "--max-time-s", "4.0"]
+    args += [
+        "--episodes",
+        "1",
+        "--layouts",
+        "1",
+        "--sets",
+        "test",
+        "--max-time-s",
+        "4.0",
+        "--no-expert-timing",
+    ]
     assert main(args) == 0
     saved = json.loads((out / "evaluation.json").read_text())
     assert saved["policy_kind"] == "go-to-goal" and saved["label"] == "go-to-goal"
+    # No expert beside it: its timing rows are empty, the onboard ones are not.
+    assert saved["config"]["expert_alongside"] is False
+    assert saved["timing"]["expert_tick"]["n"] == 0 and saved["timing"]["agent"]["n"] > 0
     assert saved["models"]["agent"] == str(out / "go_to_goal_agent.onnx")
     load_models(
         tmp_path / "e.onnx", out / "go_to_goal_agent.onnx"

@@ -95,6 +95,9 @@ class EvalConfig:
         max_plot_layouts: layouts drawn per set (one panel each).
         wire_episodes: the first this many episodes of each set are also flown over the SITL wire path.
         wire: limits and ports of the wire episodes (goal radius, timeout rule and rate follow ``rollout``).
+        expert_alongside: an agent's episodes also run the privileged expert beside it, to time its planning
+            in the same run (thesis table 4.3); False skips it (no expert timing rows), for layouts where the
+            expert plans slowly or not at all and would only cost time.
     """
 
     episodes_per_set: int = 400
@@ -108,6 +111,7 @@ class EvalConfig:
     max_plot_layouts: int = 12
     wire_episodes: int = 0
     wire: WireConfig = field(default_factory=WireConfig)
+    expert_alongside: bool = True
 
     def __post_init__(self) -> None:
         """Validates."""
@@ -296,7 +300,10 @@ def evaluate(
             world = worlds.get((split, seed)) or make_world(cfg.world_kind, seed)
             worlds[(split, seed)] = world
             spec = sample_episode(world, np.random.default_rng([cfg.seed, SPLIT_INDEX[split], e]))
-            record = engine.fly(policy, spec, beta)
+            if beta == 0.0 and not cfg.expert_alongside:
+                record = engine.fly_student(policy, spec)
+            else:
+                record = engine.fly(policy, spec, beta)
             outcome, similarity = _classify(record, policy, cfg.similarity_threshold, size)
             timings["tsdf"] += record.tsdf_s
             timings["encoder"] += record.encode_s
@@ -358,6 +365,7 @@ def evaluate(
             "layout_offset": cfg.layout_offset,
             "seed": cfg.seed,
             "similarity_threshold": cfg.similarity_threshold,
+            "expert_alongside": cfg.expert_alongside,
             "rollout": {k: v for k, v in asdict(cfg.rollout).items() if k != "expert"},
         },
         "layout_seeds": {
@@ -675,6 +683,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="fly the agent's raw output, without the onboard collision guard (the thesis's setting)",
     )
     parser.add_argument(
+        "--no-expert-timing",
+        action="store_true",
+        help="do not run the expert beside an agent (no expert timing rows; for layouts it plans slowly in)",
+    )
+    parser.add_argument(
         "--no-progress-recovery",
         action="store_true",
         help="fly without the onboard stuck recovery (the agent alone decides every tick)",
@@ -717,6 +730,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ),
         wire_episodes=args.wire,
         wire=WireConfig(nice=args.wire_nice),
+        expert_alongside=not args.no_expert_timing,
     )
     report = evaluate(
         args.policy,
