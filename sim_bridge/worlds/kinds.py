@@ -16,6 +16,14 @@ Layouts (ENU, metres, floor at z = 0):
   tall) and spheres (r 0.3-1 m, anywhere in height). Every obstacle keeps `CORRIDOR_PASSAGE_M` from every
   other and from every wall horizontally, so the inflated obstacles are disjoint convex sets that touch no
   wall: a 1.2 m-wide body can reach every free region. A new seed is a reshuffle; the walls never change.
+* ``baffles`` (harder than the thesis's layouts): the room's 8 m x 22 m interior with 10 m walls, no ceiling,
+  crossed by three baffles, 0.3 m thick and 6 m tall, centred near y = -5.5, 0 and 5.5 m (+-0.75 m jitter),
+  each running from one side wall to a gap of `BAFFLE_GAP_M` (1.8-2.6 m) at the other, the gaps alternating
+  sides. The straight line from a spawn to a goal beyond a baffle usually meets it, and the way round lies at one
+  end only, often metres away and away from the goal. A pull towards the goal through the onboard collision
+  guard and its slide, which reaches 99 % of the room's validation episodes, reaches 30 % here (18 of 60
+  validation episodes, `latentpilot-evaluate --policy go-to-goal --world baffles`): the layout for telling a
+  policy that plans from one that only avoids.
 * Test fixtures, closed rooms with interior x, y in [-10, 10], z in [0, 6], ceiling, and
   ``default_spawn_enu_m = (0, 0, 1.5)``. They ignore the seed for geometry (it is only recorded):
   ``empty`` has no obstacles (from the spawn, +y meets wall_north's face at y = 10); ``wall_ahead`` adds
@@ -45,6 +53,13 @@ ROOM_BAND_JITTER_M = 0.75
 """How far an obstacle may move in y from the centre of its band."""
 ROOM_MAX_X_OFFSET_M = 0.75
 """How far an obstacle's centre may be from the room's centre line x = 0."""
+
+BAFFLE_CENTRES_Y_M = (-5.5, 0.0, 5.5)
+BAFFLE_JITTER_M = 0.75
+BAFFLE_GAP_M = (1.8, 2.6)
+"""Range of the width of the gap that each baffle leaves at one side wall."""
+BAFFLE_THICKNESS_M = 0.3
+BAFFLE_HEIGHT_M = 6.0
 
 CORRIDOR_INTERIOR_MIN_ENU_M: Vec3 = (-4.0, 0.0, 0.0)
 CORRIDOR_INTERIOR_MAX_ENU_M: Vec3 = (4.0, 100.0, 6.0)
@@ -201,6 +216,33 @@ def make_room(seed: int) -> World:
     return _with_default_spawn(world, rng)
 
 
+# ------------------------------------------------------------------------------------------ baffles
+
+
+def make_baffles(seed: int) -> World:
+    """Builds the room crossed by three alternating baffles for a seed (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = ROOM_INTERIOR_MIN_ENU_M, ROOM_INTERIOR_MAX_ENU_M
+    first_side = float(rng.choice([-1.0, 1.0]))
+    baffles = []
+    for i, centre_y_m in enumerate(BAFFLE_CENTRES_Y_M):
+        gap_side = first_side if i % 2 == 0 else -first_side  # +1: the gap is at the east wall
+        gap_m = float(rng.uniform(*BAFFLE_GAP_M))
+        y_m = centre_y_m + float(rng.uniform(-BAFFLE_JITTER_M, BAFFLE_JITTER_M))
+        # From the wall opposite the gap to the gap's edge.
+        x_from, x_to = (lo[0], hi[0] - gap_m) if gap_side > 0 else (lo[0] + gap_m, hi[0])
+        baffles.append(
+            Box(
+                f"baffle_{i}",
+                (0.5 * (x_from + x_to), y_m, 0.5 * BAFFLE_HEIGHT_M),
+                (0.5 * (x_to - x_from), 0.5 * BAFFLE_THICKNESS_M, 0.5 * BAFFLE_HEIGHT_M),
+                rgba=_RGBA_BOX,
+            )
+        )
+    world = World("baffles", seed, lo, hi, enclosure_walls(lo, hi), tuple(baffles), has_ceiling=False)
+    return _with_default_spawn(world, rng)
+
+
 # ------------------------------------------------------------------------------------------ corridor
 
 
@@ -300,6 +342,7 @@ def make_pillar(seed: int) -> World:
 WORLD_KINDS: dict[str, Callable[[int], World]] = {
     "room": make_room,
     "corridor": make_corridor,
+    "baffles": make_baffles,
     "empty": make_empty,
     "wall_ahead": make_wall_ahead,
     "pillar": make_pillar,

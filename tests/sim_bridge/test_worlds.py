@@ -229,7 +229,7 @@ def test_same_kind_and_seed_give_identical_worlds(kind: str) -> None:
     assert a.default_spawn_enu_m == b.default_spawn_enu_m
 
 
-@pytest.mark.parametrize("kind", ["room", "corridor"])
+@pytest.mark.parametrize("kind", ["room", "corridor", "baffles"])
 def test_different_seeds_give_different_layouts(kind: str) -> None:
     layouts = {make_world(kind, s).obstacles for s in range(6)}
     assert len(layouts) == 6
@@ -315,7 +315,7 @@ def _check_pairs(world: World, spawns: np.ndarray, goals: np.ndarray) -> None:
             assert np.all(world.signed_distance(corners) > 0.2)
 
 
-@pytest.mark.parametrize("kind", ["room", "corridor", "pillar", "wall_ahead"])
+@pytest.mark.parametrize("kind", ["room", "corridor", "baffles", "pillar", "wall_ahead"])
 def test_sampled_spawn_goal_pairs_meet_the_thesis_constraints(kind: str) -> None:
     for seed in range(8):
         world = make_world(kind, seed)
@@ -430,11 +430,32 @@ def test_room_most_spawn_goal_lines_are_blocked() -> None:
     assert make_world("empty", 0).fraction_blocked(np.random.default_rng(0), 100) == 0.0
 
 
-@pytest.mark.parametrize("kind", ["room", "corridor"])
+@pytest.mark.parametrize("kind", ["room", "corridor", "baffles"])
 def test_free_space_is_one_connected_region(kind: str) -> None:
     """Passages are wide enough that a vehicle (0.3 m margin) can reach all free space at 1.5 m."""
     for seed in range(2):
         assert _free_cells_connected(make_world(kind, seed), 1.5, 0.3)
+
+
+def test_baffles_run_from_one_wall_to_a_gap_at_the_other_alternating_sides() -> None:
+    for seed in seeds_for("val", 10):
+        world = make_world("baffles", seed)
+        assert world.interior_min_enu_m == (-4.0, -11.0, 0.0) and not world.has_ceiling
+        assert [o.name for o in world.obstacles] == ["baffle_0", "baffle_1", "baffle_2"]
+        gap_sides = []
+        for baffle, centre_y_m in zip(world.obstacles, (-5.5, 0.0, 5.5), strict=True):
+            assert isinstance(baffle, Box) and baffle.yaw_rad == 0.0
+            x, y, _ = baffle.center_enu_m
+            hx, hy, hz = baffle.half_size_m
+            assert abs(y - centre_y_m) <= 0.75 and hy == pytest.approx(0.15) and 2 * hz == pytest.approx(6.0)
+            west_gap, east_gap = (x - hx) + 4.0, 4.0 - (x + hx)
+            # Flush with one side wall, a passage of 1.8-2.6 m at the other.
+            assert min(west_gap, east_gap) == pytest.approx(0.0, abs=1e-9)
+            assert 1.8 <= max(west_gap, east_gap) <= 2.6
+            gap_sides.append(1 if east_gap > west_gap else -1)
+        assert gap_sides[0] == -gap_sides[1] == gap_sides[2]
+        # Most spawn-goal lines meet a baffle: more than in the room, whose obstacles are round or small.
+        assert world.fraction_blocked(np.random.default_rng(seed), 200) >= 0.7
 
 
 def test_corridor_geometry_and_gaps() -> None:
