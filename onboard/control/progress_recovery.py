@@ -80,9 +80,8 @@ class ProgressRecovery:
         self._goal_enu_m: FloatArray | None = None
         self._anchor_m = math.inf  # distance to the goal when progress was last made
         self._since_progress_s = 0.0
-        self._recovering_s: float | None = (
-            None  # time into the recovery in progress, None when not recovering
-        )
+        # Time into the recovery in progress; None while the agent flies.
+        self._recovering_s: float | None = None
         self._entry_m = math.inf
         self.recoveries = 0
         self.recovery_ticks = 0
