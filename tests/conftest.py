@@ -6,15 +6,24 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
 from hil.sim_demo import free_udp_ports
 
-__all__ = ["free_udp_ports", "signed_encoder", "signing_ticks"]
+__all__ = ["free_udp_ports", "pillar_voxel_centres", "signed_encoder", "signing_ticks"]
 
 # MAVLink 2 signing timestamps count 10 us ticks since 2015-01-01 00:00:00 UTC.
 _SIGNING_EPOCH_UNIX_S = 1420070400
+
+
+def pillar_voxel_centres(centre_y_m: float, radius_m: float, voxel_m: float) -> np.ndarray:
+    """Voxel centres filling a vertical cylinder at (0, centre_y), z in [-1, 1] m: a pillar as the TSDF sees it."""
+    xs = np.arange(-1.0, 1.0, voxel_m) + 0.5 * voxel_m
+    xx, yy, zz = np.meshgrid(xs, xs + centre_y_m, xs, indexing="ij")
+    inside = xx**2 + (yy - centre_y_m) ** 2 <= radius_m**2
+    return np.stack([xx[inside], yy[inside], zz[inside]], axis=1)
 
 
 def signing_ticks(offset_s: float = 0.0) -> int:

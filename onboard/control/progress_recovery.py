@@ -86,11 +86,6 @@ class ProgressRecovery:
         self.recoveries = 0
         self.recovery_ticks = 0
 
-    @property
-    def recovering(self) -> bool:
-        """A recovery is in progress."""
-        return self._recovering_s is not None
-
     def reset(self) -> None:
         """Forgets the progress history (a new goal, a new flight)."""
         self._goal_enu_m = None

@@ -12,6 +12,7 @@ from onboard.control.collision_guard import CollisionGuard, CollisionGuardConfig
 from onboard.core import CoreConfig, PilotCore
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import load_models
+from tests.conftest import pillar_voxel_centres
 
 VOXEL_M = 0.1
 
@@ -91,21 +92,13 @@ def test_a_point_mass_pushed_at_a_wall_stops_short_of_it(slide_accel_m_s2: float
         assert guard.slide_ticks > 0 and p[1] > 3.5  # round the end of the wall and on
 
 
-def _pillar_points(centre_y_m: float = 2.0, radius_m: float = 0.3) -> np.ndarray:
-    """Voxel centres filling a vertical cylinder at (0, centre_y), z in [-1, 1] m."""
-    xs = np.arange(-1.0, 1.0, VOXEL_M) + 0.5 * VOXEL_M
-    xx, yy, zz = np.meshgrid(xs, xs + centre_y_m, xs, indexing="ij")
-    inside = xx**2 + (yy - centre_y_m) ** 2 <= radius_m**2
-    return np.stack([xx[inside], yy[inside], zz[inside]], axis=1)
-
-
 def _push_at_pillar(cfg: CollisionGuardConfig, goal: np.ndarray) -> tuple[np.ndarray, float, list[float]]:
     """A point mass commanded straight at the goal (through a pillar at y = 2 m) for 10 s at 50 Hz.
 
     Returns the final position, the closest approach to the pillar's axis and the x of every tick.
     """
     guard = CollisionGuard(cfg, VOXEL_M)
-    pillar = _pillar_points()
+    pillar = pillar_voxel_centres(2.0, 0.3, VOXEL_M)
     p, v, dt = np.zeros(3), np.zeros(3), 0.02
     closest, xs = math.inf, []
     for tick in range(500):

@@ -10,6 +10,7 @@ import pytest
 
 from onboard.control.collision_guard import CollisionGuard, CollisionGuardConfig
 from onboard.control.progress_recovery import ProgressRecovery, ProgressRecoveryConfig
+from tests.conftest import pillar_voxel_centres
 
 DT_S = 0.02
 A_MAX = 3.0
@@ -149,14 +150,6 @@ def test_the_recovery_command_is_bounded_like_the_agent() -> None:
 VOXEL_M = 0.1
 
 
-def _pillar_points(centre_y_m: float, radius_m: float = 0.4) -> np.ndarray:
-    """Voxel centres filling a vertical cylinder at (0, centre_y), z in [-1, 1] m."""
-    xs = np.arange(-1.0, 1.0, VOXEL_M) + 0.5 * VOXEL_M
-    xx, yy, zz = np.meshgrid(xs, xs + centre_y_m, xs, indexing="ij")
-    inside = xx**2 + (yy - centre_y_m) ** 2 <= radius_m**2
-    return np.stack([xx[inside], yy[inside], zz[inside]], axis=1)
-
-
 def _stuck_agent_at_a_pillar(recovery: bool) -> tuple[bool, float]:
     """An agent stuck in front of a pillar that hides the goal: it only ever nudges sideways and back.
 
@@ -165,7 +158,7 @@ def _stuck_agent_at_a_pillar(recovery: bool) -> tuple[bool, float]:
     """
     guard = CollisionGuard(CollisionGuardConfig(), VOXEL_M)
     rec = ProgressRecovery(ProgressRecoveryConfig(), DT_S) if recovery else None
-    pillar = _pillar_points(centre_y_m=1.2)
+    pillar = pillar_voxel_centres(1.2, 0.4, VOXEL_M)
     goal = np.array([0.0, 4.0, 0.0])
     p, v = np.zeros(3), np.zeros(3)
     closest = math.inf
