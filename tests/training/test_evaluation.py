@@ -210,3 +210,5 @@ def test_the_go_to_goal_baseline_flies_like_an_agent_without_a_trained_model(tmp
     assert "non-learned go-to-goal baseline" in (out / "evaluation.md").read_text()
     with pytest.raises(SystemExit):
         main(["--policy", "expert", "--out", str(tmp_path / "x"), "--wire", "1"])
+    with pytest.raises(SystemExit):  # a trained agent next to the baseline is a mistake, not ignored
+        main([*args[:4], "--agent", str(out / "go_to_goal_agent.onnx"), *args[4:]])

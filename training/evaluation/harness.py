@@ -279,7 +279,8 @@ def evaluate(
         agent = Path(agent_path) if agent_path is not None else _placeholder_agent(encoder, Path(tmp))
         policy = load_models(encoder, agent, decoder_path)
     beta = 1.0 if policy_kind == "expert" else 0.0
-    engine = RolloutEngine(cfg.rollout)
+    # The expert's episodes run the student beside it unexecuted: a recovery there would count ticks it never flew.
+    engine = RolloutEngine(replace(cfg.rollout, progress_recovery=False) if beta == 1.0 else cfg.rollout)
     size = cfg.rollout.neighbourhood_xyz
     classified = policy.decoder is not None
     results: list[EpisodeResult] = []
@@ -709,6 +710,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.wire and args.policy == "expert":
         parser.error("--wire flies the onboard runtime: it needs --policy agent or go-to-goal")
+    if args.policy == "go-to-goal" and args.agent is not None:
+        parser.error("--policy go-to-goal builds its own controller: drop --agent (or use --policy agent)")
     encoder = args.encoder
     if encoder is None:
         from onboard.testing_models import build_test_encoder
