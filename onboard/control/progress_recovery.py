@@ -1,9 +1,9 @@
 """Stuck recovery: when the vehicle stops getting closer to its goal, fly straight at the goal for a while.
 
 On 120 validation episodes the shipped agent, guarded, times out in 18, and in 10 of those it hovers in one
-spot, 2-5 m from the goal, for the rest of the episode (the test runs show the same share): the agent's observation stops changing (same
-latent, same relative goal, zero velocity), so its output stops changing either, a small dithering push that the
-collision guard keeps from reaching the obstacle. Nothing in the learned loop leaves such a fixed point.
+spot (within 0.5 m over the last 30 % of the episode), 2-5.5 m from the goal: the agent's observation stops
+changing (same latent, same relative goal, zero velocity), so its output stops changing either, a small dithering
+push that the collision guard keeps from reaching the obstacle. Nothing in the learned loop leaves such a fixed point.
 
 This monitor watches the distance to the goal (a straight-line measure: a route that must lead away from the
 goal for longer than ``window_s`` is interrupted by it, so a mission through a winding corridor should give
