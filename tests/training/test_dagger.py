@@ -160,3 +160,28 @@ def test_the_students_rollouts_fly_without_the_stuck_recovery_unless_asked(
         )
         core = trainer.engine.start(policy, spec).core
         assert (core.recovery is not None) is enabled
+
+
+def test_the_world_kind_and_the_experts_retry_reach_the_layouts_and_the_rollouts(
+    encoder: Path, tmp_path: Path
+) -> None:
+    config = dataclasses.replace(TINY, world_kind="baffles", expert_no_route_retry_s=0.5)
+    trainer = DaggerTrainer(config, encoder, tmp_path / "run")
+    assert trainer.rollout_config.expert.no_route_retry_s == 0.5
+    assert trainer.rollout_config.expert.commit  # the rest of the expert's settings are kept
+    for spec in [*trainer._train_specs(0), *trainer._val_specs()]:
+        assert spec.world.kind == "baffles"
+    assert trainer.contract().training["world_kind"] == "baffles"
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [(["--world", "maze"], "invalid choice"), (["--expert-retry-s", "-1"], "expert_no_route_retry_s")],
+)
+def test_cli_refuses_an_unknown_world_or_a_negative_retry(
+    encoder: Path, tmp_path: Path, flags: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit):
+        main(["--encoder", str(encoder), "--out", str(tmp_path / "run"), *flags])
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

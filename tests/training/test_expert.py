@@ -125,6 +125,38 @@ def test_no_route_brakes_and_flags_the_label_invalid() -> None:
     assert cmd.route_enu_m.shape == (0, 3)
 
 
+@pytest.mark.parametrize("retry_s", [0.0, 0.3])
+def test_no_route_retry_waits_on_the_callers_clock_before_planning_again(retry_s: float) -> None:
+    # The goal sits behind a wall with no way round in this small planning budget: every plan fails.
+    world = make_world("wall_ahead", 0)
+    cfg = ExpertConfig(no_route_retry_s=retry_s, rrg=RRGConfig(min_samples=30, max_samples=60))
+    expert = Expert(world, np.array([0.0, 6.0, 1.5]), cfg, np.random.default_rng(0))
+    v = np.array([0.3, 1.0, 0.0])
+    ticks_s = [0.02 * k for k in range(20)]  # 0.00 .. 0.38 s at 50 Hz
+    cmds = [expert.act(SPAWN, v, t) for t in ticks_s]
+    assert not any(c.valid for c in cmds)
+    for c in cmds:
+        np.testing.assert_allclose(c.accel_enu_m_s2, -cfg.velocity_gain_per_s * v)
+    planned_at = [t for t, c in zip(ticks_s, cmds, strict=True) if c.planned]
+    if retry_s == 0.0:
+        assert planned_at == ticks_s  # the recorded runs' behaviour: a try at every call
+    else:
+        assert planned_at == [0.0, ticks_s[15]]  # 0.30 s: the first tick not before 0.0 + 0.3
+    assert len(expert.plans) == len(planned_at)
+    # A new episode forgets the wait.
+    expert.reset(np.array([0.0, 6.0, 1.5]))
+    assert expert.act(SPAWN, v, 0.04).planned
+    # Labelling never waits.
+    assert expert.label(SPAWN, v).planned
+
+
+def test_no_route_retry_is_validated() -> None:
+    with pytest.raises(ValueError, match="no_route_retry_s"):
+        ExpertConfig(no_route_retry_s=-0.1)
+    with pytest.raises(ValueError, match="no_route_retry_s"):
+        ExpertConfig(no_route_retry_s=float("nan"))
+
+
 def test_closed_loop_pillar_flight_reaches_goal_without_collision() -> None:
     world = make_world("pillar", 0)
     result = fly_expert(world, SPAWN, GOAL, ExpertConfig(commit=True), seed=5)

@@ -44,7 +44,7 @@ import torch
 
 from onboard.contract import ModelContract, read_contract
 from onboard.policy import Policy, load_models
-from sim_bridge.worlds import make_world, seeds_for
+from sim_bridge.worlds import WORLD_KINDS, make_world, seeds_for
 from training.agent.model import AgentConfig, AgentMLP, ObservationScales, agent_contract, export_agent
 from training.agent.rollout import EpisodeRecord, RolloutConfig, RolloutEngine, sample_episode
 from training.atomic import atomic_write, atomic_write_bytes
@@ -67,7 +67,8 @@ class DaggerConfig:
         episodes_per_iteration: rollouts per iteration (each on a new train layout).
         val_layouts: held-out validation layouts (val-split seeds; fixed for the run).
         val_episodes_per_layout: validation episodes per layout.
-        world_kind: layout family ("room": thesis 4.5.2).
+        world_kind: layout family of the training and validation layouts (a key of
+            ``sim_bridge.worlds.WORLD_KINDS``; "room": thesis 4.5.2).
         beta0: beta of the first iteration (1: pure expert).
         beta_decay: beta_i = beta0 * beta_decay**i.
         architecture: "large" (128-256-128) or "small" (256-128).
@@ -96,6 +97,10 @@ class DaggerConfig:
             weights of the *first* one's best iteration (by its own validation). Pair it with a
             ``train_layout_offset`` past their layouts and a ``beta0`` below 1: the student is no longer
             untrained, so pure-expert iterations would only relabel states the earlier runs visited.
+        expert_no_route_retry_s: the expert's wait after a failed plan before it plans again
+            (``ExpertConfig.no_route_retry_s``; 0: at the next tick, as the recorded runs did). Where a
+            student holds the vehicle in states with no route (``baffles``) every failed tick costs a full
+            planning budget.
     """
 
     iterations: int = 30
@@ -121,9 +126,14 @@ class DaggerConfig:
     collision_guard: bool = True
     progress_recovery: bool = False
     continue_from: tuple[str, ...] = ()
+    expert_no_route_retry_s: float = 0.0
 
     def __post_init__(self) -> None:
         """Validates."""
+        if self.world_kind not in WORLD_KINDS:
+            raise ValueError(f"world_kind {self.world_kind!r} unknown; known: {', '.join(WORLD_KINDS)}")
+        if not (math.isfinite(self.expert_no_route_retry_s) and self.expert_no_route_retry_s >= 0.0):
+            raise ValueError(f"expert_no_route_retry_s must be >= 0, got {self.expert_no_route_retry_s}")
         if self.iterations < 1 or self.episodes_per_iteration < 1:
             raise ValueError("iterations and episodes_per_iteration must be >= 1")
         if self.val_layouts < 0 or self.val_episodes_per_layout < 0:
@@ -372,6 +382,7 @@ class DaggerTrainer:
             mix_hold_s=config.mix_hold_s,
             collision_guard=config.collision_guard,
             progress_recovery=config.progress_recovery,
+            expert=dataclasses.replace(base.expert, no_route_retry_s=config.expert_no_route_retry_s),
         )
         self.encoder_contract: ModelContract = read_contract(self.encoder_path)
         self.agent_config = AgentConfig(
@@ -655,6 +666,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     src.add_argument("--test-encoder", action="store_true", help="use the analytic test encoder")
     parser.add_argument("--out", type=Path, required=True, help="run directory (resumed if it has a run)")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="small")
+    parser.add_argument("--world", choices=sorted(WORLD_KINDS), help="layout family (default: room)")
     parser.add_argument("--iterations", type=int)
     parser.add_argument("--episodes", type=int, help="episodes per iteration")
     parser.add_argument("--val-layouts", type=int)
@@ -690,11 +702,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="the core's stuck recovery flies where the student stops making progress (off: DAgger labels them)",
     )
+    parser.add_argument(
+        "--expert-retry-s",
+        type=float,
+        help="after a failed plan the expert brakes this long before planning again (default 0: next tick)",
+    )
     parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
     args = parser.parse_args(argv)
     overrides: dict[str, Any] = {
         k: v
         for k, v in {
+            "world_kind": args.world,
             "iterations": args.iterations,
             "episodes_per_iteration": args.episodes,
             "val_layouts": args.val_layouts,
@@ -712,10 +730,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             "seed": args.seed,
             "collision_guard": False if args.no_collision_guard else None,
             "progress_recovery": True if args.progress_recovery else None,
+            "expert_no_route_retry_s": args.expert_retry_s,
         }.items()
         if v is not None
     }
-    config = dataclasses.replace(PRESETS[args.preset], **overrides)
+    try:
+        config = dataclasses.replace(PRESETS[args.preset], **overrides)
+    except ValueError as exc:
+        parser.error(str(exc))
     out: Path = args.out
     if args.no_resume and out.exists():
         for sub in (CHECKPOINT_DIR, DATA_DIR, AGENT_DIR):

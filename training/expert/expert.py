@@ -39,6 +39,10 @@ behaviour: every replan adopts the fresh plan.
 Failure: when no route exists (planning failed after its attempts and there is no valid route to fall back on)
 the command brakes to a hover (``a = -k_v v``) and is flagged ``valid=False``; such labels are to be dropped
 (thesis 4.6.1), and the thesis's alternative, repeating the previous command, is what it found unstable.
+A failed plan is the expensive case (every attempt draws up to ``max_samples``): by default `Expert.act` tries
+again at the next call, as the recorded runs did; ``no_route_retry_s > 0`` waits that long on the caller's clock
+before the next try and brakes meanwhile, which bounds the planning cost where a student keeps the vehicle in
+states with no route (a wall's face in the ``baffles`` layouts). `Expert.label` always plans.
 """
 
 from __future__ import annotations
@@ -78,6 +82,8 @@ class ExpertConfig:
         commit: Keep the previous route while it is valid and not much longer than a fresh one.
         commit_length_factor: Largest ratio of kept route length to fresh plan length.
         commit_length_slack_m: Absolute slack added to that bound (short routes near the goal).
+        no_route_retry_s: After `Expert.act` found no route, how long (caller's clock) it brakes before it
+            plans again (0: at the next call).
         rrg: Planner parameters.
     """
 
@@ -90,6 +96,7 @@ class ExpertConfig:
     commit: bool = True
     commit_length_factor: float = 1.3
     commit_length_slack_m: float = 0.3
+    no_route_retry_s: float = 0.0
     rrg: RRGConfig = field(default_factory=RRGConfig)
 
     def __post_init__(self) -> None:
@@ -104,8 +111,12 @@ class ExpertConfig:
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"ExpertConfig: {name} must be > 0, got {value}")
-        if not self.replan_period_s >= 0.0:
-            raise ValueError(f"ExpertConfig: replan_period_s must be >= 0, got {self.replan_period_s}")
+        for name, value in (
+            ("replan_period_s", self.replan_period_s),
+            ("no_route_retry_s", self.no_route_retry_s),
+        ):
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"ExpertConfig: {name} must be >= 0, got {value}")
         if not self.commit_length_factor >= 1.0 or not self.commit_length_slack_m >= 0.0:
             raise ValueError("ExpertConfig: need commit_length_factor >= 1 and commit_length_slack_m >= 0")
 
@@ -211,6 +222,7 @@ class Expert:
         self._goal_clearance_m = float(self.checker.clearance_m(goal[None])[0])
         self._route: _Route | None = None
         self._last_replan_s = -math.inf
+        self._retry_at_s = -math.inf
 
     @property
     def route_enu_m(self) -> FloatArray:
@@ -230,8 +242,15 @@ class Expert:
         Returns:
             The command.
         """
+        if self._route is None and time_s < self._retry_at_s:
+            p = np.asarray(position_enu_m, dtype=np.float64).reshape(3)
+            v = np.nan_to_num(np.asarray(velocity_enu_m_s, dtype=np.float64).reshape(3))
+            return self._brake(p, v, replanned=False, planned=False, planning_time_s=0.0)
         due = time_s - self._last_replan_s >= self.config.replan_period_s
-        return self._step(position_enu_m, velocity_enu_m_s, time_s, force_replan=due)
+        cmd = self._step(position_enu_m, velocity_enu_m_s, time_s, force_replan=due)
+        if cmd.replanned and self._route is None:
+            self._retry_at_s = time_s + self.config.no_route_retry_s
+        return cmd
 
     def label(self, position_enu_m: npt.ArrayLike, velocity_enu_m_s: npt.ArrayLike) -> ExpertCommand:
         """Labels a state, replanning now (offline DAgger labelling of consecutive states of an episode)."""
