@@ -204,3 +204,21 @@ def test_deterministic_given_the_generator() -> None:
         np.testing.assert_array_equal(a.graph.vertices_enu_m, b.graph.vertices_enu_m)
         np.testing.assert_array_equal(a.graph.edges, b.graph.edges)
         assert not np.array_equal(a.graph.vertices_enu_m, c.graph.vertices_enu_m)
+
+
+def test_a_detour_outside_the_padded_box_is_found_by_the_later_attempts() -> None:
+    # The only opening is 12-14 m from the start-goal line, outside the 4 m padding of the sampling box.
+    world = _wall_with_gap(-9.0, -7.0)
+    start, goal = np.array([5.0, 0.0, 1.5]), np.array([5.0, 6.0, 1.5])
+    boxed = RRGPlanner(world, RRGConfig(padded_attempts=7)).plan(start, goal, np.random.default_rng(5))
+    assert not boxed.success and boxed.attempts == 7
+    result = RRGPlanner(world).plan(start, goal, np.random.default_rng(5))
+    assert result.success and result.attempts == 3  # 1 and 2 sample the padded box
+    _assert_edges_keep_margin(world, result, RRGConfig().collision_step_m)
+    crossing = result.path_enu_m[np.argmax(result.path_enu_m[:, 1] > 3.1)]
+    assert crossing[0] < -6.0
+
+
+def test_padded_attempts_must_not_be_negative() -> None:
+    with pytest.raises(ValueError, match="padded_attempts"):
+        RRGConfig(padded_attempts=-1)

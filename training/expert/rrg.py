@@ -13,8 +13,10 @@ vertically it is stricter (0.7 / 0.4 m from floor and ceiling instead of 0.2 m),
 1.5 m flight altitude of the evaluation rooms, and only forbids squeezing over low corridor obstacles.
 
 Retries (thesis 4.6.1). Attempt 1 uses ``size + size_extension``; attempts 2 .. ``max_attempts`` (7) use
-``size`` alone, each with fresh samples from the same generator. After the last attempt the result says so
-(``success`` False and a ``reason``); it never raises for an unreachable goal.
+``size`` alone, each with fresh samples from the same generator. The first ``padded_attempts`` (2) sample a box
+around start and goal (below); the later ones sample the whole interior, where a detour may lead that the box
+does not hold. After the last attempt the result says so (``success`` False and a ``reason``); it never raises
+for an unreachable goal.
 
 Terminals. A vehicle that has drifted closer to something than the margin is not stuck: edges out of the
 start may begin at its current clearance (less 1 cm) as long as the required clearance grows back to the
@@ -86,6 +88,9 @@ class RRGConfig:
         goal_bias: Probability that a sample is the goal itself, while the goal is not in the graph.
         sampling_padding_m: Horizontal padding of the sampling box around start and goal (the box is then
             clipped to the interior; the evaluation room is covered whole, as in the thesis).
+        padded_attempts: Attempts that sample the padded box; the later ones sample the whole interior
+            horizontally (the z band stays), for detours that leave the box: a wall whose only gap is at the
+            far side of the room from both start and goal (the ``baffles`` layouts).
         sampling_z_band_m: Vertical padding of the sampling box around start and goal altitudes; it keeps
             samples where the vehicle flies (and where its 3.2 m-tall TSDF sees) instead of over 6 m pillars.
         collision_step_m: Largest spacing of the points checked along an edge.
@@ -104,6 +109,7 @@ class RRGConfig:
     max_samples: int = 600
     goal_bias: float = 0.1
     sampling_padding_m: float = 4.0
+    padded_attempts: int = 2
     sampling_z_band_m: float = 0.5
     collision_step_m: float = 0.1
     terminal_recovery_rate: float = 0.5
@@ -124,6 +130,7 @@ class RRGConfig:
             (1 <= self.min_samples <= self.max_samples, "need 1 <= min_samples <= max_samples"),
             (0.0 <= self.goal_bias < 1.0, "goal_bias must be in [0, 1)"),
             (self.sampling_padding_m >= 0.0 and self.sampling_z_band_m >= 0.0, "paddings must be >= 0"),
+            (self.padded_attempts >= 0, "padded_attempts must be >= 0"),
             (self.collision_step_m > 0.0, "collision_step_m must be > 0"),
             (self.terminal_recovery_rate > 0.0, "terminal_recovery_rate must be > 0"),
             (self.sample_batch >= 1, "sample_batch must be >= 1"),
@@ -417,7 +424,8 @@ class RRGPlanner:
                     straight=True,
                     raw_path_enu_m=path,
                 )
-            graph, drawn = self._grow(start, goal, margin, s_cl, g_cl, rng)
+            whole = attempt > cfg.padded_attempts
+            graph, drawn = self._grow(start, goal, margin, s_cl, g_cl, rng, whole)
             samples += drawn
             if graph.goal_index >= 0:
                 raw = self._shortest_path(graph)
@@ -461,10 +469,11 @@ class RRGPlanner:
         )
 
     def _sampling_box(
-        self, start: FloatArray, goal: FloatArray, margin: float
+        self, start: FloatArray, goal: FloatArray, margin: float, whole: bool = False
     ) -> tuple[FloatArray, FloatArray]:
         cfg = self.config
-        pad = np.array([cfg.sampling_padding_m, cfg.sampling_padding_m, cfg.sampling_z_band_m])
+        horizontal = math.inf if whole else cfg.sampling_padding_m
+        pad = np.array([horizontal, horizontal, cfg.sampling_z_band_m])
         lo = np.minimum(start, goal) - pad
         hi = np.maximum(start, goal) + pad
         lo = np.maximum(lo, np.asarray(self.world.interior_min_enu_m) + margin)
@@ -480,11 +489,12 @@ class RRGPlanner:
         start_cl: float,
         goal_cl: float,
         rng: np.random.Generator,
+        whole: bool = False,
     ) -> tuple[RRGGraph, int]:
-        """One attempt of algorithm 4; returns the graph and the number of samples drawn."""
+        """One attempt of algorithm 4 (``whole``: over the whole interior); returns the graph and the samples drawn."""
         cfg = self.config
         checker = self.checker
-        lo, hi = self._sampling_box(start, goal, margin)
+        lo, hi = self._sampling_box(start, goal, margin, whole)
         volume = float(np.prod(np.maximum(hi - lo, 1e-9)))
         cap = cfg.max_samples + 1
         verts = np.empty((cap + 1, 3))
