@@ -99,8 +99,8 @@ class DaggerConfig:
             untrained, so pure-expert iterations would only relabel states the earlier runs visited.
         expert_no_route_retry_s: the expert's wait after a failed plan before it plans again
             (``ExpertConfig.no_route_retry_s``; 0: at the next tick, as the recorded runs did). Where a
-            student holds the vehicle in states with no route (``baffles``) every failed tick costs a full
-            planning budget.
+            student holds the vehicle in states with no route every failed tick costs a full planning
+            budget (about 1.7 s on the 2-core VM).
     """
 
     iterations: int = 30

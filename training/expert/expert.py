@@ -42,7 +42,8 @@ the command brakes to a hover (``a = -k_v v``) and is flagged ``valid=False``; s
 A failed plan is the expensive case (every attempt draws up to ``max_samples``): by default `Expert.act` tries
 again at the next call, as the recorded runs did; ``no_route_retry_s > 0`` waits that long on the caller's clock
 before the next try and brakes meanwhile, which bounds the planning cost where a student keeps the vehicle in
-states with no route (a wall's face in the ``baffles`` layouts). `Expert.label` always plans.
+states with no route (in the ``baffles`` layouts most of a student's ticks, before the planner's later attempts
+sampled the whole interior). `Expert.label` always plans.
 """
 
 from __future__ import annotations
