@@ -24,7 +24,6 @@ import numpy as np
 from onboard.policy import load_models
 from sim_bridge.worlds import WORLD_KINDS, make_world, seeds_for
 from training.agent.rollout import RolloutConfig, RolloutEngine, sample_episode
-from training.expert.expert import ExpertConfig
 from training.expert.rrg import RRGConfig, RRGPlanner
 
 MODELS = Path(__file__).resolve().parent.parent / "onboard" / "models"
@@ -41,9 +40,8 @@ def main() -> None:
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     policy = load_models(MODELS / "encoder.onnx", args.agent)
-    engine = RolloutEngine(
-        RolloutConfig(progress_recovery=False, max_time_s=25.0, expert=ExpertConfig(no_route_retry_s=0.5))
-    )
+    # The student flies alone (no expert beside it): only its path is needed.
+    engine = RolloutEngine(RolloutConfig(progress_recovery=False, max_time_s=25.0))
     rng = np.random.default_rng([7, 0])
     rows = []
     totals = {name: {"plans": 0, "ok": 0, "seconds": 0.0} for name in VARIANTS}

@@ -1,7 +1,7 @@
 """Stuck recovery: when the vehicle stops getting closer to its goal, fly straight at the goal for a while.
 
 On 120 validation episodes the shipped agent, guarded, times out in 18, and in 10 of those it hovers in one
-spot (within 0.5 m over the last 30 % of the episode), 2-5.5 m from the goal: the agent's observation stops
+spot (within 0.5 m over the last 30 % of the episode), 1.9-5.5 m from the goal: the agent's observation stops
 changing (same latent, same relative goal, zero velocity), so its output stops changing either, a small dithering
 push that the collision guard keeps from reaching the obstacle. Nothing in the learned loop leaves such a fixed point.
 
