@@ -22,8 +22,9 @@ Layouts (ENU, metres, floor at z = 0):
   sides. The straight line from a spawn to a goal beyond a baffle usually meets it, and the way round lies at one
   end only, often metres away and away from the goal. A pull towards the goal through the onboard collision
   guard and its slide, which reaches 99 % of the room's validation episodes, reaches 30 % here (18 of 60
-  validation episodes, `latentpilot-evaluate --policy go-to-goal --world baffles`): the layout for telling a
-  policy that plans from one that only avoids.
+  episodes on validation layouts 0-19, `latentpilot-evaluate --policy go-to-goal --world baffles`; 35 % on
+  validation layouts 20-39 and 45 % on test layouts with the stuck recovery, docs/results/baffles_dagger.md):
+  the layout for telling a policy that plans from one that only avoids.
 * Test fixtures, closed rooms with interior x, y in [-10, 10], z in [0, 6], ceiling, and
   ``default_spawn_enu_m = (0, 0, 1.5)``. They ignore the seed for geometry (it is only recorded):
   ``empty`` has no obstacles (from the spawn, +y meets wall_north's face at y = 10); ``wall_ahead`` adds

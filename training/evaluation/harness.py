@@ -96,8 +96,8 @@ class EvalConfig:
         wire_episodes: the first this many episodes of each set are also flown over the SITL wire path.
         wire: limits and ports of the wire episodes (goal radius, timeout rule and rate follow ``rollout``).
         expert_alongside: an agent's episodes also run the privileged expert beside it, to time its planning
-            in the same run (thesis table 4.3); False skips it (no expert timing rows), for layouts where the
-            expert plans slowly or not at all and would only cost time.
+            in the same run (thesis table 4.3); False skips it (no expert timing rows) and so the planning
+            time, where the timing table is not needed.
     """
 
     episodes_per_set: int = 400
@@ -686,7 +686,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--no-expert-timing",
         action="store_true",
-        help="do not run the expert beside an agent (no expert timing rows; for layouts it plans slowly in)",
+        help="do not run the expert beside an agent (no expert timing rows; saves its planning time)",
     )
     parser.add_argument(
         "--no-progress-recovery",
