@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from training.console import line_buffered_stdout
 from training.dataset.runner import (
     DATASET_PRESETS,
     DatasetPreset,
@@ -404,6 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``latentpilot-train-pipeline``."""
+    line_buffered_stdout()
     args = build_parser().parse_args(argv)
     data = preset_with_overrides(
         args.preset,

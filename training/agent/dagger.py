@@ -48,6 +48,7 @@ from sim_bridge.worlds import WORLD_KINDS, make_world, seeds_for
 from training.agent.model import AgentConfig, AgentMLP, ObservationScales, agent_contract, export_agent
 from training.agent.rollout import EpisodeRecord, RolloutConfig, RolloutEngine, sample_episode
 from training.atomic import atomic_write, atomic_write_bytes
+from training.console import line_buffered_stdout
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -660,6 +661,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     Without ``--encoder``, ``--test-encoder`` trains against the analytic test encoder of
     ``onboard.testing_models`` (smoke runs; the agent is then only useful with that encoder).
     """
+    line_buffered_stdout()
     parser = argparse.ArgumentParser(description="DAgger training of the agent (thesis algorithm 5)")
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--encoder", type=Path, help="encoder.onnx with its contract")

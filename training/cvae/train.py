@@ -41,6 +41,7 @@ import numpy.typing as npt
 import torch
 
 from training.atomic import atomic_write
+from training.console import line_buffered_stdout
 from training.cvae.losses import FREE_WEIGHT, OCCUPIED_WEIGHT, cvae_loss
 from training.cvae.metrics import CvaeMetrics, MetricAccumulator
 from training.cvae.model import Cvae, CvaeConfig
@@ -696,6 +697,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     Returns:
         The exit status.
     """
+    line_buffered_stdout()
     args = build_parser().parse_args(argv)
     base = TRAIN_PRESETS[args.preset]
     overrides: dict[str, Any] = {

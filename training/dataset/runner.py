@@ -34,6 +34,7 @@ from typing import Any
 
 from onboard.perception.tsdf import TsdfConfig
 from sim_bridge.lidar import LidarConfig
+from training.console import line_buffered_stdout
 from training.dataset.generate import GenerationConfig, ShardData, ShardGenerator
 from training.dataset.packing import GRID_SHAPE_ZYX, packed_size
 from training.dataset.store import (
@@ -481,6 +482,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``latentpilot-gen-dataset``."""
+    line_buffered_stdout()
     args = build_parser().parse_args(argv)
     if args.verify:
         manifest = Manifest.load(args.out)

@@ -51,6 +51,7 @@ from onboard.contract import read_contract
 from onboard.policy import Policy, load_models
 from sim_bridge.worlds import Box, Cylinder, Sphere, World, make_world, seeds_for
 from training.agent.rollout import EpisodeRecord, RolloutConfig, RolloutEngine, sample_episode
+from training.console import line_buffered_stdout
 from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
 from training.evaluation.wire import (
     WireConfig,
@@ -654,6 +655,7 @@ def plot_trajectories(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``latentpilot-evaluate --policy agent --encoder E --agent A [--decoder D] --out DIR``."""
+    line_buffered_stdout()
     parser = argparse.ArgumentParser(description="Evaluate a policy on train and test layouts (thesis 4.5.4)")
     parser.add_argument(
         "--policy",

@@ -37,6 +37,7 @@ from onboard.control.accel_to_attitude import AttitudeParams, accel_to_attitude
 from sim_bridge.simulator import SimConfig, Simulator
 from sim_bridge.state import AttitudeSetpoint
 from sim_bridge.worlds import Solid, World, make_world, seeds_for
+from training.console import line_buffered_stdout
 from training.expert.expert import Expert, ExpertCommand, ExpertConfig
 
 FloatArray = npt.NDArray[np.float64]
@@ -416,6 +417,7 @@ def _stats(times_s: Sequence[float]) -> dict[str, float]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``python -m training.expert.flight --layouts 10 --pairs 3 --split test``; prints JSON."""
+    line_buffered_stdout()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--layouts", type=int, default=10)
     parser.add_argument("--pairs", type=int, default=3, help="blocked spawn-goal pairs per layout")

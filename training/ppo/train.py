@@ -55,6 +55,7 @@ from sim_bridge.worlds import make_world, seeds_for
 from training.agent.model import AgentConfig, AgentMLP, agent_contract, export_agent
 from training.agent.rollout import EpisodeRecord, EpisodeSpec, RolloutConfig, RolloutEngine, sample_episode
 from training.atomic import atomic_write_bytes
+from training.console import line_buffered_stdout
 from training.ppo.env import EnvConfig, LatentPilotEnv, RewardConfig
 
 CHECKPOINT_DIR = "checkpoints"
@@ -710,6 +711,7 @@ class PpoTrainer:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``latentpilot-train-ppo --encoder encoder.onnx --init runs/dagger/checkpoints/iter_003.pt --out D``."""
+    line_buffered_stdout()
     parser = argparse.ArgumentParser(description="PPO fine-tuning of a DAgger agent (thesis 4.5, eq. 4.33)")
     parser.add_argument("--encoder", type=Path, required=True, help="encoder.onnx with its contract")
     parser.add_argument(
