@@ -196,7 +196,8 @@ def compare_runs(
     if len(runs) < 2:
         raise EvaluationFileError("give at least two evaluation runs to compare")
     keys = _aligned(runs, common_only)
-    reached = [[r.outcome_of()[k] == "goal" for k in keys] for r in runs]
+    by_key = [r.outcome_of() for r in runs]
+    reached = [[outcomes[k] == "goal" for k in keys] for outcomes in by_key]
     results: list[PairedResult] = []
     for i in range(len(runs)):
         for j in range(i + 1, len(runs)):
