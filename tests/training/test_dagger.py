@@ -66,6 +66,22 @@ def test_rollout_observations_come_from_the_onboard_builder_and_the_scans(
     assert np.all(np.linalg.norm(rec.labels_accel_enu_m_s2, axis=1) <= 3.0 + 1e-9)
 
 
+def test_the_student_flies_the_same_episode_with_or_without_the_expert_beside_it(
+    encoder: Path, tmp_path: Path
+) -> None:
+    # Evaluations with and without expert timing (--no-expert-timing) are compared episode by episode
+    # (latentpilot-compare-evals): that holds only if the expert at beta 0 never touches the flight.
+    build_go_to_goal_agent(tmp_path / "agent.onnx")
+    policy = load_models(encoder, tmp_path / "agent.onnx")
+    engine = RolloutEngine(RolloutConfig(max_time_s=1.5))
+    spec = EpisodeSpec(make_world("pillar", 0), np.array([0.0, 0.0, 1.5]), np.array([0.0, 7.0, 1.5]), 1, 2)
+    alongside, alone = engine.fly(policy, spec, beta=0.0), engine.fly_student(policy, spec)
+    assert alongside.ticks == alone.ticks and alongside.outcome == alone.outcome
+    np.testing.assert_array_equal(alongside.positions_enu_m, alone.positions_enu_m)
+    # The expert did plan beside the first flight, and only there.
+    assert len(alongside.planning_s) > 0 and len(alone.planning_s) == 0
+
+
 def test_one_iteration_aggregates_trains_checkpoints_and_resumes(encoder: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     first = DaggerTrainer(TINY, encoder, out).run()
