@@ -48,6 +48,7 @@ from training.dataset.runner import (
     preset_with_overrides,
 )
 from training.dataset.store import Manifest, ShardedOccupancyDataset, write_atomic
+from training.heap import retain_freed_memory
 
 STATE_FILE = "pipeline_state.json"
 
@@ -406,6 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``latentpilot-train-pipeline``."""
     line_buffered_stdout()
+    retain_freed_memory()  # for the training stage: see training.heap
     args = build_parser().parse_args(argv)
     data = preset_with_overrides(
         args.preset,

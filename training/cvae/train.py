@@ -21,6 +21,11 @@ Speed (architecture #4, batch 64, 2 threads, Xeon with AVX-512): forward + backw
 ms/grid with ``channels_last`` (29 ms/grid without) on an otherwise idle machine, i.e. ~19 minutes per
 100 000-grid epoch; a 3-minute epoch on 2 cores would need ~250 GFLOP/s sustained and is out of reach for
 this architecture in float32. ``main`` prints the measured ms/grid and the extrapolated epoch time.
+
+Memory: ``main`` first calls ``training.heap.retain_freed_memory``. Without it glibc hands each step's
+128 MiB activation tensors back to the kernel and faults them in again the next step; on the 2-core AMD EPYC
+VM (AVX2) that made a step 17.4 ms/grid instead of 12.5 (x1.39) and the validation 7.7 ms/grid instead of 4.6
+(x1.69), medians of 5 alternating child processes of ``benchmarks/bench_cvae_train.py``.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from training.console import line_buffered_stdout
 from training.cvae.losses import FREE_WEIGHT, OCCUPIED_WEIGHT, cvae_loss
 from training.cvae.metrics import CvaeMetrics, MetricAccumulator
 from training.cvae.model import Cvae, CvaeConfig
+from training.heap import retain_freed_memory
 
 CHECKPOINT_FORMAT = 1
 LAST_CHECKPOINT = "last.pt"
@@ -415,6 +421,35 @@ def _epoch_generators(
     return np.random.default_rng(shuffle_ss), noise
 
 
+def train_step(
+    model: Cvae,
+    optimizer: torch.optim.Optimizer,
+    x: torch.Tensor,
+    noise: torch.Generator,
+    config: TrainConfig,
+) -> npt.NDArray[np.float64]:
+    """One optimizer step on a batch.
+
+    Args:
+        model: the CVAE, in training mode.
+        optimizer: its optimizer.
+        x: (N, 1, Z, Y, X) the batch, where the model is.
+        noise: generator of the reparameterisation noise.
+        config: the loss weights.
+
+    Returns:
+        The batch's per-grid (total, reconstruction, KL) loss.
+    """
+    out = model(x, sample=True, generator=noise)
+    loss = cvae_loss(
+        out.logits, x, out.mean, out.log_var, config.beta, config.occupied_weight, config.free_weight
+    )
+    optimizer.zero_grad(set_to_none=True)
+    loss.total.backward()
+    optimizer.step()
+    return np.array([loss.total.item(), loss.reconstruction.item(), loss.kl.item()])
+
+
 @torch.no_grad()
 def evaluate(
     model: Cvae,
@@ -565,16 +600,8 @@ def train(
         for step in range(steps):
             index = order[step * config.batch_size : (step + 1) * config.batch_size]
             x = _batch_tensor(train_data, index, config.channels_last, device)
-            out = model(x, sample=True, generator=noise)
-            loss = cvae_loss(
-                out.logits, x, out.mean, out.log_var, config.beta, config.occupied_weight, config.free_weight
-            )
-            optimizer.zero_grad(set_to_none=True)
-            loss.total.backward()
-            optimizer.step()
-            b = len(index)
-            sums += b * np.array([loss.total.item(), loss.reconstruction.item(), loss.kl.item()])
-            seen += b
+            sums += len(index) * train_step(model, optimizer, x, noise, config)
+            seen += len(index)
         train_seconds = time.perf_counter() - t0
         t1 = time.perf_counter()
         val = evaluate(
@@ -698,6 +725,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         The exit status.
     """
     line_buffered_stdout()
+    retain_freed_memory()
     args = build_parser().parse_args(argv)
     base = TRAIN_PRESETS[args.preset]
     overrides: dict[str, Any] = {
