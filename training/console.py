@@ -1,7 +1,8 @@
-"""Console output of the long-running training commands."""
+"""The console side of the long-running training commands: their output and argument types."""
 
 from __future__ import annotations
 
+import argparse
 import io
 import sys
 
@@ -16,3 +17,14 @@ def line_buffered_stdout() -> None:
     for stream in (sys.stdout, sys.stderr):
         if isinstance(stream, io.TextIOWrapper) and not stream.line_buffering:
             stream.reconfigure(line_buffering=True)
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number above zero (``--workers``), refused with the value otherwise."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number above zero, got {value}")
+    return value

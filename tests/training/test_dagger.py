@@ -116,6 +116,24 @@ def test_one_iteration_aggregates_trains_checkpoints_and_resumes(encoder: Path, 
     load_models(encoder, out / "agents" / "iter_001.onnx")
 
 
+def test_worker_processes_fly_the_same_run(encoder: Path, tmp_path: Path) -> None:
+    # Iteration 1 mixes expert and student ticks (beta 0.7), so the student's exported ONNX flies in the workers.
+    config = dataclasses.replace(TINY, iterations=2)
+    runs = {w: DaggerTrainer(config, encoder, tmp_path / f"w{w}", workers=w).run() for w in (1, 2)}
+    for i in range(2):
+        serial = load_shard(tmp_path / "w1" / "data" / f"iter_{i:03d}.npz")
+        parallel = load_shard(tmp_path / "w2" / "data" / f"iter_{i:03d}.npz")
+        for a, b in zip(serial, parallel, strict=True):
+            np.testing.assert_array_equal(a, b)
+    for a, b in zip(runs[1].history, runs[2].history, strict=True):
+        assert (a.rollout_outcomes, a.val_outcomes, a.new_samples) == (
+            b.rollout_outcomes,
+            b.val_outcomes,
+            b.new_samples,
+        )
+        assert a.val_loss == b.val_loss and a.train_loss_after == b.train_loss_after
+
+
 def test_cli_refuses_an_architecture_change_on_resume(encoder: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     args = ["--encoder", str(encoder), "--out", str(out), "--iterations", "1", "--episodes", "1"]
@@ -174,7 +192,7 @@ def test_the_students_rollouts_fly_without_the_stuck_recovery_unless_asked(
         trainer = DaggerTrainer(
             dataclasses.replace(TINY, progress_recovery=enabled), encoder, tmp_path / str(enabled)
         )
-        core = trainer.engine.start(policy, spec).core
+        core = RolloutEngine(trainer.rollout_config).start(policy, spec).core
         assert (core.recovery is not None) is enabled
 
 

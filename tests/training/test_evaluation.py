@@ -137,6 +137,36 @@ def test_harness_on_two_expert_episodes_writes_json_markdown_and_plots(tmp_path:
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and f"trajectories_{s}.png" in md
 
 
+def test_episodes_flown_by_worker_processes_are_those_flown_in_one(tmp_path: Path) -> None:
+    build_test_encoder(tmp_path / "e.onnx")
+    build_test_decoder(tmp_path / "d.onnx")
+    runs = {}
+    for workers in (1, 2):
+        config = EvalConfig(
+            episodes_per_set=3, layouts_per_set=2, sets=("test",), rollout=RolloutConfig(max_time_s=2.0),
+            workers=workers,
+        )  # fmt: skip
+        # The expert: its placeholder agent lives in a temporary directory that the workers must open too.
+        runs[workers] = evaluate(
+            "expert",
+            tmp_path / "e.onnx",
+            tmp_path / f"w{workers}",
+            decoder_path=tmp_path / "d.onnx",
+            config=config,
+        )
+    serial, parallel = runs[1], runs[2]
+    assert parallel["config"]["workers"] == 2
+    # Each episode is a pure function of its seeds: the same paths, in the same order, whoever flew them.
+    assert [e["layout_seed"] for e in parallel["episodes"]] == [e["layout_seed"] for e in serial["episodes"]]
+    for a, b in zip(serial["episodes"], parallel["episodes"], strict=True):
+        assert a["outcome"] == b["outcome"] and a["ticks"] == b["ticks"]
+        np.testing.assert_allclose(a["positions_enu_m"], b["positions_enu_m"], atol=1e-6)
+    assert parallel["outcomes"] == serial["outcomes"]
+    assert parallel["timing"]["tsdf"]["n"] == serial["timing"]["tsdf"]["n"] > 0
+    assert "processes at once" in (tmp_path / "w2" / "evaluation.md").read_text()
+    assert "processes at once" not in (tmp_path / "w1" / "evaluation.md").read_text()
+
+
 def test_cli_evaluates_an_agent_without_a_decoder(tmp_path: Path) -> None:
     build_test_encoder(tmp_path / "e.onnx")
     build_go_to_goal_agent(tmp_path / "a.onnx")

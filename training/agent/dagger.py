@@ -46,9 +46,10 @@ from onboard.contract import ModelContract, read_contract
 from onboard.policy import Policy, load_models
 from sim_bridge.worlds import WORLD_KINDS, make_world, seeds_for
 from training.agent.model import AgentConfig, AgentMLP, ObservationScales, agent_contract, export_agent
-from training.agent.rollout import EpisodeRecord, RolloutConfig, RolloutEngine, sample_episode
+from training.agent.rollout import EpisodeRecord, RolloutConfig, sample_episode
+from training.agent.rollout_pool import ModelFiles, RolloutPool
 from training.atomic import atomic_write, atomic_write_bytes
-from training.console import line_buffered_stdout
+from training.console import line_buffered_stdout, positive_int
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -361,6 +362,8 @@ class DaggerTrainer:
         out_dir: output directory.
         rollout: episode rules (the cap ``config.max_episode_s`` and the rate are applied on top).
         log: progress sink (one line per event).
+        workers: processes flying each iteration's rollouts and validation episodes side by side
+            (``training.agent.rollout_pool``: the same records as one process, so the same run).
     """
 
     def __init__(
@@ -370,6 +373,7 @@ class DaggerTrainer:
         out_dir: str | os.PathLike[str],
         rollout: RolloutConfig | None = None,
         log: Callable[[str], None] | None = None,
+        workers: int = 1,
     ) -> None:
         self.config = config
         self.encoder_path = Path(encoder_path)
@@ -398,7 +402,7 @@ class DaggerTrainer:
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
         )
-        self.engine = RolloutEngine(self.rollout_config)
+        self.pool = RolloutPool(self.rollout_config, workers)
         # The code that runs this process's iterations, read once: a run outlives commits made meanwhile.
         self.revision = _revision()
         self.history: list[IterationMetrics] = []
@@ -546,6 +550,12 @@ class DaggerTrainer:
         Args:
             resume: continue after the latest checkpoint in ``out_dir`` if there is one.
         """
+        try:
+            return self._run(resume)
+        finally:
+            self.pool.close()
+
+    def _run(self, resume: bool) -> DaggerResult:
         cfg = self.config
         self.out_dir.mkdir(parents=True, exist_ok=True)
         done = self._resume() if resume else None
@@ -558,9 +568,12 @@ class DaggerTrainer:
         for i in range(start, cfg.iterations):
             beta = cfg.beta(i)
             # pi_i: the current weights, flown through the exported ONNX by the onboard core.
-            policy = self._export(self.out_dir / AGENT_DIR / f"rollout_{i:03d}.onnx")
+            rollout_path = self.out_dir / AGENT_DIR / f"rollout_{i:03d}.onnx"
+            self._export(rollout_path)
             t0 = time.perf_counter()
-            records = [self.engine.fly(policy, spec, beta) for spec in self._train_specs(i)]
+            records = self.pool.fly(
+                ModelFiles.of(self.encoder_path, rollout_path), self._train_specs(i), beta
+            )
             rollout_s = time.perf_counter() - t0
             new = save_shard(self.out_dir / DATA_DIR / f"iter_{i:03d}.npz", records, a_max, obs_size)
             obs, labels = load_shard(self.out_dir / DATA_DIR / f"iter_{i:03d}.npz")
@@ -583,9 +596,9 @@ class DaggerTrainer:
             train_s = time.perf_counter() - t1
             # pi_{i+1} on held-out layouts, alone (beta = 0): the validation loss of thesis 5.3.4.
             agent_path = self.out_dir / AGENT_DIR / f"iter_{i:03d}.onnx"
-            policy = self._export(agent_path, {"train_bc_loss": after})
+            self._export(agent_path, {"train_bc_loss": after})
             t2 = time.perf_counter()
-            val_records = [self.engine.fly(policy, spec, 0.0) for spec in val_specs]
+            val_records = self.pool.fly(ModelFiles.of(self.encoder_path, agent_path), val_specs, 0.0)
             val_s = time.perf_counter() - t2
             val_obs = [r.observations for r in val_records]
             val_loss = (
@@ -710,6 +723,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="after a failed plan the expert brakes this long before planning again (default 0: next tick)",
     )
     parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
+    parser.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="processes flying the rollouts and validation episodes side by side (the same run, sooner)",
+    )
     args = parser.parse_args(argv)
     overrides: dict[str, Any] = {
         k: v
@@ -753,7 +772,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         encoder = out / "test_encoder.onnx"
         build_test_encoder(encoder)
     t0 = time.perf_counter()
-    trainer = DaggerTrainer(config, encoder, out, log=lambda m: print(m, flush=True))
+    trainer = DaggerTrainer(config, encoder, out, log=lambda m: print(m, flush=True), workers=args.workers)
     result = trainer.run(resume=not args.no_resume)
     summary = {
         "best_iteration": result.best_iteration,

@@ -50,8 +50,9 @@ import numpy as np
 from onboard.contract import read_contract
 from onboard.policy import Policy, load_models
 from sim_bridge.worlds import Box, Cylinder, Sphere, World, make_world, seeds_for
-from training.agent.rollout import EpisodeRecord, RolloutConfig, RolloutEngine, sample_episode
-from training.console import line_buffered_stdout
+from training.agent.rollout import EpisodeRecord, EpisodeSpec, RolloutConfig, sample_episode
+from training.agent.rollout_pool import ModelFiles, RolloutPool
+from training.console import line_buffered_stdout, positive_int
 from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
 from training.evaluation.wire import (
     WireConfig,
@@ -99,6 +100,9 @@ class EvalConfig:
         expert_alongside: an agent's episodes also run the privileged expert beside it, to time its planning
             in the same run (thesis table 4.3); False skips it (no expert timing rows) and so the planning
             time, where the timing table is not needed.
+        workers: processes that fly the in-process episodes side by side. Each episode is a pure function of
+            its seeds and runs on one thread, so the outcomes are those of one process; the timing rows are
+            then measured with the cores shared, and the report says so.
     """
 
     episodes_per_set: int = 400
@@ -113,11 +117,14 @@ class EvalConfig:
     wire_episodes: int = 0
     wire: WireConfig = field(default_factory=WireConfig)
     expert_alongside: bool = True
+    workers: int = 1
 
     def __post_init__(self) -> None:
         """Validates."""
         if self.episodes_per_set < 1 or self.layouts_per_set < 1:
             raise ValueError("episodes_per_set and layouts_per_set must be >= 1")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.wire_episodes < 0:
             raise ValueError(f"wire_episodes must be >= 0, got {self.wire_episodes}")
         unknown = [s for s in self.sets if s not in SPLIT_INDEX]
@@ -221,6 +228,44 @@ GO_TO_GOAL_KD_1_S = 2.0
 POLICY_KINDS: tuple[str, ...] = ("expert", "agent", "go-to-goal")
 
 
+_TIMING_ROWS: tuple[str, ...] = ("tsdf", "encoder", "agent", "planning", "expert_tick")
+
+
+def _episode_result(
+    record: EpisodeRecord, spec: EpisodeSpec, split: str, policy: Policy, cfg: EvalConfig
+) -> tuple[EpisodeResult, dict[str, list[float]]]:
+    """Classifies a flown episode: (its result, its timing samples)."""
+    outcome, similarity = _classify(record, policy, cfg.similarity_threshold, cfg.rollout.neighbourhood_xyz)
+    timings = {
+        "tsdf": record.tsdf_s,
+        "encoder": record.encode_s,
+        "agent": record.agent_s,
+        "planning": record.planning_s,
+        "expert_tick": record.expert_tick_s,
+    }
+    pos = record.positions_enu_m
+    result = EpisodeResult(
+        set=split,
+        layout_seed=spec.world.seed,
+        spawn_enu_m=[float(v) for v in spec.spawn_enu_m],
+        goal_enu_m=[float(v) for v in spec.goal_enu_m],
+        outcome=outcome,
+        raw_outcome=record.outcome,
+        time_s=record.time_s,
+        timeout_s=record.timeout_s,
+        distance_m=record.distance_m,
+        final_goal_distance_m=record.final_goal_distance_m,
+        similarity=similarity,
+        collision_geoms=record.collision_geoms,
+        path_length_m=float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1))) if len(pos) else 0.0,
+        # Every 5th tick (10 Hz) is plenty for a plot and keeps the JSON small.
+        positions_enu_m=[[round(float(c), 3) for c in p] for p in pos[::5]],
+        ticks=record.ticks,
+        recovery_ticks=record.recovery_ticks,
+    )
+    return result, timings
+
+
 def evaluate(
     policy_kind: Literal["expert", "agent", "go-to-goal"],
     encoder_path: str | os.PathLike[str],
@@ -276,71 +321,41 @@ def evaluate(
             latent_size=read_contract(encoder).latent_size,
             control_rate_hz=cfg.rollout.control_rate_hz,
         )
-    with tempfile.TemporaryDirectory() as tmp:
-        agent = Path(agent_path) if agent_path is not None else _placeholder_agent(encoder, Path(tmp))
-        policy = load_models(encoder, agent, decoder_path)
     beta = 1.0 if policy_kind == "expert" else 0.0
     # The expert's episodes run the student beside it unexecuted: a recovery there would count ticks it never flew.
-    engine = RolloutEngine(replace(cfg.rollout, progress_recovery=False) if beta == 1.0 else cfg.rollout)
-    size = cfg.rollout.neighbourhood_xyz
-    classified = policy.decoder is not None
-    results: list[EpisodeResult] = []
+    rollout = replace(cfg.rollout, progress_recovery=False) if beta == 1.0 else cfg.rollout
     worlds: dict[tuple[str, int], World] = {}
-    # (result, full-rate in-process positions) of the episodes to fly again over the wire.
-    wire_twins: list[tuple[EpisodeResult, np.ndarray]] = []
-    timings: dict[str, list[float]] = {
-        "tsdf": [],
-        "encoder": [],
-        "agent": [],
-        "planning": [],
-        "expert_tick": [],
-    }
+    episodes: list[tuple[str, int, EpisodeSpec]] = []  # (set, index in the set, spec)
     for split in cfg.sets:
         layout_seeds = list(seeds_for(split, cfg.layouts_per_set, offset=cfg.layout_offset))
         for e in range(cfg.episodes_per_set):
             seed = layout_seeds[e % len(layout_seeds)]
             world = worlds.get((split, seed)) or make_world(cfg.world_kind, seed)
             worlds[(split, seed)] = world
-            spec = sample_episode(world, np.random.default_rng([cfg.seed, SPLIT_INDEX[split], e]))
-            if beta == 0.0 and not cfg.expert_alongside:
-                record = engine.fly_student(policy, spec)
-            else:
-                record = engine.fly(policy, spec, beta)
-            outcome, similarity = _classify(record, policy, cfg.similarity_threshold, size)
-            timings["tsdf"] += record.tsdf_s
-            timings["encoder"] += record.encode_s
-            timings["agent"] += record.agent_s
-            timings["planning"] += record.planning_s
-            timings["expert_tick"] += record.expert_tick_s
-            pos = record.positions_enu_m
-            results.append(
-                EpisodeResult(
-                    set=split,
-                    layout_seed=seed,
-                    spawn_enu_m=[float(v) for v in spec.spawn_enu_m],
-                    goal_enu_m=[float(v) for v in spec.goal_enu_m],
-                    outcome=outcome,
-                    raw_outcome=record.outcome,
-                    time_s=record.time_s,
-                    timeout_s=record.timeout_s,
-                    distance_m=record.distance_m,
-                    final_goal_distance_m=record.final_goal_distance_m,
-                    similarity=similarity,
-                    collision_geoms=record.collision_geoms,
-                    path_length_m=float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
-                    if len(pos)
-                    else 0.0,
-                    # Every 5th tick (10 Hz) is plenty for a plot and keeps the JSON small.
-                    positions_enu_m=[[round(float(c), 3) for c in p] for p in pos[::5]],
-                    ticks=record.ticks,
-                    recovery_ticks=record.recovery_ticks,
-                )
+            episodes.append(
+                (split, e, sample_episode(world, np.random.default_rng([cfg.seed, SPLIT_INDEX[split], e])))
             )
-            if e < cfg.wire_episodes:
-                wire_twins.append((results[-1], pos))
-            say(
-                f"{split} {e + 1}/{cfg.episodes_per_set}: layout {seed} -> {outcome} in {record.time_s:.1f} s"
-            )
+    results: list[EpisodeResult] = []
+    timings: dict[str, list[float]] = {row: [] for row in _TIMING_ROWS}
+    # (result, full-rate in-process positions) of the episodes to fly again over the wire.
+    wire_twins: list[tuple[EpisodeResult, np.ndarray]] = []
+    # The placeholder agent of an expert run lives in the temporary directory: worker processes open it too.
+    with tempfile.TemporaryDirectory() as tmp:
+        agent = Path(agent_path) if agent_path is not None else _placeholder_agent(encoder, Path(tmp))
+        policy = load_models(encoder, agent, decoder_path)
+        models = ModelFiles.of(encoder, agent, decoder_path)
+        with RolloutPool(rollout, cfg.workers) as pool:
+            flown = pool.fly_each(models, [spec for _, _, spec in episodes], beta, cfg.expert_alongside)
+            for (split, e, spec), record in zip(episodes, flown, strict=True):
+                result, samples = _episode_result(record, spec, split, policy, cfg)
+                results.append(result)
+                for row in _TIMING_ROWS:
+                    timings[row] += samples[row]
+                if e < cfg.wire_episodes:
+                    wire_twins.append((result, record.positions_enu_m))
+                say(f"{split} {e + 1}/{cfg.episodes_per_set}: layout {result.layout_seed} -> {result.outcome} "
+                    f"in {result.time_s:.1f} s")  # fmt: skip
+    classified = policy.decoder is not None
     wall_s = time.perf_counter() - t_start
     # After every in-process episode, so that the wire processes never share the CPU with the timing rows.
     wire_rows = _fly_wire_twins(wire_twins, cfg, encoder, Path(agent), decoder_path, out, say)
@@ -368,6 +383,7 @@ def evaluate(
             "seed": cfg.seed,
             "similarity_threshold": cfg.similarity_threshold,
             "expert_alongside": cfg.expert_alongside,
+            "workers": cfg.workers,
             "rollout": {k: v for k, v in asdict(cfg.rollout).items() if k != "expert"},
         },
         "layout_seeds": {
@@ -559,6 +575,15 @@ def markdown_report(report: dict[str, Any]) -> str:
         "",
         "Measured side by side in this run, on this machine (wall clock per call).",
         "",
+    ]
+    workers = report["config"].get("workers", 1)
+    if workers > 1:
+        lines += [
+            f"The episodes flew in {workers} processes at once: these times were taken with the cores shared "
+            "between them, not as the vehicle runs; time with one worker for the tables 4.2 and 4.3.",
+            "",
+        ]
+    lines += [
         "| Process | mean [ms] | std [ms] | p99 [ms] | calls |",
         "|---|---|---|---|---|",
     ]
@@ -696,6 +721,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="fly without the onboard stuck recovery (the agent alone decides every tick)",
     )
     parser.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="processes flying episodes side by side (same outcomes; the timing rows are then taken with "
+        "the cores shared, so keep 1 for the timing tables)",
+    )
+    parser.add_argument(
         "--wire",
         type=int,
         default=0,
@@ -736,6 +768,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         wire_episodes=args.wire,
         wire=WireConfig(nice=args.wire_nice),
         expert_alongside=not args.no_expert_timing,
+        workers=args.workers,
     )
     report = evaluate(
         args.policy,
