@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -165,6 +166,44 @@ def test_episodes_flown_by_worker_processes_are_those_flown_in_one(tmp_path: Pat
     assert parallel["timing"]["tsdf"]["n"] == serial["timing"]["tsdf"]["n"] > 0
     assert "processes at once" in (tmp_path / "w2" / "evaluation.md").read_text()
     assert "processes at once" not in (tmp_path / "w1" / "evaluation.md").read_text()
+
+
+def test_an_interrupted_evaluation_resumes_where_it_stopped(tmp_path: Path) -> None:
+    build_test_encoder(tmp_path / "e.onnx")
+    build_go_to_goal_agent(tmp_path / "a.onnx")
+    config = EvalConfig(
+        episodes_per_set=3, layouts_per_set=2, sets=("test",), rollout=RolloutConfig(max_time_s=2.0),
+        expert_alongside=False,
+    )  # fmt: skip
+    models = (tmp_path / "e.onnx", tmp_path / "run")
+    whole = evaluate(
+        "agent", tmp_path / "e.onnx", tmp_path / "whole", agent_path=tmp_path / "a.onnx", config=config
+    )
+
+    def stop_after_two(line: str) -> None:
+        if line.startswith("test 2/3"):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        evaluate("agent", *models, agent_path=tmp_path / "a.onnx", config=config, log=stop_after_two)
+    log_file = tmp_path / "run" / "episodes.jsonl"
+    assert len(log_file.read_text().splitlines()) == 1 + 2  # the identity and the two finished episodes
+    with log_file.open("a") as f:
+        f.write('{"index": 2, "res')  # a write the kill tore: dropped, the episode flown again
+    lines: list[str] = []
+    resumed = evaluate("agent", *models, agent_path=tmp_path / "a.onnx", config=config, log=lines.append)
+    assert lines[0].startswith("resuming: 2 of 3 episodes") and len(lines) == 2  # only the third flew
+    assert resumed["resumed_episodes"] == 2 and whole["resumed_episodes"] == 0
+    assert resumed["episodes"] == whole["episodes"] and resumed["outcomes"] == whole["outcomes"]
+    assert resumed["timing"]["tsdf"]["n"] == whole["timing"]["tsdf"]["n"]
+    assert len(log_file.read_text().splitlines()) == 1 + 3
+
+    # Other settings in the same directory would mix two runs: refused, unless asked to start again.
+    other = replace(config, seed=1)
+    with pytest.raises(ValueError, match="config"):
+        evaluate("agent", *models, agent_path=tmp_path / "a.onnx", config=other)
+    again = evaluate("agent", *models, agent_path=tmp_path / "a.onnx", config=other, resume=False)
+    assert again["resumed_episodes"] == 0 and again["config"]["seed"] == 1
 
 
 def test_cli_evaluates_an_agent_without_a_decoder(tmp_path: Path) -> None:

@@ -54,6 +54,7 @@ from training.agent.rollout import EpisodeRecord, EpisodeSpec, RolloutConfig, sa
 from training.agent.rollout_pool import ModelFiles, RolloutPool
 from training.console import line_buffered_stdout, positive_int
 from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
+from training.evaluation.episode_log import EpisodeLog, LoggedEpisode, file_sha256
 from training.evaluation.wire import (
     WireConfig,
     compare,
@@ -266,6 +267,22 @@ def _episode_result(
     return result, timings
 
 
+def _config_dict(cfg: EvalConfig) -> dict[str, Any]:
+    """The run's settings as the report states them."""
+    return {
+        "episodes_per_set": cfg.episodes_per_set,
+        "layouts_per_set": cfg.layouts_per_set,
+        "sets": list(cfg.sets),
+        "world_kind": cfg.world_kind,
+        "layout_offset": cfg.layout_offset,
+        "seed": cfg.seed,
+        "similarity_threshold": cfg.similarity_threshold,
+        "expert_alongside": cfg.expert_alongside,
+        "workers": cfg.workers,
+        "rollout": {k: v for k, v in asdict(cfg.rollout).items() if k != "expert"},
+    }
+
+
 def evaluate(
     policy_kind: Literal["expert", "agent", "go-to-goal"],
     encoder_path: str | os.PathLike[str],
@@ -275,6 +292,7 @@ def evaluate(
     config: EvalConfig | None = None,
     label: str | None = None,
     log: Any = None,
+    resume: bool = True,
 ) -> dict[str, Any]:
     """Flies the episodes, classifies them, and writes the JSON, the Markdown report and the plots.
 
@@ -289,12 +307,16 @@ def evaluate(
         config: the run.
         label: name of the policy in the report.
         log: optional callable taking one progress line.
+        resume: keep the episodes an interrupted run with the same models and settings logged in
+            ``out_dir/episodes.jsonl`` (``training.evaluation.episode_log``) and fly only the rest; False
+            flies them all again.
 
     Returns:
         The report (what ``evaluation.json`` holds).
 
     Raises:
-        ValueError: an agent evaluation without an agent.
+        ValueError: an agent evaluation without an agent, or ``out_dir`` holds the episodes of a run with
+            other models or settings (and ``resume`` is True).
     """
     cfg = config or EvalConfig()
     out = Path(out_dir)
@@ -335,26 +357,46 @@ def evaluate(
             episodes.append(
                 (split, e, sample_episode(world, np.random.default_rng([cfg.seed, SPLIT_INDEX[split], e])))
             )
-    results: list[EpisodeResult] = []
-    timings: dict[str, list[float]] = {row: [] for row in _TIMING_ROWS}
-    # (result, full-rate in-process positions) of the episodes to fly again over the wire.
-    wire_twins: list[tuple[EpisodeResult, np.ndarray]] = []
     # The placeholder agent of an expert run lives in the temporary directory: worker processes open it too.
     with tempfile.TemporaryDirectory() as tmp:
         agent = Path(agent_path) if agent_path is not None else _placeholder_agent(encoder, Path(tmp))
         policy = load_models(encoder, agent, decoder_path)
-        models = ModelFiles.of(encoder, agent, decoder_path)
+        identity = {
+            "policy_kind": policy_kind,
+            "models": {
+                "encoder": file_sha256(encoder),
+                # An expert run's agent is an untrained placeholder, new each run; it flies nothing.
+                "agent": None if agent_path is None else file_sha256(agent),
+                "decoder": None if decoder_path is None else file_sha256(decoder_path),
+            },
+            "config": {**_config_dict(cfg), "rollout": asdict(rollout), "workers": None},
+        }
+        episode_log = EpisodeLog(out, identity, resume=resume)
+        resumed = len(episode_log.done)
+        if resumed:
+            say(f"resuming: {resumed} of {len(episodes)} episodes already flown ({episode_log.path})")
+        todo = [k for k in range(len(episodes)) if k not in episode_log.done]
         with RolloutPool(rollout, cfg.workers) as pool:
-            flown = pool.fly_each(models, [spec for _, _, spec in episodes], beta, cfg.expert_alongside)
-            for (split, e, spec), record in zip(episodes, flown, strict=True):
+            models = ModelFiles.of(encoder, agent, decoder_path)
+            flown = pool.fly_each(models, [episodes[k][2] for k in todo], beta, cfg.expert_alongside)
+            for k, record in zip(todo, flown, strict=True):
+                split, e, spec = episodes[k]
                 result, samples = _episode_result(record, spec, split, policy, cfg)
-                results.append(result)
-                for row in _TIMING_ROWS:
-                    timings[row] += samples[row]
-                if e < cfg.wire_episodes:
-                    wire_twins.append((result, record.positions_enu_m))
+                wire_path = record.positions_enu_m.tolist() if e < cfg.wire_episodes else None
+                episode_log.append(k, LoggedEpisode(asdict(result), samples, wire_path))
                 say(f"{split} {e + 1}/{cfg.episodes_per_set}: layout {result.layout_seed} -> {result.outcome} "
                     f"in {result.time_s:.1f} s")  # fmt: skip
+    results: list[EpisodeResult] = []
+    timings: dict[str, list[float]] = {row: [] for row in _TIMING_ROWS}
+    # (result, full-rate in-process positions) of the episodes to fly again over the wire.
+    wire_twins: list[tuple[EpisodeResult, np.ndarray]] = []
+    for k, (_, e, _) in enumerate(episodes):
+        logged = episode_log.done[k]
+        results.append(EpisodeResult(**logged.result))
+        for row in _TIMING_ROWS:
+            timings[row] += logged.timing[row]
+        if e < cfg.wire_episodes and logged.positions_enu_m is not None:
+            wire_twins.append((results[-1], np.asarray(logged.positions_enu_m, dtype=np.float64)))
     classified = policy.decoder is not None
     wall_s = time.perf_counter() - t_start
     # After every in-process episode, so that the wire processes never share the CPU with the timing rows.
@@ -374,18 +416,8 @@ def evaluate(
             "decoder": None if decoder_path is None else str(decoder_path),
         },
         "collisions_classified": classified,
-        "config": {
-            "episodes_per_set": cfg.episodes_per_set,
-            "layouts_per_set": cfg.layouts_per_set,
-            "sets": list(cfg.sets),
-            "world_kind": cfg.world_kind,
-            "layout_offset": cfg.layout_offset,
-            "seed": cfg.seed,
-            "similarity_threshold": cfg.similarity_threshold,
-            "expert_alongside": cfg.expert_alongside,
-            "workers": cfg.workers,
-            "rollout": {k: v for k, v in asdict(cfg.rollout).items() if k != "expert"},
-        },
+        "config": _config_dict(cfg),
+        "resumed_episodes": resumed,
         "layout_seeds": {
             s: list(seeds_for(s, cfg.layouts_per_set, offset=cfg.layout_offset)) for s in cfg.sets
         },
@@ -721,6 +753,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="fly without the onboard stuck recovery (the agent alone decides every tick)",
     )
     parser.add_argument(
+        "--no-resume",
+        action="store_true",
+        help="fly every episode again, even those an interrupted run into --out logged (episodes.jsonl)",
+    )
+    parser.add_argument(
         "--workers",
         type=positive_int,
         default=1,
@@ -779,6 +816,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         config=config,
         label=args.label,
         log=lambda m: print(m, file=sys.stderr, flush=True),
+        resume=not args.no_resume,
     )
     json.dump(
         {s: t for s, t in report["outcomes"].items()}
