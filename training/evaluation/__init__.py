@@ -4,6 +4,8 @@
 * `training.evaluation.harness`: N episodes per layout set, outcome tables in the thesis format, timings side
   by side, trajectory plots; the ``latentpilot-evaluate`` CLI (not imported here, so ``python -m`` runs it
   cleanly).
+* `training.evaluation.episode_log`: the run's ``episodes.jsonl``, from which an interrupted evaluation resumes.
+* `training.evaluation.compare`: paired comparison of runs flown on the same episodes (``latentpilot-compare-evals``).
 """
 
 from training.evaluation.collisions import (
