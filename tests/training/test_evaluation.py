@@ -13,6 +13,7 @@ from onboard.policy import load_models
 from onboard.testing_models import build_go_to_goal_agent, build_test_decoder, build_test_encoder
 from sim_bridge.worlds import make_world, seeds_for
 from training.agent.rollout import EpisodeSpec, RolloutConfig, RolloutEngine, ScanWindow, cut_window
+from training.evaluation import harness
 from training.evaluation.collisions import (
     AGENT_COLLISION,
     ENCODER_COLLISION,
@@ -168,7 +169,9 @@ def test_episodes_flown_by_worker_processes_are_those_flown_in_one(tmp_path: Pat
     assert "processes at once" not in (tmp_path / "w1" / "evaluation.md").read_text()
 
 
-def test_an_interrupted_evaluation_resumes_where_it_stopped(tmp_path: Path) -> None:
+def test_an_interrupted_evaluation_resumes_where_it_stopped(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     build_test_encoder(tmp_path / "e.onnx")
     build_go_to_goal_agent(tmp_path / "a.onnx")
     config = EvalConfig(
@@ -204,6 +207,10 @@ def test_an_interrupted_evaluation_resumes_where_it_stopped(tmp_path: Path) -> N
         evaluate("agent", *models, agent_path=tmp_path / "a.onnx", config=other)
     again = evaluate("agent", *models, agent_path=tmp_path / "a.onnx", config=other, resume=False)
     assert again["resumed_episodes"] == 0 and again["config"]["seed"] == 1
+    # So would other code: after a commit the same models may fly differently.
+    monkeypatch.setattr(harness, "_code_revision", lambda: "another-commit")
+    with pytest.raises(ValueError, match="code_revision"):
+        evaluate("agent", *models, agent_path=tmp_path / "a.onnx", config=other)
 
 
 def test_cli_evaluates_an_agent_without_a_decoder(tmp_path: Path) -> None:

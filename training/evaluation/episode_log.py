@@ -1,7 +1,7 @@
 """The evaluation's record of flown episodes, one JSON line each, so that an interrupted run resumes.
 
 ``episodes.jsonl`` in the run directory: a first line with the run's identity (the policy kind, the sha256 of
-each model file, the episode settings), then one line per finished episode: its index in the run, its
+each model file, the episode settings, the code revision), then one line per finished episode: its index in the run, its
 :class:`~training.evaluation.harness.EpisodeResult` fields, its timing samples and, for the episodes that are
 flown again over the wire, the full-rate path. Each line is flushed and synced before the next episode is
 reported, so a kill loses at most the episode in flight; a torn last line (killed mid-write) is dropped.

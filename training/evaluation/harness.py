@@ -267,6 +267,13 @@ def _episode_result(
     return result, timings
 
 
+def _code_revision() -> str:
+    # Imported here: the export module pulls in torch, which an evaluation does not otherwise need.
+    from training.cvae.export import code_revision
+
+    return code_revision()
+
+
 def _config_dict(cfg: EvalConfig) -> dict[str, Any]:
     """The run's settings as the report states them."""
     return {
@@ -370,6 +377,8 @@ def evaluate(
                 "decoder": None if decoder_path is None else file_sha256(decoder_path),
             },
             "config": {**_config_dict(cfg), "rollout": asdict(rollout), "workers": None},
+            # The onboard core flies the episodes: after a commit the same models may fly differently.
+            "code_revision": _code_revision(),
         }
         episode_log = EpisodeLog(out, identity, resume=resume)
         resumed = len(episode_log.done)
