@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import hashlib
 import json
 import math
 import os
@@ -47,7 +46,7 @@ from training.dataset.runner import (
     generate_dataset,
     preset_with_overrides,
 )
-from training.dataset.store import Manifest, ShardedOccupancyDataset, write_atomic
+from training.dataset.store import Manifest, ShardedOccupancyDataset, sha256_file, write_atomic
 from training.heap import retain_freed_memory
 
 STATE_FILE = "pipeline_state.json"
@@ -107,14 +106,6 @@ def _load_state(out: Path) -> dict[str, Any]:
 
 def _save_state(out: Path, state: dict[str, Any]) -> None:
     write_atomic(out / STATE_FILE, (json.dumps(state, indent=1) + "\n").encode())
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def run_pipeline(
@@ -209,7 +200,7 @@ def run_pipeline(
         stages_run.append("train")
     _save_state(out, state)
     metrics = {k: float(v) for k, v in result.best_val.items()}
-    ckpt_sha = _sha256(cvae_dir / LAST_CHECKPOINT)
+    ckpt_sha = sha256_file(cvae_dir / LAST_CHECKPOINT)
 
     # --- 3. export --------------------------------------------------------------------------------------
     encoder, decoder, card = (
@@ -227,7 +218,7 @@ def run_pipeline(
         summary = manifest.summary()
         data_info = {
             "kind": "simulated binarised TSDF grids (training.dataset)",
-            "manifest_sha256": _sha256(data_dir / "manifest.json"),
+            "manifest_sha256": sha256_file(data_dir / "manifest.json"),
             "code_revision": manifest.code_revision,
             "splits": {
                 s: {
@@ -286,7 +277,7 @@ def run_pipeline(
             config=config,
             result_info=metrics_doc,
             revision=revision,
-            files={p_.name: _sha256(p_) for p_ in (encoder, decoder)},
+            files={p_.name: sha256_file(p_) for p_ in (encoder, decoder)},
             plots=[x.relative_to(model_dir) for x in plot_paths],
         )
         write_atomic(card, card_text.encode())

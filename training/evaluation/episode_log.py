@@ -12,7 +12,6 @@ with the new ones. Only the number of worker processes may change, because it ch
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -20,15 +19,6 @@ from pathlib import Path
 from typing import Any
 
 EPISODE_LOG = "episodes.jsonl"
-
-
-def file_sha256(path: str | os.PathLike[str]) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass

@@ -53,8 +53,9 @@ from sim_bridge.worlds import Box, Cylinder, Sphere, World, make_world, seeds_fo
 from training.agent.rollout import EpisodeRecord, EpisodeSpec, RolloutConfig, sample_episode
 from training.agent.rollout_pool import ModelFiles, RolloutPool
 from training.console import line_buffered_stdout, positive_int
+from training.dataset.store import sha256_file
 from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
-from training.evaluation.episode_log import EpisodeLog, LoggedEpisode, file_sha256
+from training.evaluation.episode_log import EpisodeLog, LoggedEpisode
 from training.evaluation.wire import (
     WireConfig,
     compare,
@@ -371,10 +372,10 @@ def evaluate(
         identity = {
             "policy_kind": policy_kind,
             "models": {
-                "encoder": file_sha256(encoder),
+                "encoder": sha256_file(encoder),
                 # An expert run's agent is an untrained placeholder, new each run; it flies nothing.
-                "agent": None if agent_path is None else file_sha256(agent),
-                "decoder": None if decoder_path is None else file_sha256(decoder_path),
+                "agent": None if agent_path is None else sha256_file(agent),
+                "decoder": None if decoder_path is None else sha256_file(decoder_path),
             },
             "config": {**_config_dict(cfg), "rollout": asdict(rollout), "workers": None},
             # The onboard core flies the episodes: after a commit the same models may fly differently.
