@@ -44,9 +44,12 @@ from pathlib import Path
 from typing import Final, Literal
 
 import mujoco
+import numba
 import numpy as np
 import numpy.typing as npt
 import ouster.sdk.core as core
+
+from sim_bridge.raycast import PrimitiveCaster, RayBundle, UnsupportedGeomError
 
 __all__ = [
     "LidarConfig",
@@ -74,6 +77,11 @@ _SIGNAL_AT_1M: Final = 60000.0
 _NEAR_IR_AMBIENT: Final = 40
 
 UdpProfile = Literal["LEGACY", "RNG19_RFL8_SIG16_NIR16"]
+CasterName = Literal["auto", "analytic", "mujoco"]
+"""Which ray caster a simulated sensor uses: ``analytic`` (``sim_bridge.raycast``, planes, boxes, cylinders and
+spheres only), ``mujoco`` (``mj_multiRay``, any MJCF scene, the reference) or ``auto`` (analytic where the
+scene allows it)."""
+CASTERS: Final = ("auto", "analytic", "mujoco")
 
 
 @dataclass(frozen=True)
@@ -351,6 +359,7 @@ class _PacketSlot:
     columns: slice
     origin_sensor_m: npt.NDArray[np.float64]
     dirs_sensor: npt.NDArray[np.float64]
+    bundle: RayBundle
     range_offset_m: npt.NDArray[np.float64]
     trigger_offset_ns: int
     release_offset_ns: int
@@ -377,6 +386,7 @@ class SimulatedOusterLidar:
         on_frame: Callable[[SimLidarFrame], None] | None = None,
         max_queued_frames: int = 8,
         geomgroup: npt.ArrayLike | None = None,
+        caster: CasterName = "auto",
     ) -> None:
         """Creates the sensor and precomputes its ray geometry from the SDK's XYZ lookup table.
 
@@ -395,9 +405,14 @@ class SimulatedOusterLidar:
             on_frame: Called with each finished frame (in addition to queueing it).
             max_queued_frames: Bound of the ``completed_frames`` queue; older unread frames are dropped.
             geomgroup: Optional 6 flags of geom groups to cast against (MuJoCo's ``geomgroup``); default all.
+            caster: ``"analytic"`` casts with ``sim_bridge.raycast`` (closed forms for planes, boxes, cylinders
+                and spheres; the same hits as ``mj_multiRay`` to rounding, several times faster), ``"mujoco"``
+                with ``mj_multiRay`` (any scene; the reference), ``"auto"`` analytic where every geom the rays
+                may hit is such a primitive. The one chosen is ``caster_name``.
 
         Raises:
-            ValueError: If the site or the body does not exist or an argument is out of range.
+            ValueError: If the site or the body does not exist, an argument is out of range, or ``"analytic"``
+                was asked for a scene with other geoms (``UnsupportedGeomError``).
         """
         self._model = model
         self._data = data
@@ -413,6 +428,22 @@ class SimulatedOusterLidar:
             raise ValueError(f"MuJoCo model has no site named {site_name!r}")
         self._exclude_body_id = self._resolve_body(exclude_body)
         self._geomgroup = None if geomgroup is None else np.asarray(geomgroup, dtype=np.uint8).reshape(6)
+        if caster not in CASTERS:
+            raise ValueError(f"caster must be one of {CASTERS}, got {caster!r}")
+        self._caster: PrimitiveCaster | None = None
+        if caster != "mujoco":
+            try:
+                self._caster = PrimitiveCaster(
+                    model,
+                    data,
+                    geomgroup=self._geomgroup,
+                    flg_static=True,
+                    exclude_body=self._exclude_body_id,
+                )
+            except UnsupportedGeomError:
+                if caster == "analytic":
+                    raise
+        self.caster_name: Literal["analytic", "mujoco"] = "mujoco" if self._caster is None else "analytic"
 
         cfg = self.config
         self.info = make_sensor_info(cfg)
@@ -428,6 +459,8 @@ class SimulatedOusterLidar:
         self._dist = np.empty(rays, dtype=np.float64)
         self._normal = np.empty(3 * rays, dtype=np.float64)
         self._vec = np.empty(3 * rays, dtype=np.float64)
+        self._range_m = np.empty(rays, dtype=np.float64)
+        self._valid = np.empty(rays, dtype=np.bool_)
         self._packet_frame = core.LidarFrame(
             cfg.beams, cfg.columns_per_packet, core.get_field_types(self.info), cfg.columns_per_packet
         )
@@ -499,6 +532,7 @@ class SimulatedOusterLidar:
                     columns=cols,
                     origin_sensor_m=origin,
                     dirs_sensor=np.ascontiguousarray(d),
+                    bundle=RayBundle.of(d),
                     range_offset_m=along,
                     trigger_offset_ns=(first_ts + last_ts) // 2,
                     release_offset_ns=(k + 1) * cpp * period_ns // cfg.columns,
@@ -653,33 +687,48 @@ class SimulatedOusterLidar:
         pos_enu_m = np.array(self._data.site_xpos[self._site_id], dtype=np.float64)
         rot_enu_sensor = np.array(self._data.site_xmat[self._site_id], dtype=np.float64).reshape(3, 3)
         pnt = pos_enu_m + rot_enu_sensor @ slot.origin_sensor_m
-        np.matmul(slot.dirs_sensor, rot_enu_sensor.T, out=self._vec.reshape(-1, 3))
-        normal = self._normal if self._emit_packets else None
-        mujoco.mj_multiRay(
-            self._model,
-            self._data,
-            pnt,
-            self._vec,
-            self._geomgroup,
-            True,
-            self._exclude_body_id,
-            self._geomid,
-            self._dist,
-            normal,
-            self._dist.shape[0],
-            self._cutoff_m,
-        )
+        if self._caster is not None:
+            self._caster.cast(
+                pnt,
+                rot_enu_sensor,
+                slot.bundle,
+                self._cutoff_m,
+                self._dist,
+                self._geomid,
+                self._vec.reshape(-1, 3),
+                self._normal.reshape(-1, 3) if self._emit_packets else None,
+            )
+        else:
+            np.matmul(slot.dirs_sensor, rot_enu_sensor.T, out=self._vec.reshape(-1, 3))
+            mujoco.mj_multiRay(
+                self._model,
+                self._data,
+                pnt,
+                self._vec,
+                self._geomgroup,
+                True,
+                self._exclude_body_id,
+                self._geomid,
+                self._dist,
+                self._normal if self._emit_packets else None,
+                self._dist.shape[0],
+                self._cutoff_m,
+            )
         # A miss reports geomid -1 (and distance -1); noise and dropouts were drawn for the whole frame.
-        range_m = self._dist + slot.range_offset_m
-        range_m += frame.noise_m[k]
-        valid = (self._geomid >= 0) & frame.keep[k]
-        valid &= range_m >= cfg.min_range_m
-        valid &= range_m <= cfg.max_range_m
-        range_mm = np.rint(range_m * 1000.0)
-        range_mm[~valid] = 0.0
-        frame.range_mm[:, slot.columns] = range_mm.astype(np.uint32).reshape(
-            cfg.beams, cfg.columns_per_packet
+        _packet_ranges(
+            self._dist,
+            self._geomid,
+            slot.range_offset_m,
+            frame.noise_m[k],
+            frame.keep[k],
+            cfg.min_range_m,
+            cfg.max_range_m,
+            self._range_m,
+            self._valid,
+            frame.range_mm,
+            slot.columns.start,
         )
+        range_m, valid = self._range_m, self._valid
         frame.packet_time_ns[k] = time_ns
         frame.packet_position_enu_m[k] = pos_enu_m
         mujoco.mju_mat2Quat(frame.packet_quat_enu_sensor[k], rot_enu_sensor.reshape(9))
@@ -748,6 +797,39 @@ class SimulatedOusterLidar:
         self._completed.append(frame)
         if self._on_frame is not None:
             self._on_frame(frame)
+
+
+@numba.njit(cache=True)
+def _packet_ranges(
+    dist_m: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+    range_offset_m: npt.NDArray[np.float64],
+    noise_m: npt.NDArray[np.float32],
+    keep: npt.NDArray[np.bool_],
+    min_range_m: float,
+    max_range_m: float,
+    range_m: npt.NDArray[np.float64],
+    valid: npt.NDArray[np.bool_],
+    frame_range_mm: npt.NDArray[np.uint32],
+    first_column: int,
+) -> None:
+    """One packet's ray distances -> ranges (m), validity, and the frame's range image (mm, 0 = no return).
+
+    Ray ``i`` is pixel (row ``i // cpp``, column ``first_column + i % cpp``) of the staggered image, where cpp is
+    the packet's column count. A pixel is a return when the ray hit something, survived dropout, and its noisy
+    range lies in [min_range_m, max_range_m]; the range is rounded to the mm as the wire carries it.
+    """
+    rows = frame_range_mm.shape[0]
+    cpp = dist_m.shape[0] // rows
+    for i in range(dist_m.shape[0]):
+        r = dist_m[i] + range_offset_m[i]
+        r += np.float64(noise_m[i])
+        ok = (geomid[i] >= 0) & keep[i] & (r >= min_range_m) & (r <= max_range_m)
+        range_m[i] = r
+        valid[i] = ok
+        frame_range_mm[i // cpp, first_column + i % cpp] = (
+            np.uint32(np.rint(r * 1000.0)) if ok else np.uint32(0)
+        )
 
 
 def _closest_point_to_lines(

@@ -22,7 +22,7 @@ from sim_bridge.airframe import (
     build_mjcf,
 )
 from sim_bridge.estimator import Estimator, EstimatorConfig
-from sim_bridge.lidar import LidarConfig, SimLidarFrame, SimulatedOusterLidar
+from sim_bridge.lidar import CASTERS, CasterName, LidarConfig, SimLidarFrame, SimulatedOusterLidar
 from sim_bridge.px4.battery import Battery
 from sim_bridge.px4.commander import Commander
 from sim_bridge.px4.control import MulticopterController, apply_drag, warm_up
@@ -49,6 +49,9 @@ class SimConfig:
         lidar: sensor configuration, or None to run without the LiDAR.
         emit_lidar_packets: build Ouster UDP payloads (the SITL server needs them; in-process training
             reads the range images directly and can skip this cost).
+        lidar_caster: the LiDAR's ray caster (``sim_bridge.lidar.CasterName``): "auto" casts analytically
+            when the world is made of primitives (every world kind here is) and with ``mj_multiRay``
+            otherwise; "mujoco" forces the reference.
         param_overrides: PX4 parameter values applied at boot.
     """
 
@@ -58,6 +61,7 @@ class SimConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     lidar: LidarConfig | None = None
     emit_lidar_packets: bool = False
+    lidar_caster: CasterName = "auto"
     param_overrides: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -65,6 +69,8 @@ class SimConfig:
             raise ValueError(f"physics_dt_s must be in (0, 0.005] s, got {self.physics_dt_s}")
         if self.outer_loop_divisor < 1:
             raise ValueError("outer_loop_divisor must be >= 1")
+        if self.lidar_caster not in CASTERS:
+            raise ValueError(f"lidar_caster must be one of {CASTERS}, got {self.lidar_caster!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,6 +180,7 @@ class Simulator:
             rng=rng,
             emit_packets=self.config.emit_lidar_packets,
             update_kinematics=True,
+            caster=self.config.lidar_caster,
         )
 
     # --- stepping -----------------------------------------------------------------------------------------

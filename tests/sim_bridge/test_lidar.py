@@ -11,6 +11,7 @@ import math
 import socket
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -19,6 +20,7 @@ import ouster.sdk.core as core
 import pytest
 
 from sim_bridge.lidar import (
+    CasterName,
     LidarConfig,
     LidarUdpSender,
     SimLidarFrame,
@@ -53,6 +55,21 @@ _SCENE_XML = f"""
 """
 
 FloatArray = npt.NDArray[np.float64]
+
+# Every test below runs against both ray casters: the analytic one must be indistinguishable from mj_multiRay.
+_CASTER: list[CasterName] = ["mujoco"]
+
+
+@pytest.fixture(autouse=True, params=["analytic", "mujoco"])
+def caster(request: pytest.FixtureRequest) -> CasterName:
+    _CASTER[0] = request.param
+    return _CASTER[0]
+
+
+def _make_lidar(*args: Any, **kwargs: Any) -> SimulatedOusterLidar:
+    lidar = SimulatedOusterLidar(*args, caster=_CASTER[0], **kwargs)
+    assert lidar.caster_name == _CASTER[0]
+    return lidar
 
 
 def _scene() -> tuple[mujoco.MjModel, mujoco.MjData]:
@@ -122,9 +139,7 @@ def _static_lidar(
 ) -> tuple[SimulatedOusterLidar, mujoco.MjModel, mujoco.MjData]:
     model, data = _scene()
     _set_body_pose(model, data, np.array([0.0, 0.0, 1.0]), _quat_yaw(yaw_rad))
-    lidar = SimulatedOusterLidar(
-        model, data, config, rng=np.random.default_rng(seed), emit_packets=emit_packets
-    )
+    lidar = _make_lidar(model, data, config, rng=np.random.default_rng(seed), emit_packets=emit_packets)
     return lidar, model, data
 
 
@@ -355,7 +370,7 @@ def test_returns_closer_than_min_range_are_zero() -> None:
     model, data = _scene()
     sensor_y_m = WALL_Y_M - 0.2
     _set_body_pose(model, data, np.array([0.0, sensor_y_m, 1.0]), _quat_yaw(0.0))
-    lidar = SimulatedOusterLidar(model, data, cfg, rng=np.random.default_rng(0))
+    lidar = _make_lidar(model, data, cfg, rng=np.random.default_rng(0))
     _drive(lidar, steps=101)
     (frame,) = lidar.completed_frames()
     directions = core.XYZLut(lidar.info)(np.full((64, 512), 10_000, dtype=np.uint32))
@@ -386,9 +401,7 @@ def test_rolling_shutter_columns_see_the_wall_at_their_own_time() -> None:
     speed_m_s = 5.0
     model, data = _scene()
     data.qvel[1] = speed_m_s
-    lidar = SimulatedOusterLidar(
-        model, data, LidarConfig(), rng=np.random.default_rng(3), update_kinematics=True
-    )
+    lidar = _make_lidar(model, data, LidarConfig(), rng=np.random.default_rng(3), update_kinematics=True)
     payloads: list[bytes] = []
     for _ in range(201):
         payloads += lidar.advance(round(data.time * 1e9))
@@ -452,7 +465,7 @@ def test_same_seed_same_scan_other_seed_other_noise() -> None:
 def test_on_frame_callback_and_bounded_queue() -> None:
     got: list[int] = []
     model, data = _scene()
-    lidar = SimulatedOusterLidar(
+    lidar = _make_lidar(
         model,
         data,
         LidarConfig(),
@@ -470,9 +483,9 @@ def test_on_frame_callback_and_bounded_queue() -> None:
 def test_unknown_site_or_body_is_rejected() -> None:
     model, data = _scene()
     with pytest.raises(ValueError, match="site"):
-        SimulatedOusterLidar(model, data, rng=np.random.default_rng(0), site_name="nope")
+        _make_lidar(model, data, rng=np.random.default_rng(0), site_name="nope")
     with pytest.raises(ValueError, match="body"):
-        SimulatedOusterLidar(model, data, rng=np.random.default_rng(0), exclude_body="nope")
+        _make_lidar(model, data, rng=np.random.default_rng(0), exclude_body="nope")
 
 
 # ------------------------------------------------------------------------------------------------- UDP

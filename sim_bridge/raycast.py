@@ -1,0 +1,494 @@
+"""Analytic ray casting against a MuJoCo model's primitive geoms: the fast path of the simulated LiDAR.
+
+``mujoco.mj_multiRay`` is general (meshes, height fields, any body layout) and stays the reference. The worlds
+this project flies are made of planes, boxes, cylinders and spheres only, for which a ray's first hit has a
+closed form. ``PrimitiveCaster`` evaluates exactly the closed forms MuJoCo's ``engine_ray.c`` evaluates, with
+the same rules for which geoms a ray may hit (the excluded body, invisible geoms, geom groups, static geoms,
+the distance cutoff) and the same answer for a ray that starts inside a solid (its exit point). What differs is
+the loop order: geoms outside, rays inside, every branch written as a select, so the compiler vectorises the
+inner loop over rays (SIMD lanes of rays against one geom), and a whole packet is one compiled call instead of
+one Python call per packet plus numpy post-processing.
+
+The answer agrees with ``mj_multiRay`` to floating-point rounding (``tests/sim_bridge/test_raycast.py`` checks
+every beam of frames in every world kind, grazing rays, rays from inside solids, the floor and the ceiling);
+``benchmarks/bench_lidar.py`` measures both casters on the same poses.
+
+Geoms are read from ``MjData`` (``geom_xpos``, ``geom_xmat``) at every cast, so geoms on moving bodies are
+cast where the kinematics put them, as ``mj_multiRay`` does. A model with a geom type the closed forms do not
+cover (mesh, height field, capsule, ellipsoid, SDF) among the geoms the rays may hit is refused with
+``UnsupportedGeomError``; ``SimulatedOusterLidar(caster="auto")`` then falls back to ``mj_multiRay``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import mujoco
+import numba
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "SUPPORTED_GEOM_TYPES",
+    "PrimitiveCaster",
+    "RayBundle",
+    "UnsupportedGeomError",
+    "cast_rays",
+    "surface_normals",
+]
+
+# MuJoCo's mjtGeom values, as plain ints for the compiled kernels.
+_PLANE: Final = int(mujoco.mjtGeom.mjGEOM_PLANE)
+_SPHERE: Final = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+_CYLINDER: Final = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
+_BOX: Final = int(mujoco.mjtGeom.mjGEOM_BOX)
+SUPPORTED_GEOM_TYPES: Final = frozenset({_PLANE, _SPHERE, _CYLINDER, _BOX})
+"""Geom types with a closed-form ray intersection here (plane, sphere, cylinder, box)."""
+
+# MuJoCo's mjMINVAL: the tolerance its ray code uses for "parallel" and for a vanishing discriminant.
+_MINVAL: Final = 1e-15
+_MAX_GROUP: Final = 5  # mjNGROUP - 1
+
+
+class UnsupportedGeomError(ValueError):
+    """The model has a geom the rays may hit whose type has no closed form in this caster."""
+
+
+@numba.njit(cache=True, inline="always")
+def _safe(v: float) -> float:
+    """``v``, or +-mjMINVAL where it is smaller: keeps 1/v finite so that slab bounds never read 0 * inf."""
+    return v if abs(v) > _MINVAL else (_MINVAL if v >= 0.0 else -_MINVAL)
+
+
+@numba.njit(cache=True, inline="always")
+def _first_crossing(t_near: float, t_far: float) -> float:
+    """First non-negative crossing of a convex solid's surface given the ray's entry and exit parameters.
+
+    A ray that starts inside the solid (entry behind it) reports its exit, as MuJoCo's ray functions do.
+    """
+    hit = (t_near <= t_far) & (t_far >= 0.0)
+    t = t_near if t_near >= 0.0 else t_far
+    return t if hit else -1.0
+
+
+@numba.njit(cache=True, inline="always")
+def _keep_nearer(
+    i: int,
+    t: float,
+    g: int,
+    dist: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+) -> None:
+    # Bitwise operators, not `and`/`or`: no short-circuit branches, so the ray loop stays vectorisable.
+    closer = (t >= 0.0) & ((t < dist[i]) | (dist[i] < 0.0))
+    dist[i] = t if closer else dist[i]
+    geomid[i] = g if closer else geomid[i]
+
+
+@numba.njit(cache=True, inline="always")
+def _cone_turns_away(
+    lx: float,
+    ly: float,
+    lz: float,
+    s0: float,
+    s1: float,
+    s2: float,
+    m0: float,
+    m1: float,
+    m2: float,
+    m3: float,
+    m4: float,
+    m5: float,
+    m6: float,
+    m7: float,
+    m8: float,
+    ux: float,
+    uy: float,
+    uz: float,
+    half_angle_rad: float,
+) -> bool:
+    """Whether no ray of the cone can reach the box: on an axis where the origin is outside the box's slab, every
+    ray moves away from the slab. Large boxes (walls) have bounding spheres that cull nothing; this culls the
+    walls behind and beside a packet."""
+    half = np.pi / 2.0 + half_angle_rad + 1e-9
+    for k in range(3):
+        lk = lx if k == 0 else (ly if k == 1 else lz)
+        sk = s0 if k == 0 else (s1 if k == 1 else s2)
+        if abs(lk) <= sk:
+            continue
+        # The box's axis k in the world (column k of the geom matrix), pointed from the origin towards the box.
+        ex = m0 if k == 0 else (m1 if k == 1 else m2)
+        ey = m3 if k == 0 else (m4 if k == 1 else m5)
+        ez = m6 if k == 0 else (m7 if k == 1 else m8)
+        sign = -1.0 if lk > 0.0 else 1.0
+        cos_ue = sign * (ux * ex + uy * ey + uz * ez)
+        if np.arccos(min(1.0, max(-1.0, cos_ue))) >= half:
+            return True
+    return False
+
+
+@numba.njit(cache=True, fastmath={"contract"})
+def cast_rays(
+    pnt: npt.NDArray[np.float64],
+    rot_world_sensor: npt.NDArray[np.float64],
+    dirs_sensor_x: npt.NDArray[np.float64],
+    dirs_sensor_y: npt.NDArray[np.float64],
+    dirs_sensor_z: npt.NDArray[np.float64],
+    cone_axis_sensor: npt.NDArray[np.float64],
+    cone_half_angle_rad: float,
+    geom_ids: npt.NDArray[np.int32],
+    geom_types: npt.NDArray[np.int32],
+    geom_xpos: npt.NDArray[np.float64],
+    geom_xmat: npt.NDArray[np.float64],
+    geom_size: npt.NDArray[np.float64],
+    geom_rbound: npt.NDArray[np.float64],
+    cutoff_m: float,
+    dist: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+    vec_world: npt.NDArray[np.float64],
+) -> None:
+    """Casts rays from one point against the candidate geoms; writes the nearest hit of each ray.
+
+    Each solid is intersected as an interval along the ray (slabs for boxes, the quadratic for spheres and the
+    round side of cylinders, slabs for the caps), the first non-negative end of the interval being the hit.
+    That is what MuJoCo's face-by-face tests compute, up to rays through an edge exactly.
+
+    Args:
+        pnt: ray origin in the world frame (3,).
+        rot_world_sensor: rotation (3, 3) taking the sensor-frame directions to the world frame.
+        dirs_sensor_x: x components of the unit ray directions in the sensor frame (n,).
+        dirs_sensor_y: y components, likewise.
+        dirs_sensor_z: z components, likewise.
+        cone_axis_sensor: unit axis (3,) of a cone, sensor frame, that contains every ray of the bundle.
+        cone_half_angle_rad: that cone's half angle; a geom whose bounding sphere lies outside the cone is
+            skipped (the answer does not change, the work does: most obstacles are outside most packets).
+        geom_ids: MuJoCo ids of the candidate geoms (k,), already filtered by body, visibility and group.
+        geom_types: their mjtGeom types (k,); only plane, sphere, cylinder and box.
+        geom_xpos: world positions of *all* geoms (ngeom, 3), from ``MjData``.
+        geom_xmat: world orientations of all geoms (ngeom, 9), row-major, from ``MjData``.
+        geom_size: sizes of all geoms (ngeom, 3), from ``MjModel``.
+        geom_rbound: bounding-sphere radii of all geoms (ngeom,), for MuJoCo's cutoff rule.
+        cutoff_m: geoms whose bounding sphere lies wholly beyond this distance are skipped (mj_multiRay).
+        dist: out (n,): distance along the ray to the first hit, -1 for a miss.
+        geomid: out (n,): id of the geom hit, -1 for a miss.
+        vec_world: out (n, 3): the world-frame ray directions (for normals and intensities).
+    """
+    n = dirs_sensor_x.shape[0]
+    r = rot_world_sensor
+    dxw = np.empty(n)
+    dyw = np.empty(n)
+    dzw = np.empty(n)
+    for i in range(n):
+        sx, sy, sz = dirs_sensor_x[i], dirs_sensor_y[i], dirs_sensor_z[i]
+        dxw[i] = r[0, 0] * sx + r[0, 1] * sy + r[0, 2] * sz
+        dyw[i] = r[1, 0] * sx + r[1, 1] * sy + r[1, 2] * sz
+        dzw[i] = r[2, 0] * sx + r[2, 1] * sy + r[2, 2] * sz
+        dist[i] = -1.0
+        geomid[i] = -1
+    for i in range(n):
+        vec_world[i, 0] = dxw[i]
+        vec_world[i, 1] = dyw[i]
+        vec_world[i, 2] = dzw[i]
+    ca = cone_axis_sensor
+    ux = r[0, 0] * ca[0] + r[0, 1] * ca[1] + r[0, 2] * ca[2]
+    uy = r[1, 0] * ca[0] + r[1, 1] * ca[1] + r[1, 2] * ca[2]
+    uz = r[2, 0] * ca[0] + r[2, 1] * ca[1] + r[2, 2] * ca[2]
+
+    for j in range(geom_ids.shape[0]):
+        g = geom_ids[j]
+        kind = geom_types[j]
+        ox = pnt[0] - geom_xpos[g, 0]
+        oy = pnt[1] - geom_xpos[g, 1]
+        oz = pnt[2] - geom_xpos[g, 2]
+        centre_m = np.sqrt(ox * ox + oy * oy + oz * oz)
+        bound_m = geom_rbound[g]
+        if centre_m > cutoff_m + bound_m:
+            continue
+        if kind != _PLANE and centre_m > bound_m:
+            # Angle between the cone's axis and the direction to the centre, against the cone's half angle
+            # plus the bounding sphere's angular radius (o points from the centre to the origin).
+            cos_axis = -(ux * ox + uy * oy + uz * oz) / centre_m
+            off_axis = np.arccos(min(1.0, max(-1.0, cos_axis)))
+            if off_axis > cone_half_angle_rad + np.arcsin(bound_m / centre_m) + 1e-9:
+                continue
+        m0, m1, m2 = geom_xmat[g, 0], geom_xmat[g, 1], geom_xmat[g, 2]
+        m3, m4, m5 = geom_xmat[g, 3], geom_xmat[g, 4], geom_xmat[g, 5]
+        m6, m7, m8 = geom_xmat[g, 6], geom_xmat[g, 7], geom_xmat[g, 8]
+        # Ray origin in the geom frame (mat' * (pnt - pos)); constant over the rays of this cast.
+        lx = m0 * ox + m3 * oy + m6 * oz
+        ly = m1 * ox + m4 * oy + m7 * oz
+        lz = m2 * ox + m5 * oy + m8 * oz
+        s0, s1, s2 = geom_size[g, 0], geom_size[g, 1], geom_size[g, 2]
+        if kind == _BOX and _cone_turns_away(
+            lx, ly, lz, s0, s1, s2, m0, m1, m2, m3, m4, m5, m6, m7, m8, ux, uy, uz, cone_half_angle_rad
+        ):
+            continue
+        if kind == _PLANE:
+            for i in range(n):
+                vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
+                vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
+                vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
+                # Only the front face counts (MuJoCo): the ray must point against the plane's +z.
+                front = vz <= -_MINVAL
+                x = -lz / (vz if front else -1.0)
+                qx = lx + x * vx
+                qy = ly + x * vy
+                inside = ((s0 <= 0.0) | (abs(qx) <= s0)) & ((s1 <= 0.0) | (abs(qy) <= s1))
+                t = x if (front & (x >= 0.0) & inside) else -1.0
+                _keep_nearer(i, t, g, dist, geomid)
+        elif kind == _SPHERE:
+            c = ox * ox + oy * oy + oz * oz - s0 * s0
+            for i in range(n):
+                a = dxw[i] * dxw[i] + dyw[i] * dyw[i] + dzw[i] * dzw[i]
+                b = dxw[i] * ox + dyw[i] * oy + dzw[i] * oz
+                det = b * b - a * c
+                sq = np.sqrt(max(det, 0.0))
+                t_near = (-b - sq) / a
+                t_far = (-b + sq) / a
+                t = _first_crossing(t_near, t_far)
+                t = t if det >= _MINVAL else -1.0
+                _keep_nearer(i, t, g, dist, geomid)
+        elif kind == _CYLINDER:
+            c = lx * lx + ly * ly - s0 * s0
+            for i in range(n):
+                vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
+                vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
+                vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
+                iz = 1.0 / _safe(vz)
+                z1 = (-s1 - lz) * iz
+                z2 = (s1 - lz) * iz
+                a = vx * vx + vy * vy
+                b = vx * lx + vy * ly
+                det = b * b - a * c
+                sq = np.sqrt(max(det, 0.0))
+                ia = 1.0 / max(a, _MINVAL)
+                # A ray along the axis is inside the round side for ever or never.
+                along_axis = a <= _MINVAL
+                r_near = -np.inf if along_axis else (-b - sq) * ia
+                r_far = np.inf if along_axis else (-b + sq) * ia
+                round_hit = (det >= _MINVAL) | (along_axis & (c <= 0.0))
+                t = _first_crossing(max(min(z1, z2), r_near), min(max(z1, z2), r_far))
+                t = t if round_hit else -1.0
+                _keep_nearer(i, t, g, dist, geomid)
+        elif kind == _BOX:
+            for i in range(n):
+                vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
+                vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
+                vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
+                ix = 1.0 / _safe(vx)
+                iy = 1.0 / _safe(vy)
+                iz = 1.0 / _safe(vz)
+                x1 = (-s0 - lx) * ix
+                x2 = (s0 - lx) * ix
+                y1 = (-s1 - ly) * iy
+                y2 = (s1 - ly) * iy
+                z1 = (-s2 - lz) * iz
+                z2 = (s2 - lz) * iz
+                t_near = max(max(min(x1, x2), min(y1, y2)), min(z1, z2))
+                t_far = min(min(max(x1, x2), max(y1, y2)), max(z1, z2))
+                _keep_nearer(i, _first_crossing(t_near, t_far), g, dist, geomid)
+
+
+@numba.njit(cache=True)
+def surface_normals(
+    pnt: npt.NDArray[np.float64],
+    vec_world: npt.NDArray[np.float64],
+    dist: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+    geom_type_by_id: npt.NDArray[np.int32],
+    geom_xpos: npt.NDArray[np.float64],
+    geom_xmat: npt.NDArray[np.float64],
+    geom_size: npt.NDArray[np.float64],
+    normal: npt.NDArray[np.float64],
+) -> None:
+    """Unit surface normals (world frame, pointing out of the solid) at each ray's hit; zeros for a miss.
+
+    Only the packets' synthetic intensities use them (through |cos(incidence)|), so the side a normal points
+    to does not matter there.
+    """
+    for i in range(dist.shape[0]):
+        g = geomid[i]
+        normal[i, 0] = 0.0
+        normal[i, 1] = 0.0
+        normal[i, 2] = 0.0
+        if g < 0:
+            continue
+        m = geom_xmat[g]
+        hx = pnt[0] + dist[i] * vec_world[i, 0] - geom_xpos[g, 0]
+        hy = pnt[1] + dist[i] * vec_world[i, 1] - geom_xpos[g, 1]
+        hz = pnt[2] + dist[i] * vec_world[i, 2] - geom_xpos[g, 2]
+        lx = m[0] * hx + m[3] * hy + m[6] * hz
+        ly = m[1] * hx + m[4] * hy + m[7] * hz
+        lz = m[2] * hx + m[5] * hy + m[8] * hz
+        kind = geom_type_by_id[g]
+        nx, ny, nz = 0.0, 0.0, 1.0
+        if kind == _SPHERE:
+            nx, ny, nz = lx, ly, lz
+        elif kind == _CYLINDER:
+            # On a cap when the hit is nearer the cap plane than the round side (in units of each extent).
+            if abs(abs(lz) - geom_size[g, 1]) < abs(np.sqrt(lx * lx + ly * ly) - geom_size[g, 0]):
+                nx, ny, nz = 0.0, 0.0, np.sign(lz)
+            else:
+                nx, ny, nz = lx, ly, 0.0
+        elif kind == _BOX:
+            # The face is the axis on which the hit is closest to the half size.
+            ex = abs(abs(lx) - geom_size[g, 0])
+            ey = abs(abs(ly) - geom_size[g, 1])
+            ez = abs(abs(lz) - geom_size[g, 2])
+            if ex <= ey and ex <= ez:
+                nx, ny, nz = np.sign(lx), 0.0, 0.0
+            elif ey <= ez:
+                nx, ny, nz = 0.0, np.sign(ly), 0.0
+            else:
+                nx, ny, nz = 0.0, 0.0, np.sign(lz)
+        norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if norm <= 0.0:
+            nx, ny, nz, norm = 0.0, 0.0, 1.0, 1.0
+        # Back to the world frame: mat * n_local.
+        normal[i, 0] = (m[0] * nx + m[1] * ny + m[2] * nz) / norm
+        normal[i, 1] = (m[3] * nx + m[4] * ny + m[5] * nz) / norm
+        normal[i, 2] = (m[6] * nx + m[7] * ny + m[8] * nz) / norm
+
+
+@dataclass(frozen=True)
+class RayBundle:
+    """Unit ray directions in the sensor frame, split by component, and a cone that contains them all.
+
+    Attributes:
+        x: x components (n,), contiguous float64; ``y`` and ``z`` likewise.
+        y: y components.
+        z: z components.
+        cone_axis: unit axis (3,) of the cone (the normalised mean direction).
+        cone_half_angle_rad: largest angle between the axis and a ray.
+    """
+
+    x: npt.NDArray[np.float64]
+    y: npt.NDArray[np.float64]
+    z: npt.NDArray[np.float64]
+    cone_axis: npt.NDArray[np.float64]
+    cone_half_angle_rad: float
+
+    @staticmethod
+    def of(dirs_sensor: npt.ArrayLike) -> RayBundle:
+        """Builds the bundle of the unit directions ``dirs_sensor`` (n, 3)."""
+        dirs = np.asarray(dirs_sensor, dtype=np.float64).reshape(-1, 3)
+        x, y, z = (np.ascontiguousarray(dirs[:, k]) for k in range(3))
+        mean = dirs.sum(axis=0)
+        norm = float(np.linalg.norm(mean))
+        if norm < 1e-9:  # directions all round: a cone that culls nothing
+            return RayBundle(x, y, z, np.array([0.0, 0.0, 1.0]), float(np.pi))
+        axis = mean / norm
+        half = float(np.arccos(np.clip(dirs @ axis, -1.0, 1.0)).max())
+        return RayBundle(x, y, z, axis, half)
+
+
+def _geom_visible(model: mujoco.MjModel, g: int) -> bool:
+    mat = int(model.geom_matid[g])
+    alpha = float(model.mat_rgba[mat, 3]) if mat >= 0 else float(model.geom_rgba[g, 3])
+    return alpha != 0.0
+
+
+class PrimitiveCaster:
+    """Casts bundles of rays from one point against a model's primitive geoms, as ``mj_multiRay`` would.
+
+    The geoms a ray may hit are chosen once, at construction, by MuJoCo's ``ray_eliminate`` rules; their
+    poses are read from ``data`` at every cast.
+
+    Args:
+        model: the MuJoCo model.
+        data: its data; ``geom_xpos``/``geom_xmat`` must be current (``mj_kinematics``) when casting.
+        geomgroup: six flags of geom groups to include, or None for all (planes are always included).
+        flg_static: include geoms of the world body.
+        exclude_body: a body id whose geoms the rays ignore, -1 for none.
+
+    Raises:
+        UnsupportedGeomError: a geom the rays may hit is not a plane, sphere, cylinder or box.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        geomgroup: npt.ArrayLike | None = None,
+        flg_static: bool = True,
+        exclude_body: int = -1,
+    ) -> None:
+        groups = None if geomgroup is None else np.asarray(geomgroup, dtype=np.uint8).reshape(6)
+        candidates: list[int] = []
+        unsupported: list[str] = []
+        for g in range(model.ngeom):
+            body = int(model.geom_bodyid[g])
+            kind = int(model.geom_type[g])
+            if body == exclude_body or not _geom_visible(model, g) or (not flg_static and body == 0):
+                continue
+            if groups is not None and kind != _PLANE and kind != int(mujoco.mjtGeom.mjGEOM_HFIELD):
+                group = min(_MAX_GROUP, max(0, int(model.geom_group[g])))
+                if groups[group] == 0:
+                    continue
+            if kind not in SUPPORTED_GEOM_TYPES:
+                name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom {g}"
+                unsupported.append(f"{name} ({mujoco.mjtGeom(kind).name})")
+                continue
+            candidates.append(g)
+        if unsupported:
+            raise UnsupportedGeomError(
+                "the analytic caster handles planes, spheres, cylinders and boxes only; the rays may hit "
+                + ", ".join(unsupported)
+                + " (use the mj_multiRay caster for this model)"
+            )
+        self._model = model
+        self._data = data
+        self.geom_ids = np.asarray(candidates, dtype=np.int32)
+        self._geom_types = np.asarray([int(model.geom_type[g]) for g in candidates], dtype=np.int32)
+        self._type_by_id = np.asarray(model.geom_type, dtype=np.int32)
+        self._size = np.ascontiguousarray(model.geom_size, dtype=np.float64)
+        self._rbound = np.ascontiguousarray(model.geom_rbound, dtype=np.float64)
+
+    def cast(
+        self,
+        pnt: npt.NDArray[np.float64],
+        rot_world_sensor: npt.NDArray[np.float64],
+        bundle: RayBundle,
+        cutoff_m: float,
+        dist: npt.NDArray[np.float64],
+        geomid: npt.NDArray[np.int32],
+        vec_world: npt.NDArray[np.float64],
+        normal: npt.NDArray[np.float64] | None = None,
+    ) -> None:
+        """Casts ``rot_world_sensor @ dirs`` from ``pnt``; fills ``dist``, ``geomid``, ``vec_world`` (and normals).
+
+        Args:
+            pnt: ray origin, world frame (3,).
+            rot_world_sensor: (3, 3) rotation applied to the sensor-frame directions.
+            bundle: the rays' sensor-frame directions and the cone around them.
+            cutoff_m: mj_multiRay's cutoff (geoms wholly beyond it are skipped).
+            dist: out (n,): hit distance, -1 for a miss.
+            geomid: out (n,): geom id, -1 for a miss.
+            vec_world: out (n, 3): world-frame ray directions.
+            normal: out (n, 3) or None: unit surface normals at the hits.
+        """
+        d = self._data
+        xpos = d.geom_xpos
+        xmat = d.geom_xmat
+        cast_rays(
+            pnt,
+            rot_world_sensor,
+            bundle.x,
+            bundle.y,
+            bundle.z,
+            bundle.cone_axis,
+            bundle.cone_half_angle_rad,
+            self.geom_ids,
+            self._geom_types,
+            xpos,
+            xmat,
+            self._size,
+            self._rbound,
+            cutoff_m,
+            dist,
+            geomid,
+            vec_world,
+        )
+        if normal is not None:
+            surface_normals(pnt, vec_world, dist, geomid, self._type_by_id, xpos, xmat, self._size, normal)
