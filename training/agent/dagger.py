@@ -364,6 +364,8 @@ class DaggerTrainer:
         log: progress sink (one line per event).
         workers: processes flying each iteration's rollouts and validation episodes side by side
             (``training.agent.rollout_pool``: the same records as one process, so the same run).
+        ray_address: fly them on ``workers`` Ray actors instead (the same records): "auto", "HOST:PORT",
+            "ray://HOST:PORT" or "local" (see ``RolloutPool``).
     """
 
     def __init__(
@@ -374,6 +376,7 @@ class DaggerTrainer:
         rollout: RolloutConfig | None = None,
         log: Callable[[str], None] | None = None,
         workers: int = 1,
+        ray_address: str | None = None,
     ) -> None:
         self.config = config
         self.encoder_path = Path(encoder_path)
@@ -402,7 +405,7 @@ class DaggerTrainer:
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
         )
-        self.pool = RolloutPool(self.rollout_config, workers)
+        self.pool = RolloutPool(self.rollout_config, workers, ray_address)
         # The code that runs this process's iterations, read once: a run outlives commits made meanwhile.
         self.revision = _revision()
         self.history: list[IterationMetrics] = []
@@ -727,8 +730,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--workers",
         type=positive_int,
         default=1,
-        help="processes flying the rollouts and validation episodes side by side (the same run, sooner)",
+        help="processes flying the rollouts and validation episodes side by side (the same run, sooner); "
+        "with --ray-address, Ray actors",
     )
+    parser.add_argument("--ray-address", help="run on Ray: auto | HOST:PORT | ray://HOST:PORT | local")
     args = parser.parse_args(argv)
     overrides: dict[str, Any] = {
         k: v
@@ -772,7 +777,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         encoder = out / "test_encoder.onnx"
         build_test_encoder(encoder)
     t0 = time.perf_counter()
-    trainer = DaggerTrainer(config, encoder, out, log=lambda m: print(m, flush=True), workers=args.workers)
+    trainer = DaggerTrainer(
+        config,
+        encoder,
+        out,
+        log=lambda m: print(m, flush=True),
+        workers=args.workers,
+        ray_address=args.ray_address,
+    )
     result = trainer.run(resume=not args.no_resume)
     summary = {
         "best_iteration": result.best_iteration,

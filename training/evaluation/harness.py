@@ -105,6 +105,9 @@ class EvalConfig:
         workers: processes that fly the in-process episodes side by side. Each episode is a pure function of
             its seeds and runs on one thread, so the outcomes are those of one process; the timing rows are
             then measured with the cores shared, and the report says so.
+        ray_address: fly the in-process episodes on ``workers`` Ray actors instead of local processes (the same
+            outcomes): "auto", "HOST:PORT", "ray://HOST:PORT" or "local" (``training.agent.rollout_pool``).
+            The timing rows are then measured wherever the actors ran, and the report says so.
     """
 
     episodes_per_set: int = 400
@@ -120,6 +123,7 @@ class EvalConfig:
     wire: WireConfig = field(default_factory=WireConfig)
     expert_alongside: bool = True
     workers: int = 1
+    ray_address: str | None = None
 
     def __post_init__(self) -> None:
         """Validates."""
@@ -287,6 +291,8 @@ def _config_dict(cfg: EvalConfig) -> dict[str, Any]:
         "similarity_threshold": cfg.similarity_threshold,
         "expert_alongside": cfg.expert_alongside,
         "workers": cfg.workers,
+        "backend": "ray" if cfg.ray_address is not None else "processes" if cfg.workers > 1 else "inline",
+        "ray_address": cfg.ray_address,
         "rollout": {k: v for k, v in asdict(cfg.rollout).items() if k != "expert"},
     }
 
@@ -377,7 +383,14 @@ def evaluate(
                 "agent": None if agent_path is None else sha256_file(agent),
                 "decoder": None if decoder_path is None else sha256_file(decoder_path),
             },
-            "config": {**_config_dict(cfg), "rollout": asdict(rollout), "workers": None},
+            "config": {
+                **_config_dict(cfg),
+                "rollout": asdict(rollout),
+                # Who flies an episode does not change it: a run resumes on another backend.
+                "workers": None,
+                "backend": None,
+                "ray_address": None,
+            },
             # The onboard core flies the episodes: after a commit the same models may fly differently.
             "code_revision": _code_revision(),
         }
@@ -386,7 +399,7 @@ def evaluate(
         if resumed:
             say(f"resuming: {resumed} of {len(episodes)} episodes already flown ({episode_log.path})")
         todo = [k for k in range(len(episodes)) if k not in episode_log.done]
-        with RolloutPool(rollout, cfg.workers) as pool:
+        with RolloutPool(rollout, cfg.workers, cfg.ray_address) as pool:
             models = ModelFiles.of(encoder, agent, decoder_path)
             flown = pool.fly_each(models, [episodes[k][2] for k in todo], beta, cfg.expert_alongside)
             for k, record in zip(todo, flown, strict=True):
@@ -619,7 +632,14 @@ def markdown_report(report: dict[str, Any]) -> str:
         "",
     ]
     workers = report["config"].get("workers", 1)
-    if workers > 1:
+    if report["config"].get("backend") == "ray":
+        lines += [
+            f"The episodes flew on {workers} Ray actor(s) (Ray at `{report['config']['ray_address']}`): these "
+            "times were taken wherever the actors ran, not necessarily on this machine, with the cores there "
+            "shared with the other actors and tasks; time with one local worker for the tables 4.2 and 4.3.",
+            "",
+        ]
+    elif workers > 1:
         lines += [
             f"The episodes flew in {workers} processes at once: these times were taken with the cores shared "
             "between them, not as the vehicle runs; time with one worker for the tables 4.2 and 4.3.",
@@ -772,8 +792,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         type=positive_int,
         default=1,
         help="processes flying episodes side by side (same outcomes; the timing rows are then taken with "
-        "the cores shared, so keep 1 for the timing tables)",
+        "the cores shared, so keep 1 for the timing tables); with --ray-address, Ray actors",
     )
+    parser.add_argument("--ray-address", help="run on Ray: auto | HOST:PORT | ray://HOST:PORT | local")
     parser.add_argument(
         "--wire",
         type=int,
@@ -816,6 +837,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         wire=WireConfig(nice=args.wire_nice),
         expert_alongside=not args.no_expert_timing,
         workers=args.workers,
+        ray_address=args.ray_address,
     )
     report = evaluate(
         args.policy,
