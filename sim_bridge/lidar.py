@@ -49,7 +49,7 @@ import numpy as np
 import numpy.typing as npt
 import ouster.sdk.core as core
 
-from sim_bridge.raycast import PrimitiveCaster, RayBundle, UnsupportedGeomError
+from sim_bridge.raycast import PrimitiveCaster, RayBundle, UnsupportedGeomError, cast_rays
 
 __all__ = [
     "LidarConfig",
@@ -459,6 +459,7 @@ class SimulatedOusterLidar:
         self._dist = np.empty(rays, dtype=np.float64)
         self._normal = np.empty(3 * rays, dtype=np.float64)
         self._vec = np.empty(3 * rays, dtype=np.float64)
+        self._vec3 = self._vec.reshape(-1, 3)
         self._range_m = np.empty(rays, dtype=np.float64)
         self._valid = np.empty(rays, dtype=np.bool_)
         self._packet_frame = core.LidarFrame(
@@ -672,6 +673,13 @@ class SimulatedOusterLidar:
             packet_quat_enu_sensor=np.zeros((n_packets, 4)),
         )
 
+    @staticmethod
+    def _pnt_from(
+        pos_enu_m: npt.NDArray[np.float64], rot_enu_sensor: npt.NDArray[np.float64], slot: _PacketSlot
+    ) -> npt.NDArray[np.float64]:
+        """The packet's cast origin in the world: the sensor position plus the rotated slot origin."""
+        return np.asarray(pos_enu_m + rot_enu_sensor.reshape(3, 3) @ slot.origin_sensor_m, dtype=np.float64)
+
     def _frame_id(self, frame_index: int) -> int:
         return (self.config.initial_frame_id + frame_index) % _FRAME_ID_MODULO
 
@@ -684,25 +692,60 @@ class SimulatedOusterLidar:
         slot = self._slots[k]
         if self._update_kinematics:
             mujoco.mj_kinematics(self._model, self._data)
-        pos_enu_m = np.array(self._data.site_xpos[self._site_id], dtype=np.float64)
-        rot_enu_sensor = np.array(self._data.site_xmat[self._site_id], dtype=np.float64).reshape(3, 3)
-        pnt = pos_enu_m + rot_enu_sensor @ slot.origin_sensor_m
+        data = self._data
         if self._caster is not None:
-            self._caster.cast(
-                pnt,
-                rot_enu_sensor,
-                slot.bundle,
+            # One compiled call: the cast origin from the site pose, the rays, and the packet's ranges.
+            caster = self._caster
+            bundle = slot.bundle
+            _analytic_packet(
+                data.site_xpos[self._site_id],
+                data.site_xmat[self._site_id],
+                slot.origin_sensor_m,
+                bundle.x,
+                bundle.y,
+                bundle.z,
+                bundle.cone_axis,
+                bundle.cone_half_angle_rad,
+                caster.geom_ids,
+                caster.geom_types,
+                data.geom_xpos,
+                data.geom_xmat,
+                caster.geom_size,
+                caster.geom_rbound,
                 self._cutoff_m,
                 self._dist,
                 self._geomid,
-                self._vec.reshape(-1, 3),
-                self._normal.reshape(-1, 3) if self._emit_packets else None,
+                self._vec3,
+                slot.range_offset_m,
+                frame.noise_m[k],
+                frame.keep[k],
+                cfg.min_range_m,
+                cfg.max_range_m,
+                self._range_m,
+                self._valid,
+                frame.range_mm,
+                slot.columns.start,
             )
+            pos_enu_m = frame.packet_position_enu_m[k]
+            pos_enu_m[:] = data.site_xpos[self._site_id]
+            rot_enu_sensor = data.site_xmat[self._site_id]
+            if self._emit_packets:
+                caster.normals(
+                    self._pnt_from(pos_enu_m, rot_enu_sensor, slot),
+                    self._vec3,
+                    self._dist,
+                    self._geomid,
+                    self._normal.reshape(-1, 3),
+                )
         else:
-            np.matmul(slot.dirs_sensor, rot_enu_sensor.T, out=self._vec.reshape(-1, 3))
+            pos_enu_m = np.array(data.site_xpos[self._site_id], dtype=np.float64)
+            rot_enu_sensor = np.array(data.site_xmat[self._site_id], dtype=np.float64)
+            rot = rot_enu_sensor.reshape(3, 3)
+            pnt = self._pnt_from(pos_enu_m, rot_enu_sensor, slot)
+            np.matmul(slot.dirs_sensor, rot.T, out=self._vec3)
             mujoco.mj_multiRay(
                 self._model,
-                self._data,
+                data,
                 pnt,
                 self._vec,
                 self._geomgroup,
@@ -714,24 +757,24 @@ class SimulatedOusterLidar:
                 self._dist.shape[0],
                 self._cutoff_m,
             )
-        # A miss reports geomid -1 (and distance -1); noise and dropouts were drawn for the whole frame.
-        _packet_ranges(
-            self._dist,
-            self._geomid,
-            slot.range_offset_m,
-            frame.noise_m[k],
-            frame.keep[k],
-            cfg.min_range_m,
-            cfg.max_range_m,
-            self._range_m,
-            self._valid,
-            frame.range_mm,
-            slot.columns.start,
-        )
+            # A miss reports geomid -1 (and distance -1); noise and dropouts were drawn for the whole frame.
+            _packet_ranges(
+                self._dist,
+                self._geomid,
+                slot.range_offset_m,
+                frame.noise_m[k],
+                frame.keep[k],
+                cfg.min_range_m,
+                cfg.max_range_m,
+                self._range_m,
+                self._valid,
+                frame.range_mm,
+                slot.columns.start,
+            )
+            frame.packet_position_enu_m[k] = pos_enu_m
         range_m, valid = self._range_m, self._valid
         frame.packet_time_ns[k] = time_ns
-        frame.packet_position_enu_m[k] = pos_enu_m
-        mujoco.mju_mat2Quat(frame.packet_quat_enu_sensor[k], rot_enu_sensor.reshape(9))
+        mujoco.mju_mat2Quat(frame.packet_quat_enu_sensor[k], rot_enu_sensor)
         self.stats.packets_cast += 1
 
         release_ns = frame.start_ns + slot.release_offset_ns
@@ -830,6 +873,57 @@ def _packet_ranges(
         frame_range_mm[i // cpp, first_column + i % cpp] = (
             np.uint32(np.rint(r * 1000.0)) if ok else np.uint32(0)
         )
+
+
+@numba.njit(cache=True)
+def _analytic_packet(
+    site_pos: npt.NDArray[np.float64],
+    site_mat9: npt.NDArray[np.float64],
+    origin_sensor_m: npt.NDArray[np.float64],
+    dirs_x: npt.NDArray[np.float64],
+    dirs_y: npt.NDArray[np.float64],
+    dirs_z: npt.NDArray[np.float64],
+    cone_axis: npt.NDArray[np.float64],
+    cone_half_angle_rad: float,
+    geom_ids: npt.NDArray[np.int32],
+    geom_types: npt.NDArray[np.int32],
+    geom_xpos: npt.NDArray[np.float64],
+    geom_xmat: npt.NDArray[np.float64],
+    geom_size: npt.NDArray[np.float64],
+    geom_rbound: npt.NDArray[np.float64],
+    cutoff_m: float,
+    dist_m: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+    vec_world: npt.NDArray[np.float64],
+    range_offset_m: npt.NDArray[np.float64],
+    noise_m: npt.NDArray[np.float32],
+    keep: npt.NDArray[np.bool_],
+    min_range_m: float,
+    max_range_m: float,
+    range_m: npt.NDArray[np.float64],
+    valid: npt.NDArray[np.bool_],
+    frame_range_mm: npt.NDArray[np.uint32],
+    first_column: int,
+) -> None:
+    """A whole packet with the analytic caster: origin from the site pose, ``cast_rays``, ``_packet_ranges``.
+
+    One compiled call instead of a dozen small numpy operations: at 320 packets a second their fixed costs
+    were larger than the casting.
+    """
+    rot = site_mat9.reshape(3, 3)
+    pnt = np.empty(3)
+    for a in range(3):
+        pnt[a] = site_pos[a] + (
+            rot[a, 0] * origin_sensor_m[0] + rot[a, 1] * origin_sensor_m[1] + rot[a, 2] * origin_sensor_m[2]
+        )
+    cast_rays(
+        pnt, rot, dirs_x, dirs_y, dirs_z, cone_axis, cone_half_angle_rad, geom_ids, geom_types,
+        geom_xpos, geom_xmat, geom_size, geom_rbound, cutoff_m, dist_m, geomid, vec_world,
+    )  # fmt: skip
+    _packet_ranges(
+        dist_m, geomid, range_offset_m, noise_m, keep, min_range_m, max_range_m, range_m, valid,
+        frame_range_mm, first_column,
+    )  # fmt: skip
 
 
 def _closest_point_to_lines(

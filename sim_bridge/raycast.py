@@ -440,10 +440,14 @@ class PrimitiveCaster:
         self._model = model
         self._data = data
         self.geom_ids = np.asarray(candidates, dtype=np.int32)
-        self._geom_types = np.asarray([int(model.geom_type[g]) for g in candidates], dtype=np.int32)
+        """MuJoCo ids of the geoms a ray may hit."""
+        self.geom_types = np.asarray([int(model.geom_type[g]) for g in candidates], dtype=np.int32)
+        """Their mjtGeom types."""
+        self.geom_size = np.ascontiguousarray(model.geom_size, dtype=np.float64)
+        """Sizes of all the model's geoms (ngeom, 3)."""
+        self.geom_rbound = np.ascontiguousarray(model.geom_rbound, dtype=np.float64)
+        """Bounding-sphere radii of all the model's geoms (ngeom,)."""
         self._type_by_id = np.asarray(model.geom_type, dtype=np.int32)
-        self._size = np.ascontiguousarray(model.geom_size, dtype=np.float64)
-        self._rbound = np.ascontiguousarray(model.geom_rbound, dtype=np.float64)
 
     def cast(
         self,
@@ -480,15 +484,29 @@ class PrimitiveCaster:
             bundle.cone_axis,
             bundle.cone_half_angle_rad,
             self.geom_ids,
-            self._geom_types,
+            self.geom_types,
             xpos,
             xmat,
-            self._size,
-            self._rbound,
+            self.geom_size,
+            self.geom_rbound,
             cutoff_m,
             dist,
             geomid,
             vec_world,
         )
         if normal is not None:
-            surface_normals(pnt, vec_world, dist, geomid, self._type_by_id, xpos, xmat, self._size, normal)
+            self.normals(pnt, vec_world, dist, geomid, normal)
+
+    def normals(
+        self,
+        pnt: npt.NDArray[np.float64],
+        vec_world: npt.NDArray[np.float64],
+        dist: npt.NDArray[np.float64],
+        geomid: npt.NDArray[np.int32],
+        normal: npt.NDArray[np.float64],
+    ) -> None:
+        """Fills ``normal`` (n, 3) with the unit surface normals at the hits of a cast (zeros for misses)."""
+        d = self._data
+        surface_normals(
+            pnt, vec_world, dist, geomid, self._type_by_id, d.geom_xpos, d.geom_xmat, self.geom_size, normal
+        )
