@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_bridge.frames import quat_multiply
 from sim_bridge.state import VehicleState
 
 
@@ -50,6 +49,20 @@ class EstimatorConfig:
 
 
 _BLOCK = 512
+
+
+def _quat_times(a: list[float], b: tuple[float, float, float, float]) -> np.ndarray:
+    """The Hamilton product a * b of (w, x, y, z) quaternions, on Python floats (``frames.quat_multiply``)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
 
 
 class Estimator:
@@ -91,30 +104,42 @@ class Estimator:
 
     def push(self, truth: VehicleState) -> VehicleState:
         """Records the true state at this update and returns the estimate valid now."""
+        # Runs at 250 Hz in the simulator's hot loop: the arithmetic is the obvious array expressions', element
+        # by element on Python floats (the same IEEE operations, in the same order), so that the estimate is
+        # bit for bit what those expressions give, at a fraction of the small-array overhead.
         cfg = self._cfg
         n = self._ring.shape[0]
         slot = self._count % n
-        self._ring[slot, 0:3] = truth.position_enu_m
-        self._ring[slot, 3:6] = truth.velocity_enu_m_s
-        self._ring[slot, 6:10] = truth.quat_enu_flu
+        row = self._ring[slot]
+        row[0:3] = truth.position_enu_m
+        row[3:6] = truth.velocity_enu_m_s
+        row[6:10] = truth.quat_enu_flu
         self._count += 1
         # The oldest row in the ring is `latency` old once the ring has filled.
-        delayed = self._ring[self._count % n] if self._count >= n else self._ring[0]
-        noise = self._next_noise()
+        delayed = (self._ring[self._count % n] if self._count >= n else self._ring[0]).tolist()
+        noise = self._next_noise().tolist()
         a = self._pos_decay
-        self._pos_err = a * self._pos_err + math.sqrt(1.0 - a * a) * cfg.position_noise_m * noise[0:3]
-        position = delayed[0:3] + self._pos_err
-        velocity = delayed[3:6] + cfg.velocity_noise_m_s * noise[3:6]
-        q = delayed[6:10]
+        c = math.sqrt(1.0 - a * a) * cfg.position_noise_m
+        e0, e1, e2 = self._pos_err.tolist()
+        e0, e1, e2 = a * e0 + c * noise[0], a * e1 + c * noise[1], a * e2 + c * noise[2]
+        self._pos_err = np.array([e0, e1, e2])
+        position = np.array([delayed[0] + e0, delayed[1] + e1, delayed[2] + e2])
+        sv = cfg.velocity_noise_m_s
+        velocity = np.array(
+            [delayed[3] + sv * noise[3], delayed[4] + sv * noise[4], delayed[5] + sv * noise[5]]
+        )
         if cfg.attitude_noise_rad > 0.0:
-            half = 0.5 * cfg.attitude_noise_rad * noise[6:9]
-            q = quat_multiply(q, np.array([1.0, half[0], half[1], half[2]]))
+            h = 0.5 * cfg.attitude_noise_rad
+            q = _quat_times(delayed[6:10], (1.0, h * noise[6], h * noise[7], h * noise[8]))
             q /= np.linalg.norm(q)
         else:
-            q = q.copy()
+            q = np.array(delayed[6:10])
         # Rates and specific force come from the IMU, which is not delayed like the fused estimate.
-        gyro = truth.angular_velocity_flu_rad_s + cfg.gyro_noise_rad_s * noise[9:12]
-        accel = truth.specific_force_flu_m_s2 + cfg.accel_noise_m_s2 * noise[0:3][::-1]
+        sg, sa = cfg.gyro_noise_rad_s, cfg.accel_noise_m_s2
+        w0, w1, w2 = truth.angular_velocity_flu_rad_s.tolist()
+        f0, f1, f2 = truth.specific_force_flu_m_s2.tolist()
+        gyro = np.array([w0 + sg * noise[9], w1 + sg * noise[10], w2 + sg * noise[11]])
+        accel = np.array([f0 + sa * noise[2], f1 + sa * noise[1], f2 + sa * noise[0]])
         self.latest = VehicleState(truth.time_s, position, velocity, q, gyro, accel)
         return self.latest
 

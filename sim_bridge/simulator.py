@@ -142,6 +142,11 @@ class Simulator:
             d.act[:] = hover
         mujoco.mj_forward(m, d)
         self._contacts_active: set[int] = set()
+        self._body_rates_view = d.qvel[3:6]
+        self._xfrc_body = d.xfrc_applied[self._body_id]
+        self._outer_dt_s = cfg.physics_dt_s * cfg.outer_loop_divisor
+        self._specific_world = np.zeros(3)
+        self._q_conj = np.zeros(4)
         self._gyro_buf = np.zeros(3)
         self._gyro_noise = np.zeros((_NOISE_BLOCK, 3))
         self.collisions = []
@@ -226,41 +231,38 @@ class Simulator:
         return self.true_state
 
     def _physics_step(self) -> None:
+        # The hot loop (1 kHz): attribute lookups and array views are cached at reset (the MjData arrays are
+        # stable), so that a step is a handful of compiled calls.
         cfg = self.config
         d = self.data
-        landed = self.commander.landed_state == _ON_GROUND
-        if self._step_count % cfg.outer_loop_divisor == 0:
+        landed = self.commander.landed
+        step = self._step_count
+        if step % cfg.outer_loop_divisor == 0:
             self._outer_step(landed)
-        k = self._step_count % _NOISE_BLOCK
+        k = step % _NOISE_BLOCK
         if k == 0:
             self._gyro_noise = self.estimator.gyro_noise(_NOISE_BLOCK)
         gyro = self._gyro_buf
-        np.add(d.qvel[3:6], self._gyro_noise[k], out=gyro)
+        np.add(self._body_rates_view, self._gyro_noise[k], out=gyro)
         d.ctrl[:] = self.controller.update_rates(gyro, cfg.physics_dt_s, landed)
         af = cfg.airframe
-        apply_drag(
-            d.qvel,
-            d.qpos,
-            af.linear_drag_n_per_m_s,
-            af.angular_drag_nm_per_rad_s,
-            d.xfrc_applied[self._body_id],
-        )
+        apply_drag(d.qvel, d.qpos, af.linear_drag_n_per_m_s, af.angular_drag_nm_per_rad_s, self._xfrc_body)
         mujoco.mj_step(self.model, d)
-        self._step_count += 1
+        self._step_count = step + 1
         if d.ncon:
             self._check_contacts()
         elif self._contacts_active:
             self._contacts_active.clear()
-        if self.lidar is not None:
+        lidar = self.lidar
+        if lidar is not None:
             time_ns = round(d.time * 1e9)
-            if time_ns >= self.lidar.next_due_ns:
-                packets = self.lidar.advance(time_ns)
+            if time_ns >= lidar.next_due_ns:
+                packets = lidar.advance(time_ns)
                 if packets and self.on_lidar_packets is not None:
                     self.on_lidar_packets(packets)
 
     def _outer_step(self, landed: bool) -> None:
-        cfg = self.config
-        dt = cfg.physics_dt_s * cfg.outer_loop_divisor
+        dt = self._outer_dt_s
         self.true_state = self._read_true_state()
         self.estimated_state = self.estimator.push(self.true_state)
         self._target = self.commander.update(self.time_s, self.estimated_state, self.controller.thrust_norm)
@@ -296,12 +298,24 @@ class Simulator:
         d = self.data
         vel = d.qvel[0:3].copy()
         q = d.qpos[3:7].copy()
-        dt = self.config.physics_dt_s * self.config.outer_loop_divisor
-        accel_world = (vel - self._prev_velocity) / dt if self._step_count else np.zeros(3)
+        dt = self._outer_dt_s
+        # Scalar arithmetic on Python floats: the same IEEE operations as the array expressions
+        # (accel = (v - v_prev) / dt; specific = accel + g z), without a dozen small-array allocations.
+        vx, vy, vz = vel.tolist()
+        if self._step_count:
+            px, py, pz = self._prev_velocity.tolist()
+            ax, ay, az = (vx - px) / dt, (vy - py) / dt, (vz - pz) / dt
+        else:
+            ax, ay, az = 0.0, 0.0, 0.0
         self._prev_velocity = vel
-        specific_world = accel_world + np.array([0.0, 0.0, GRAVITY_M_S2])
+        specific_world = self._specific_world
+        specific_world[0] = ax + 0.0
+        specific_world[1] = ay + 0.0
+        specific_world[2] = az + GRAVITY_M_S2
         specific_body = np.zeros(3)
-        q_conj = np.array([q[0], -q[1], -q[2], -q[3]])
+        q_conj = self._q_conj
+        q_conj[0] = q[0]
+        np.negative(q[1:4], out=q_conj[1:4])
         mujoco.mju_rotVecQuat(specific_body, specific_world, q_conj)
         return VehicleState(
             time_s=float(d.time),

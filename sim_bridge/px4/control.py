@@ -502,8 +502,12 @@ class MulticopterController:
             return
         vel = est.velocity_enu_m_s
         alpha = dt_s / (dt_s + 1.0 / (2.0 * math.pi * 5.0))
-        self._vel_deriv += alpha * ((vel - self._prev_vel) / dt_s - self._vel_deriv)
-        self._prev_vel[:] = vel
+        # vel_deriv += alpha * ((vel - prev_vel) / dt - vel_deriv), element by element on Python floats (the same
+        # IEEE operations; at 250 Hz the array temporaries cost more than the arithmetic).
+        deriv, prev = self._vel_deriv, self._prev_vel
+        for i, (v, p, dv) in enumerate(zip(vel.tolist(), prev.tolist(), deriv.tolist(), strict=True)):
+            deriv[i] = dv + alpha * ((v - p) / dt_s - dv)
+        prev[:] = vel
         q = est.quat_enu_flu
         if isinstance(target, PositionSetpoint):
             self.mode = MODE_POSITION
