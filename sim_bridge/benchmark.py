@@ -1,8 +1,9 @@
 """Benchmark: the in-process simulator's real-time factor, with and without the LiDAR, on one core.
 
-Flies the same hover for the same sim time three ways in one run (physics + control only; with the 10 Hz
-OS1-64 ray casting; with ray casting and Ouster packet building) so the ratios do not depend on how fast or
-loaded the machine is. Pinned to one CPU core.
+Flies the same hover for the same sim time in one run: physics + control only; with the 10 Hz OS1-64 cast by
+each ray caster (``mj_multiRay``, the reference, and the analytic caster of ``sim_bridge.raycast``); with ray
+casting and Ouster packet building. The variants are interleaved repeat by repeat, so the ratios do not depend
+on how fast or loaded the machine is. Pinned to one CPU core.
 """
 
 from __future__ import annotations
@@ -70,29 +71,53 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.cpu >= 0 and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {args.cpu})
+    lidar = LidarConfig()
     variants = {
         "physics+control": SimConfig(lidar=None),
-        "+ LiDAR rays 10 Hz": SimConfig(lidar=LidarConfig(), emit_lidar_packets=False),
-        "+ LiDAR rays + packets": SimConfig(lidar=LidarConfig(), emit_lidar_packets=True),
+        "+ LiDAR, mj_multiRay": SimConfig(lidar=lidar, lidar_caster="mujoco"),
+        "+ LiDAR, analytic": SimConfig(lidar=lidar, lidar_caster="analytic"),
+        "+ LiDAR + packets, mj_multiRay": SimConfig(
+            lidar=lidar, emit_lidar_packets=True, lidar_caster="mujoco"
+        ),
+        "+ LiDAR + packets, analytic": SimConfig(
+            lidar=lidar, emit_lidar_packets=True, lidar_caster="analytic"
+        ),
     }
-    results: dict[str, float] = {}
-    for name, cfg in variants.items():
-        runs = [_realtime_factor(cfg, args.world, args.seed, args.sim_seconds) for _ in range(args.repeats)]
-        results[name] = statistics.median(runs)
+    runs: dict[str, list[float]] = {name: [] for name in variants}
+    for _ in range(args.repeats):
+        for name, cfg in variants.items():
+            runs[name].append(_realtime_factor(cfg, args.world, args.seed, args.sim_seconds))
+    results = {name: statistics.median(values) for name, values in runs.items()}
     base = results["physics+control"]
     bare_ms = _bare_multiray_ms(args.world, args.seed)
     print(
         f"world={args.world} seed={args.seed} sim_seconds={args.sim_seconds} repeats={args.repeats} "
         f"(median), one core"
     )
-    print(f"{'variant':<26}{'real-time factor':>18}{'vs physics only':>18}")
+    print(f"{'variant':<32}{'real-time factor':>18}{'vs physics only':>18}{'LiDAR ms/frame':>16}")
+    lidar_ms: dict[str, float] = {}
     for name, rtf in results.items():
-        print(f"{name:<26}{rtf:>17.1f}x{rtf / base:>17.2f}")
+        # Wall time per sim second minus physics's, over the 10 frames of that second.
+        extra = (
+            "" if name == "physics+control" else f"{(1.0 / rtf - 1.0 / base) * 1e3 / lidar.rate_hz:>16.2f}"
+        )
+        if extra:
+            lidar_ms[name] = (1.0 / rtf - 1.0 / base) * 1e3 / lidar.rate_hz
+        print(f"{name:<32}{rtf:>17.1f}x{rtf / base:>17.2f}{extra}")
     print(
         f"bare mj_multiRay, one 64x512 frame: {bare_ms:.2f} ms -> at 10 Hz the LiDAR alone caps one core at "
         f"{1000.0 / (10 * bare_ms):.1f}x real time"
     )
-    print(json.dumps({"world": args.world, "realtime_factor": results, "bare_multiray_ms": bare_ms}))
+    print(
+        json.dumps(
+            {
+                "world": args.world,
+                "realtime_factor": results,
+                "lidar_ms_per_frame": lidar_ms,
+                "bare_multiray_ms": bare_ms,
+            }
+        )
+    )
     return 0
 
 

@@ -478,6 +478,7 @@ class SimulatedOusterLidar:
         self._frame_index = 0
         self._packet_index = 0
         self._frame: _FrameBuffer | None = None
+        self._next_due_ns = 0
 
     # ---------------------------------------------------------------------------------------------- set-up
 
@@ -565,8 +566,12 @@ class SimulatedOusterLidar:
     def next_due_ns(self) -> int:
         """Earliest sim time at which ``advance`` has work (a cast, a payload or a frame to release).
 
-        Lets a caller skip the call on the physics steps in between; 0 before the first ``advance``.
+        Lets a caller skip the call on the physics steps in between; 0 before the first ``advance``. Kept up to
+        date by ``advance`` and ``reset`` (the simulator reads it at every physics step).
         """
+        return self._next_due_ns
+
+    def _compute_next_due_ns(self) -> int:
         if self._epoch_ns is None:
             return 0
         due = self._packet_trigger_ns(self._frame_index, self._packet_index)
@@ -585,6 +590,7 @@ class SimulatedOusterLidar:
         self._pending_payloads.clear()
         self._pending_frames.clear()
         self._completed.clear()
+        self._next_due_ns = 0
 
     def advance(self, time_ns: int) -> list[bytes]:
         """Casts every packet whose measurement time has come and returns the payloads now due on the wire.
@@ -635,6 +641,7 @@ class SimulatedOusterLidar:
             out.append(self._pending_payloads.popleft()[1])
         while self._pending_frames and self._pending_frames[0][0] <= time_ns:
             self._publish(self._pending_frames.popleft()[1])
+        self._next_due_ns = self._compute_next_due_ns()
         return out
 
     def completed_frames(self) -> list[SimLidarFrame]:
