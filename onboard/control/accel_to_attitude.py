@@ -142,19 +142,53 @@ class AttitudeCommand:
     valid: bool
 
 
-def _attitude_from_body_z(body_z_enu: FloatArray, yaw_enu_rad: float) -> FloatArray:
+def _norm(values: tuple[float, ...]) -> float:
+    """Euclidean norm, computed exactly as ``np.linalg.norm`` computes it (the square root of a BLAS dot)."""
+    arr = np.array(values)
+    return math.sqrt(float(arr.dot(arr)))
+
+
+def _cross(a: tuple[float, float, float], b: tuple[float, float, float]) -> tuple[float, float, float]:
+    """``np.cross`` of two 3-vectors, term for term."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _attitude_from_body_z(body_z_enu: tuple[float, float, float], yaw_enu_rad: float) -> FloatArray:
     """Returns q_enu_flu whose body z is ``body_z_enu`` and whose Z-Y-X yaw is ``yaw_enu_rad``.
 
     Body x is taken perpendicular to the horizontal axis that points to the left of the heading, so the body x
     axis projects onto the heading direction exactly (its yaw is the setpoint) for any tilt below 90 deg.
+
+    Runs at the control rate in flight and in every training tick: the arithmetic is that of
+    ``np.cross`` and ``frames.quat_from_rotation_matrix`` written out on floats (the same IEEE operations in
+    the same order, so the same bits), without their small-array overhead.
     """
-    y_heading_enu = np.array([-math.sin(yaw_enu_rad), math.cos(yaw_enu_rad), 0.0])
-    x_body = np.cross(y_heading_enu, body_z_enu)
+    y_heading_enu = (-math.sin(yaw_enu_rad), math.cos(yaw_enu_rad), 0.0)
+    x_body = _cross(y_heading_enu, body_z_enu)
     # The body z never gets within (90 deg - max_tilt) of the horizontal y_heading, so this norm is bounded
     # away from zero by cos(max_tilt).
-    x_body /= np.linalg.norm(x_body)
-    y_body = np.cross(body_z_enu, x_body)
-    return frames.quat_from_rotation_matrix(np.column_stack((x_body, y_body, body_z_enu)))
+    n = _norm(x_body)
+    x_body = (x_body[0] / n, x_body[1] / n, x_body[2] / n)
+    y_body = _cross(body_z_enu, x_body)
+    # The rotation matrix's columns are (x_body, y_body, body_z): m[i][j] is row i of column j.
+    m00, m10, m20 = x_body
+    m01, m11, m21 = y_body
+    m02, m12, m22 = body_z_enu
+    trace = m00 + m11 + m22
+    if trace > max(m00, m11, m22):
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
+    elif m11 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
+    quat = np.array(q) / _norm(q)
+    return -quat if quat[0] < 0.0 else quat
 
 
 def _hover_fallback(yaw_enu_rad: float, params: AttitudeParams) -> AttitudeCommand:
@@ -199,54 +233,50 @@ def accel_to_attitude(
 
     g = params.gravity_m_s2
     yaw = _yaw_setpoint(accel, yaw_enu_rad, params)
-    f_req = accel + np.array([0.0, 0.0, g])
+    ax, ay, az = accel.tolist()
+    # f_req = accel + (0, 0, g), on floats (see _attitude_from_body_z).
+    f0, f1, f2 = ax + 0.0, ay + 0.0, az + g
     f_min = params.specific_from_thrust_norm(params.thrust_min_norm)
     f_max = params.specific_from_thrust_norm(params.thrust_max_norm)
     cos_max_tilt = math.cos(params.max_tilt_rad)
     saturated = False
 
-    f_norm = float(np.linalg.norm(f_req))
-    horizontal = f_req[:2]
-    h_norm = float(np.linalg.norm(horizontal))
+    f_norm = _norm((f0, f1, f2))
+    h_norm = _norm((f0, f1))
     # Free fall has no thrust direction: stay level, so the attitude is right once thrust is wanted again.
-    body_z = np.array([0.0, 0.0, 1.0]) if f_norm < _MIN_DIRECTION_M_S2 else f_req / f_norm
+    body_z = (0.0, 0.0, 1.0) if f_norm < _MIN_DIRECTION_M_S2 else (f0 / f_norm, f1 / f_norm, f2 / f_norm)
 
     if body_z[2] < cos_max_tilt:
         saturated = True
         if h_norm < _MIN_HORIZONTAL_M_S2:
-            body_z = np.array([0.0, 0.0, 1.0])
+            body_z = (0.0, 0.0, 1.0)
         else:
-            h_unit = horizontal / h_norm
-            body_z = np.array(
-                [
-                    math.sin(params.max_tilt_rad) * h_unit[0],
-                    math.sin(params.max_tilt_rad) * h_unit[1],
-                    cos_max_tilt,
-                ]
-            )
+            sin_max_tilt = math.sin(params.max_tilt_rad)
+            body_z = (sin_max_tilt * (f0 / h_norm), sin_max_tilt * (f1 / h_norm), cos_max_tilt)
         # Vertical priority: keep the requested vertical specific thrust along the tilted axis. A non-positive
         # vertical request cannot be met with rotor thrust at all and ends at the minimum below.
-        specific_thrust = max(f_req[2], 0.0) / body_z[2]
+        specific_thrust = max(f2, 0.0) / body_z[2]
     else:
         specific_thrust = f_norm
 
     if specific_thrust > f_max:
         saturated = True
-        if f_req[2] >= f_max:
+        if f2 >= f_max:
             # Even all thrust straight up cannot hold the vertical request: level, full thrust.
-            body_z = np.array([0.0, 0.0, 1.0])
+            body_z = (0.0, 0.0, 1.0)
         else:
             # Tilt only as far as maximum thrust still holds the requested vertical component.
-            cos_tilt = f_req[2] / f_max
+            cos_tilt = f2 / f_max
             sin_tilt = math.sqrt(max(0.0, 1.0 - cos_tilt * cos_tilt))
-            h_dir = body_z[:2] / max(float(np.linalg.norm(body_z[:2])), 1e-12)
-            body_z = np.array([sin_tilt * h_dir[0], sin_tilt * h_dir[1], cos_tilt])
+            h = max(_norm(body_z[:2]), 1e-12)
+            body_z = (sin_tilt * (body_z[0] / h), sin_tilt * (body_z[1] / h), cos_tilt)
         specific_thrust = f_max
     elif specific_thrust < f_min:
         saturated = True
         specific_thrust = f_min
 
-    body_z /= np.linalg.norm(body_z)
+    n = _norm(body_z)
+    body_z = (body_z[0] / n, body_z[1] / n, body_z[2] / n)
     return AttitudeCommand(
         quat_enu_flu=_attitude_from_body_z(body_z, yaw),
         thrust_norm=float(
