@@ -352,7 +352,10 @@ class LidarStats:
     payloads_built: int = 0
 
 
-@dataclass
+_SLOT_CACHE: dict[LidarConfig, tuple[list[_PacketSlot], float]] = {}
+
+
+@dataclass(frozen=True)
 class _PacketSlot:
     """Precomputed, pose-independent ray geometry of one packet position in the frame."""
 
@@ -453,7 +456,12 @@ class SimulatedOusterLidar:
         self._column_offsets_ns = np.array(
             [self._column_offset_ns(c) for c in range(cfg.columns)], dtype=np.uint64
         )
-        self._slots, self.max_origin_error_m = self._make_slots()
+        # Pose-independent and a pure function of the configuration: built once per process, as every episode
+        # of a training run resets the simulator (and so builds a new sensor) with the same configuration.
+        cached = _SLOT_CACHE.get(cfg)
+        if cached is None:
+            cached = _SLOT_CACHE[cfg] = self._make_slots()
+        self._slots, self.max_origin_error_m = cached
         rays = cfg.beams * cfg.columns_per_packet
         self._geomid = np.empty(rays, dtype=np.int32)
         self._dist = np.empty(rays, dtype=np.float64)
