@@ -487,8 +487,39 @@ class SimulatedOusterLidar:
         self._packet_index = 0
         self._frame: _FrameBuffer | None = None
         self._next_due_ns = 0
+        self._warm_up()
 
     # ---------------------------------------------------------------------------------------------- set-up
+
+    def _warm_up(self) -> None:
+        """Runs the compiled kernels once on scratch buffers, so that numba compiles (or loads from its cache)
+        at construction and never in the middle of a flight (a SITL paced to the wall clock would stall)."""
+        cfg = self.config
+        rays = cfg.beams * cfg.columns_per_packet
+        noise = np.zeros(rays, dtype=np.float32)
+        keep = np.zeros(rays, dtype=np.bool_)
+        scratch = np.zeros((cfg.beams, cfg.columns), dtype=np.uint32)
+        slot = self._slots[0]
+        data = self._data
+        if self._caster is not None:
+            bundle = slot.bundle
+            caster = self._caster
+            _analytic_packet(
+                data.site_xpos[self._site_id], data.site_xmat[self._site_id], slot.origin_sensor_m,
+                bundle.x, bundle.y, bundle.z, bundle.cone_axis, bundle.cone_half_angle_rad,
+                caster.geom_ids, caster.geom_types, data.geom_xpos, data.geom_xmat, caster.geom_size,
+                caster.geom_rbound, self._cutoff_m, self._dist, self._geomid, self._vec3, slot.range_offset_m,
+                noise, keep, cfg.min_range_m, cfg.max_range_m, self._range_m, self._valid, scratch, 0,
+            )  # fmt: skip
+            if self._emit_packets:
+                caster.normals(np.zeros(3), self._vec3, self._dist, self._geomid, self._normal.reshape(-1, 3))
+        else:
+            self._dist[:] = -1.0
+            self._geomid[:] = -1
+            _packet_ranges(
+                self._dist, self._geomid, slot.range_offset_m, noise, keep, cfg.min_range_m, cfg.max_range_m,
+                self._range_m, self._valid, scratch, 0,
+            )  # fmt: skip
 
     def _resolve_body(self, exclude_body: str | int | None) -> int:
         if exclude_body is None:

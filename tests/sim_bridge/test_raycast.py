@@ -343,3 +343,19 @@ def test_rays_nearly_parallel_to_a_long_wall_still_hit_it_far_away() -> None:
     assert np.all(gid == model.geom("wall").id)
     np.testing.assert_allclose(dist, 1.0 / np.sin(angles), rtol=1e-9)
     _assert_same_hits(model, data, caster, np.zeros(3), np.eye(3), dirs)
+
+
+@pytest.mark.parametrize("emit_packets", [False, True])
+def test_the_sensor_compiles_its_kernels_when_built_and_nothing_during_a_flight(emit_packets: bool) -> None:
+    from sim_bridge import lidar as lidar_module
+    from sim_bridge import raycast
+
+    kernels = (lidar_module._analytic_packet, lidar_module._packet_ranges, raycast.surface_normals)
+    sim = Simulator(SimConfig(lidar=LidarConfig(), emit_lidar_packets=emit_packets))
+    sim.reset("room", seed=1_100_001, airborne=True)
+    assert sim.lidar is not None and sim.lidar.caster_name == "analytic"
+    assert lidar_module._analytic_packet.signatures
+    compiled = [len(k.signatures) for k in kernels]
+    sim.step(sim.hover_setpoint(), duration_s=0.25)
+    assert len(sim.take_lidar_frames()) >= 1
+    assert [len(k.signatures) for k in kernels] == compiled
