@@ -345,17 +345,40 @@ def test_rays_nearly_parallel_to_a_long_wall_still_hit_it_far_away() -> None:
     _assert_same_hits(model, data, caster, np.zeros(3), np.eye(3), dirs)
 
 
+_COMPILE_PROBE = """
+import json, sys
+from sim_bridge import lidar, raycast
+from sim_bridge.lidar import LidarConfig
+from sim_bridge.simulator import SimConfig, Simulator
+
+kernels = (lidar._analytic_packet, lidar._packet_ranges, raycast.surface_normals)
+before = [len(k.signatures) for k in kernels]
+sim = Simulator(SimConfig(lidar=LidarConfig(), emit_lidar_packets=sys.argv[1] == "1"))
+sim.reset("room", seed=1_100_001, airborne=True)
+built = [len(k.signatures) for k in kernels]
+sim.step(sim.hover_setpoint(), duration_s=0.25)
+frames = len(sim.take_lidar_frames())
+print(json.dumps({"before": before, "built": built, "flown": [len(k.signatures) for k in kernels], "frames": frames}))
+"""
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("emit_packets", [False, True])
 def test_the_sensor_compiles_its_kernels_when_built_and_nothing_during_a_flight(emit_packets: bool) -> None:
-    from sim_bridge import lidar as lidar_module
-    from sim_bridge import raycast
+    """In a fresh interpreter (numba's dispatchers are per process): kernels appear at construction only."""
+    import json
+    import subprocess
+    import sys
 
-    kernels = (lidar_module._analytic_packet, lidar_module._packet_ranges, raycast.surface_normals)
-    sim = Simulator(SimConfig(lidar=LidarConfig(), emit_lidar_packets=emit_packets))
-    sim.reset("room", seed=1_100_001, airborne=True)
-    assert sim.lidar is not None and sim.lidar.caster_name == "analytic"
-    assert lidar_module._analytic_packet.signatures
-    compiled = [len(k.signatures) for k in kernels]
-    sim.step(sim.hover_setpoint(), duration_s=0.25)
-    assert len(sim.take_lidar_frames()) >= 1
-    assert [len(k.signatures) for k in kernels] == compiled
+    out = subprocess.run(
+        [sys.executable, "-c", _COMPILE_PROBE, "1" if emit_packets else "0"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=240,
+    )
+    probe = json.loads(out.stdout.strip().splitlines()[-1])
+    assert probe["before"] == [0, 0, 0]
+    assert probe["built"][0] >= 1 and (probe["built"][2] >= 1) == emit_packets
+    assert probe["flown"] == probe["built"]
+    assert probe["frames"] >= 1
