@@ -506,7 +506,8 @@ class SimulatedOusterLidar:
             caster = self._caster
             _analytic_packet(
                 data.site_xpos[self._site_id], data.site_xmat[self._site_id], slot.origin_sensor_m,
-                bundle.x, bundle.y, bundle.z, bundle.cone_axis, bundle.cone_half_angle_rad,
+                bundle.x, bundle.y, bundle.z, bundle.chunk_axis, bundle.chunk_cos, bundle.chunk_sin,
+                bundle.chunk_size,
                 caster.geom_ids, caster.geom_types, data.geom_xpos, data.geom_xmat, caster.geom_size,
                 caster.geom_rbound, self._cutoff_m, self._dist, self._geomid, self._vec3, slot.range_offset_m,
                 noise, keep, cfg.min_range_m, cfg.max_range_m, self._range_m, self._valid, scratch, 0,
@@ -750,8 +751,10 @@ class SimulatedOusterLidar:
                 bundle.x,
                 bundle.y,
                 bundle.z,
-                bundle.cone_axis,
-                bundle.cone_half_angle_rad,
+                bundle.chunk_axis,
+                bundle.chunk_cos,
+                bundle.chunk_sin,
+                bundle.chunk_size,
                 caster.geom_ids,
                 caster.geom_types,
                 data.geom_xpos,
@@ -929,8 +932,10 @@ def _analytic_packet(
     dirs_x: npt.NDArray[np.float64],
     dirs_y: npt.NDArray[np.float64],
     dirs_z: npt.NDArray[np.float64],
-    cone_axis: npt.NDArray[np.float64],
-    cone_half_angle_rad: float,
+    chunk_axis: npt.NDArray[np.float64],
+    chunk_cos: npt.NDArray[np.float64],
+    chunk_sin: npt.NDArray[np.float64],
+    chunk_size: int,
     geom_ids: npt.NDArray[np.int32],
     geom_types: npt.NDArray[np.int32],
     geom_xpos: npt.NDArray[np.float64],
@@ -963,7 +968,7 @@ def _analytic_packet(
             rot[a, 0] * origin_sensor_m[0] + rot[a, 1] * origin_sensor_m[1] + rot[a, 2] * origin_sensor_m[2]
         )
     cast_rays(
-        pnt, rot, dirs_x, dirs_y, dirs_z, cone_axis, cone_half_angle_rad, geom_ids, geom_types,
+        pnt, rot, dirs_x, dirs_y, dirs_z, chunk_axis, chunk_cos, chunk_sin, chunk_size, geom_ids, geom_types,
         geom_xpos, geom_xmat, geom_size, geom_rbound, cutoff_m, dist_m, geomid, vec_world,
     )  # fmt: skip
     _packet_ranges(

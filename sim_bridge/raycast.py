@@ -46,6 +46,8 @@ _BOX: Final = int(mujoco.mjtGeom.mjGEOM_BOX)
 SUPPORTED_GEOM_TYPES: Final = frozenset({_PLANE, _SPHERE, _CYLINDER, _BOX})
 """Geom types with a closed-form ray intersection here (plane, sphere, cylinder, box)."""
 
+DEFAULT_CHUNK_RAYS: Final = 128
+"""Rays per culling chunk: small enough that most geoms miss most chunks' cones, large enough to vectorise."""
 # MuJoCo's mjMINVAL: the tolerance its ray code uses for "parallel" and for a vanishing discriminant.
 _MINVAL: Final = 1e-15
 _MAX_GROUP: Final = 5  # mjNGROUP - 1
@@ -81,51 +83,10 @@ def _keep_nearer(
     geomid: npt.NDArray[np.int32],
 ) -> None:
     # Bitwise operators, not `and`/`or`: no short-circuit branches, so the ray loop stays vectorisable.
-    closer = (t >= 0.0) & ((t < dist[i]) | (dist[i] < 0.0))
+    # Ties go to the lower id, as mj_multiRay's loop over geoms in id order decides them.
+    closer = (t >= 0.0) & ((dist[i] < 0.0) | (t < dist[i]) | ((t == dist[i]) & (g < geomid[i])))
     dist[i] = t if closer else dist[i]
     geomid[i] = g if closer else geomid[i]
-
-
-@numba.njit(cache=True, inline="always")
-def _cone_turns_away(
-    lx: float,
-    ly: float,
-    lz: float,
-    s0: float,
-    s1: float,
-    s2: float,
-    m0: float,
-    m1: float,
-    m2: float,
-    m3: float,
-    m4: float,
-    m5: float,
-    m6: float,
-    m7: float,
-    m8: float,
-    ux: float,
-    uy: float,
-    uz: float,
-    half_angle_rad: float,
-) -> bool:
-    """Whether no ray of the cone can reach the box: on an axis where the origin is outside the box's slab, every
-    ray moves away from the slab. Large boxes (walls) have bounding spheres that cull nothing; this culls the
-    walls behind and beside a packet."""
-    half = np.pi / 2.0 + half_angle_rad + 1e-9
-    for k in range(3):
-        lk = lx if k == 0 else (ly if k == 1 else lz)
-        sk = s0 if k == 0 else (s1 if k == 1 else s2)
-        if abs(lk) <= sk:
-            continue
-        # The box's axis k in the world (column k of the geom matrix), pointed from the origin towards the box.
-        ex = m0 if k == 0 else (m1 if k == 1 else m2)
-        ey = m3 if k == 0 else (m4 if k == 1 else m5)
-        ez = m6 if k == 0 else (m7 if k == 1 else m8)
-        sign = -1.0 if lk > 0.0 else 1.0
-        cos_ue = sign * (ux * ex + uy * ey + uz * ez)
-        if np.arccos(min(1.0, max(-1.0, cos_ue))) >= half:
-            return True
-    return False
 
 
 @numba.njit(cache=True, fastmath={"contract"})
@@ -135,8 +96,10 @@ def cast_rays(
     dirs_sensor_x: npt.NDArray[np.float64],
     dirs_sensor_y: npt.NDArray[np.float64],
     dirs_sensor_z: npt.NDArray[np.float64],
-    cone_axis_sensor: npt.NDArray[np.float64],
-    cone_half_angle_rad: float,
+    chunk_axis_sensor: npt.NDArray[np.float64],
+    chunk_cos: npt.NDArray[np.float64],
+    chunk_sin: npt.NDArray[np.float64],
+    chunk_size: int,
     geom_ids: npt.NDArray[np.int32],
     geom_types: npt.NDArray[np.int32],
     geom_xpos: npt.NDArray[np.float64],
@@ -154,15 +117,22 @@ def cast_rays(
     round side of cylinders, slabs for the caps), the first non-negative end of the interval being the hit.
     That is what MuJoCo's face-by-face tests compute, up to rays through an edge exactly.
 
+    Culling changes the work, never the answer: geoms are visited nearest bounding sphere first, and a chunk
+    of rays skips a geom whose bounding sphere lies outside the chunk's cone, whose faces the whole cone turns
+    away from (walls behind and beside), or which lies wholly beyond every hit the chunk already has. Ties go
+    to the lower geom id, as in ``mj_multiRay``'s loop, whatever the visiting order.
+
     Args:
         pnt: ray origin in the world frame (3,).
         rot_world_sensor: rotation (3, 3) taking the sensor-frame directions to the world frame.
         dirs_sensor_x: x components of the unit ray directions in the sensor frame (n,).
         dirs_sensor_y: y components, likewise.
         dirs_sensor_z: z components, likewise.
-        cone_axis_sensor: unit axis (3,) of a cone, sensor frame, that contains every ray of the bundle.
-        cone_half_angle_rad: that cone's half angle; a geom whose bounding sphere lies outside the cone is
-            skipped (the answer does not change, the work does: most obstacles are outside most packets).
+        chunk_axis_sensor: (c, 3) unit axes, sensor frame, of cones around consecutive chunks of ``chunk_size``
+            rays (``RayBundle``): a geom is cast against a chunk only if it can be hit within its cone.
+        chunk_cos: (c,) cosines of the chunks' half angles.
+        chunk_sin: (c,) their sines.
+        chunk_size: rays per chunk (the last may be shorter).
         geom_ids: MuJoCo ids of the candidate geoms (k,), already filtered by body, visibility and group.
         geom_types: their mjtGeom types (k,); only plane, sphere, cylinder and box.
         geom_xpos: world positions of *all* geoms (ngeom, 3), from ``MjData``.
@@ -190,12 +160,33 @@ def cast_rays(
         vec_world[i, 0] = dxw[i]
         vec_world[i, 1] = dyw[i]
         vec_world[i, 2] = dzw[i]
-    ca = cone_axis_sensor
-    ux = r[0, 0] * ca[0] + r[0, 1] * ca[1] + r[0, 2] * ca[2]
-    uy = r[1, 0] * ca[0] + r[1, 1] * ca[1] + r[1, 2] * ca[2]
-    uz = r[2, 0] * ca[0] + r[2, 1] * ca[1] + r[2, 2] * ca[2]
+    n_chunks = chunk_cos.shape[0]
+    # The chunks' cone axes in the world, and the farthest current hit of each chunk (inf while a ray has none).
+    cux = np.empty(n_chunks)
+    cuy = np.empty(n_chunks)
+    cuz = np.empty(n_chunks)
+    for c in range(n_chunks):
+        ax, ay, az = chunk_axis_sensor[c, 0], chunk_axis_sensor[c, 1], chunk_axis_sensor[c, 2]
+        cux[c] = r[0, 0] * ax + r[0, 1] * ay + r[0, 2] * az
+        cuy[c] = r[1, 0] * ax + r[1, 1] * ay + r[1, 2] * az
+        cuz[c] = r[2, 0] * ax + r[2, 1] * ay + r[2, 2] * az
+    chunk_far = np.full(n_chunks, np.inf)
 
-    for j in range(geom_ids.shape[0]):
+    k = geom_ids.shape[0]
+    nearest = np.empty(k)
+    for j in range(k):
+        g = geom_ids[j]
+        ox = pnt[0] - geom_xpos[g, 0]
+        oy = pnt[1] - geom_xpos[g, 1]
+        oz = pnt[2] - geom_xpos[g, 2]
+        # Planes (their bounding radius reads 0) first and never culled by distance.
+        nearest[j] = (
+            -np.inf if geom_types[j] == _PLANE else np.sqrt(ox * ox + oy * oy + oz * oz) - geom_rbound[g]
+        )
+    order = np.argsort(nearest)
+
+    for jj in range(k):
+        j = order[jj]
         g = geom_ids[j]
         kind = geom_types[j]
         ox = pnt[0] - geom_xpos[g, 0]
@@ -205,13 +196,6 @@ def cast_rays(
         bound_m = geom_rbound[g]
         if centre_m > cutoff_m + bound_m:
             continue
-        if kind != _PLANE and centre_m > bound_m:
-            # Angle between the cone's axis and the direction to the centre, against the cone's half angle
-            # plus the bounding sphere's angular radius (o points from the centre to the origin).
-            cos_axis = -(ux * ox + uy * oy + uz * oz) / centre_m
-            off_axis = np.arccos(min(1.0, max(-1.0, cos_axis)))
-            if off_axis > cone_half_angle_rad + np.arcsin(bound_m / centre_m) + 1e-9:
-                continue
         m0, m1, m2 = geom_xmat[g, 0], geom_xmat[g, 1], geom_xmat[g, 2]
         m3, m4, m5 = geom_xmat[g, 3], geom_xmat[g, 4], geom_xmat[g, 5]
         m6, m7, m8 = geom_xmat[g, 6], geom_xmat[g, 7], geom_xmat[g, 8]
@@ -220,74 +204,124 @@ def cast_rays(
         ly = m1 * ox + m4 * oy + m7 * oz
         lz = m2 * ox + m5 * oy + m8 * oz
         s0, s1, s2 = geom_size[g, 0], geom_size[g, 1], geom_size[g, 2]
-        if kind == _BOX and _cone_turns_away(
-            lx, ly, lz, s0, s1, s2, m0, m1, m2, m3, m4, m5, m6, m7, m8, ux, uy, uz, cone_half_angle_rad
-        ):
+        sin_bound = bound_m / centre_m if centre_m > bound_m else 1.0
+        cos_bound = np.sqrt(1.0 - sin_bound * sin_bound)
+        for c in range(n_chunks):
+            if nearest[j] > chunk_far[c]:
+                continue
+            ux, uy, uz = cux[c], cuy[c], cuz[c]
+            ca, sa = chunk_cos[c], chunk_sin[c]
+            if kind != _PLANE and centre_m > bound_m:
+                # Outside the cone: the angle to the centre exceeds the half angle plus the sphere's angular
+                # radius (compared as cosines while that sum is below pi; o points from the centre).
+                cos_axis = -(ux * ox + uy * oy + uz * oz) / centre_m
+                if (
+                    sa * cos_bound + ca * sin_bound > 0.0
+                    and cos_axis < ca * cos_bound - sa * sin_bound - 1e-12
+                ):
+                    continue
+            if (
+                kind == _BOX
+                and ca >= 0.0
+                and _cone_turns_away(
+                    lx, ly, lz, s0, s1, s2, m0, m1, m2, m3, m4, m5, m6, m7, m8, ux, uy, uz, sa
+                )
+            ):
+                continue
+            start = c * chunk_size
+            stop = min(start + chunk_size, n)
+            if kind == _PLANE:
+                for i in range(start, stop):
+                    vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
+                    vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
+                    vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
+                    # Only the front face counts (MuJoCo): the ray must point against the plane's +z.
+                    front = vz <= -_MINVAL
+                    x = -lz / (vz if front else -1.0)
+                    qx = lx + x * vx
+                    qy = ly + x * vy
+                    inside = ((s0 <= 0.0) | (abs(qx) <= s0)) & ((s1 <= 0.0) | (abs(qy) <= s1))
+                    t = x if (front & (x >= 0.0) & inside) else -1.0
+                    _keep_nearer(i, t, g, dist, geomid)
+            elif kind == _SPHERE:
+                csph = ox * ox + oy * oy + oz * oz - s0 * s0
+                for i in range(start, stop):
+                    a = dxw[i] * dxw[i] + dyw[i] * dyw[i] + dzw[i] * dzw[i]
+                    b = dxw[i] * ox + dyw[i] * oy + dzw[i] * oz
+                    det = b * b - a * csph
+                    sq = np.sqrt(max(det, 0.0))
+                    t = _first_crossing((-b - sq) / a, (-b + sq) / a)
+                    t = t if det >= _MINVAL else -1.0
+                    _keep_nearer(i, t, g, dist, geomid)
+            elif kind == _CYLINDER:
+                ccyl = lx * lx + ly * ly - s0 * s0
+                for i in range(start, stop):
+                    vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
+                    vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
+                    vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
+                    iz = 1.0 / _safe(vz)
+                    z1 = (-s1 - lz) * iz
+                    z2 = (s1 - lz) * iz
+                    a = vx * vx + vy * vy
+                    b = vx * lx + vy * ly
+                    det = b * b - a * ccyl
+                    sq = np.sqrt(max(det, 0.0))
+                    ia = 1.0 / max(a, _MINVAL)
+                    # A ray along the axis is inside the round side for ever or never.
+                    along_axis = a <= _MINVAL
+                    r_near = -np.inf if along_axis else (-b - sq) * ia
+                    r_far = np.inf if along_axis else (-b + sq) * ia
+                    round_hit = (det >= _MINVAL) | (along_axis & (ccyl <= 0.0))
+                    t = _first_crossing(max(min(z1, z2), r_near), min(max(z1, z2), r_far))
+                    t = t if round_hit else -1.0
+                    _keep_nearer(i, t, g, dist, geomid)
+            elif kind == _BOX:
+                for i in range(start, stop):
+                    vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
+                    vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
+                    vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
+                    ix = 1.0 / _safe(vx)
+                    iy = 1.0 / _safe(vy)
+                    iz = 1.0 / _safe(vz)
+                    x1 = (-s0 - lx) * ix
+                    x2 = (s0 - lx) * ix
+                    y1 = (-s1 - ly) * iy
+                    y2 = (s1 - ly) * iy
+                    z1 = (-s2 - lz) * iz
+                    z2 = (s2 - lz) * iz
+                    t_near = max(max(min(x1, x2), min(y1, y2)), min(z1, z2))
+                    t_far = min(min(max(x1, x2), max(y1, y2)), max(z1, z2))
+                    _keep_nearer(i, _first_crossing(t_near, t_far), g, dist, geomid)
+            far = 0.0
+            for i in range(start, stop):
+                far = max(far, dist[i] if dist[i] >= 0.0 else np.inf)
+            chunk_far[c] = far
+
+
+@numba.njit(cache=True, inline="always")
+def _cone_turns_away(
+    lx: float, ly: float, lz: float, s0: float, s1: float, s2: float,
+    m0: float, m1: float, m2: float, m3: float, m4: float, m5: float, m6: float, m7: float, m8: float,
+    ux: float, uy: float, uz: float, sin_half_angle: float,
+) -> bool:  # fmt: skip
+    """Whether no ray of a cone (half angle below 90 deg) can reach the box: on an axis where the origin is
+    outside the box's slab, every ray of the cone moves away from the slab. Large boxes (walls) have bounding
+    spheres that cull nothing; this culls the walls behind and beside a chunk of rays."""
+    for k in range(3):
+        lk = lx if k == 0 else (ly if k == 1 else lz)
+        sk = s0 if k == 0 else (s1 if k == 1 else s2)
+        if abs(lk) <= sk:
             continue
-        if kind == _PLANE:
-            for i in range(n):
-                vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
-                vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
-                vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
-                # Only the front face counts (MuJoCo): the ray must point against the plane's +z.
-                front = vz <= -_MINVAL
-                x = -lz / (vz if front else -1.0)
-                qx = lx + x * vx
-                qy = ly + x * vy
-                inside = ((s0 <= 0.0) | (abs(qx) <= s0)) & ((s1 <= 0.0) | (abs(qy) <= s1))
-                t = x if (front & (x >= 0.0) & inside) else -1.0
-                _keep_nearer(i, t, g, dist, geomid)
-        elif kind == _SPHERE:
-            c = ox * ox + oy * oy + oz * oz - s0 * s0
-            for i in range(n):
-                a = dxw[i] * dxw[i] + dyw[i] * dyw[i] + dzw[i] * dzw[i]
-                b = dxw[i] * ox + dyw[i] * oy + dzw[i] * oz
-                det = b * b - a * c
-                sq = np.sqrt(max(det, 0.0))
-                t_near = (-b - sq) / a
-                t_far = (-b + sq) / a
-                t = _first_crossing(t_near, t_far)
-                t = t if det >= _MINVAL else -1.0
-                _keep_nearer(i, t, g, dist, geomid)
-        elif kind == _CYLINDER:
-            c = lx * lx + ly * ly - s0 * s0
-            for i in range(n):
-                vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
-                vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
-                vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
-                iz = 1.0 / _safe(vz)
-                z1 = (-s1 - lz) * iz
-                z2 = (s1 - lz) * iz
-                a = vx * vx + vy * vy
-                b = vx * lx + vy * ly
-                det = b * b - a * c
-                sq = np.sqrt(max(det, 0.0))
-                ia = 1.0 / max(a, _MINVAL)
-                # A ray along the axis is inside the round side for ever or never.
-                along_axis = a <= _MINVAL
-                r_near = -np.inf if along_axis else (-b - sq) * ia
-                r_far = np.inf if along_axis else (-b + sq) * ia
-                round_hit = (det >= _MINVAL) | (along_axis & (c <= 0.0))
-                t = _first_crossing(max(min(z1, z2), r_near), min(max(z1, z2), r_far))
-                t = t if round_hit else -1.0
-                _keep_nearer(i, t, g, dist, geomid)
-        elif kind == _BOX:
-            for i in range(n):
-                vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
-                vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
-                vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
-                ix = 1.0 / _safe(vx)
-                iy = 1.0 / _safe(vy)
-                iz = 1.0 / _safe(vz)
-                x1 = (-s0 - lx) * ix
-                x2 = (s0 - lx) * ix
-                y1 = (-s1 - ly) * iy
-                y2 = (s1 - ly) * iy
-                z1 = (-s2 - lz) * iz
-                z2 = (s2 - lz) * iz
-                t_near = max(max(min(x1, x2), min(y1, y2)), min(z1, z2))
-                t_far = min(min(max(x1, x2), max(y1, y2)), max(z1, z2))
-                _keep_nearer(i, _first_crossing(t_near, t_far), g, dist, geomid)
+        # The box's axis k in the world (column k of the geom matrix), pointed from the origin towards the box.
+        ex = m0 if k == 0 else (m1 if k == 1 else m2)
+        ey = m3 if k == 0 else (m4 if k == 1 else m5)
+        ez = m6 if k == 0 else (m7 if k == 1 else m8)
+        sign = -1.0 if lk > 0.0 else 1.0
+        # The ray nearest to that axis makes angle (theta - half) with it: it approaches the slab only if that
+        # is below 90 deg, i.e. cos(theta) > cos(90 deg + half) = -sin(half).
+        if sign * (ux * ex + uy * ey + uz * ez) <= -sin_half_angle - 1e-12:
+            return True
+    return False
 
 
 @numba.njit(cache=True)
@@ -353,34 +387,52 @@ def surface_normals(
 
 @dataclass(frozen=True)
 class RayBundle:
-    """Unit ray directions in the sensor frame, split by component, and a cone that contains them all.
+    """Unit ray directions in the sensor frame, split by component, and cones around chunks of them.
 
     Attributes:
-        x: x components (n,), contiguous float64; ``y`` and ``z`` likewise.
+        x: x components (n,), contiguous float64.
         y: y components.
         z: z components.
-        cone_axis: unit axis (3,) of the cone (the normalised mean direction).
-        cone_half_angle_rad: largest angle between the axis and a ray.
+        chunk_size: rays per chunk; chunk c holds rays [c * chunk_size, (c + 1) * chunk_size).
+        chunk_axis: (chunks, 3) unit axis of each chunk's cone (its normalised mean direction).
+        chunk_cos: (chunks,) cosine of each cone's half angle (the largest angle between the axis and a ray).
+        chunk_sin: (chunks,) its sine.
     """
 
     x: npt.NDArray[np.float64]
     y: npt.NDArray[np.float64]
     z: npt.NDArray[np.float64]
-    cone_axis: npt.NDArray[np.float64]
-    cone_half_angle_rad: float
+    chunk_size: int
+    chunk_axis: npt.NDArray[np.float64]
+    chunk_cos: npt.NDArray[np.float64]
+    chunk_sin: npt.NDArray[np.float64]
 
     @staticmethod
-    def of(dirs_sensor: npt.ArrayLike) -> RayBundle:
-        """Builds the bundle of the unit directions ``dirs_sensor`` (n, 3)."""
+    def of(dirs_sensor: npt.ArrayLike, chunk_size: int = DEFAULT_CHUNK_RAYS) -> RayBundle:
+        """Builds the bundle of the unit directions ``dirs_sensor`` (n, 3), in chunks of ``chunk_size`` rays.
+
+        The LiDAR's packets are beam-major (ray = beam * columns + column), so a chunk of 128 rays of a
+        16-column packet is 8 neighbouring beams: a cone of about 6 deg by 11 deg.
+        """
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
         dirs = np.asarray(dirs_sensor, dtype=np.float64).reshape(-1, 3)
         x, y, z = (np.ascontiguousarray(dirs[:, k]) for k in range(3))
-        mean = dirs.sum(axis=0)
-        norm = float(np.linalg.norm(mean))
-        if norm < 1e-9:  # directions all round: a cone that culls nothing
-            return RayBundle(x, y, z, np.array([0.0, 0.0, 1.0]), float(np.pi))
-        axis = mean / norm
-        half = float(np.arccos(np.clip(dirs @ axis, -1.0, 1.0)).max())
-        return RayBundle(x, y, z, axis, half)
+        n_chunks = -(-dirs.shape[0] // chunk_size)
+        axes = np.zeros((n_chunks, 3))
+        cos_half = np.full(n_chunks, -1.0)  # half angle pi: a cone that culls nothing
+        for c in range(n_chunks):
+            part = dirs[c * chunk_size : (c + 1) * chunk_size]
+            mean = part.sum(axis=0)
+            norm = float(np.linalg.norm(mean))
+            if norm < 1e-9:  # directions all round
+                axes[c] = (0.0, 0.0, 1.0)
+                continue
+            axes[c] = mean / norm
+            # A hair wider than the widest ray, so that rounding never culls a geom a ray can hit.
+            cos_half[c] = max(-1.0, float(np.clip(part @ axes[c], -1.0, 1.0).min()) - 1e-12)
+        sin_half = np.sqrt(np.maximum(0.0, 1.0 - cos_half * cos_half))
+        return RayBundle(x, y, z, chunk_size, axes, cos_half, sin_half)
 
 
 def _geom_visible(model: mujoco.MjModel, g: int) -> bool:
@@ -481,8 +533,10 @@ class PrimitiveCaster:
             bundle.x,
             bundle.y,
             bundle.z,
-            bundle.cone_axis,
-            bundle.cone_half_angle_rad,
+            bundle.chunk_axis,
+            bundle.chunk_cos,
+            bundle.chunk_sin,
+            bundle.chunk_size,
             self.geom_ids,
             self.geom_types,
             xpos,

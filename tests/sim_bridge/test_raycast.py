@@ -382,3 +382,16 @@ def test_the_sensor_compiles_its_kernels_when_built_and_nothing_during_a_flight(
     assert probe["built"][0] >= 1 and (probe["built"][2] >= 1) == emit_packets
     assert probe["flown"] == probe["built"]
     assert probe["frames"] >= 1
+
+
+def test_coincident_geoms_tie_to_the_lower_id_like_mujoco_whatever_the_visiting_order() -> None:
+    # The bigger twin is visited first (its bounding sphere is nearer) but loses every tie on the shared face.
+    model, data = _scene(
+        '<geom name="first" type="box" pos="3 0 1" size="0.5 0.5 0.5"/>'
+        '<geom name="twin" type="box" pos="3 0 1.5" size="0.5 0.5 1.0"/>'
+    )
+    caster = PrimitiveCaster(model, data)
+    dirs = _fan(np.array([1.0, 0.0, 0.0]), n=501, spread_rad=0.12)
+    gid, _, _, _ = _analytic(caster, np.array([0.0, 0.0, 1.0]), np.eye(3), dirs)
+    assert model.geom("first").id in set(gid.tolist())
+    _assert_same_hits(model, data, caster, np.array([0.0, 0.0, 1.0]), np.eye(3), dirs)
