@@ -18,7 +18,7 @@ from pathlib import Path
 from types import FrameType
 
 from sim_bridge.estimator import EstimatorConfig
-from sim_bridge.lidar import LidarConfig, LidarUdpSender
+from sim_bridge.lidar import CASTERS, LidarConfig, LidarUdpSender
 from sim_bridge.mavlink import MavlinkAutopilot, MavlinkConfig, load_signing_key
 from sim_bridge.simulator import SimConfig, Simulator
 from sim_bridge.worlds import WORLD_KINDS
@@ -189,6 +189,13 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--lidar-port", type=int, default=7502, help="LiDAR UDP destination port")
     p.add_argument("--no-lidar", action="store_true", help="run without the LiDAR")
     p.add_argument(
+        "--lidar-caster",
+        choices=CASTERS,
+        default="auto",
+        help="LiDAR ray caster: analytic (closed forms for the worlds' primitives), mujoco (mj_multiRay, the "
+        "reference), auto (analytic where the world allows it; default)",
+    )
+    p.add_argument(
         "--metadata",
         type=Path,
         default=Path("out/os1_metadata.json"),
@@ -255,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         sim_cfg = SimConfig(
             lidar=lidar_cfg,
             emit_lidar_packets=lidar_cfg is not None,
+            lidar_caster=args.lidar_caster,
             estimator=EstimatorConfig.perfect() if args.perfect_estimate else EstimatorConfig(),
             param_overrides=_parse_params(args.param),
         )
@@ -281,7 +289,11 @@ def main(argv: list[str] | None = None) -> int:
         lidar_host = args.lidar_host or args.host
         sender = LidarUdpSender(lidar_host, args.lidar_port)
         _LOG.info(
-            "LiDAR metadata written to %s; packets to %s:%d", args.metadata, lidar_host, args.lidar_port
+            "LiDAR metadata written to %s; packets to %s:%d; rays cast by %s",
+            args.metadata,
+            lidar_host,
+            args.lidar_port,
+            "the analytic caster" if sim.lidar.caster_name == "analytic" else "mj_multiRay",
         )
     server = SitlServer(sim, mavlink, sender, speed=args.speed)
 
