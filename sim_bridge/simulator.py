@@ -142,7 +142,6 @@ class Simulator:
             d.act[:] = hover
         mujoco.mj_forward(m, d)
         self._contacts_active: set[int] = set()
-        self._body_rates_view = d.qvel[3:6]
         self._xfrc_body = d.xfrc_applied[self._body_id]
         self._outer_dt_s = cfg.physics_dt_s * cfg.outer_loop_divisor
         self._specific_world = np.zeros(3)
@@ -242,9 +241,9 @@ class Simulator:
         k = step % _NOISE_BLOCK
         if k == 0:
             self._gyro_noise = self.estimator.gyro_noise(_NOISE_BLOCK)
-        gyro = self._gyro_buf
-        np.add(self._body_rates_view, self._gyro_noise[k], out=gyro)
-        d.ctrl[:] = self.controller.update_rates(gyro, cfg.physics_dt_s, landed)
+        self.controller.update_rates_into(
+            d.qvel, self._gyro_noise[k], self._gyro_buf, cfg.physics_dt_s, landed, d.ctrl
+        )
         af = cfg.airframe
         apply_drag(d.qvel, d.qpos, af.linear_drag_n_per_m_s, af.angular_drag_nm_per_rad_s, self._xfrc_body)
         mujoco.mj_step(self.model, d)

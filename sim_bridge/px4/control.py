@@ -267,6 +267,38 @@ def rate_loop_step(
 
 
 @numba.njit(cache=True)
+def rate_loop_from_qvel(
+    qvel: FloatArray,
+    gyro_noise: FloatArray,
+    gyro_out: FloatArray,
+    rates_sp: FloatArray,
+    thrust: float,
+    prev_gyro: FloatArray,
+    ang_accel: FloatArray,
+    integ: FloatArray,
+    gains: FloatArray,
+    int_lim: FloatArray,
+    mix: FloatArray,
+    dt: float,
+    dgyro_alpha: float,
+    freeze_integrator: bool,
+    motors_out: FloatArray,
+    ctrl_out: FloatArray,
+) -> None:
+    """``rate_loop_step`` on the gyro the simulator measures (body rates ``qvel[3:6]`` plus noise), writing the
+    motor commands into ``motors_out`` and the actuators ``ctrl_out``: the simulator's whole 1 kHz control work
+    in one compiled call."""
+    for i in range(3):
+        gyro_out[i] = qvel[3 + i] + gyro_noise[i]
+    rate_loop_step(
+        gyro_out, rates_sp, thrust, prev_gyro, ang_accel, integ, gains, int_lim, mix, dt, dgyro_alpha,
+        freeze_integrator, motors_out,
+    )  # fmt: skip
+    for i in range(motors_out.shape[0]):
+        ctrl_out[i] = motors_out[i]
+
+
+@numba.njit(cache=True)
 def apply_drag(
     qvel: FloatArray, qpos: FloatArray, linear_drag: float, angular_drag: float, xfrc_out: FloatArray
 ) -> None:
@@ -544,6 +576,33 @@ class MulticopterController:
             q, self.attitude_sp, self._yaw_rate_ff, self._yaw_weight, self._att_gain, self._rate_max
         )
 
+    def update_rates_into(
+        self,
+        qvel: FloatArray,
+        gyro_noise_flu_rad_s: FloatArray,
+        gyro_out: FloatArray,
+        dt_s: float,
+        landed: bool,
+        ctrl_out: FloatArray,
+    ) -> None:
+        """``update_rates`` on ``qvel[3:6] + gyro_noise`` (written to ``gyro_out``), motors copied to ``ctrl_out``.
+
+        The simulator's per-physics-step entry point: the same arithmetic as ``update_rates`` in one call.
+        """
+        if self.mode == MODE_OFF:
+            np.add(qvel[3:6], gyro_noise_flu_rad_s, out=gyro_out)
+            self.motors[:] = 0.0
+            ctrl_out[:] = self.motors
+            return
+        if dt_s != self._dgyro_dt:
+            self._dgyro_dt = dt_s
+            self._dgyro_alpha = dt_s / (dt_s + 1.0 / (2.0 * math.pi * _DGYRO_CUTOFF_HZ))
+        rate_loop_from_qvel(
+            qvel, gyro_noise_flu_rad_s, gyro_out, self.rates_sp, self.thrust_norm, self._prev_gyro,
+            self._ang_accel, self._rate_integ, self._rate_gains, self._int_lim, self._mix, dt_s,
+            self._dgyro_alpha, landed, self.motors, ctrl_out,
+        )  # fmt: skip
+
     def update_rates(self, gyro_flu_rad_s: FloatArray, dt_s: float, landed: bool) -> FloatArray:
         """Runs the rate loop and the allocator; returns the four motor commands in [0, 1] (a live buffer)."""
         if self.mode == MODE_OFF:
@@ -609,6 +668,10 @@ def warm_up() -> None:
         False,
         np.zeros(4),
     )
+    rate_loop_from_qvel(
+        np.zeros(6), z3, np.zeros(3), z3, 0.5, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 4)),
+        np.ones(3), mix, 0.001, 0.1, False, np.zeros(4), np.zeros(4),
+    )  # fmt: skip
     apply_drag(np.zeros(6), np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), 0.1, 0.01, np.zeros(6))
     position_law(
         z3,
