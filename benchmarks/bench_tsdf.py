@@ -1,23 +1,37 @@
-"""Timing of the local TSDF: integrate (fast on 1 and N threads, and reference), recenter, binarize.
+"""Timing of the local TSDF: integrate (fast on 1 and N threads, an older kernel, the reference), recenter, binarize.
 
 Usage:
-    .venv/bin/python benchmarks/bench_tsdf.py [--runs 500] [--cpus 0,1] [--reference-runs 3] [--json out.json]
+    .venv/bin/python benchmarks/bench_tsdf.py [--runs 500] [--cpus 0,1] [--reference-runs 3]
+        [--baseline-rev REV | --no-baseline] [--json out.json]
 
 One 64 x 512 scan (the simulator's +-22.5 deg OS1 geometry, from ouster-sdk metadata) of an analytic room with
 pillars, integrated into the default 64 x 64 x 16 grid. The pose changes every run (yaw sweep plus a little
 roll/pitch), so the full per-voxel projection is redone each time, as in flight. The fast integration is timed
 on one thread and on every allowed core in the same run, interleaved scan by scan so that a change in the
 machine's load affects both alike; the speed-up is their ratio.
+
+The baseline is the TSDF of an older revision (default: the last one with the scalar per-voxel kernel), taken
+from git (``git show REV:onboard/perception/...``) into a temporary package, so no old code stays in the tree.
+It is timed on one thread, interleaved with the current kernel scan by scan, on the same scans, and its grid is
+checked against the current one (same weights, distances within 1e-5 m). Its first run compiles it (numba
+caches it under the system's temporary directory for the next run).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
+from types import ModuleType
+from typing import Any
 
 import numba
 import numpy as np
@@ -26,13 +40,21 @@ import ouster.sdk.core as core
 from onboard.perception import LidarGeometry, LocalTsdf, TsdfConfig, binarize
 from onboard.perception.tsdf_reference import TsdfReference
 
+# The last revision whose TSDF projects voxel by voxel in scalar code (about 2 ms a scan on one thread).
+_DEFAULT_BASELINE_REV = "41ba541"
+_REPO = Path(__file__).resolve().parents[1]
 
-def _sim_geometry() -> LidarGeometry:
+
+def _sim_metadata_json() -> str:
     info = core.SensorInfo.from_default(core.LidarMode("512x10"))
     meta = json.loads(info.to_json_string())
     meta["beam_intrinsics"]["beam_altitude_angles"] = list(np.linspace(22.5, -22.5, 64))
     meta["beam_intrinsics"]["beam_azimuth_angles"] = [0.0] * 64
-    return LidarGeometry.from_metadata_json(json.dumps(meta))
+    return json.dumps(meta)
+
+
+def _sim_geometry() -> LidarGeometry:
+    return LidarGeometry.from_metadata_json(_sim_metadata_json())
 
 
 def _rot(roll: float, pitch: float, yaw: float) -> tuple[np.ndarray, np.ndarray]:
@@ -75,6 +97,36 @@ def _room_scan(geom: LidarGeometry, pos: np.ndarray, rot: np.ndarray) -> np.ndar
     return np.where(best > 0, best + noise, 0.0).reshape(geom.rows, geom.columns).astype(np.float32)
 
 
+def _load_baseline(rev: str) -> ModuleType:
+    """The ``onboard.perception`` TSDF and LiDAR geometry of git revision ``rev``, as a temporary package.
+
+    Raises:
+        RuntimeError: when git cannot produce the files (not a git checkout, unknown revision).
+    """
+    name = f"latentpilot_tsdf_baseline_{rev}"
+    root = Path(tempfile.gettempdir()) / "latentpilot_bench_tsdf"
+    pkg = root / name
+    pkg.mkdir(parents=True, exist_ok=True)
+    for module in ("tsdf", "lidar_geometry"):
+        try:
+            text = subprocess.run(
+                ["git", "show", f"{rev}:onboard/perception/{module}.py"],
+                cwd=_REPO, check=True, capture_output=True, text=True,
+            ).stdout  # fmt: skip
+        except (OSError, subprocess.CalledProcessError) as exc:
+            raise RuntimeError(f"git show {rev}:onboard/perception/{module}.py failed: {exc}") from exc
+        text = text.replace("onboard.perception.lidar_geometry", f"{name}.lidar_geometry")
+        target = pkg / f"{module}.py"
+        # Rewrite only on change: numba's on-disk cache is keyed on the file's modification time.
+        if not target.exists() or target.read_text(encoding="utf-8") != text:
+            target.write_text(text, encoding="utf-8")
+    (pkg / "__init__.py").touch()
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
+    importlib.import_module(f"{name}.lidar_geometry")
+    return importlib.import_module(f"{name}.tsdf")
+
+
 def _stats_ms(samples_s: list[float]) -> dict[str, float]:
     a = np.asarray(samples_s) * 1e3
     return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "min_ms": float(a.min()),
@@ -87,6 +139,13 @@ def main() -> None:
     parser.add_argument("--reference-runs", type=int, default=3)
     parser.add_argument("--cpus", type=str, default=None, help="pin the process to these cores, e.g. 0,1")
     parser.add_argument("--json", type=str, default=None, help="also write the results here")
+    parser.add_argument(
+        "--baseline-rev",
+        type=str,
+        default=_DEFAULT_BASELINE_REV,
+        help="git revision whose TSDF kernel is timed beside the current one (one thread)",
+    )
+    parser.add_argument("--no-baseline", action="store_true", help="do not time an older revision's kernel")
     args = parser.parse_args()
     if args.cpus is not None:
         os.sched_setaffinity(0, {int(c) for c in args.cpus.split(",")})
@@ -107,26 +166,65 @@ def main() -> None:
     parallel = LocalTsdf(cfg, threads=min(int(numba.config.NUMBA_NUM_THREADS), len(os.sched_getaffinity(0))))
     parallel.integrate(poses[0][2], geom, poses[0][0], poses[0][1])  # start numba's thread pool
 
+    try:
+        threading_layer = numba.threading_layer()
+    except ValueError:  # one allowed core: only the single-threaded kernel ran, no thread pool started
+        threading_layer = "not started"
     results: dict[str, object] = {
         "machine": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "affinity": sorted(os.sched_getaffinity(0)),
-        "numba_threading_layer": numba.threading_layer(),
+        "numba_threading_layer": threading_layer,
         "first_call_s": first_call_s,
     }
+    baseline: Any = None
+    baseline_geom: Any = None
+    if not args.no_baseline:
+        try:
+            old = _load_baseline(args.baseline_rev)
+            old_lg = sys.modules[old.__name__.rsplit(".", 1)[0] + ".lidar_geometry"]
+            baseline_geom = old_lg.LidarGeometry.from_metadata_json(_sim_metadata_json())
+            baseline = old.LocalTsdf(old.TsdfConfig(), threads=1)
+            t0 = time.perf_counter()
+            baseline.integrate(poses[0][2], baseline_geom, poses[0][0], poses[0][1])
+            results["baseline_rev"] = args.baseline_rev
+            results["baseline_first_call_s"] = time.perf_counter() - t0
+        except Exception as exc:  # a benchmark without its baseline still reports the current figures
+            print(f"baseline {args.baseline_rev} not timed: {type(exc).__name__}: {exc}", file=sys.stderr)
+            baseline = None
+    # The grids must agree before their timings mean anything: one scan into fresh grids of both kernels.
+    if baseline is not None:
+        fresh, fresh_old = LocalTsdf(cfg, threads=1), type(baseline)(type(baseline.config)(), threads=1)
+        for pos, quat, scan in poses[:4]:
+            fresh.integrate(scan, geom, pos, quat)
+            fresh_old.integrate(scan, baseline_geom, pos, quat)
+        same_weights = bool(np.array_equal(fresh.weights(), fresh_old.weights()))
+        max_dist_diff = float(np.max(np.abs(fresh.distances_m() - fresh_old.distances_m())))
+        results["baseline_same_weights"] = same_weights
+        results["baseline_max_distance_diff_m"] = max_dist_diff
+        if not same_weights or max_dist_diff > 1e-5:
+            print("WARNING: the baseline kernel's grid differs from the current one", file=sys.stderr)
     samples: list[float] = []
     samples_parallel: list[float] = []
+    samples_baseline: list[float] = []
     for n in range(args.runs):
         pos, quat, scan = poses[n % n_poses]
         t0 = time.perf_counter()
         tsdf.integrate(scan, geom, pos, quat)
         t1 = time.perf_counter()
         parallel.integrate(scan, geom, pos, quat)
-        samples_parallel.append(time.perf_counter() - t1)
+        t2 = time.perf_counter()
+        if baseline is not None:
+            baseline.integrate(scan, baseline_geom, pos, quat)
+            samples_baseline.append(time.perf_counter() - t2)
+        samples_parallel.append(t2 - t1)
         samples.append(t1 - t0)
     results["integrate_fast"] = _stats_ms(samples)
     results[f"integrate_fast_{parallel.threads}_threads"] = _stats_ms(samples_parallel)
     results["parallel_speedup_median"] = float(np.median(samples) / np.median(samples_parallel))
+    if baseline is not None:
+        results[f"integrate_baseline_{args.baseline_rev}"] = _stats_ms(samples_baseline)
+        results["speedup_vs_baseline_median"] = float(np.median(samples_baseline) / np.median(samples))
 
     # De-skew: per-column poses (a 0.5 m / 10 deg sweep across the scan).
     frac = (np.arange(geom.columns) + 0.5) / geom.columns

@@ -117,6 +117,7 @@ def make_core(metadata_json: str, model_dir: Path, arch4: bool) -> tuple[Any, st
         agent, agent_which = model_dir / "agent.onnx", "analytic test agent"
         build_go_to_goal_agent(agent)
     core = PilotCore(load_models(enc, agent, threads=1), LidarGeometry.from_metadata_json(metadata_json))
+    core.warm_up()  # as the onboard runtime does before arming: no compile in the timed samples
     return core, f"{enc_which} + {agent_which}"
 
 

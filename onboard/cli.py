@@ -177,6 +177,11 @@ def main(argv: list[str] | None = None) -> int:
             tsdf_threads=args.tsdf_threads,
         )
         core = PilotCore(policy, geometry, core_cfg)
+        core.deskew = args.deskew
+        # Everything the flight will run, once, now: no JIT compile or first-run allocation in the air (and
+        # before the sockets open, so that no packets pile up meanwhile).
+        warm_up_s = core.warm_up()
+        _LOG.info("warm-up: %.3f s (numba kernels compiled or loaded from cache, models run)", warm_up_s)
         rt_cfg = RuntimeConfig(rate_hz=rate, startup=args.startup, land_at_end=not args.no_land)
         estimator = StateEstimator(EstimatorConfig(lidar_clock=args.lidar_clock))
         link = AutopilotLink(args.autopilot, signing_key_path=args.signing_key)
@@ -189,7 +194,6 @@ def main(argv: list[str] | None = None) -> int:
     except (ModelLoadError, ConfigurationError, LidarMetadataError, MissionError, ValueError, OSError) as exc:
         print(f"latentpilot-onboard: refusing to start: {exc}", file=sys.stderr)
         return 2
-    core.deskew = args.deskew
     runtime = OnboardRuntime(link, lidar, core, estimator, goals, rt_cfg)
     stop = threading.Event()
 

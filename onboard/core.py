@@ -147,6 +147,9 @@ class Action:
 class PilotCore:
     """TSDF + encoder + agent + acceleration-to-attitude, as one object with a pure step API.
 
+    Construction compiles nothing; a flying runtime calls :meth:`warm_up` before arming so that the first scan
+    and tick do not compile the numba kernels in the air (training and offline replays need not).
+
     Args:
         policy: loaded, cross-checked models (``onboard.policy.load_models``).
         geometry: the LiDAR's ray geometry, from its metadata.
@@ -182,25 +185,85 @@ class PilotCore:
         self._sensor_offset_flu = np.asarray(self.config.sensor_offset_flu_m, dtype=np.float64)
         self._sensor_quat_flu = np.asarray(self.config.sensor_quat_flu, dtype=np.float64)
         self._sensor_is_level = bool(np.allclose(self._sensor_quat_flu, (1.0, 0.0, 0.0, 0.0)))
-        self._jerk = None
+        self._jerk, self.guard, self.recovery = self._make_filters()
+        # Seconds the last warm_up() took; None until one has run (see warm_up).
+        self.warm_up_s: float | None = None
+
+    def _make_filters(self) -> tuple[JerkLimiter | None, CollisionGuard | None, ProgressRecovery | None]:
+        """Fresh (stateful) jerk limiter, collision guard and stuck recovery, as the configuration asks."""
+        jerk = guard = recovery = None
         if self.config.max_jerk_m_s3 is not None:
-            a_max = policy.agent.a_max_m_s2
-            self._jerk = JerkLimiter(self.config.max_jerk_m_s3, a_max, self.config.control_dt_s)
-        self.guard: CollisionGuard | None = None
+            jerk = JerkLimiter(
+                self.config.max_jerk_m_s3, self.policy.agent.a_max_m_s2, self.config.control_dt_s
+            )
         if self.config.collision_guard is not None:
-            self.guard = CollisionGuard(self.config.collision_guard, contract.voxel_size_m)
-        self.recovery: ProgressRecovery | None = None
+            guard = CollisionGuard(self.config.collision_guard, self.policy.encoder_contract.voxel_size_m)
         if self.config.progress_recovery is not None:
-            self.recovery = ProgressRecovery(self.config.progress_recovery, self.config.control_dt_s)
-        # Compile (or load from numba's cache) the TSDF kernel now, before arming: compiling on the first scan
-        # in flight holds the GIL for seconds, and the control tick with it. A scratch grid keeps this one empty.
-        scratch = LocalTsdf(self.tsdf.config, threads=self.config.tsdf_threads)
-        scratch.integrate(
-            np.zeros((geometry.rows, geometry.columns), dtype=np.float32),
-            geometry,
-            np.zeros(3),
-            (1.0, 0.0, 0.0, 0.0),
-        )
+            recovery = ProgressRecovery(self.config.progress_recovery, self.config.control_dt_s)
+        return jerk, guard, recovery
+
+    # --- start-up ----------------------------------------------------------------------------------------
+
+    def warm_up(self) -> float:
+        """Runs the scan and the tick paths once on made-up inputs, so that nothing compiles in flight.
+
+        Call it at start-up, before arming (``latentpilot-onboard`` does, before it opens its sockets; the
+        flight loop does when nobody has). Without it the first scan compiles the numba kernels of the TSDF
+        (integration, per-column poses, the grid shift, the binarisation), or loads them from numba's on-disk
+        cache, while holding the GIL, i.e. stalling the control tick for up to seconds (the first demo on a fresh
+        clone missed deadlines that way). This integrates three scans into a scratch grid
+        (with per-column poses, across a voxel boundary so that the grid shifts, and plainly), binarises and
+        encodes each, runs the agent, the guard, the recovery, the jerk limiter and the conversion once, and
+        the brake once. The core's own state (TSDF, latents, filters, ``deskew``) is left as it was: the
+        warm-up runs on scratch copies that are dropped afterwards. The ONNX sessions are the flying ones
+        (their first runs allocate; ``load_models`` has already run each once on zeros).
+
+        Returns:
+            How long it took, s (also kept in ``warm_up_s``): seconds on a fresh clone (numba compiles), less
+            once numba's on-disk cache holds the kernels, milliseconds when this process has them already.
+
+        Raises:
+            ConfigurationError: a stage failed on the made-up inputs (the models or the configuration do not
+                work together); nothing should fly then.
+        """
+        t0 = time.perf_counter()
+        saved = (
+            self.tsdf, self._occupancy, self.latent, self.latents, self.scans_integrated, self.deskew,
+            self._jerk, self.guard, self.recovery,
+        )  # fmt: skip
+        try:
+            self.tsdf = LocalTsdf(self.tsdf.config, threads=self.config.tsdf_threads)
+            self._occupancy = np.ones_like(saved[1])
+            self.scans_integrated = 0
+            self._jerk, self.guard, self.recovery = self._make_filters()
+            geometry = self.geometry
+            # Walls all round at a few metres: every pixel a return, so each stage does its full work. Read-only,
+            # as the LiDAR receiver's frames are.
+            range_m = np.full((geometry.rows, geometry.columns), 3.0, dtype=np.float32)
+            range_m.setflags(write=False)
+            quat = np.array([1.0, 0.0, 0.0, 0.0])
+            n_cols = geometry.columns
+            voxel_m = self.tsdf.config.voxel_size_m
+            for step, deskew in enumerate((True, True, False)):
+                # 0.6 voxels a scan along each axis: the second scan crosses a voxel boundary (grid shift).
+                position = np.full(3, 0.6 * voxel_m * step)
+                self.deskew = deskew
+                self.integrate_scan(
+                    range_m, position, quat, np.tile(position, (n_cols, 1)), np.tile(quat, (n_cols, 1))
+                )
+                goal = position + np.array([5.0, 1.0, 0.5])
+                velocity = np.array([0.5, 0.2, 0.0])
+                self.act(position, velocity, 0.3, goal)
+                self.brake(velocity, 0.3)
+        except Exception as exc:
+            raise ConfigurationError(f"warm-up failed: {type(exc).__name__}: {exc}") from exc
+        finally:
+            (
+                self.tsdf, self._occupancy, self.latent, self.latents, self.scans_integrated, self.deskew,
+                self._jerk, self.guard, self.recovery,
+            ) = saved  # fmt: skip
+        self.warm_up_s = time.perf_counter() - t0
+        return self.warm_up_s
 
     # --- perception (per LiDAR frame) ------------------------------------------------------------------
 

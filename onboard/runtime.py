@@ -225,6 +225,7 @@ class RunSummary:
     tick_errors: int = 0
     timings_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     events: list[str] = field(default_factory=list)
+    warm_up_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -387,8 +388,16 @@ class OnboardRuntime:
     # --- public ---------------------------------------------------------------------------------------
 
     def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> RunSummary:
-        """Runs ticks at the configured rate until the mission ends, ``stop`` is set or ``duration_s`` passes."""
+        """Runs ticks at the configured rate until the mission ends, ``stop`` is set or ``duration_s`` passes.
+
+        Before the first tick the core is warmed up (``PilotCore.warm_up``: numba kernels compiled, ONNX
+        sessions run) unless that has been done already, so that nothing compiles in flight; the time it took
+        is ``RunSummary.warm_up_s`` and counts against no deadline and no timeout.
+        """
         period = 1.0 / self.config.rate_hz
+        if self.core.warm_up_s is None:
+            seconds = self.core.warm_up()
+            _LOG.info("warm-up before the first tick: %.3f s", seconds)
         self._start_s = self._clock()
         self._phase_since = self._start_s
         self._started = True
@@ -981,6 +990,7 @@ class OnboardRuntime:
         s.scans_integrated = self._worker.integrated
         s.scans_dropped_busy = self._worker.dropped_busy
         s.fault_events = dict(self._fault_counts)
+        s.warm_up_s = float(self.core.warm_up_s or 0.0)
         for target, source in ((s.lidar_stats, self.lidar), (s.link_stats, self.link)):
             stats = getattr(source, "stats", None)
             if stats is not None and is_dataclass(stats) and not isinstance(stats, type):

@@ -25,18 +25,20 @@ import numpy as np
 import ouster.sdk.core as core
 from numpy.typing import NDArray
 
-__all__ = ["LidarGeometry", "project_lidar_vector"]
+__all__ = ["ATAN2_POLY_MAX_ERR_RAD", "LidarGeometry", "atan2_poly", "project_lidar_vector"]
 
 # Two ranges (mm, the unit XYZLut takes) at which the SDK LUT is evaluated; their difference gives the
 # direction, either one then gives the origin. Far apart so that the subtraction loses no precision.
 _LUT_RANGE_NEAR_MM = 1_000
 _LUT_RANGE_FAR_MM = 101_000
 
-# The row lookup table is indexed by u = sin(el) |sin(el)|; its bins are this many times narrower than the
-# narrowest row cell in u, so that a bin holds at most one row boundary and one comparison resolves it.
-# A row cell [a, b] is at least (b - a)^2 / 2 wide in u, so the cap (4 MB of int32) allows beam spacings down
-# to about 0.06 deg over a +-22.5 deg fan; finer fans are rejected rather than projected wrongly.
-_ROW_LUT_OVERSAMPLING = 2
+# The row lookup table is indexed by s = sin(el) = z / |v|; its bins are this many times narrower than the
+# narrowest row cell in s, so that a bin holds at most one row boundary and one comparison resolves it. With 16
+# bins per cell only about one bin in 16 holds a boundary, so that comparison is nearly always predicted right
+# (with 4 bins per cell the TSDF update was ~10 % slower). A row cell [a, b] is about cos(el) (b - a) wide in
+# s, so the cap (4 MB of int32) rejects only fans spaced more finely than ~0.001-0.002 deg (or beams within a
+# few tenths of a degree of the poles) rather than projecting them wrongly.
+_ROW_LUT_OVERSAMPLING = 16
 _ROW_LUT_MAX_BINS = 1 << 20
 
 # Tolerance (rad) for checking that the SDK rays have the structure the projection relies on.
@@ -90,12 +92,16 @@ class LidarGeometry:
     row_by_rank: NDArray[np.int32] = field(repr=False)
     """(H,) rows sorted by ascending altitude."""
     row_lut_rank: NDArray[np.int32] = field(repr=False)
-    """Per bin of u = sin(el) |sin(el)|: altitude rank of the row owning the bin's lower edge."""
-    row_boundary_u: NDArray[np.float64] = field(repr=False)
-    """(H,) u of the row boundaries (mid-angles between altitude-sorted neighbouring beams), ascending, then a
-    +inf sentinel."""
+    """Per bin of s = sin(el): altitude rank of the row owning the bin's lower edge."""
+    row_boundary_sin: NDArray[np.float64] = field(repr=False)
+    """(H,) sine of the row boundaries (mid-angles between altitude-sorted neighbouring beams), ascending, then
+    a +inf sentinel."""
+    rank_azimuth_zero_columns: NDArray[np.float64] = field(repr=False)
+    """(H,) per altitude rank: ``beam_azimuth_zero_rad`` of that row times ``columns_per_rad``."""
+    rank_pixel_offset: NDArray[np.int64] = field(repr=False)
+    """(H,) per altitude rank: the row's first pixel in the row-major image, ``row * W``."""
     projection_params: NDArray[np.float64] = field(repr=False)
-    """[u_fov_low, u_fov_high, lut_u0, lut_inv_bin, columns_per_rad, column_guard_columns]."""
+    """[s_fov_low, s_fov_high, lut_s0, lut_inv_bin, columns_per_rad, column_guard_columns]."""
 
     # ------------------------------------------------------------------ construction
 
@@ -203,24 +209,24 @@ class LidarGeometry:
         # The vertical FOV extends half a beam spacing beyond the outermost beams.
         fov_low = max(alt_sorted[0] - 0.5 * gaps[0], -0.5 * np.pi)
         fov_high = min(alt_sorted[-1] + 0.5 * gaps[-1], 0.5 * np.pi)
-        # Rows are decided on u = sin(el) |sin(el)| = z |z| / |v|^2, a monotonic function of the elevation
-        # that the kernel gets with one division and no sqrt or asin.
-        boundary_u = _signed_sin_sq(boundaries)
-        u_low, u_high = float(_signed_sin_sq(fov_low)), float(_signed_sin_sq(fov_high))
+        # Rows are decided on s = sin(el) = z / |v|, a monotonic function of the elevation on [-pi/2, pi/2]
+        # (no asin; the sqrt is cheap in the TSDF's vectorised pass), whose row cells are nearly uniform.
+        boundary_s = np.sin(boundaries)
+        s_low, s_high = math.sin(fov_low), math.sin(fov_high)
 
-        cells = np.diff(np.concatenate(([u_low], boundary_u, [u_high])))
+        cells = np.diff(np.concatenate(([s_low], boundary_s, [s_high])))
         bin_width = float(np.min(cells)) / _ROW_LUT_OVERSAMPLING
-        n_bins = math.ceil((u_high - u_low) / bin_width) + 1
+        n_bins = math.ceil((s_high - s_low) / bin_width) + 1
         if n_bins > _ROW_LUT_MAX_BINS:
             raise ValueError(
                 f"beam altitudes too closely spaced for the row lookup table ({n_bins} bins > {_ROW_LUT_MAX_BINS})"
             )
-        bin_width = (u_high - u_low) / (n_bins - 1)
-        bin_lower_edges = u_low + bin_width * np.arange(n_bins)
+        bin_width = (s_high - s_low) / (n_bins - 1)
+        bin_lower_edges = s_low + bin_width * np.arange(n_bins)
         # Rank owning each bin's lower edge: the number of boundaries at or below it.
-        first_rank = np.searchsorted(boundary_u, bin_lower_edges, side="right").astype(np.int32)
+        first_rank = np.searchsorted(boundary_s, bin_lower_edges, side="right").astype(np.int32)
         # The kernel's single comparison needs at most one boundary per bin (plus a rounding margin).
-        per_bin = np.searchsorted(boundary_u, bin_lower_edges + 1.01 * bin_width, side="right") - first_rank
+        per_bin = np.searchsorted(boundary_s, bin_lower_edges + 1.01 * bin_width, side="right") - first_rank
         if np.max(per_bin) > 1:
             raise ValueError("row lookup table has a bin with two row boundaries")
 
@@ -231,8 +237,8 @@ class LidarGeometry:
         # subtracted), so the kernel can evaluate (p - o) . d directly from lidar-frame coordinates.
         rays_lidar[:, 3] = origin_dot_dir.reshape(-1)
         cols_per_rad = n_cols / (2.0 * np.pi)
-        column_guard = _COLUMN_GUARD_SAFETY * _ATAN_TABLE_MAX_ERR_RAD * cols_per_rad
-        params = np.array([u_low, u_high, u_low, 1.0 / bin_width, cols_per_rad, column_guard])
+        column_guard = _COLUMN_GUARD_SAFETY * ATAN2_POLY_MAX_ERR_RAD * cols_per_rad
+        params = np.array([s_low, s_high, s_low, 1.0 / bin_width, cols_per_rad, column_guard])
 
         return cls(
             rows=int(n_rows),
@@ -247,7 +253,9 @@ class LidarGeometry:
             rays_lidar_table=_readonly(rays_lidar),
             row_by_rank=_readonly(order),
             row_lut_rank=_readonly(first_rank),
-            row_boundary_u=_readonly(np.append(boundary_u, np.inf)),
+            row_boundary_sin=_readonly(np.append(boundary_s, np.inf)),
+            rank_azimuth_zero_columns=_readonly(az0[order] * cols_per_rad),
+            rank_pixel_offset=_readonly(order.astype(np.int64) * n_cols),
             projection_params=_readonly(params),
         )
 
@@ -256,11 +264,8 @@ class LidarGeometry:
     @property
     def vertical_fov_rad(self) -> tuple[float, float]:
         """(lowest, highest) elevation, in the lidar frame, that projects onto a row."""
-        u_low, u_high = float(self.projection_params[0]), float(self.projection_params[1])
-        return (
-            math.copysign(math.asin(math.sqrt(abs(u_low))), u_low),
-            math.copysign(math.asin(math.sqrt(abs(u_high))), u_high),
-        )
+        s_low, s_high = float(self.projection_params[0]), float(self.projection_params[1])
+        return (math.asin(s_low), math.asin(s_high))
 
     def points_sensor_m(self, range_m: NDArray[np.floating]) -> NDArray[np.float64]:
         """Returns the (H, W, 3) sensor-frame points of a destaggered range image (m); range 0 gives the origin.
@@ -300,7 +305,7 @@ class LidarGeometry:
             flat_lidar,
             self.row_by_rank,
             self.row_lut_rank,
-            self.row_boundary_u,
+            self.row_boundary_sin,
             self.beam_azimuth_zero_rad,
             self.projection_params,
             self.columns,
@@ -324,73 +329,73 @@ class LidarGeometry:
         return self.project_sensor_directions(p - self.lidar_origin_sensor_m)
 
 
-def _signed_sin_sq(angle_rad: float | NDArray[np.float64]) -> NDArray[np.float64]:
-    sin = np.sin(angle_rad)
-    return np.asarray(sin * np.abs(sin), dtype=np.float64)
-
-
-# atan on [0, 1] by linear interpolation in a table: the error is at most h^2 / 8 * max|atan''| with
-# h = 1 / _ATAN_TABLE_BINS and max|atan''| = 3 sqrt(3) / 8 (at 1 / sqrt 3), i.e. 7.7e-8 rad for 1024 bins.
-_ATAN_TABLE_BINS = 1024
-_ATAN_TABLE = np.arctan(np.linspace(0.0, 1.0, _ATAN_TABLE_BINS + 1))
-_ATAN_TABLE_MAX_ERR_RAD = (1.0 / _ATAN_TABLE_BINS) ** 2 / 8.0 * (3.0 * math.sqrt(3.0) / 8.0) + 1e-15
-# Column decisions closer than (this factor x the table's error bound, in columns) to a column boundary are
-# redone with libm's atan2, so the table never changes which column is chosen. At W = 512 the guard is
-# ~5e-5 columns: ~1e-4 of the voxels take the slow path.
+# atan on [0, 1] as t * P(t^2), P of degree 7 (a least-squares fit on Chebyshev nodes): about 20 flops, no
+# table and no branch, so that the TSDF's per-voxel loop vectorises. Its error is 4.31e-8 rad at most (checked
+# on a fine grid in tests/onboard/test_tsdf_kernels.py); the bound below leaves a margin for rounding.
+ATAN2_POLY_MAX_ERR_RAD = 5e-8
+_ATAN_P0 = 0.9999992490880174
+_ATAN_P1 = -0.33329538038522805
+_ATAN_P2 = 0.19943081188139317
+_ATAN_P3 = -0.13892041200847055
+_ATAN_P4 = 0.09601656395254879
+_ATAN_P5 = -0.055381697869454
+_ATAN_P6 = 0.021509254242373974
+_ATAN_P7 = -0.003960257233006234
+# Column decisions closer than (this factor x the polynomial's error bound, in columns) to a column boundary are
+# redone with libm's atan2, so the approximation never changes which column is chosen. At W = 512 the guard is
+# ~3e-5 columns: ~7e-5 of the voxels take the slow path.
 _COLUMN_GUARD_SAFETY = 8.0
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _atan2_table(y: float, x: float) -> float:
-    """atan2(y, x) to within ``_ATAN_TABLE_MAX_ERR_RAD``, without libm (~30-70 ns a call on the target VMs)."""
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def atan2_poly(y: float, x: float) -> float:
+    """atan2(y, x) to within ``ATAN2_POLY_MAX_ERR_RAD``, branch-free (selects only), 0 for x = y = 0.
+
+    Inlined into the callers (numba IR inlining), so it vectorises inside their loops.
+    """
     ax = abs(x)
     ay = abs(y)
-    swap = ay > ax
-    if swap:
-        t = ax / ay
-    elif ax > 0.0:
-        t = ay / ax
-    else:
-        return 0.0
     # Octant reduction: t in [0, 1], then undo the swap and the signs.
-    u = t * _ATAN_TABLE_BINS
-    b = int(u)
-    if b >= _ATAN_TABLE_BINS:
-        b = _ATAN_TABLE_BINS - 1
-    a = _ATAN_TABLE[b] + (u - b) * (_ATAN_TABLE[b + 1] - _ATAN_TABLE[b])
-    if swap:
-        a = 0.5 * math.pi - a
-    if x < 0.0:
-        a = math.pi - a
-    if y < 0.0:
-        a = -a
-    return a
+    t = min(ax, ay) / max(max(ax, ay), 1e-300)
+    t2 = t * t
+    p = _ATAN_P7
+    p = p * t2 + _ATAN_P6
+    p = p * t2 + _ATAN_P5
+    p = p * t2 + _ATAN_P4
+    p = p * t2 + _ATAN_P3
+    p = p * t2 + _ATAN_P2
+    p = p * t2 + _ATAN_P1
+    p = p * t2 + _ATAN_P0
+    a = t * p
+    a = 0.5 * math.pi - a if ay > ax else a
+    a = math.pi - a if x < 0.0 else a
+    return -a if y < 0.0 else a
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
 def project_lidar_vector(
     x: float,
     y: float,
     z: float,
     row_by_rank: NDArray[np.int32],
     row_lut_rank: NDArray[np.int32],
-    row_boundary_u: NDArray[np.float64],
+    row_boundary_sin: NDArray[np.float64],
     azimuth_zero_rad: NDArray[np.float64],
     params: NDArray[np.float64],
     n_cols: int,
     clamp_rows: bool,
 ) -> tuple[int, int]:
-    """Nearest pixel of a lidar-frame vector (numba kernel shared by the geometry and the TSDF).
+    """Nearest pixel of a lidar-frame vector (scalar numba kernel; the TSDF has its own vectorised passes).
 
     The result is the nearest-altitude row and, within it, the nearest column: the same decision as
     ``row = argmin |asin(z/|v|) - altitude|`` and ``col = floor((az0[row] - atan2(y, x)) W / 2pi + 0.5) mod W``,
     computed faster:
 
-    * elevation without sqrt or asin: u = z |z| / |v|^2 = sin(el) |sin(el)| is compared with the u of the
-      row-boundary angles (u is monotonic in the elevation on [-pi/2, pi/2], so the decision is the same as
-      comparing angles); a lookup table on u, with bins narrower than any row, leaves one comparison;
-    * azimuth from an interpolated atan table, redone with libm's atan2 when within ``params[5]`` columns of
-      a column boundary (several times the table's error bound), so the chosen column is the same.
+    * elevation without asin: s = z / |v| = sin(el) is compared with the sine of the row-boundary angles (s is
+      monotonic in the elevation on [-pi/2, pi/2], so the decision is the same as comparing angles); a lookup
+      table on s, with bins narrower than any row, leaves one comparison;
+    * azimuth from :func:`atan2_poly`, redone with libm's atan2 when within ``params[5]`` columns of a column
+      boundary (several times the polynomial's error bound), so the chosen column is the same.
 
     Args:
         x: lidar-frame x of the vector.
@@ -398,7 +403,7 @@ def project_lidar_vector(
         z: lidar-frame z.
         row_by_rank: ``LidarGeometry.row_by_rank``.
         row_lut_rank: ``LidarGeometry.row_lut_rank``.
-        row_boundary_u: ``LidarGeometry.row_boundary_u``.
+        row_boundary_sin: ``LidarGeometry.row_boundary_sin``.
         azimuth_zero_rad: ``LidarGeometry.beam_azimuth_zero_rad``.
         params: ``LidarGeometry.projection_params``.
         n_cols: W.
@@ -410,27 +415,26 @@ def project_lidar_vector(
     r2 = x * x + y * y + z * z
     if not (r2 > 0.0):
         return -1, -1
-    u = z * abs(z) / r2
-    if u < params[0]:
+    s = z / math.sqrt(r2)
+    if s < params[0]:
         if not clamp_rows:
             return -1, -1
-        u = params[0]
-    elif u > params[1]:
+        s = params[0]
+    elif s > params[1]:
         if not clamp_rows:
             return -1, -1
-        u = params[1]
-    b = int((u - params[2]) * params[3])
+        s = params[1]
+    b = int((s - params[2]) * params[3])
     n_bins = row_lut_rank.shape[0]
-    if b >= n_bins:  # u == u_high up to rounding; b >= 0 always since u >= params[2]
+    if b >= n_bins:  # s == s_high up to rounding; b >= 0 always since s >= params[2]
         b = n_bins - 1
     # Bins are narrower than any row cell (checked when the table is built), so at most one boundary lies
-    # between the bin's lower edge and u. (Deliberately no loop here: inlined into the TSDF kernel, a loop
-    # made the whole voxel loop ~2x slower.) The +inf sentinel keeps the top row in range.
+    # between the bin's lower edge and s. The +inf sentinel keeps the top row in range.
     rank = row_lut_rank[b]
-    if u >= row_boundary_u[rank]:
+    if s >= row_boundary_sin[rank]:
         rank += 1
     row = row_by_rank[rank]
-    col_f = (azimuth_zero_rad[row] - _atan2_table(y, x)) * params[4] + 0.5
+    col_f = (azimuth_zero_rad[row] - atan2_poly(y, x)) * params[4] + 0.5
     col_floor = math.floor(col_f)
     frac = col_f - col_floor
     guard = params[5]
@@ -452,7 +456,7 @@ def _project_many(
     vecs_lidar: NDArray[np.float64],
     row_by_rank: NDArray[np.int32],
     row_lut_rank: NDArray[np.int32],
-    row_boundary_u: NDArray[np.float64],
+    row_boundary_sin: NDArray[np.float64],
     azimuth_zero_rad: NDArray[np.float64],
     params: NDArray[np.float64],
     n_cols: int,
@@ -466,7 +470,7 @@ def _project_many(
             vecs_lidar[n, 2],
             row_by_rank,
             row_lut_rank,
-            row_boundary_u,
+            row_boundary_sin,
             azimuth_zero_rad,
             params,
             n_cols,

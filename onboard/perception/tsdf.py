@@ -10,10 +10,15 @@ plainly and is the specification this module is tested against.
 Storage layout (the model contract's): ``distances_m()[k, j, i]`` is the voxel whose centre is at world
 ``(origin_index + (i, j, k) + 0.5) * voxel_size_m`` (ENU, m), i.e. axes (z, y, x).
 
-Performance: one 64 x 512 scan into the 64 x 64 x 16 grid takes about 3-4 ms on one thread and about 1.5 times
-less on two (see ``benchmarks/bench_tsdf.py``); no allocation per scan beyond a few small validation temporaries.
+Performance: one 64 x 512 scan into the 64 x 64 x 16 grid takes about 0.65 ms (median; p99 1.1 ms) on one
+thread of the 2-core VM when it is quiet, 0.9-1.5 ms while other work shares it: 2.6-3x less than the
+voxel-by-voxel scalar kernel it replaced, timed in the same runs (``benchmarks/bench_tsdf.py`` times that kernel,
+taken from git history, beside this one). The voxels are processed a row (along x) at a time in passes that
+LLVM vectorises, with only the table lookups left scalar (see ``_integrate_serial``); the projection makes the
+same decisions as the reference. With per-column poses (de-skew) a scan takes about 1.5-3 ms. No allocation
+per scan beyond a few small validation temporaries (and a copy of a read-only range image).
 The kernels are compiled with ``cache=True``. Numba's on-disk cache tracks only the defining file, so after
-editing ``lidar_geometry.project_lidar_vector`` (inlined here) delete ``onboard/perception/__pycache__/*.nb*``.
+editing ``lidar_geometry.atan2_poly`` (inlined here) delete ``onboard/perception/__pycache__/*.nb*``.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from onboard.perception.lidar_geometry import LidarGeometry, project_lidar_vector
+from onboard.perception.lidar_geometry import LidarGeometry, atan2_poly
 from onboard.perception.occupancy import binarize
 
 # Numba's OpenMP threads sleep between scans instead of spinning: a spinning worker took the core from the tick
@@ -39,6 +44,13 @@ __all__ = ["LocalTsdf", "TsdfConfig", "recenter_origin_index"]
 # Voxblox skips an update whose fused weight would be below this (kFloatEpsilon).
 _MIN_FUSED_WEIGHT = 1e-6
 _QUAT_MIN_NORM = 1e-9
+# The integration kernels may fuse a multiply and an add into one FMA (a different rounding, never a different
+# decision: the column's guard band and the row's boundaries are far wider than an ulp). No other fast-math
+# flag: NaN and +-inf carry meaning in the kernels.
+_FASTMATH = {"contract"}
+# Per-slice scratch rows of the integration kernel (float64 and int64), one value per voxel along x.
+_SCRATCH_ROWS = 9
+_ISCRATCH_ROWS = 2
 
 
 @dataclass(frozen=True)
@@ -208,6 +220,13 @@ class LocalTsdf:
         # Per-scan pose table, grown once per LiDAR geometry: row p holds A (3x3, row-major) and b (3) with
         # p_lidar = A @ voxel_enu + b. Rows 0..W-1 are per-column poses, row W the nominal pose.
         self._poses = np.zeros((1, 12), dtype=np.float64)
+        # Per-scan classified ranges (one per pixel, grown once per geometry) and the kernels' per-slice scratch
+        # rows, so that integrating allocates nothing.
+        self._meas = np.zeros(0, dtype=np.float32)
+        nz, _, nx = shape
+        self._scratch = np.zeros((nz, _SCRATCH_ROWS, nx), dtype=np.float64)
+        self._iscratch = np.zeros((nz, _ISCRATCH_ROWS, nx), dtype=np.int64)
+        self._voxel_x_m = np.zeros(nx, dtype=np.float64)
 
     # ------------------------------------------------------------------ state access
 
@@ -327,7 +346,8 @@ class LocalTsdf:
         (usually zero to two) columns between the two projections, i.e. a fraction of a millisecond.
 
         Args:
-            range_m: (H, W) destaggered ranges in metres, 0 for no return; float32 C-contiguous avoids a copy.
+            range_m: (H, W) destaggered ranges in metres, 0 for no return; a float32, C-contiguous, writable
+                array avoids a copy (a read-only one, as ``LidarScan.range_m``, is copied: see below).
             geometry: the LiDAR's geometry (H, W must match ``range_m``).
             sensor_position_enu_m: (3,) sensor-frame origin in the world (ENU, m); nominal pose with per-column
                 poses (use the pose at mid-scan).
@@ -345,12 +365,15 @@ class LocalTsdf:
         n_rows, n_cols = geometry.rows, geometry.columns
         if range_m.shape != (n_rows, n_cols):
             raise ValueError(f"range image shape {range_m.shape} != geometry {(n_rows, n_cols)}")
-        if range_m.dtype != np.float32 or not range_m.flags.c_contiguous:
-            range_m = np.ascontiguousarray(range_m, dtype=np.float32)
+        # The kernels get writable, C-contiguous arrays whatever the caller passes: numba compiles one machine
+        # code per array flavour (read-only is a flavour), and a second compile in flight stalls the tick for
+        # a second or more (PilotCore.warm_up compiles the one flavour). Copying a read-only range image
+        # costs ~10 us.
+        range_m = np.require(range_m, dtype=np.float32, requirements=["C", "W"])
         if self._poses.shape[0] != n_cols + 1:
             self._poses = np.zeros((n_cols + 1, 12), dtype=np.float64)
-        pos = np.ascontiguousarray(sensor_position_enu_m, dtype=np.float64)
-        quat = np.ascontiguousarray(sensor_quat_enu, dtype=np.float64)
+        pos = np.require(sensor_position_enu_m, dtype=np.float64, requirements=["C", "W"])
+        quat = np.require(sensor_quat_enu, dtype=np.float64, requirements=["C", "W"])
         if pos.shape != (3,) or quat.shape != (4,):
             raise ValueError("sensor_position_enu_m must have shape (3,) and sensor_quat_enu shape (4,)")
         rot_ls = geometry.lidar_to_sensor_rotation
@@ -361,29 +384,38 @@ class LocalTsdf:
         if per_column:
             if column_positions_enu_m is None or column_quats_enu is None:
                 raise ValueError("column_positions_enu_m and column_quats_enu must be given together")
-            cpos = np.ascontiguousarray(column_positions_enu_m, dtype=np.float64)
-            cquat = np.ascontiguousarray(column_quats_enu, dtype=np.float64)
+            cpos = np.require(column_positions_enu_m, dtype=np.float64, requirements=["C", "W"])
+            cquat = np.require(column_quats_enu, dtype=np.float64, requirements=["C", "W"])
             if cpos.shape != (n_cols, 3) or cquat.shape != (n_cols, 4):
                 raise ValueError(f"per-column poses must have shapes ({n_cols}, 3) and ({n_cols}, 4)")
             bad = _write_column_poses(self._poses, cpos, cquat, rot_ls, t_ls)
             if bad >= 0:
                 raise ValueError(f"per-column pose {bad} must be finite with a non-zero quaternion")
+        if self._meas.shape[0] != n_rows * n_cols:
+            self._meas = np.zeros(n_rows * n_cols, dtype=np.float32)
         cfg = self._config
-        # Both settings are per calling thread in numba, so they are set on every call (a few microseconds).
-        # One z-slice per chunk, handed out dynamically: a thread that the tick (or anything else) preempts
-        # holds up the scan by at most its current slice, not by a fixed half of the grid.
-        numba.set_num_threads(self._threads)
-        numba.set_parallel_chunksize(1)
+        kernel = _integrate_serial
+        if self._threads > 1:
+            # Both settings are per calling thread in numba, so they are set on every call (a few microseconds).
+            # One z-slice per chunk, handed out dynamically: a thread that the tick (or anything else) preempts
+            # holds up the scan by at most its current slice, not by a fixed half of the grid.
+            numba.set_num_threads(self._threads)
+            numba.set_parallel_chunksize(1)
+            kernel = _integrate_parallel
         return int(
-            _integrate_kernel(
+            kernel(
                 self._dist,
                 self._weight,
                 self._origin,
                 range_m,
+                self._meas,
+                self._voxel_x_m,
                 geometry.rays_lidar_table,
-                geometry.row_by_rank,
                 geometry.row_lut_rank,
-                geometry.row_boundary_u,
+                geometry.row_boundary_sin,
+                geometry.rank_azimuth_zero_columns,
+                geometry.rank_pixel_offset,
+                geometry.row_by_rank,
                 geometry.beam_azimuth_zero_rad,
                 geometry.projection_params,
                 n_cols,
@@ -399,6 +431,8 @@ class LocalTsdf:
                 cfg.clear_no_return,
                 cfg.min_range_m,
                 cfg.max_range_m,
+                self._scratch,
+                self._iscratch,
             )
         )
 
@@ -473,16 +507,250 @@ def _write_column_poses(
     return -1
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
-def _integrate_kernel(
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _classify_ranges(
+    range_m: NDArray[np.float32],
+    meas_out: NDArray[np.float32],
+    min_range_m: float,
+    max_range_m: float,
+    clear_no_return: bool,
+) -> None:
+    """Per pixel: the range if it is a surface, +inf if it clears (free up to max range), -inf if it is skipped.
+
+    With these, ``sdf = meas - along`` needs no branch per voxel: +inf lands on the space-carving case (and
+    on "skip" without carving), exactly like a return beyond max range; -inf is below -truncation, i.e. skipped.
+    """
+    n_rows, n_cols = range_m.shape
+    for r in range(n_rows):
+        for c in range(n_cols):
+            m = range_m[r, c]
+            if m >= min_range_m and m <= max_range_m:
+                v = m
+            elif m > max_range_m or (clear_no_return and not (m > 0.0)):
+                # Clearing: a return beyond max range (+inf included), or a missing one (0, NaN) when trusted.
+                v = np.float32(np.inf)
+            else:
+                # No return without clearing, or a return inside min range (a self-hit).
+                v = np.float32(-np.inf)
+            meas_out[r * n_cols + c] = v
+
+
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
+def _sin_elevation_and_column(
+    x: float, y: float, z: float, max_range2: float, columns_plus_half: float, cols_per_rad: float
+) -> tuple[float, float]:
+    """(s, c): s = sin(elevation), NaN beyond max range or at the origin; c = W + 1/2 - azimuth * W / 2pi.
+
+    The nearest column of row r is then ``floor(az0[r] W / 2pi + c) mod W`` (the W keeps the sum positive).
+    """
+    r2 = x * x + y * y + z * z
+    s = z / math.sqrt(r2)
+    return (s if r2 <= max_range2 else np.nan), columns_plus_half - atan2_poly(y, x) * cols_per_rad
+
+
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _exact_column(az0_rad: float, y: float, x: float, cols_per_rad: float, n_cols: int) -> int:
+    """The nearest column by libm's atan2, as ``project_lidar_vector``'s slow path (near column boundaries)."""
+    col = math.floor((az0_rad - math.atan2(y, x)) * cols_per_rad + 0.5)
+    if col < 0:
+        col += n_cols
+    if col >= n_cols:
+        col -= n_cols
+    return col
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
+def _integrate_slice(
+    k: int,
+    dist: NDArray[np.float32],
+    weight: NDArray[np.float32],
+    origin: NDArray[np.int64],
+    meas: NDArray[np.float32],
+    voxel_x_m: NDArray[np.float64],
+    rays: NDArray[np.float64],
+    row_lut_rank: NDArray[np.int32],
+    row_boundary_sin: NDArray[np.float64],
+    rank_az0_cols: NDArray[np.float64],
+    rank_pixel_offset: NDArray[np.int64],
+    row_by_rank: NDArray[np.int32],
+    azimuth_zero_rad: NDArray[np.float64],
+    params: NDArray[np.float64],
+    n_cols: int,
+    poses: NDArray[np.float64],
+    per_column: bool,
+    voxel_m: float,
+    trunc_m: float,
+    inv_dropoff_span: float,
+    use_dropoff: bool,
+    max_weight: float,
+    meas_weight: float,
+    carving: bool,
+    max_range2: float,
+    scratch: NDArray[np.float64],
+    iscratch: NDArray[np.int64],
+) -> int:
+    """Integrates z-slice ``k``; see ``_integrate_serial``. Returns the number of voxels updated."""
+    _, ny, nx = dist.shape
+    s_low, s_high, lut_s0, lut_inv_bin, cols_per_rad, guard = (
+        params[0], params[1], params[2], params[3], params[4], params[5],
+    )  # fmt: skip
+    n_bins = row_lut_rank.shape[0]
+    n_cols32 = np.int32(n_cols)
+    cols_plus_half = n_cols + 0.5
+    # Scratch rows (one value per voxel of the current row of voxels along x).
+    xs, ys, zs, ss, cfs, azs, sdfs, d_new, w_new = (
+        scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5], scratch[6], scratch[7], scratch[8],
+    )  # fmt: skip
+    pix_row, pixs = iscratch[0], iscratch[1]
+    p = n_cols  # the nominal pose
+    a00, a01, a02, b0 = poses[p, 0], poses[p, 1], poses[p, 2], poses[p, 9]
+    a10, a11, a12, b1 = poses[p, 3], poses[p, 4], poses[p, 5], poses[p, 10]
+    a20, a21, a22, b2 = poses[p, 6], poses[p, 7], poses[p, 8], poses[p, 11]
+    vz = (origin[2] + k + 0.5) * voxel_m
+    n_updated = 0
+    for j in range(ny):
+        vy = (origin[1] + j + 0.5) * voxel_m
+        cx = a01 * vy + a02 * vz + b0
+        cy = a11 * vy + a12 * vz + b1
+        cz = a21 * vy + a22 * vz + b2
+        if not per_column:
+            # Pass 1 (vectorised): lidar-frame position, sin(elevation), azimuth in columns.
+            for i in range(nx):
+                x = a00 * voxel_x_m[i] + cx
+                y = a10 * voxel_x_m[i] + cy
+                z = a20 * voxel_x_m[i] + cz
+                xs[i] = x
+                ys[i] = y
+                zs[i] = z
+                ss[i], cfs[i] = _sin_elevation_and_column(x, y, z, max_range2, cols_plus_half, cols_per_rad)
+        else:
+            # De-skew: the column that saw each voxel, from the nominal pose with rows clamped (a voxel just
+            # outside the nominal FOV still finds its column), then that column's pose decides.
+            for i in range(nx):
+                x = a00 * voxel_x_m[i] + cx
+                y = a10 * voxel_x_m[i] + cy
+                z = a20 * voxel_x_m[i] + cz
+                ss[i], cfs[i] = _sin_elevation_and_column(x, y, z, np.inf, cols_plus_half, cols_per_rad)
+                xs[i] = x
+                ys[i] = y
+            for i in range(nx):
+                s = ss[i]
+                vx = voxel_x_m[i]
+                if math.isnan(s):  # the sensor origin itself: no direction, no column
+                    xs[i] = np.nan
+                    ys[i] = np.nan
+                    zs[i] = np.nan
+                    continue
+                s = min(max(s, s_low), s_high)
+                b = min(int((s - lut_s0) * lut_inv_bin), n_bins - 1)
+                rank = row_lut_rank[np.uint64(b)]
+                rank += 1 if s >= row_boundary_sin[np.uint64(rank)] else 0
+                col_f = rank_az0_cols[np.uint64(rank)] + cfs[i]
+                c = int(col_f)
+                frac = col_f - c
+                if frac < guard or frac > 1.0 - guard:
+                    row = row_by_rank[np.uint64(rank)]
+                    c = _exact_column(azimuth_zero_rad[np.uint64(row)], ys[i], xs[i], cols_per_rad, n_cols)
+                if c >= n_cols:
+                    c -= n_cols
+                if c >= n_cols:
+                    c -= n_cols
+                xs[i] = poses[c, 0] * vx + poses[c, 1] * vy + poses[c, 2] * vz + poses[c, 9]
+                ys[i] = poses[c, 3] * vx + poses[c, 4] * vy + poses[c, 5] * vz + poses[c, 10]
+                zs[i] = poses[c, 6] * vx + poses[c, 7] * vy + poses[c, 8] * vz + poses[c, 11]
+            for i in range(nx):
+                ss[i], cfs[i] = _sin_elevation_and_column(
+                    xs[i], ys[i], zs[i], max_range2, cols_plus_half, cols_per_rad
+                )
+        # Pass 2a (scalar, small tables): the row, as its first pixel and its azimuth offset in columns.
+        for i in range(nx):
+            s = ss[i]
+            az_cols = 0.0
+            first_pixel = -1
+            if s >= s_low and s <= s_high:  # False for NaN: beyond max range, or the origin
+                b = int((s - lut_s0) * lut_inv_bin)
+                if b >= n_bins:  # s == s_high up to rounding
+                    b = n_bins - 1
+                # Bins are narrower than any row cell, so at most one boundary lies between the bin's lower
+                # edge and s; the +inf sentinel keeps the top row in range.
+                rank = row_lut_rank[np.uint64(b)]
+                rank += 1 if s >= row_boundary_sin[np.uint64(rank)] else 0
+                az_cols = rank_az0_cols[np.uint64(rank)]
+                first_pixel = rank_pixel_offset[np.uint64(rank)]
+            azs[i] = az_cols
+            pix_row[i] = first_pixel
+        # Pass 2b (vectorised): the column; decisions within the guard band of a column boundary are flagged
+        # here and redone exactly below (a few voxels per scan). (An or-reduction: a counting one kept LLVM
+        # from vectorising the loop.)
+        any_near = np.int64(0)
+        for i in range(nx):
+            valid = pix_row[i] >= 0
+            col_f = azs[i] + cfs[i] if valid else 0.5
+            c32 = np.int32(col_f)  # col_f in (0, 2W + 1): truncation is floor
+            frac = col_f - c32
+            near = (frac < guard) | (frac > 1.0 - guard)
+            c32 = c32 - n_cols32 if c32 >= n_cols32 else c32
+            c32 = c32 - n_cols32 if c32 >= n_cols32 else c32
+            pixs[i] = pix_row[i] + c32 if valid else -1
+            any_near |= np.int64(near & valid)
+        if any_near:
+            for i in range(nx):
+                if pix_row[i] >= 0:
+                    col_f = azs[i] + cfs[i]
+                    frac = col_f - math.floor(col_f)
+                    if frac < guard or frac > 1.0 - guard:
+                        row = pix_row[i] // n_cols
+                        c = _exact_column(
+                            azimuth_zero_rad[np.uint64(row)], ys[i], xs[i], cols_per_rad, n_cols
+                        )
+                        pixs[i] = pix_row[i] + c
+        # Pass 2c (scalar gathers): signed distance along the pixel's own ray, -inf where nothing is fused.
+        for i in range(nx):
+            pix = pixs[i]
+            sdf = -np.inf
+            if pix >= 0:
+                q = np.uint64(4 * pix)
+                along = xs[i] * rays[q] + ys[i] * rays[q + np.uint64(1)] + zs[i] * rays[q + np.uint64(2)]
+                sdf = meas[np.uint64(pix)] - (along - rays[q + np.uint64(3)])
+            sdfs[i] = sdf
+        # Pass 3 (vectorised): Voxblox's weighted running average (see LocalTsdf.integrate). The results go to
+        # scratch first: written straight into the grid, the "unchanged" lanes became masked stores (slow).
+        for i in range(nx):
+            sdf = sdfs[i]
+            keep = (sdf >= -trunc_m) & (carving | (sdf <= trunc_m))
+            sdf = min(sdf, trunc_m)
+            w = meas_weight
+            if use_dropoff:
+                # Linear ramp from 1 at -eps to 0 at -trunc; min() instead of a branch. It is exactly 1 for
+                # sdf >= -eps, because then (trunc + sdf) >= (trunc - eps), so the product is >= 1.
+                w = meas_weight * min(1.0, (trunc_m + sdf) * inv_dropoff_span)
+            w_old = np.float64(weight[k, j, i])
+            d_old = np.float64(dist[k, j, i])
+            w_sum = w_old + w
+            update = keep & (w_sum >= _MIN_FUSED_WEIGHT)
+            d_new[i] = (d_old * w_old + sdf * w) / w_sum if update else d_old
+            w_new[i] = min(w_sum, max_weight) if update else w_old
+            n_updated += 1 if update else 0
+        for i in range(nx):
+            dist[k, j, i] = d_new[i]
+            weight[k, j, i] = w_new[i]
+    return n_updated
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _integrate_serial(
     dist: NDArray[np.float32],
     weight: NDArray[np.float32],
     origin: NDArray[np.int64],
     range_m: NDArray[np.float32],
+    meas: NDArray[np.float32],
+    voxel_x_m: NDArray[np.float64],
     rays: NDArray[np.float64],
-    row_by_rank: NDArray[np.int32],
     row_lut_rank: NDArray[np.int32],
-    row_boundary_u: NDArray[np.float64],
+    row_boundary_sin: NDArray[np.float64],
+    rank_az0_cols: NDArray[np.float64],
+    rank_pixel_offset: NDArray[np.int64],
+    row_by_rank: NDArray[np.int32],
     azimuth_zero_rad: NDArray[np.float64],
     params: NDArray[np.float64],
     n_cols: int,
@@ -498,85 +766,92 @@ def _integrate_kernel(
     clear_no_return: bool,
     min_range_m: float,
     max_range_m: float,
+    scratch: NDArray[np.float64],
+    iscratch: NDArray[np.int64],
 ) -> int:
-    """Integrates one scan; see ``LocalTsdf.integrate``. ``poses[n_cols]`` is the nominal pose.
+    """Integrates one scan on the calling thread; see ``LocalTsdf.integrate``. ``poses[n_cols]`` is the nominal pose.
 
-    The per-voxel work is written out in this one loop on purpose: numba does not reliably inline helper
-    functions that take arrays, and the reference-count traffic of calling one per voxel costs more than
-    the whole update (measured ~4x slower). The z-slices are shared out between the threads (``prange``);
-    nothing is written outside a thread's own slices except the reduction ``n_updated``.
+    Each z-slice is processed a row of voxels (along x) at a time, in passes over that row, so that the
+    arithmetic vectorises (4 doubles per AVX2 instruction) and only the table lookups stay scalar:
+
+    1. lidar-frame position, s = sin(elevation) and the azimuth in columns (:func:`atan2_poly`), vectorised;
+    2. the row from the s lookup table (scalar), the column (vectorised; decisions within the guard band of a
+       column boundary are redone with libm), the signed distance along that pixel's ray (scalar gathers);
+    3. the weighted running average, vectorised.
+
+    The per-voxel work stays inside one function per slice on purpose: numba does not reliably inline helpers
+    that take arrays, and the reference-count traffic of calling one per voxel costs more than the whole
+    update. ``error_model="numpy"`` (no ZeroDivisionError checks; every division here has a non-zero or a
+    deliberately NaN-producing divisor) is what lets LLVM vectorise the loops.
     """
-    nz, ny, nx = dist.shape
+    _classify_ranges(range_m, meas, min_range_m, max_range_m, clear_no_return)
+    nz, _, nx = dist.shape
+    for i in range(nx):
+        voxel_x_m[i] = (origin[0] + i + 0.5) * voxel_m
+    rays_flat = rays.reshape(-1)
     max_range2 = max_range_m * max_range_m
-    p = n_cols
-    # Nominal pose in locals, and the terms that are constant along a voxel row hoisted out of the inner loop.
-    a00, a01, a02, b0 = poses[p, 0], poses[p, 1], poses[p, 2], poses[p, 9]
-    a10, a11, a12, b1 = poses[p, 3], poses[p, 4], poses[p, 5], poses[p, 10]
-    a20, a21, a22, b2 = poses[p, 6], poses[p, 7], poses[p, 8], poses[p, 11]
+    n_updated = 0
+    for k in range(nz):
+        n_updated += _integrate_slice(
+            k, dist, weight, origin, meas, voxel_x_m, rays_flat, row_lut_rank, row_boundary_sin, rank_az0_cols,
+            rank_pixel_offset, row_by_rank, azimuth_zero_rad, params, n_cols, poses, per_column, voxel_m,
+            trunc_m, inv_dropoff_span, use_dropoff, max_weight, meas_weight, carving, max_range2, scratch[k],
+            iscratch[k],
+        )  # fmt: skip
+    return n_updated
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", parallel=True)
+def _integrate_parallel(
+    dist: NDArray[np.float32],
+    weight: NDArray[np.float32],
+    origin: NDArray[np.int64],
+    range_m: NDArray[np.float32],
+    meas: NDArray[np.float32],
+    voxel_x_m: NDArray[np.float64],
+    rays: NDArray[np.float64],
+    row_lut_rank: NDArray[np.int32],
+    row_boundary_sin: NDArray[np.float64],
+    rank_az0_cols: NDArray[np.float64],
+    rank_pixel_offset: NDArray[np.int64],
+    row_by_rank: NDArray[np.int32],
+    azimuth_zero_rad: NDArray[np.float64],
+    params: NDArray[np.float64],
+    n_cols: int,
+    poses: NDArray[np.float64],
+    per_column: bool,
+    voxel_m: float,
+    trunc_m: float,
+    inv_dropoff_span: float,
+    use_dropoff: bool,
+    max_weight: float,
+    meas_weight: float,
+    carving: bool,
+    clear_no_return: bool,
+    min_range_m: float,
+    max_range_m: float,
+    scratch: NDArray[np.float64],
+    iscratch: NDArray[np.int64],
+) -> int:
+    """``_integrate_serial`` with the z-slices shared out between numba's threads (``prange``).
+
+    Every voxel, and every scratch row, belongs to one slice, so nothing is written outside a thread's own
+    slices except the reduction ``n_updated``, and the result does not depend on the thread count.
+    """
+    _classify_ranges(range_m, meas, min_range_m, max_range_m, clear_no_return)
+    nz, _, nx = dist.shape
+    for i in range(nx):
+        voxel_x_m[i] = (origin[0] + i + 0.5) * voxel_m
+    rays_flat = rays.reshape(-1)
+    max_range2 = max_range_m * max_range_m
     n_updated = 0
     for k in numba.prange(nz):
-        vz = (origin[2] + k + 0.5) * voxel_m
-        for j in range(ny):
-            vy = (origin[1] + j + 0.5) * voxel_m
-            cx = a01 * vy + a02 * vz + b0
-            cy = a11 * vy + a12 * vz + b1
-            cz = a21 * vy + a22 * vz + b2
-            for i in range(nx):
-                vx = (origin[0] + i + 0.5) * voxel_m
-                x = a00 * vx + cx
-                y = a10 * vx + cy
-                z = a20 * vx + cz
-                if per_column:
-                    # The column that saw this voxel, from the nominal pose (rows clamped so that a voxel just
-                    # outside the nominal FOV still finds its column); then that column's pose decides.
-                    row, c = project_lidar_vector(
-                        x, y, z, row_by_rank, row_lut_rank, row_boundary_u, azimuth_zero_rad, params,
-                        n_cols, True,
-                    )  # fmt: skip
-                    if row < 0:
-                        continue
-                    x = poses[c, 0] * vx + poses[c, 1] * vy + poses[c, 2] * vz + poses[c, 9]
-                    y = poses[c, 3] * vx + poses[c, 4] * vy + poses[c, 5] * vz + poses[c, 10]
-                    z = poses[c, 6] * vx + poses[c, 7] * vy + poses[c, 8] * vz + poses[c, 11]
-                if x * x + y * y + z * z > max_range2:
-                    continue
-                row, col = project_lidar_vector(
-                    x, y, z, row_by_rank, row_lut_rank, row_boundary_u, azimuth_zero_rad, params,
-                    n_cols, False,
-                )  # fmt: skip
-                if row < 0:
-                    continue
-                meas = float(range_m[row, col])
-                if meas >= min_range_m and meas <= max_range_m:
-                    pix = row * n_cols + col
-                    along = x * rays[pix, 0] + y * rays[pix, 1] + z * rays[pix, 2] - rays[pix, 3]
-                    sdf = meas - along
-                    if sdf < -trunc_m:
-                        continue
-                    if sdf > trunc_m:
-                        if not carving:
-                            continue
-                        sdf = trunc_m
-                elif meas > max_range_m or (clear_no_return and not (meas > 0.0)):
-                    # Clearing: a return beyond max range (+inf included), or a missing one when trusted.
-                    if not carving:
-                        continue
-                    sdf = trunc_m
-                else:
-                    # No return (0 or NaN) without clearing, or a return inside min range (a self-hit).
-                    continue
-                w = meas_weight
-                if use_dropoff:
-                    # Linear ramp from 1 at -eps to 0 at -trunc; min() instead of a branch. It is exactly 1 for
-                    # sdf >= -eps, because then (trunc + sdf) >= (trunc - eps), so the product is >= 1.
-                    w = meas_weight * min(1.0, (trunc_m + sdf) * inv_dropoff_span)
-                w_old = float(weight[k, j, i])
-                w_new = w_old + w
-                if w_new < _MIN_FUSED_WEIGHT:
-                    continue
-                dist[k, j, i] = (float(dist[k, j, i]) * w_old + sdf * w) / w_new
-                weight[k, j, i] = min(w_new, max_weight)
-                n_updated += 1
+        n_updated += _integrate_slice(
+            k, dist, weight, origin, meas, voxel_x_m, rays_flat, row_lut_rank, row_boundary_sin, rank_az0_cols,
+            rank_pixel_offset, row_by_rank, azimuth_zero_rad, params, n_cols, poses, per_column, voxel_m,
+            trunc_m, inv_dropoff_span, use_dropoff, max_weight, meas_weight, carving, max_range2, scratch[k],
+            iscratch[k],
+        )  # fmt: skip
     return n_updated
 
 

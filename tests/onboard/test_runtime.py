@@ -1168,6 +1168,48 @@ def test_run_without_missed_deadlines_counts_none(core: PilotCore) -> None:
     assert summary.ticks == pytest.approx(100, abs=2)
 
 
+def test_run_warms_the_core_up_once_before_its_first_tick(core: PilotCore) -> None:
+    """``run()`` warms up a core nobody warmed up, before the first tick and outside every deadline."""
+    rig = Rig(core)
+    clock = rig.clock
+    warm_ups: list[tuple[float, int]] = []
+    real_warm_up = core.warm_up
+
+    def counting_warm_up() -> float:
+        warm_ups.append((clock.t, rig.rt.summary.ticks))
+        clock.t += 5.0  # a slow warm-up (a fresh clone compiling): no tick may be counted late for it
+        return real_warm_up()
+
+    core.warm_up = counting_warm_up  # type: ignore[method-assign]
+
+    def fake_sleep(seconds: float) -> None:
+        clock.t += seconds
+
+    def runtime() -> OnboardRuntime:
+        return OnboardRuntime(
+            cast(Any, rig.link),
+            cast(Any, rig.lidar),
+            core,
+            cast(Any, rig.est),
+            rig.goals,
+            RuntimeConfig(ready_timeout_s=3.0),
+            clock=clock,
+            sleep=fake_sleep,
+            threaded_perception=False,
+        )
+
+    rig.rt = runtime()
+    summary = rig.rt.run(duration_s=1.0)
+    assert warm_ups == [(T0, 0)]
+    assert summary.warm_up_s == core.warm_up_s and summary.warm_up_s > 0.0
+    assert summary.deadline_misses == 0 and summary.ticks == pytest.approx(50, abs=2)
+    assert "duration" in summary.reason  # the 5 s warm-up did not count towards the 3 s ready timeout
+    # A core that is warm already (the CLI warms up before it opens its sockets) is not warmed up again.
+    rig.rt = runtime()
+    assert rig.rt.run(duration_s=0.5).warm_up_s == core.warm_up_s
+    assert len(warm_ups) == 1
+
+
 # --- property: nothing non-finite ever reaches the autopilot -------------------------------------------------
 
 _specials = st.sampled_from([math.nan, math.inf, -math.inf])

@@ -165,6 +165,7 @@ def test_onboard_flies_to_a_goal_6m_away_and_lands(stack) -> None:
     assert summary["goals_reached"] == 1 and summary["reason"] == "mission complete, landed"
     assert summary["scans_integrated"] > 50
     assert summary["fault_events"] == {}
+    assert summary["warm_up_s"] > 0.0, "the CLI did not warm the core up before flying"
     assert gcs.latent_arrays > 10, "no latent telemetry reached the GCS link"
     assert any("goal 1 of 1 reached" in t for _, t in gcs.onboard_text)
     assert _collisions(sitl, sitl_log) == 0
