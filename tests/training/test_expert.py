@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -185,3 +187,72 @@ def test_closed_loop_room_test_layout_reaches_goal_without_collision() -> None:
     assert result.outcome == "goal", result
     assert result.collisions == [] and result.min_clearance_m > 0.3
     assert result.plans >= 1 and all(t > 0.0 for t in result.planning_times_s)
+
+
+def _np_track(
+    expert: Expert, p: np.ndarray, v: np.ndarray
+) -> tuple[int, tuple[np.ndarray, np.ndarray] | None]:
+    """`Expert._track` in numpy, the reference of its kernel: (progress, (accel, target) or None)."""
+    cfg, route = expert.config, expert._route
+    assert route is not None
+    a, b = route.points[route.segment : -1], route.points[route.segment + 1 :]
+    ab = b - a
+    denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0, 1.0)
+    q = a + t[:, None] * ab
+    i = int(np.argmin(np.linalg.norm(q - p, axis=1)))
+    seg = route.segment + i
+    sigma = float(route.cum_m[seg] + t[i] * math.sqrt(denom[i]))
+    remaining_m = route.length_m - sigma + float(np.linalg.norm(q[i] - p))
+    margin = route.margin_m
+    start_cl = min(margin, float(expert.checker.clearance_m(p[None])[0]) - 0.01)
+    if start_cl <= 0.0:
+        return seg, None
+    s = min(max(sigma + cfg.lookahead_m, 0.0), route.length_m)
+    carrot_seg = int(np.clip(np.searchsorted(route.cum_m, s, side="right") - 1, 0, len(route.points) - 2))
+    seg_len = route.cum_m[carrot_seg + 1] - route.cum_m[carrot_seg]
+    tc = 0.0 if seg_len <= 0.0 else (s - route.cum_m[carrot_seg]) / seg_len
+    carrot = route.points[carrot_seg] + tc * (route.points[carrot_seg + 1] - route.points[carrot_seg])
+    ends = np.asarray([carrot] + ([route.points[seg + 1]] if carrot_seg != seg else []))
+    at_goal = np.linalg.norm(ends - route.points[-1], axis=1) <= 1e-6
+    ok = expert.checker.segments_free(
+        p, ends, margin, start_cl, np.where(at_goal, route.goal_clearance_m, margin)
+    )
+    if not ok.any():
+        return seg, None
+    target = ends[int(np.argmax(ok))]
+    offset = target - p
+    dist = float(np.linalg.norm(offset))
+    speed = min(cfg.v_max_m_s, math.sqrt(2.0 * cfg.goal_brake_accel_m_s2 * max(remaining_m, 0.0)))
+    v_des = np.zeros(3) if dist < 1e-6 else speed * offset / dist
+    accel = cfg.velocity_gain_per_s * (v_des - v)
+    norm = float(np.linalg.norm(accel))
+    return seg, (accel * (cfg.a_max_m_s2 / norm) if norm > cfg.a_max_m_s2 else accel, target)
+
+
+@pytest.mark.parametrize(("kind", "seed"), [("room", 3), ("room", 8), ("baffles", 5)])
+def test_tracking_kernel_is_bit_identical_to_numpy(kind: str, seed: int) -> None:
+    world = make_world(kind, seed)
+    rng = np.random.default_rng(seed)
+    outcomes = {"valid": 0, "invalid": 0}
+    for _ in range(3):
+        spawn, goal = world.sample_spawn_goal(rng)
+        expert = Expert(world, goal, rng=np.random.default_rng(seed))
+        assert expert.act(spawn, np.zeros(3), 0.0).valid
+        route = expert._route
+        assert route is not None
+        for _ in range(150):
+            k = int(rng.integers(len(route.points) - 1))
+            along = route.points[k] + rng.uniform() * (route.points[k + 1] - route.points[k])
+            p = along + rng.normal(0.0, 0.4, 3)
+            v = rng.normal(0.0, 1.0, 3)
+            route.segment = int(rng.integers(k + 1))
+            seg_ref, ref = _np_track(expert, p, v)
+            got = expert._track(p, v)
+            assert route.segment == seg_ref
+            assert (got is None) == (ref is None)
+            if got is not None and ref is not None:
+                np.testing.assert_array_equal(got[0], ref[0])
+                np.testing.assert_array_equal(got[1], ref[1])
+            outcomes["valid" if got is not None else "invalid"] += 1
+    assert outcomes["valid"] > 100

@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from sim_bridge.worlds import Box, World, enclosure_walls, make_world, seeds_for
 from sim_bridge.worlds.kinds import FIXTURE_INTERIOR_MAX_ENU_M, FIXTURE_INTERIOR_MIN_ENU_M
 from training.expert.rrg import (
+    ClearanceChecker,
     GroupedSignedDistance,
     PlanningError,
     PlanResult,
     RRGConfig,
+    RRGGraph,
     RRGPlanner,
+    _connection_radius,
     path_length_m,
 )
 
@@ -222,3 +227,253 @@ def test_a_detour_outside_the_padded_box_is_found_by_the_later_attempts() -> Non
 def test_padded_attempts_must_not_be_negative() -> None:
     with pytest.raises(ValueError, match="padded_attempts"):
         RRGConfig(padded_attempts=-1)
+
+
+# ----------------------------------------------- the kernels against the vectorised numpy formulation
+#
+# The kernels must give bit for bit what these numpy versions give (the expert's labels are what DAgger
+# learns): the same signed distance, the same segment verdicts, the same graph from the same samples.
+
+
+def _np_signed_distance(sdf: GroupedSignedDistance, pts: np.ndarray) -> np.ndarray:
+    out = np.full(len(pts), np.inf)
+    if len(sdf.floor_z):
+        out = np.minimum(out, pts[:, 2] - sdf.floor_z.max())
+    if len(sdf.boxes):
+        b = sdf.boxes
+        dx = pts[:, 0:1] - b[:, 0]
+        dy = pts[:, 1:2] - b[:, 1]
+        c, s = b[:, 6], b[:, 7]
+        qx = np.abs(c * dx + s * dy) - b[:, 3]
+        qy = np.abs(c * dy - s * dx) - b[:, 4]
+        qz = np.abs(pts[:, 2:3] - b[:, 2]) - b[:, 5]
+        inside = np.minimum(np.maximum(np.maximum(qx, qy), qz), 0.0)
+        qx, qy, qz = np.maximum(qx, 0.0), np.maximum(qy, 0.0), np.maximum(qz, 0.0)
+        out = np.minimum(out, (np.sqrt(qx * qx + qy * qy + qz * qz) + inside).min(axis=1))
+    if len(sdf.cylinders):
+        cy = sdf.cylinders
+        d_rad = np.hypot(pts[:, 0:1] - cy[:, 0], pts[:, 1:2] - cy[:, 1]) - cy[:, 3]
+        d_ax = np.abs(pts[:, 2:3] - cy[:, 2]) - cy[:, 4]
+        sd = np.hypot(np.maximum(d_rad, 0.0), np.maximum(d_ax, 0.0)) + np.minimum(
+            np.maximum(d_rad, d_ax), 0.0
+        )
+        out = np.minimum(out, sd.min(axis=1))
+    if len(sdf.spheres):
+        sp = sdf.spheres
+        sd = np.linalg.norm(pts[:, None, :] - sp[None, :, :3], axis=-1) - sp[None, :, 3]
+        out = np.minimum(out, sd.min(axis=1))
+    return out
+
+
+def _np_clearance(checker: ClearanceChecker, pts: np.ndarray) -> np.ndarray:
+    lo, hi = checker.geometry[0], checker.geometry[1]
+    box = np.minimum((pts - lo).min(axis=1), (hi - pts).min(axis=1))
+    return np.minimum(_np_signed_distance(checker._sdf, pts), box)
+
+
+def _np_segments_free(
+    checker: ClearanceChecker,
+    a_enu_m: np.ndarray,
+    b_enu_m: np.ndarray,
+    margin_m: float,
+    a_clearance_m: float | np.ndarray | None = None,
+    b_clearance_m: float | np.ndarray | None = None,
+) -> np.ndarray:
+    b = np.asarray(b_enu_m, dtype=np.float64).reshape(-1, 3)
+    a = np.broadcast_to(np.asarray(a_enu_m, dtype=np.float64).reshape(-1, 3), b.shape)
+    m = len(b)
+    if m == 0:
+        return np.zeros(0, dtype=bool)
+    lengths = np.linalg.norm(b - a, axis=1)
+    counts = np.maximum(2, np.ceil(lengths / checker.step_m).astype(np.int64) + 1)
+    seg = np.repeat(np.arange(m), counts)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    t = (np.arange(len(seg)) - starts[seg]) / (counts[seg] - 1)
+    pts = a[seg] + t[:, None] * (b - a)[seg]
+    need = np.full(len(seg), float(margin_m))
+    rate = checker.recovery_rate
+    if a_clearance_m is not None:
+        a_cl = np.broadcast_to(np.asarray(a_clearance_m, dtype=np.float64), (m,))
+        need = np.minimum(need, a_cl[seg] + rate * t * lengths[seg])
+    if b_clearance_m is not None:
+        b_cl = np.broadcast_to(np.asarray(b_clearance_m, dtype=np.float64), (m,))
+        need = np.minimum(need, b_cl[seg] + rate * (1.0 - t) * lengths[seg])
+    return np.logical_and.reduceat(_np_clearance(checker, pts) >= need, starts)
+
+
+def _np_grow(
+    planner: RRGPlanner,
+    start: np.ndarray,
+    goal: np.ndarray,
+    margin: float,
+    start_cl: float,
+    goal_cl: float,
+    rng: np.random.Generator,
+    whole: bool = False,
+) -> tuple[RRGGraph, int]:
+    """`RRGPlanner._grow` one sample at a time in numpy."""
+    cfg, checker = planner.config, planner.checker
+    lo, hi = planner._sampling_box(start, goal, margin, whole)
+    volume = float(np.prod(np.maximum(hi - lo, 1e-9)))
+    cap = cfg.max_samples + 1
+    verts = np.empty((cap + 1, 3))
+    verts[0] = start
+    n = 1
+    allowance = np.full(cap + 1, np.nan)
+    allowance[0] = start_cl
+    edges: list[tuple[int, int]] = []
+    goal_index, drawn, free_fraction, gamma = -1, 0, -1.0, 0.0
+    pool, pool_bias = np.zeros((0, 3)), np.zeros(0, dtype=bool)
+    while drawn < cfg.max_samples:
+        if goal_index >= 0 and drawn >= cfg.min_samples:
+            break
+        if len(pool) == 0:
+            cand = rng.uniform(lo, hi, size=(cfg.sample_batch, 3))
+            bias = rng.random(cfg.sample_batch) < cfg.goal_bias
+            free = _np_clearance(checker, cand) >= margin
+            if free_fraction < 0.0:
+                free_fraction = max(float(free.mean()), 1.0 / cfg.sample_batch)
+                mu_free = volume * free_fraction
+                gamma_star = (
+                    2.0 * (1.0 + 1.0 / 3) ** (1.0 / 3) * (mu_free / (4.0 / 3.0 * math.pi)) ** (1.0 / 3)
+                )
+                gamma = cfg.gamma_factor * gamma_star
+            keep = free | bias
+            drawn += cfg.sample_batch - int(keep.sum())
+            pool, pool_bias = cand[keep], bias[keep]
+            if len(pool) == 0:
+                continue
+        x_rand, is_bias = pool[0], bool(pool_bias[0])
+        pool, pool_bias = pool[1:], pool_bias[1:]
+        drawn += 1
+        if is_bias:
+            if goal_index >= 0:
+                continue
+            x_rand = goal
+        d_rand = np.linalg.norm(verts[:n] - x_rand, axis=1)
+        i_nearest = int(np.argmin(d_rand))
+        dist = float(d_rand[i_nearest])
+        if dist < 1e-9:
+            continue
+        reaches_goal = is_bias and dist <= cfg.steer_m
+        if reaches_goal:
+            x_new = goal
+        else:
+            x_new = verts[i_nearest] + (min(cfg.steer_m, dist) / dist) * (x_rand - verts[i_nearest])
+        d_new = np.linalg.norm(verts[:n] - x_new, axis=1)
+        radius = cfg.steer_m if n < 2 else min(gamma * (math.log(n) / n) ** (1.0 / 3), cfg.steer_m)
+        near = np.flatnonzero(d_new <= radius)
+        cand_idx = np.concatenate([[i_nearest], near[near != i_nearest]]).astype(np.int64)
+        try_goal = goal_index < 0 and not reaches_goal and float(np.linalg.norm(goal - x_new)) <= cfg.steer_m
+        ends, ends_cl = verts[cand_idx], allowance[cand_idx]
+        if try_goal:
+            ends, ends_cl = np.vstack([ends, goal]), np.append(ends_cl, goal_cl)
+        new_cl = goal_cl if reaches_goal else np.nan
+        ok = _np_segments_free(
+            checker,
+            np.broadcast_to(x_new, ends.shape),
+            ends,
+            margin,
+            np.where(np.isnan(new_cl), margin, new_cl),
+            np.where(np.isnan(ends_cl), margin, ends_cl),
+        )
+        if not ok[0]:
+            continue
+        j = n
+        verts[j], allowance[j] = x_new, new_cl
+        n += 1
+        if reaches_goal:
+            goal_index = j
+        edges += [(int(k), j) for k, ok_k in zip(cand_idx, ok[: len(cand_idx)], strict=True) if ok_k]
+        if try_goal and ok[-1]:
+            verts[n], allowance[n], goal_index = goal, goal_cl, n
+            edges.append((j, n))
+            n += 1
+    graph = RRGGraph(
+        verts[:n].copy(),
+        np.asarray(edges, dtype=np.int64).reshape(-1, 2),
+        goal_index,
+        margin,
+        start_cl,
+        goal_cl,
+    )
+    return graph, drawn
+
+
+_KERNEL_WORLDS = [("room", 3), ("baffles", 5), ("corridor", 2), ("pillar", 0), ("wall_ahead", 0)]
+
+
+@pytest.mark.parametrize(("kind", "seed"), _KERNEL_WORLDS)
+def test_signed_distance_and_clearance_kernels_are_bit_identical_to_numpy(kind: str, seed: int) -> None:
+    world = make_world(kind, seed)
+    checker = ClearanceChecker(world, 0.1, 0.5)
+    lo = np.asarray(world.interior_min_enu_m) - 0.5
+    hi = np.asarray(world.interior_max_enu_m) + 0.5
+    pts = np.random.default_rng(seed).uniform(lo, hi, size=(5000, 3))
+    np.testing.assert_array_equal(checker._sdf(pts), _np_signed_distance(checker._sdf, pts))
+    np.testing.assert_array_equal(checker.clearance_m(pts), _np_clearance(checker, pts))
+    assert [checker.clearance_at_m(p) for p in pts[:300]] == _np_clearance(checker, pts[:300]).tolist()
+
+
+@pytest.mark.parametrize(("kind", "seed"), _KERNEL_WORLDS)
+def test_segment_kernel_is_bit_identical_to_numpy(kind: str, seed: int) -> None:
+    world = make_world(kind, seed)
+    checker = ClearanceChecker(world, 0.1, 0.5)
+    lo, hi = np.asarray(world.interior_min_enu_m), np.asarray(world.interior_max_enu_m)
+    rng = np.random.default_rng(seed)
+    verdicts = []
+    for trial in range(400):
+        m = int(rng.integers(1, 25))
+        a = rng.uniform(lo, hi, size=3) if trial % 2 else rng.uniform(lo, hi, size=(m, 3))
+        b = (a + rng.normal(0.0, 1.5, size=(m, 3))).reshape(m, 3)
+        margin = float(rng.choice([0.0, 0.3, 0.4, 0.7]))
+        allowances: list[float | np.ndarray | None] = [
+            None,
+            float(rng.uniform(0.0, 1.0)),
+            rng.uniform(0.0, 1.0, m),
+        ]
+        a_cl = allowances[int(rng.integers(3))]
+        b_cl = allowances[int(rng.integers(3))]
+        got = checker.segments_free(a, b, margin, a_cl, b_cl)
+        np.testing.assert_array_equal(got, _np_segments_free(checker, a, b, margin, a_cl, b_cl))
+        verdicts += got.tolist()
+    # Both verdicts occur, or the comparison proves little.
+    assert 0.1 < np.mean(verdicts) < 0.9
+    same = rng.uniform(lo, hi, size=(4, 3))
+    np.testing.assert_array_equal(
+        checker.segments_free(same, same.copy(), 0.4, 0.2, 0.3),
+        _np_segments_free(checker, same, same.copy(), 0.4, 0.2, 0.3),
+    )
+    assert checker.segments_free(same[0], np.zeros((0, 3)), 0.4).shape == (0,)
+
+
+def test_connection_radius_kernel_is_python_s_formula() -> None:
+    for gamma in (0.5, 3.7, 11.123456789, 25.0):
+        radii = [_connection_radius(gamma, n, 1.5) for n in range(1, 3000)]
+        assert radii == [
+            1.5 if n < 2 else min(gamma * (math.log(n) / n) ** (1.0 / 3), 1.5) for n in range(1, 3000)
+        ]
+
+
+@pytest.mark.parametrize(("kind", "seed"), [("room", 3), ("baffles", 5), ("corridor", 2)])
+def test_graph_growth_is_bit_identical_to_numpy(kind: str, seed: int) -> None:
+    world = make_world(kind, seed)
+    planner = RRGPlanner(world)
+    rng = np.random.default_rng(seed)
+    grown = 0
+    for trial in range(30):
+        start, goal = world.sample_spawn_goal(rng)
+        s_cl, g_cl = planner.checker.clearance_m(np.stack([start, goal])).tolist()
+        margin = 0.7 if trial % 2 else 0.4
+        args = (start, goal, margin, min(margin, s_cl - 0.01), min(margin, g_cl - 0.01))
+        whole = trial % 3 == 0
+        graph, drawn = planner._grow(*args, np.random.default_rng(trial), whole)
+        ref, ref_drawn = _np_grow(planner, *args, np.random.default_rng(trial), whole)
+        assert drawn == ref_drawn and graph.goal_index == ref.goal_index
+        np.testing.assert_array_equal(graph.vertices_enu_m, ref.vertices_enu_m)
+        np.testing.assert_array_equal(graph.edges, ref.edges)
+        assert graph.edges.dtype == ref.edges.dtype
+        grown += 1
+        if grown == 4:
+            break
+    assert grown == 4

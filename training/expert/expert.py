@@ -60,6 +60,8 @@ from training.expert.rrg import (
     RRGConfig,
     RRGPlanner,
     relaxed_clearance,
+    route_locate,
+    route_track,
     shortcut_path,
 )
 
@@ -157,6 +159,7 @@ class _Route:
 
     @classmethod
     def make(cls, points: FloatArray, margin_m: float, goal_clearance_m: float) -> _Route:
+        points = np.ascontiguousarray(points, dtype=np.float64)
         seg_len = np.linalg.norm(np.diff(points, axis=0), axis=1)
         return cls(points, margin_m, goal_clearance_m, np.concatenate([[0.0], np.cumsum(seg_len)]))
 
@@ -166,24 +169,15 @@ class _Route:
 
     def locate(self, p: FloatArray) -> tuple[int, FloatArray, float]:
         """Closest point on the segments from the progress index on: (segment, point, arc length)."""
-        a = self.points[self.segment : -1]
-        b = self.points[self.segment + 1 :]
-        ab = b - a
-        denom = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
-        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / denom, 0.0, 1.0)
-        q = a + t[:, None] * ab
-        i = int(np.argmin(np.linalg.norm(q - p, axis=1)))
-        seg = self.segment + i
-        sigma = float(self.cum_m[seg] + t[i] * math.sqrt(denom[i]))
-        return seg, q[i], sigma
+        px, py, pz = (float(c) for c in p)
+        seg, x, y, z, sigma = route_locate(self.points, self.cum_m, self.segment, px, py, pz)
+        return seg, np.array([x, y, z]), sigma
 
-    def point_at(self, sigma: float) -> tuple[FloatArray, int]:
-        """Point at arc length sigma (clamped to the ends) and the segment it lies on."""
-        sigma = min(max(sigma, 0.0), self.length_m)
-        seg = int(np.clip(np.searchsorted(self.cum_m, sigma, side="right") - 1, 0, len(self.points) - 2))
-        seg_len = self.cum_m[seg + 1] - self.cum_m[seg]
-        t = 0.0 if seg_len <= 0.0 else (sigma - self.cum_m[seg]) / seg_len
-        return self.points[seg] + t * (self.points[seg + 1] - self.points[seg]), seg
+
+def _all_finite(x: FloatArray) -> bool:
+    """np.all(np.isfinite(x)) for a (3,) vector, without numpy's per-call overhead (a few us a tick)."""
+    x0, x1, x2 = x.tolist()
+    return math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)
 
 
 class Expert:
@@ -208,6 +202,18 @@ class Expert:
         self.planner = RRGPlanner(world, self.config.rrg)
         self.checker = self.planner.checker
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        cfg = self.config
+        # What the tracking kernel (`training.expert.rrg.route_track`) takes of the command law.
+        self._track_params = np.array(
+            [
+                cfg.lookahead_m,
+                cfg.v_max_m_s,
+                cfg.goal_brake_accel_m_s2,
+                cfg.velocity_gain_per_s,
+                cfg.a_max_m_s2,
+                _SAME_POINT_M,
+            ]
+        )
         self.planning_times_s: list[float] = []
         self.plans: list[PlanResult] = []
         self.reset(goal_enu_m)
@@ -220,7 +226,7 @@ class Expert:
         if not np.all(np.isfinite(goal)):
             raise ValueError(f"goal must be finite, got {goal}")
         self.goal_enu_m = goal
-        self._goal_clearance_m = float(self.checker.clearance_m(goal[None])[0])
+        self._goal_clearance_m = self.checker.clearance_at_m(goal)
         self._route: _Route | None = None
         self._last_replan_s = -math.inf
         self._retry_at_s = -math.inf
@@ -262,9 +268,10 @@ class Expert:
     def _step(
         self, position: npt.ArrayLike, velocity: npt.ArrayLike, time_s: float, force_replan: bool
     ) -> ExpertCommand:
-        p = np.asarray(position, dtype=np.float64).reshape(3)
-        v = np.asarray(velocity, dtype=np.float64).reshape(3)
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        # Contiguous copies where needed: the kernels are compiled for contiguous arrays.
+        p = np.ascontiguousarray(position, dtype=np.float64).reshape(3)
+        v = np.ascontiguousarray(velocity, dtype=np.float64).reshape(3)
+        if not (_all_finite(p) and _all_finite(v)):
             return self._brake(p, np.nan_to_num(v), replanned=False, planned=False, planning_time_s=0.0)
         replanned = planned = kept = False
         planning_time_s = 0.0
@@ -355,7 +362,7 @@ class Expert:
         if len(pts) < 2:
             pts = np.vstack([p, self.goal_enu_m])
         margin = route.margin_m
-        start_cl = relaxed_clearance(float(self.checker.clearance_m(p[None])[0]), margin)
+        start_cl = relaxed_clearance(self.checker.clearance_at_m(p), margin)
         if start_cl <= 0.0:
             return None
         n_seg = len(pts) - 1
@@ -369,31 +376,26 @@ class Expert:
         return _Route.make(pts, margin, route.goal_clearance_m)
 
     def _track(self, p: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray] | None:
-        """The command law of the module docstring; None when no route point ahead is visible from p."""
-        cfg = self.config
+        """The command law of the module docstring; None when no route point ahead is visible from p.
+
+        Located on the route, p becomes the route's progress; the clearance at p less a centimetre (or the
+        route's margin) is the allowance of the chords p -> carrot and p -> next node, as at a planner's
+        terminal. The law runs in one kernel (`training.expert.rrg.route_track`).
+        """
         route = self._route
         assert route is not None
-        seg, q, sigma = route.locate(p)
+        seg, ok, accel, target = route_track(
+            route.points,
+            route.cum_m,
+            route.segment,
+            p,
+            v,
+            route.margin_m,
+            route.goal_clearance_m,
+            self._track_params,
+            self.checker.step_m,
+            self.checker.recovery_rate,
+            *self.checker.geometry,
+        )
         route.segment = seg
-        remaining_m = route.length_m - sigma + float(np.linalg.norm(q - p))
-        margin = route.margin_m
-        start_cl = relaxed_clearance(float(self.checker.clearance_m(p[None])[0]), margin)
-        if start_cl <= 0.0:
-            return None
-        carrot, carrot_seg = route.point_at(sigma + cfg.lookahead_m)
-        candidates = [carrot]
-        next_node = route.points[seg + 1]
-        if carrot_seg != seg:
-            candidates.append(next_node)
-        ends = np.asarray(candidates)
-        at_goal = np.linalg.norm(ends - route.points[-1], axis=1) <= _SAME_POINT_M
-        b_cl = np.where(at_goal, route.goal_clearance_m, margin)
-        ok = self.checker.segments_free(p, ends, margin, start_cl, b_cl)
-        if not bool(np.any(ok)):
-            return None
-        target = ends[int(np.argmax(ok))]
-        offset = target - p
-        dist = float(np.linalg.norm(offset))
-        speed = min(cfg.v_max_m_s, math.sqrt(2.0 * cfg.goal_brake_accel_m_s2 * max(remaining_m, 0.0)))
-        v_des = np.zeros(3) if dist < _SAME_POINT_M else speed * offset / dist
-        return self._clip(cfg.velocity_gain_per_s * (v_des - v)), target.copy()
+        return (accel, target) if ok else None

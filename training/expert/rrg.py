@@ -36,11 +36,25 @@ shortcut (each node jumps to the farthest later node it sees, checked with the s
 random graph's zig-zags without changing which side of an obstacle the path passes.
 
 Speed. A straight start-goal line is checked first (the thesis's planner did the same and returned the
-destination). All edges of one new vertex are checked in a single vectorised signed-distance call, points no
-more than ``collision_step_m`` apart; nearest/near queries are a vectorised distance to all vertices (the
-graphs hold a few hundred vertices, below where a KD-tree pays for itself). Signed distance is 1-Lipschitz, so
-a free edge keeps at least ``margin - collision_step_m / 2`` everywhere, and exactly ``margin`` at the points
-`World.segment_is_free` checks with the same step.
+destination). Points along an edge are checked no more than ``collision_step_m`` apart; nearest/near queries
+are a linear scan over all vertices (the graphs hold a few hundred vertices, below where a KD-tree pays for
+itself). Signed distance is 1-Lipschitz, so a free edge keeps at least ``margin - collision_step_m / 2``
+everywhere, and exactly ``margin`` at the points `World.segment_is_free` checks with the same step.
+
+Kernels. The planner and the expert's tracker (`training.expert.expert`, every 50 Hz control tick of a DAgger
+rollout) spend their time in small queries, a few segments of a few dozen points, where numpy's per-call
+overhead is most of the cost. The signed distance, the segment checks, the growth of the graph from a batch of
+samples, and the tracker's route queries are therefore numba kernels (`numba.njit`, cached on disk), one loop
+per point that stops at a segment's first blocked point. Plans and labels must not depend on how they are
+computed (the labels are what DAgger learns), so the kernels evaluate the arithmetic of the vectorised numpy
+formulation (kept in the tests as the reference) operation by operation and in numpy's order: a row norm is
+``sqrt((x*x + y*y) + z*z)`` (numpy's ``add.reduce``; numpy's ``dot`` of a single vector sums in that order too
+with the OpenBLAS of numpy's x86-64 wheels), ``einsum("ij,ij->i")`` is ``(x0*y0 + x2*y2) + x1*y1`` (numpy's
+two-lane sum-of-products loop on x86-64), ``np.minimum``/``np.maximum`` let NaN through, Python's
+``min``/``max`` return their first argument on ties and NaN, and ``hypot``, ``log`` and ``pow`` are the C
+library's, as in numpy and Python. The tests compare the kernels with the numpy formulation bit for bit. All
+kernels live in this file because numba's on-disk cache of a kernel goes stale when a kernel it calls in
+*another* file changes.
 
 Determinism: the result is a pure function of (world, start, goal, config, generator state).
 """
@@ -51,6 +65,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import numpy.typing as npt
 from scipy.sparse import csr_matrix
@@ -62,11 +77,15 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 Vec3 = tuple[float, float, float]
+Geometry = tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
+"""`ClearanceChecker.geometry`: interior min and max, floor height (0 or 1 values), boxes, cylinders, spheres."""
 
 _UNIT_BALL_VOLUME_3D = 4.0 / 3.0 * math.pi
 _DIM = 3
 # A terminal's relaxed clearance sits this far below its measured clearance, so the terminal itself passes.
 _TERMINAL_EPS_M = 0.01
+# "No allowance" for the segment kernels (an allowance array holds 0, 1 or one value per segment).
+_NO_ALLOWANCE = np.zeros(0)
 
 
 class PlanningError(RuntimeError):
@@ -220,11 +239,11 @@ def path_length_m(path_enu_m: npt.ArrayLike) -> float:
 
 
 class ClearanceChecker:
-    """Vectorised point and segment clearance queries on a World's true geometry.
+    """Point and segment clearance queries on a World's true geometry (numba kernels).
 
     Same semantics as `World.is_free` (inside the interior box shrunk by the margin, and at least the margin
-    from every surface) but with a margin per point, so that many edges with different terminal allowances
-    are checked in one signed-distance call.
+    from every surface) but with a margin per point, so that edges with different terminal allowances are
+    checked in one call.
 
     Args:
         world: The world.
@@ -234,17 +253,23 @@ class ClearanceChecker:
 
     def __init__(self, world: World, step_m: float, recovery_rate: float) -> None:
         self.world = world
-        self.step_m = step_m
-        self.recovery_rate = recovery_rate
+        self.step_m = float(step_m)
+        self.recovery_rate = float(recovery_rate)
         self._lo = np.asarray(world.interior_min_enu_m, dtype=np.float64)
         self._hi = np.asarray(world.interior_max_enu_m, dtype=np.float64)
         self._sdf = GroupedSignedDistance(world.obstacle_primitives())
+        self.geometry: Geometry = (self._lo, self._hi, *self._sdf.arrays)
+        """What the kernels take: interior min and max corners, then `GroupedSignedDistance.arrays`."""
 
     def clearance_m(self, points_enu_m: FloatArray) -> FloatArray:
         """Returns the clearance of each point: its signed distance, capped by the interior box faces."""
-        pts = np.asarray(points_enu_m, dtype=np.float64).reshape(-1, 3)
-        box = np.minimum((pts - self._lo).min(axis=1), (self._hi - pts).min(axis=1))
-        return np.minimum(self._sdf(pts), box)
+        pts = np.ascontiguousarray(points_enu_m, dtype=np.float64).reshape(-1, 3)
+        return _clearance_kernel(pts, *self.geometry)
+
+    def clearance_at_m(self, point_enu_m: FloatArray) -> float:
+        """Returns the clearance of one (3,) point (`clearance_m` without the arrays)."""
+        x, y, z = np.asarray(point_enu_m, dtype=np.float64).reshape(3).tolist()
+        return float(_clearance_point(x, y, z, *self.geometry))
 
     def points_free(self, points_enu_m: FloatArray, margin_m: float | FloatArray) -> BoolArray:
         """Returns whether each point keeps its margin (scalar or one per point)."""
@@ -258,7 +283,10 @@ class ClearanceChecker:
         a_clearance_m: float | FloatArray | None = None,
         b_clearance_m: float | FloatArray | None = None,
     ) -> BoolArray:
-        """Returns whether each segment a[i] -> b[i] keeps the margin, in one vectorised call.
+        """Returns whether each segment a[i] -> b[i] keeps the margin.
+
+        A segment of length L is checked at ``max(2, ceil(L / step_m) + 1)`` evenly spaced points, ends
+        included, and stops at its first point closer than required.
 
         Args:
             a_enu_m: (M, 3) or (3,) segment starts (a single start is broadcast).
@@ -271,89 +299,86 @@ class ClearanceChecker:
         Returns:
             (M,) booleans.
         """
-        b = np.asarray(b_enu_m, dtype=np.float64).reshape(-1, 3)
-        a = np.broadcast_to(np.asarray(a_enu_m, dtype=np.float64).reshape(-1, 3), b.shape)
+        b = np.ascontiguousarray(b_enu_m, dtype=np.float64).reshape(-1, 3)
+        a = np.ascontiguousarray(a_enu_m, dtype=np.float64).reshape(-1, 3)
         m = len(b)
-        if m == 0:
-            return np.zeros(0, dtype=bool)
-        lengths = np.linalg.norm(b - a, axis=1)
-        counts = np.maximum(2, np.ceil(lengths / self.step_m).astype(np.int64) + 1)
-        seg = np.repeat(np.arange(m), counts)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        t = (np.arange(len(seg)) - starts[seg]) / (counts[seg] - 1)
-        pts = a[seg] + t[:, None] * (b - a)[seg]
-        need = np.full(len(seg), float(margin_m))
-        if a_clearance_m is not None:
-            a_cl = np.broadcast_to(np.asarray(a_clearance_m, dtype=np.float64), (m,))
-            need = np.minimum(need, a_cl[seg] + self.recovery_rate * t * lengths[seg])
-        if b_clearance_m is not None:
-            b_cl = np.broadcast_to(np.asarray(b_clearance_m, dtype=np.float64), (m,))
-            need = np.minimum(need, b_cl[seg] + self.recovery_rate * (1.0 - t) * lengths[seg])
-        ok = self.points_free(pts, need)
-        return np.logical_and.reduceat(ok, starts)
+        if m and len(a) not in (1, m):
+            raise ValueError(f"segments_free: {len(a)} starts for {m} ends")
+        return _segments_free_kernel(
+            a,
+            b,
+            float(margin_m),
+            _allowance(a_clearance_m, m),
+            _allowance(b_clearance_m, m),
+            self.step_m,
+            self.recovery_rate,
+            *self.geometry,
+        )
+
+
+def _allowance(clearance_m: float | FloatArray | None, m: int) -> FloatArray:
+    """A terminal allowance as the kernels take it: empty (none), one value for all, or one per segment."""
+    if clearance_m is None:
+        return _NO_ALLOWANCE
+    arr = np.ascontiguousarray(clearance_m, dtype=np.float64).reshape(-1)
+    if len(arr) not in (1, m):
+        raise ValueError(f"segments_free: {len(arr)} terminal clearances for {m} segments")
+    return arr
 
 
 class GroupedSignedDistance:
-    """The world's exact signed distance, evaluated one primitive *type* at a time.
+    """The world's exact signed distance, evaluated by one kernel over every primitive of every type.
 
-    `World.signed_distance` loops over primitives, and at the few hundred points an RRG edge batch holds,
-    per-primitive numpy overhead dominates. This evaluates all boxes, all cylinders and all spheres each as
-    one broadcast (points x primitives), with the very formulas of `sim_bridge.worlds.primitives` (the tests
-    check the two agree to 1e-12 on random points). Unknown primitive types fall back to their own method.
+    `World.signed_distance` loops over primitives in numpy, and at the few points an edge or a tracking check
+    holds, per-call overhead dominates. This packs the boxes, cylinders, spheres and floors into arrays once
+    and evaluates them point by point (the box in its yaw frame component by component, the cylinder with
+    ``hypot``; module docstring, "Kernels"); the tests check the result against `sim_bridge.worlds.primitives`
+    to 1e-12 and against the vectorised numpy formulas bit for bit, on random points.
 
     Args:
         primitives: The world's `obstacle_primitives()`.
+
+    Raises:
+        TypeError: For a primitive type the kernels do not know.
     """
 
     def __init__(self, primitives: tuple[Primitive, ...]) -> None:
+        unknown = [p for p in primitives if not isinstance(p, Box | Cylinder | Sphere | Floor)]
+        if unknown:
+            raise TypeError(f"GroupedSignedDistance: no kernel for {[type(p).__name__ for p in unknown]}")
         boxes = [p for p in primitives if isinstance(p, Box)]
         cyls = [p for p in primitives if isinstance(p, Cylinder)]
         spheres = [p for p in primitives if isinstance(p, Sphere)]
         floors = [p for p in primitives if isinstance(p, Floor)]
-        self._others = [p for p in primitives if not isinstance(p, Box | Cylinder | Sphere | Floor)]
-        self._box_c = np.array([b.center_enu_m for b in boxes]).reshape(-1, 3)
-        self._box_h = np.array([b.half_size_m for b in boxes]).reshape(-1, 3)
-        self._box_cos = np.cos([b.yaw_rad for b in boxes])
-        self._box_sin = np.sin([b.yaw_rad for b in boxes])
-        self._cyl_c = np.array([c.center_enu_m for c in cyls]).reshape(-1, 3)
-        self._cyl_r = np.array([c.radius_m for c in cyls])
-        self._cyl_h = np.array([c.half_height_m for c in cyls])
-        self._sph_c = np.array([s.center_enu_m for s in spheres]).reshape(-1, 3)
-        self._sph_r = np.array([s.radius_m for s in spheres])
-        self._floor_z = np.array([f.height_m for f in floors])
+        box_c = np.array([b.center_enu_m for b in boxes], dtype=np.float64).reshape(-1, 3)
+        box_h = np.array([b.half_size_m for b in boxes], dtype=np.float64).reshape(-1, 3)
+        box_cos = np.cos(np.array([b.yaw_rad for b in boxes], dtype=np.float64))
+        box_sin = np.sin(np.array([b.yaw_rad for b in boxes], dtype=np.float64))
+        # (K, 8): centre, half size, cos and sin of the yaw.
+        self.boxes = np.ascontiguousarray(np.column_stack([box_c, box_h, box_cos, box_sin]).reshape(-1, 8))
+        # (K, 5): centre, radius, half height.
+        self.cylinders = np.ascontiguousarray(
+            np.array(
+                [(*c.center_enu_m, c.radius_m, c.half_height_m) for c in cyls], dtype=np.float64
+            ).reshape(-1, 5)
+        )
+        # (K, 4): centre, radius.
+        self.spheres = np.ascontiguousarray(
+            np.array([(*c.center_enu_m, c.radius_m) for c in spheres], dtype=np.float64).reshape(-1, 4)
+        )
+        # The highest floor (the only one that matters), or none: 0 or 1 values.
+        self.floor_z = np.array([max(f.height_m for f in floors)] if floors else [], dtype=np.float64)
+
+    @property
+    def arrays(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """What the kernels take: floor height (0 or 1 values), boxes, cylinders, spheres."""
+        return self.floor_z, self.boxes, self.cylinders, self.spheres
 
     def __call__(self, pts: FloatArray) -> FloatArray:
         """Returns the signed distance (m) of each of the (N, 3) points to the nearest primitive."""
-        out = np.full(len(pts), np.inf)
-        if len(self._floor_z):
-            out = np.minimum(out, pts[:, 2] - self._floor_z.max())
-        if len(self._box_c):
-            # Component by component on (N, boxes) arrays: fewer temporaries than a stacked (N, boxes, 3).
-            dx = pts[:, 0:1] - self._box_c[:, 0]
-            dy = pts[:, 1:2] - self._box_c[:, 1]
-            c, s = self._box_cos, self._box_sin
-            qx = np.abs(c * dx + s * dy) - self._box_h[:, 0]
-            qy = np.abs(c * dy - s * dx) - self._box_h[:, 1]
-            qz = np.abs(pts[:, 2:3] - self._box_c[:, 2]) - self._box_h[:, 2]
-            inside = np.minimum(np.maximum(np.maximum(qx, qy), qz), 0.0)
-            np.maximum(qx, 0.0, out=qx)
-            np.maximum(qy, 0.0, out=qy)
-            np.maximum(qz, 0.0, out=qz)
-            sd = np.sqrt(qx * qx + qy * qy + qz * qz) + inside
-            out = np.minimum(out, sd.min(axis=1))
-        if len(self._cyl_c):
-            d_rad = np.hypot(pts[:, 0:1] - self._cyl_c[:, 0], pts[:, 1:2] - self._cyl_c[:, 1]) - self._cyl_r
-            d_ax = np.abs(pts[:, 2:3] - self._cyl_c[:, 2]) - self._cyl_h
-            sd = np.hypot(np.maximum(d_rad, 0.0), np.maximum(d_ax, 0.0)) + np.minimum(
-                np.maximum(d_rad, d_ax), 0.0
-            )
-            out = np.minimum(out, sd.min(axis=1))
-        if len(self._sph_c):
-            sd = np.linalg.norm(pts[:, None, :] - self._sph_c[None], axis=-1) - self._sph_r[None]
-            out = np.minimum(out, sd.min(axis=1))
-        for prim in self._others:
-            out = np.minimum(out, prim.signed_distance(pts))
-        return out
+        return _signed_distance_kernel(
+            np.ascontiguousarray(pts, dtype=np.float64).reshape(-1, 3), *self.arrays
+        )
 
 
 def relaxed_clearance(clearance_m: float, margin_m: float) -> float:
@@ -393,8 +418,8 @@ class RRGPlanner:
         """
         t0 = time.perf_counter()
         cfg = self.config
-        start = np.asarray(start_enu_m, dtype=np.float64).reshape(3)
-        goal = np.asarray(goal_enu_m, dtype=np.float64).reshape(3)
+        start = np.ascontiguousarray(start_enu_m, dtype=np.float64).reshape(3)
+        goal = np.ascontiguousarray(goal_enu_m, dtype=np.float64).reshape(3)
         if not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
             return self._failure(t0, 0, 0, f"non-finite start {start} or goal {goal}")
         start_cl, goal_cl = (float(c) for c in self.checker.clearance_m(np.stack([start, goal])))
@@ -503,96 +528,59 @@ class RRGPlanner:
         # Per-vertex terminal allowance (NaN: none); used when an edge touches the start or the goal.
         allowance = np.full(cap + 1, np.nan)
         allowance[0] = start_cl
-        edges: list[tuple[int, int]] = []
+        edges = np.empty((max(64, 8 * cap), 2), dtype=np.int64)
+        n_edges = 0
         goal_index = -1
         drawn = 0
         free_fraction = -1.0
-        pool = np.zeros((0, 3))
-        pool_bias = np.zeros(0, dtype=bool)
         gamma = 0.0
         while drawn < cfg.max_samples:
             if goal_index >= 0 and drawn >= cfg.min_samples:
                 break
+            cand = rng.uniform(lo, hi, size=(cfg.sample_batch, 3))
+            bias = rng.random(cfg.sample_batch) < cfg.goal_bias
+            free = checker.points_free(cand, margin)
+            if free_fraction < 0.0:
+                # mu(X_free) of eq. 4.25, estimated from the first batch's acceptance rate.
+                free_fraction = max(float(free.mean()), 1.0 / cfg.sample_batch)
+                mu_free = volume * free_fraction
+                gamma_star = (
+                    2.0
+                    * (1.0 + 1.0 / _DIM) ** (1.0 / _DIM)
+                    * (mu_free / _UNIT_BALL_VOLUME_3D) ** (1.0 / _DIM)
+                )
+                gamma = cfg.gamma_factor * gamma_star
+            # Every candidate counts as a draw (occupied ones are SampleFree's rejections); bias replaces a
+            # candidate by the goal whether or not the candidate was free.
+            keep = free | bias
+            drawn += cfg.sample_batch - int(keep.sum())
+            pool = np.ascontiguousarray(cand[keep])
             if len(pool) == 0:
-                cand = rng.uniform(lo, hi, size=(cfg.sample_batch, 3))
-                bias = rng.random(cfg.sample_batch) < cfg.goal_bias
-                free = checker.points_free(cand, margin)
-                if free_fraction < 0.0:
-                    # mu(X_free) of eq. 4.25, estimated from the first batch's acceptance rate.
-                    free_fraction = max(float(free.mean()), 1.0 / cfg.sample_batch)
-                    mu_free = volume * free_fraction
-                    gamma_star = (
-                        2.0
-                        * (1.0 + 1.0 / _DIM) ** (1.0 / _DIM)
-                        * (mu_free / _UNIT_BALL_VOLUME_3D) ** (1.0 / _DIM)
-                    )
-                    gamma = cfg.gamma_factor * gamma_star
-                # Every candidate counts as a draw (occupied ones are SampleFree's rejections); bias replaces
-                # a candidate by the goal whether or not the candidate was free.
-                keep = free | bias
-                drawn += cfg.sample_batch - int(keep.sum())
-                pool, pool_bias = cand[keep], bias[keep]
-                if len(pool) == 0:
-                    continue
-            x_rand, is_bias = pool[0], bool(pool_bias[0])
-            pool, pool_bias = pool[1:], pool_bias[1:]
-            drawn += 1
-            if is_bias:
-                if goal_index >= 0:
-                    continue
-                x_rand = goal
-            d_rand = np.linalg.norm(verts[:n] - x_rand, axis=1)
-            i_nearest = int(np.argmin(d_rand))
-            dist = float(d_rand[i_nearest])
-            if dist < 1e-9:
                 continue
-            reaches_goal = is_bias and dist <= cfg.steer_m
-            if reaches_goal:
-                x_new = goal
-            else:
-                x_new = verts[i_nearest] + (min(cfg.steer_m, dist) / dist) * (x_rand - verts[i_nearest])
-            d_new = np.linalg.norm(verts[:n] - x_new, axis=1)
-            radius = cfg.steer_m if n < 2 else min(gamma * (math.log(n) / n) ** (1.0 / _DIM), cfg.steer_m)
-            near = np.flatnonzero(d_new <= radius)
-            near = near[near != i_nearest]
-            cand_idx = np.concatenate([[i_nearest], near]).astype(np.int64)
-            # The goal joins the graph as soon as a new vertex sees it within eta.
-            try_goal = (
-                goal_index < 0 and not reaches_goal and float(np.linalg.norm(goal - x_new)) <= cfg.steer_m
-            )
-            ends = verts[cand_idx]
-            ends_cl = allowance[cand_idx]
-            if try_goal:
-                ends = np.vstack([ends, goal])
-                ends_cl = np.append(ends_cl, goal_cl)
-            new_cl = goal_cl if reaches_goal else np.nan
-            # NaN allowance means "no allowance": substitute the margin, which makes min() a no-op.
-            ok = checker.segments_free(
-                np.broadcast_to(x_new, ends.shape),
-                ends,
+            # The kernel takes the pool's samples in order until it is used up or growth stops: the first one
+            # right after its batch, each later one only while this loop's two conditions still hold.
+            n, n_edges, goal_index, drawn, edges = _grow_kernel(
+                pool,
+                bias[keep],
+                goal,
+                verts,
+                allowance,
+                n,
+                edges,
+                n_edges,
+                goal_index,
+                drawn,
                 margin,
-                np.where(np.isnan(new_cl), margin, new_cl),
-                np.where(np.isnan(ends_cl), margin, ends_cl),
+                goal_cl,
+                gamma,
+                cfg.steer_m,
+                cfg.min_samples,
+                cfg.max_samples,
+                checker.step_m,
+                checker.recovery_rate,
+                *checker.geometry,
             )
-            if not ok[0]:
-                continue
-            j = n
-            verts[j] = x_new
-            allowance[j] = new_cl
-            n += 1
-            if reaches_goal:
-                goal_index = j
-            for k, ok_k in zip(cand_idx, ok[: len(cand_idx)], strict=True):
-                if ok_k:
-                    edges.append((int(k), j))
-            if try_goal and ok[-1]:
-                verts[n] = goal
-                allowance[n] = goal_cl
-                goal_index = n
-                edges.append((j, n))
-                n += 1
-        edge_arr = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-        graph = RRGGraph(verts[:n].copy(), edge_arr, goal_index, margin, start_cl, goal_cl)
+        graph = RRGGraph(verts[:n].copy(), edges[:n_edges].copy(), goal_index, margin, start_cl, goal_cl)
         return graph, drawn
 
     @staticmethod
@@ -646,3 +634,518 @@ def shortcut_path(
         i = int(visible.max()) if len(visible) else i + 1
         kept.append(i)
     return path[np.asarray(kept)]
+
+
+# ------------------------------------------------------------------------------------------ kernels
+#
+# Scalar loops over points; each line is the numpy formula it replaced, in numpy's order of operations (module
+# docstring, "Kernels"). error_model="numpy": a division by zero gives inf/NaN, as in numpy, instead of a check
+# per division (every divisor here is bounded away from zero).
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nmin(a: float, b: float) -> float:
+    """np.minimum of two floats: NaN if either is NaN."""
+    return a if a < b or a != a else b
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nmax(a: float, b: float) -> float:
+    """np.maximum of two floats: NaN if either is NaN."""
+    return a if a > b or a != a else b
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _norm3(x: float, y: float, z: float) -> float:
+    """np.linalg.norm of a 3-vector (a row of an (N, 3) array, or a single vector)."""
+    return math.sqrt((x * x + y * y) + z * z)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _signed_distance_point(
+    x: float,
+    y: float,
+    z: float,
+    floor_z: FloatArray,
+    boxes: FloatArray,
+    cyls: FloatArray,
+    spheres: FloatArray,
+) -> float:
+    """Signed distance of one point to the nearest primitive (`GroupedSignedDistance`)."""
+    out = math.inf
+    if len(floor_z):
+        out = _nmin(out, z - floor_z[0])
+    for k in range(boxes.shape[0]):
+        dx = x - boxes[k, 0]
+        dy = y - boxes[k, 1]
+        c = boxes[k, 6]
+        s = boxes[k, 7]
+        qx = abs(c * dx + s * dy) - boxes[k, 3]
+        qy = abs(c * dy - s * dx) - boxes[k, 4]
+        qz = abs(z - boxes[k, 2]) - boxes[k, 5]
+        inside = _nmin(_nmax(_nmax(qx, qy), qz), 0.0)
+        qx = _nmax(qx, 0.0)
+        qy = _nmax(qy, 0.0)
+        qz = _nmax(qz, 0.0)
+        out = _nmin(out, math.sqrt(qx * qx + qy * qy + qz * qz) + inside)
+    for k in range(cyls.shape[0]):
+        d_rad = math.hypot(x - cyls[k, 0], y - cyls[k, 1]) - cyls[k, 3]
+        d_ax = abs(z - cyls[k, 2]) - cyls[k, 4]
+        sd = math.hypot(_nmax(d_rad, 0.0), _nmax(d_ax, 0.0)) + _nmin(_nmax(d_rad, d_ax), 0.0)
+        out = _nmin(out, sd)
+    for k in range(spheres.shape[0]):
+        out = _nmin(out, _norm3(x - spheres[k, 0], y - spheres[k, 1], z - spheres[k, 2]) - spheres[k, 3])
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _clearance_point(
+    x: float,
+    y: float,
+    z: float,
+    lo: FloatArray,
+    hi: FloatArray,
+    floor_z: FloatArray,
+    boxes: FloatArray,
+    cyls: FloatArray,
+    spheres: FloatArray,
+) -> float:
+    """`ClearanceChecker.clearance_m` of one point: the signed distance capped by the interior box faces."""
+    to_lo = _nmin(_nmin(x - lo[0], y - lo[1]), z - lo[2])
+    to_hi = _nmin(_nmin(hi[0] - x, hi[1] - y), hi[2] - z)
+    return _nmin(_signed_distance_point(x, y, z, floor_z, boxes, cyls, spheres), _nmin(to_lo, to_hi))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _signed_distance_kernel(
+    pts: FloatArray, floor_z: FloatArray, boxes: FloatArray, cyls: FloatArray, spheres: FloatArray
+) -> FloatArray:
+    """`GroupedSignedDistance.__call__`."""
+    out = np.empty(pts.shape[0])
+    for i in range(pts.shape[0]):
+        out[i] = _signed_distance_point(pts[i, 0], pts[i, 1], pts[i, 2], floor_z, boxes, cyls, spheres)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _clearance_kernel(
+    pts: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+    floor_z: FloatArray,
+    boxes: FloatArray,
+    cyls: FloatArray,
+    spheres: FloatArray,
+) -> FloatArray:
+    """`ClearanceChecker.clearance_m`."""
+    out = np.empty(pts.shape[0])
+    for i in range(pts.shape[0]):
+        out[i] = _clearance_point(pts[i, 0], pts[i, 1], pts[i, 2], lo, hi, floor_z, boxes, cyls, spheres)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _segment_free(
+    ax: float,
+    ay: float,
+    az: float,
+    bx: float,
+    by: float,
+    bz: float,
+    margin: float,
+    use_a: bool,
+    a_cl: float,
+    use_b: bool,
+    b_cl: float,
+    step: float,
+    rate: float,
+    lo: FloatArray,
+    hi: FloatArray,
+    floor_z: FloatArray,
+    boxes: FloatArray,
+    cyls: FloatArray,
+    spheres: FloatArray,
+) -> bool:
+    """One segment of `ClearanceChecker.segments_free`: every sample point keeps its required clearance."""
+    dx = bx - ax
+    dy = by - ay
+    dz = bz - az
+    length = _norm3(dx, dy, dz)
+    count = max(2, math.ceil(length / step) + 1)
+    for j in range(count):
+        t = j / (count - 1)
+        need = margin
+        if use_a:
+            need = _nmin(need, a_cl + rate * t * length)
+        if use_b:
+            need = _nmin(need, b_cl + rate * (1.0 - t) * length)
+        cl = _clearance_point(ax + t * dx, ay + t * dy, az + t * dz, lo, hi, floor_z, boxes, cyls, spheres)
+        if not cl >= need:
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _segments_free_kernel(
+    a: FloatArray,
+    b: FloatArray,
+    margin: float,
+    a_cl: FloatArray,
+    b_cl: FloatArray,
+    step: float,
+    rate: float,
+    lo: FloatArray,
+    hi: FloatArray,
+    floor_z: FloatArray,
+    boxes: FloatArray,
+    cyls: FloatArray,
+    spheres: FloatArray,
+) -> BoolArray:
+    """`ClearanceChecker.segments_free` (a: 1 or M rows; allowances: 0, 1 or M values)."""
+    m = b.shape[0]
+    out = np.empty(m, dtype=np.bool_)
+    for i in range(m):
+        ia = i if a.shape[0] > 1 else 0
+        la = a_cl[i if len(a_cl) > 1 else 0] if len(a_cl) else 0.0
+        lb = b_cl[i if len(b_cl) > 1 else 0] if len(b_cl) else 0.0
+        out[i] = _segment_free(
+            a[ia, 0],
+            a[ia, 1],
+            a[ia, 2],
+            b[i, 0],
+            b[i, 1],
+            b[i, 2],
+            margin,
+            len(a_cl) > 0,
+            la,
+            len(b_cl) > 0,
+            lb,
+            step,
+            rate,
+            lo,
+            hi,
+            floor_z,
+            boxes,
+            cyls,
+            spheres,
+        )
+    return out
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _connection_radius(gamma: float, n: int, steer: float) -> float:
+    """r = min(gamma (log n / n)^(1/3), eta) of eq. 4.24 (eta alone below two vertices); libm's log and pow."""
+    return steer if n < 2 else min(gamma * (math.log(n) / n) ** (1.0 / _DIM), steer)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _grow_kernel(
+    pool: FloatArray,
+    pool_bias: BoolArray,
+    goal: FloatArray,
+    verts: FloatArray,
+    allowance: FloatArray,
+    n: int,
+    edges: IntArray,
+    n_edges: int,
+    goal_index: int,
+    drawn: int,
+    margin: float,
+    goal_cl: float,
+    gamma: float,
+    steer: float,
+    min_samples: int,
+    max_samples: int,
+    step: float,
+    rate: float,
+    lo: FloatArray,
+    hi: FloatArray,
+    floor_z: FloatArray,
+    boxes: FloatArray,
+    cyls: FloatArray,
+    spheres: FloatArray,
+) -> tuple[int, int, int, int, IntArray]:
+    """The sample loop of `RRGPlanner._grow` over one batch's pool; returns (n, n_edges, goal_index, drawn,
+    edges), edges reallocated when it filled up."""
+    near = np.empty(verts.shape[0], dtype=np.int64)
+    ok = np.empty(verts.shape[0] + 1, dtype=np.bool_)
+    for k in range(pool.shape[0]):
+        if k > 0 and (drawn >= max_samples or (goal_index >= 0 and drawn >= min_samples)):
+            break
+        drawn += 1
+        is_bias = pool_bias[k]
+        if is_bias:
+            if goal_index >= 0:
+                continue
+            rx, ry, rz = goal[0], goal[1], goal[2]
+        else:
+            rx, ry, rz = pool[k, 0], pool[k, 1], pool[k, 2]
+        # Nearest vertex: np.argmin over the row norms (the first of equal ones).
+        i_nearest = 0
+        dist = math.inf
+        for i in range(n):
+            d = _norm3(verts[i, 0] - rx, verts[i, 1] - ry, verts[i, 2] - rz)
+            if i == 0 or d < dist:
+                i_nearest, dist = i, d
+        if dist < 1e-9:
+            continue
+        reaches_goal = is_bias and dist <= steer
+        if reaches_goal:
+            nx, ny, nz = goal[0], goal[1], goal[2]
+        else:
+            f = min(steer, dist) / dist
+            vx, vy, vz = verts[i_nearest, 0], verts[i_nearest, 1], verts[i_nearest, 2]
+            nx, ny, nz = vx + f * (rx - vx), vy + f * (ry - vy), vz + f * (rz - vz)
+        radius = _connection_radius(gamma, n, steer)
+        n_near = 0
+        for i in range(n):
+            if i != i_nearest and _norm3(verts[i, 0] - nx, verts[i, 1] - ny, verts[i, 2] - nz) <= radius:
+                near[n_near] = i
+                n_near += 1
+        # The goal joins the graph as soon as a new vertex sees it within eta.
+        try_goal = (
+            goal_index < 0 and not reaches_goal and _norm3(goal[0] - nx, goal[1] - ny, goal[2] - nz) <= steer
+        )
+        # NaN allowance means "no allowance": the margin, which makes min() a no-op.
+        new_cl = goal_cl if reaches_goal else margin
+        for c in range(n_near + 1):
+            i = i_nearest if c == 0 else near[c - 1]
+            end_cl = allowance[i]
+            if end_cl != end_cl:
+                end_cl = margin
+            ok[c] = _segment_free(
+                nx,
+                ny,
+                nz,
+                verts[i, 0],
+                verts[i, 1],
+                verts[i, 2],
+                margin,
+                True,
+                new_cl,
+                True,
+                end_cl,
+                step,
+                rate,
+                lo,
+                hi,
+                floor_z,
+                boxes,
+                cyls,
+                spheres,
+            )
+            if c == 0 and not ok[0]:
+                break
+        if not ok[0]:
+            continue
+        goal_ok = try_goal and _segment_free(
+            nx,
+            ny,
+            nz,
+            goal[0],
+            goal[1],
+            goal[2],
+            margin,
+            True,
+            new_cl,
+            True,
+            goal_cl,
+            step,
+            rate,
+            lo,
+            hi,
+            floor_z,
+            boxes,
+            cyls,
+            spheres,
+        )
+        if n + (2 if goal_ok else 1) > verts.shape[0]:
+            raise RuntimeError("RRG vertex buffer full")
+        if n_edges + n_near + 2 > edges.shape[0]:
+            grown = np.empty((2 * edges.shape[0] + n_near + 2, 2), dtype=np.int64)
+            grown[:n_edges] = edges[:n_edges]
+            edges = grown
+        j = n
+        verts[j, 0], verts[j, 1], verts[j, 2] = nx, ny, nz
+        allowance[j] = goal_cl if reaches_goal else math.nan
+        n += 1
+        if reaches_goal:
+            goal_index = j
+        for c in range(n_near + 1):
+            if ok[c]:
+                edges[n_edges, 0] = i_nearest if c == 0 else near[c - 1]
+                edges[n_edges, 1] = j
+                n_edges += 1
+        if goal_ok:
+            verts[n, 0], verts[n, 1], verts[n, 2] = goal[0], goal[1], goal[2]
+            allowance[n] = goal_cl
+            goal_index = n
+            edges[n_edges, 0] = j
+            edges[n_edges, 1] = n
+            n_edges += 1
+            n += 1
+    return n, n_edges, goal_index, drawn, edges
+
+
+# ------------------------------------------------------------------- route kernels (training.expert.expert)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def route_locate(
+    points: FloatArray, cum_m: FloatArray, segment: int, px: float, py: float, pz: float
+) -> tuple[int, float, float, float, float]:
+    """Closest point on a route's segments from ``segment`` on: (segment, x, y, z, arc length).
+
+    The kernel of `training.expert.expert` ``_Route.locate``: each segment's parameter is the clipped
+    projection ``dot(p - a, ab) / max(dot(ab, ab), 1e-12)`` (numpy's einsum order), the first segment of the
+    least distance wins (np.argmin).
+    """
+    best_i = -1
+    best_d = math.inf
+    best_t = 0.0
+    best_denom = 1.0
+    bx = by = bz = 0.0
+    for s in range(segment, points.shape[0] - 1):
+        ax, ay, az = points[s, 0], points[s, 1], points[s, 2]
+        abx, aby, abz = points[s + 1, 0] - ax, points[s + 1, 1] - ay, points[s + 1, 2] - az
+        denom = _nmax((abx * abx + abz * abz) + aby * aby, 1e-12)
+        pax, pay, paz = px - ax, py - ay, pz - az
+        t = _nmin(_nmax(((pax * abx + paz * abz) + pay * aby) / denom, 0.0), 1.0)
+        qx, qy, qz = ax + t * abx, ay + t * aby, az + t * abz
+        d = _norm3(qx - px, qy - py, qz - pz)
+        if best_i < 0 or d < best_d or (d != d and best_d == best_d):
+            best_i, best_d, best_t, best_denom = s, d, t, denom
+            bx, by, bz = qx, qy, qz
+    sigma = cum_m[best_i] + best_t * math.sqrt(best_denom)
+    return best_i, bx, by, bz, sigma
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def route_point_at(points: FloatArray, cum_m: FloatArray, sigma: float) -> tuple[float, float, float, int]:
+    """Point at arc length sigma (clamped to the ends) and the segment it lies on: (x, y, z, segment).
+
+    The tracker's carrot: the segment is np.searchsorted(cum, sigma, "right") - 1, clipped to the route.
+    """
+    length = cum_m[cum_m.shape[0] - 1]
+    sigma = min(max(sigma, 0.0), length)
+    after = 0  # searchsorted, side="right": how many arc lengths are <= sigma (they are non-decreasing)
+    while after < cum_m.shape[0] and cum_m[after] <= sigma:
+        after += 1
+    seg = min(max(after - 1, 0), points.shape[0] - 2)
+    seg_len = cum_m[seg + 1] - cum_m[seg]
+    t = 0.0 if seg_len <= 0.0 else (sigma - cum_m[seg]) / seg_len
+    x = points[seg, 0] + t * (points[seg + 1, 0] - points[seg, 0])
+    y = points[seg, 1] + t * (points[seg + 1, 1] - points[seg, 1])
+    z = points[seg, 2] + t * (points[seg + 1, 2] - points[seg, 2])
+    return x, y, z, seg
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def route_track(
+    points: FloatArray,
+    cum_m: FloatArray,
+    segment: int,
+    p: FloatArray,
+    v: FloatArray,
+    margin: float,
+    goal_cl: float,
+    params: FloatArray,
+    step: float,
+    rate: float,
+    lo: FloatArray,
+    hi: FloatArray,
+    floor_z: FloatArray,
+    boxes: FloatArray,
+    cyls: FloatArray,
+    spheres: FloatArray,
+) -> tuple[int, bool, FloatArray, FloatArray]:
+    """The expert's command law on a route (``Expert._track``): (segment, valid, accel, target).
+
+    Args:
+        points: (K, 3) route.
+        cum_m: (K,) arc length at each point.
+        segment: Progress index (the vehicle is located on the segments from it on).
+        p: (3,) position.
+        v: (3,) velocity.
+        margin: The route's margin.
+        goal_cl: The route's relaxed clearance at its end.
+        params: lookahead (m), v_max (m/s), goal braking deceleration (m/s^2), k_v (1/s), a_max (m/s^2),
+            same-point distance (m).
+        step: Segment check spacing.
+        rate: Terminal recovery rate.
+        lo: Interior min (geometry, see `ClearanceChecker.geometry`).
+        hi: Interior max.
+        floor_z: Floor height (0 or 1 values).
+        boxes: Packed boxes.
+        cyls: Packed cylinders.
+        spheres: Packed spheres.
+
+    Returns:
+        The segment the vehicle is located on (the new progress, also when invalid), whether a route point
+        ahead is visible, and the acceleration and target (zeros when invalid).
+    """
+    lookahead, v_max, brake = params[0], params[1], params[2]
+    k_v, a_max, same = params[3], params[4], params[5]
+    accel = np.zeros(3)
+    target = np.zeros(3)
+    px, py, pz = p[0], p[1], p[2]
+    seg, qx, qy, qz, sigma = route_locate(points, cum_m, segment, px, py, pz)
+    length = cum_m[cum_m.shape[0] - 1]
+    remaining = length - sigma + _norm3(qx - px, qy - py, qz - pz)
+    # relaxed_clearance (Python's min: the margin unless the clearance less epsilon is smaller).
+    start_cl = min(
+        margin, _clearance_point(px, py, pz, lo, hi, floor_z, boxes, cyls, spheres) - _TERMINAL_EPS_M
+    )
+    if start_cl <= 0.0:
+        return seg, False, accel, target
+    cx, cy, cz, carrot_seg = route_point_at(points, cum_m, sigma + lookahead)
+    # Candidates: the carrot, then the next route node when a corner lies between.
+    n_cand = 1 if carrot_seg == seg else 2
+    last = points.shape[0] - 1
+    found = False
+    for c in range(n_cand):
+        if c == 0:
+            ex, ey, ez = cx, cy, cz
+        else:
+            ex, ey, ez = points[seg + 1, 0], points[seg + 1, 1], points[seg + 1, 2]
+        at_goal = _norm3(ex - points[last, 0], ey - points[last, 1], ez - points[last, 2]) <= same
+        if _segment_free(
+            px,
+            py,
+            pz,
+            ex,
+            ey,
+            ez,
+            margin,
+            True,
+            start_cl,
+            True,
+            goal_cl if at_goal else margin,
+            step,
+            rate,
+            lo,
+            hi,
+            floor_z,
+            boxes,
+            cyls,
+            spheres,
+        ):
+            target[0], target[1], target[2] = ex, ey, ez
+            found = True
+            break
+    if not found:
+        return seg, False, accel, target
+    ox, oy, oz = target[0] - px, target[1] - py, target[2] - pz
+    dist = _norm3(ox, oy, oz)
+    speed = min(v_max, math.sqrt(2.0 * brake * max(remaining, 0.0)))
+    if dist < same:
+        dvx, dvy, dvz = 0.0, 0.0, 0.0
+    else:
+        dvx, dvy, dvz = speed * ox / dist, speed * oy / dist, speed * oz / dist
+    ax, ay, az = k_v * (dvx - v[0]), k_v * (dvy - v[1]), k_v * (dvz - v[2])
+    norm = _norm3(ax, ay, az)
+    if norm > a_max:
+        f = a_max / norm
+        ax, ay, az = ax * f, ay * f, az * f
+    accel[0], accel[1], accel[2] = ax, ay, az
+    return seg, True, accel, target
