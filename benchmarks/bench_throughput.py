@@ -2,7 +2,7 @@
 
 Usage:
     .venv/bin/python benchmarks/bench_throughput.py [--baseline 41ba541] [--rounds 1]
-        [--only sim,eval,dagger,dataset] [--eval-episodes 16] [--dagger-episodes 8] [--dataset-samples 512]
+        [--only sim,eval,dagger,dataset] [--eval-episodes 24] [--dagger-episodes 12] [--dataset-samples 2048]
         [--json out.json]
 
 The baseline is the same code at another revision (default: the last commit before the analytic LiDAR
@@ -12,11 +12,13 @@ round by round, so a change in the machine's load hits both alike. What is measu
 seeds on both sides):
 
     sim       simulator real-time factor with the OS1-64 on (room, hover, 5 s of sim time), one core
-    eval      evaluation episodes per minute: the shipped encoder and agent as deployed on test rooms
-              (``training.evaluation.harness.evaluate``, no expert beside them), on 2 worker processes
+    eval      evaluation episodes per minute: the shipped encoder and agent as deployed (guard and recovery
+              on, no expert beside them) on test rooms, flown by the evaluation's pool (``RolloutPool``) on 2
+              worker processes, after the pool has started
     dagger    DAgger labelled samples per second: expert beside the student, beta 0.5, 0.5 s mixing holds
-              (``RolloutPool.fly``), train rooms, on 2 worker processes
-    dataset   CVAE dataset samples per second (``generate_dataset``, the default corridor/room mix), 2 workers
+              (``RolloutPool.fly``), train rooms, on 2 worker processes, after the pool has started
+    dataset   CVAE dataset samples per second of shard generation on 2 workers (``generate_dataset``, the
+              default corridor/room mix, 4 shards); the run's end-to-end rate with its start-up is printed too
 
 For eval and dagger it also reports whether every episode ended the same way on both sides and how far the
 paths drifted apart; for the dataset, whether the occupancy grids are identical. The first child of each kind
@@ -66,30 +68,33 @@ def _child_sim(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _child_eval(args: argparse.Namespace) -> dict[str, Any]:
-    from training.evaluation.harness import EvalConfig, evaluate
+    import numpy as np
 
-    n = args.eval_episodes
-    config = EvalConfig(
-        episodes_per_set=n, layouts_per_set=n, sets=("test",), expert_alongside=False, workers=2
-    )
-    with tempfile.TemporaryDirectory() as tmp:
+    from sim_bridge.worlds import make_world, seeds_for
+    from training.agent.rollout import RolloutConfig, sample_episode
+    from training.agent.rollout_pool import ModelFiles, RolloutPool
+
+    # The harness's episodes (test rooms, the shipped agent as deployed: guard and recovery on, no expert beside
+    # it), flown by the harness's pool; its per-run start-up (spawning, imports) is timed apart.
+    specs = [
+        sample_episode(make_world("room", seed), np.random.default_rng([0, 2, i]))
+        for i, seed in enumerate(seeds_for("test", args.eval_episodes))
+    ]
+    models = ModelFiles.of(_ROOT / "onboard/models/encoder.onnx", _ROOT / "onboard/models/agent.onnx")
+    with RolloutPool(RolloutConfig(), workers=2) as pool:
         t0 = time.perf_counter()
-        report = evaluate(
-            "agent",
-            _ROOT / "onboard/models/encoder.onnx",
-            Path(tmp) / "eval",
-            agent_path=_ROOT / "onboard/models/agent.onnx",
-            config=config,
-            resume=False,
-        )
+        pool.fly(models, specs[:2], 0.0, expert_alongside=False)
+        start_up = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        records = pool.fly(models, specs, 0.0, expert_alongside=False)
         wall = time.perf_counter() - t0
-    episodes = report["episodes"]
     return {
-        "rate": 60.0 * len(episodes) / wall,
+        "rate": 60.0 * len(records) / wall,
         "unit": "episodes/min",
         "wall_s": wall,
-        "outcomes": [e["outcome"] for e in episodes],
-        "paths": [e["positions_enu_m"] for e in episodes],
+        "start_up_s": start_up,
+        "outcomes": [r.outcome for r in records],
+        "paths": [r.positions_enu_m.tolist() for r in records],
     }
 
 
@@ -129,25 +134,32 @@ def _child_dataset(args: argparse.Namespace) -> dict[str, Any]:
     from training.dataset.generate import GenerationConfig
     from training.dataset.runner import generate_dataset
 
-    per_shard = args.dataset_samples // 2
+    shards = 4
+    per_shard = max(1, args.dataset_samples // shards)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         generate_dataset(
             tmp,
             GenerationConfig(samples_per_shard=per_shard),
-            {"train": 2},
+            {"train": shards},
             workers=2,
             progress=False,
             log=None,
         )
         wall = time.perf_counter() - t0
+        manifest = json.loads((Path(tmp) / "manifest.json").read_text())
+        shard_s = sum(rec["seconds"] for split in manifest["shards"].values() for rec in split.values())
         digest = hashlib.sha256()
         for path in sorted(Path(tmp).rglob("*.npy")):
             digest.update(np.load(path).tobytes())
+    samples = shards * per_shard
     return {
-        "rate": 2 * per_shard / wall,
+        # Two workers generating shards: samples per second of shard generation, times the workers. The run's
+        # start-up (spawning, imports, the code revision's torch import) is reported apart.
+        "rate": 2 * samples / shard_s,
         "unit": "samples/s",
         "wall_s": wall,
+        "end_to_end_rate": samples / wall,
         "data_sha256": digest.hexdigest(),
     }
 
@@ -209,9 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", default=_DEFAULT_BASELINE, help="git revision to compare against")
     ap.add_argument("--rounds", type=int, default=1, help="measured rounds per side (after one warm-up)")
     ap.add_argument("--only", default=",".join(KINDS), help="comma-separated subset of " + ", ".join(KINDS))
-    ap.add_argument("--eval-episodes", type=int, default=16)
-    ap.add_argument("--dagger-episodes", type=int, default=8)
-    ap.add_argument("--dataset-samples", type=int, default=512)
+    ap.add_argument("--eval-episodes", type=int, default=24)
+    ap.add_argument("--dagger-episodes", type=int, default=12)
+    ap.add_argument("--dataset-samples", type=int, default=2048)
     ap.add_argument("--json", help="write the result here")
     ap.add_argument("--child", choices=KINDS, help=argparse.SUPPRESS)
     ap.add_argument("--child-json", help=argparse.SUPPRESS)
@@ -255,8 +267,13 @@ def main(argv: list[str] | None = None) -> int:
             agree = sum(a == b for a, b in zip(first_b["outcomes"], first_t["outcomes"], strict=True))
             drift = _path_drift_m(first_b["paths"], first_t["paths"])
             same = f"{agree}/{len(first_b['outcomes'])} outcomes, paths within {drift:.2g} m"
+            if "start_up_s" in first_b:
+                same += f"; pool start-up {first_b['start_up_s']:.1f} -> {first_t['start_up_s']:.1f} s"
         elif "data_sha256" in first_b:
             same = "identical grids" if first_b["data_sha256"] == first_t["data_sha256"] else "grids differ"
+            e2e_b = statistics.median(r["end_to_end_rate"] for r in results[kind]["baseline"])
+            e2e_t = statistics.median(r["end_to_end_rate"] for r in results[kind]["this"])
+            same += f"; end to end with start-up {e2e_b:.1f} -> {e2e_t:.1f} samples/s"
         unit = first_b["unit"]
         print(f"{kind:<9}{unit:<20}{base:>10.1f}{this:>10.1f}{this / base:>7.2f}x  {same}")
         summary["rows"][kind] = {

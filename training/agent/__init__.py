@@ -7,13 +7,17 @@
   the ``latentpilot-train-dagger`` CLI (not imported here, so that ``python -m`` runs it cleanly).
 """
 
-from training.agent.model import (
-    ARCHITECTURES,
-    AgentConfig,
-    AgentMLP,
-    ObservationScales,
-    agent_contract,
-    export_agent,
-)
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __all__ = ["ARCHITECTURES", "AgentConfig", "AgentMLP", "ObservationScales", "agent_contract", "export_agent"]
+
+
+def __getattr__(name: str) -> Any:
+    # The model names load torch and onnx (seconds): imported on first use, so that the rollout workers, which
+    # fly ONNX models and never touch torch, start without them.
+    if name in __all__:
+        return getattr(importlib.import_module("training.agent.model"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
