@@ -78,13 +78,18 @@ class _AttitudeStreamer:
         self.client.send_attitude(self.roll_rad, 0.0, yaw, min(max(thrust, 0.0), 1.0))
 
 
+SITL_START_TIMEOUT_S = 120.0
+"""How long the demo waits for the SITL it started: the simulator compiles its numba kernels (or loads them from
+numba's cache) before it serves anything, which on the first start after an install takes tens of seconds."""
+
+
 def fly_attitude_demo(client: Px4Client, altitude_m: float = 1.5, hover_s: float = 5.0) -> FlightReport:
     """Flies the demo over ``client``; never raises, the report says what went wrong."""
     rep = FlightReport()
     tel = client.tel
     stream = _AttitudeStreamer(client)
     try:
-        client.wait_healthy()
+        client.wait_healthy(SITL_START_TIMEOUT_S)
         rep.checks["boots_in_hold"] = tel.mode == "AUTO.LOITER" and not tel.armed
         rep.checks["arm_accepted"] = client.arm(True) == _ACCEPTED
         client.wait(lambda: tel.armed, 3.0, "armed heartbeat")
@@ -300,7 +305,7 @@ def fly_onboard_mission(
     sitl = start_sitl(world, seed, ports=ports, extra=extra, log_path=out / "sitl_mission.log")
     procs: list[subprocess.Popen[bytes]] = [sitl]
     try:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + SITL_START_TIMEOUT_S
         while not meta.exists() and time.monotonic() < deadline and sitl.poll() is None:
             time.sleep(0.1)
         if not meta.exists():
