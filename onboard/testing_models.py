@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -53,6 +54,8 @@ def encoder_test_weights(
 def _save(model: onnx.ModelProto, path: str | os.PathLike[str], contract: ModelContract) -> ModelContract:
     onnx.checker.check_model(model)
     write_contract(model, contract)
+    # The folder is made as needed: the README's one-liners write into out/, which a fresh clone lacks.
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     onnx.save(model, os.fspath(path))
     return contract
 

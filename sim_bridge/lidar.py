@@ -260,6 +260,8 @@ def write_metadata(path: str | os.PathLike[str], info: core.SensorInfo) -> Path:
     """
     dest = Path(path)
     text = metadata_json(info)
+    # The default destination is out/, which a fresh clone does not have.
+    dest.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as handle:

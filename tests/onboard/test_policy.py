@@ -378,3 +378,15 @@ def test_encoder_with_extra_log_variance_output_uses_the_first(tmp_path: Path, m
     two = load_models(path, model_dir / "agent.onnx")
     occ = (np.random.default_rng(5).random((16, 64, 64)) < 0.2).astype(np.uint8)
     np.testing.assert_allclose(two.encoder.encode(occ), encoder_numpy(occ), rtol=1e-4, atol=1e-4)
+
+
+def test_the_test_models_are_written_into_folders_that_do_not_exist_yet(tmp_path: Path) -> None:
+    # The README's one-liner writes out/agent.onnx on a fresh clone, where out/ is missing.
+    from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
+
+    agent = tmp_path / "out" / "agent.onnx"
+    encoder = tmp_path / "elsewhere" / "deeper" / "encoder.onnx"
+    build_go_to_goal_agent(agent)
+    build_test_encoder(encoder)
+    policy = load_models(encoder, agent)
+    assert policy.agent.a_max_m_s2 > 0.0

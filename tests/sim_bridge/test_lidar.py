@@ -192,6 +192,9 @@ def test_metadata_round_trips_through_sensor_info(tmp_path: Path) -> None:
     path = write_metadata(tmp_path / "os1.json", info)
     assert core.SensorInfo(path.read_text()) == info
     assert sorted(p.name for p in tmp_path.iterdir()) == ["os1.json"]  # no temporary file left behind
+    # The simulator's default destination is out/, which a fresh clone does not have.
+    nested = write_metadata(tmp_path / "out" / "demo" / "os1.json", info)
+    assert core.SensorInfo(nested.read_text()) == info
 
     assert parsed.prod_line == "OS-1-64"
     assert (parsed.h, parsed.w) == (64, 512)
