@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim_bridge.frames import quat_multiply
 from sim_bridge.state import VehicleState
 
 
@@ -49,20 +50,6 @@ class EstimatorConfig:
 
 
 _BLOCK = 512
-
-
-def _quat_times(a: list[float], b: tuple[float, float, float, float]) -> np.ndarray:
-    """The Hamilton product a * b of (w, x, y, z) quaternions, on Python floats (``frames.quat_multiply``)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
 
 
 class Estimator:
@@ -130,7 +117,7 @@ class Estimator:
         )
         if cfg.attitude_noise_rad > 0.0:
             h = 0.5 * cfg.attitude_noise_rad
-            q = _quat_times(delayed[6:10], (1.0, h * noise[6], h * noise[7], h * noise[8]))
+            q = quat_multiply(delayed[6:10], (1.0, h * noise[6], h * noise[7], h * noise[8]))
             q /= np.linalg.norm(q)
         else:
             q = np.array(delayed[6:10])

@@ -8,6 +8,7 @@ FLU vectors into ENU, the NED/FRD attitude is ``q_ned_frd = Q_NED_ENU * q_enu_fl
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import numpy.typing as npt
@@ -21,8 +22,8 @@ _Q_NED_FROM_ENU = np.array([0.0, _SQRT1_2, _SQRT1_2, 0.0])
 _Q_FLU_FROM_FRD = np.array([0.0, 1.0, 0.0, 0.0])
 
 
-def quat_multiply(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Returns the Hamilton product a * b of two (w, x, y, z) quaternions."""
+def quat_multiply(a: FloatArray | Sequence[float], b: FloatArray | Sequence[float]) -> FloatArray:
+    """Returns the Hamilton product a * b of two (w, x, y, z) quaternions (arrays, or sequences of floats)."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
     return np.array(
