@@ -30,8 +30,6 @@ from sim_bridge.px4.params import Params
 from sim_bridge.state import AttitudeSetpoint, Setpoint, VehicleState
 from sim_bridge.worlds import World, make_world
 
-# MAV_LANDED_STATE_ON_GROUND
-_ON_GROUND = 1
 # Touching the floor faster than this is a crash, slower is a landing.
 _MAX_TOUCHDOWN_SPEED_M_S = 2.0
 # Gyro noise is drawn in blocks: one generator call per step would cost more than the rate loop itself.
