@@ -12,8 +12,10 @@ The beam leaves the *beam origin*, ``lidar_origin_to_beam_origin_mm`` (n) off th
 Rather than re-deriving this from the angles, the simulator evaluates the SDK's own ``XYZLut`` at two ranges
 and recovers ``dir`` and ``p0`` per pixel: whatever the SDK believes, the simulator casts.
 
-``mujoco.mj_multiRay`` takes one ray origin per call, but the 16 columns of a packet have 16 beam origins on
-a 15.8 mm circle. Each packet is therefore cast from the least-squares point ``o_k`` closest to all of its
+Rays are cast by one of two casters with the same answers: the analytic one of ``sim_bridge.raycast``
+(closed forms for the worlds' planes, boxes, cylinders and spheres; the default where a scene allows it) or
+``mujoco.mj_multiRay`` (any MJCF scene; the reference the analytic one is tested against). Both take one ray
+origin per call, but the 16 columns of a packet have 16 beam origins on a 15.8 mm circle. Each packet is therefore cast from the least-squares point ``o_k`` closest to all of its
 pixel lines, and a hit at distance ``t`` is reported as ``range = t + dot(o_k - p0, dir)``, the range whose
 XYZLut point is the hit projected onto the pixel's line. XYZLut(range) then lands within
 ``max_origin_error_m`` (about 1.5 mm, computed at start-up) of the simulated hit point.
@@ -21,7 +23,7 @@ XYZLut point is the hit projected onto the pixel's line. XYZLut(range) then land
 Timing (rolling shutter). A frame lasts ``1 / rate_hz``; column c is measured at
 ``t_frame + c * period / columns``, and these are the column timestamps on the wire (ns of sim time: the
 sensor's clock is the simulator's). Each packet of ``columns_per_packet`` columns is cast with one
-``mj_multiRay`` call once sim time reaches the middle of its columns, at the pose in ``MjData`` then. Its UDP
+call once sim time reaches the middle of its columns, at the pose in ``MjData`` then. Its UDP
 payload is released once sim time reaches the end of its last column, when a real sensor puts it on the
 wire. A frame (``SimLidarFrame``) is complete with its last packet.
 
