@@ -145,48 +145,18 @@ def cast_rays(
         vec_world: out (n, 3): the world-frame ray directions (for normals and intensities).
     """
     n = dirs_sensor_x.shape[0]
-    r = rot_world_sensor
-    dxw = np.empty(n)
-    dyw = np.empty(n)
-    dzw = np.empty(n)
+    dxw, dyw, dzw = _rotate_rays(rot_world_sensor, dirs_sensor_x, dirs_sensor_y, dirs_sensor_z, vec_world)
     for i in range(n):
-        sx, sy, sz = dirs_sensor_x[i], dirs_sensor_y[i], dirs_sensor_z[i]
-        dxw[i] = r[0, 0] * sx + r[0, 1] * sy + r[0, 2] * sz
-        dyw[i] = r[1, 0] * sx + r[1, 1] * sy + r[1, 2] * sz
-        dzw[i] = r[2, 0] * sx + r[2, 1] * sy + r[2, 2] * sz
         dist[i] = -1.0
         geomid[i] = -1
-    for i in range(n):
-        vec_world[i, 0] = dxw[i]
-        vec_world[i, 1] = dyw[i]
-        vec_world[i, 2] = dzw[i]
     n_chunks = chunk_cos.shape[0]
-    # The chunks' cone axes in the world, and the farthest current hit of each chunk (inf while a ray has none).
-    cux = np.empty(n_chunks)
-    cuy = np.empty(n_chunks)
-    cuz = np.empty(n_chunks)
-    for c in range(n_chunks):
-        ax, ay, az = chunk_axis_sensor[c, 0], chunk_axis_sensor[c, 1], chunk_axis_sensor[c, 2]
-        cux[c] = r[0, 0] * ax + r[0, 1] * ay + r[0, 2] * az
-        cuy[c] = r[1, 0] * ax + r[1, 1] * ay + r[1, 2] * az
-        cuz[c] = r[2, 0] * ax + r[2, 1] * ay + r[2, 2] * az
+    cux, cuy, cuz = _rotate_rays(
+        rot_world_sensor, chunk_axis_sensor[:, 0], chunk_axis_sensor[:, 1], chunk_axis_sensor[:, 2], None
+    )
+    # The farthest current hit of each chunk (inf while one of its rays has none).
     chunk_far = np.full(n_chunks, np.inf)
-
-    k = geom_ids.shape[0]
-    nearest = np.empty(k)
-    for j in range(k):
-        g = geom_ids[j]
-        ox = pnt[0] - geom_xpos[g, 0]
-        oy = pnt[1] - geom_xpos[g, 1]
-        oz = pnt[2] - geom_xpos[g, 2]
-        # Planes (their bounding radius reads 0) first and never culled by distance.
-        nearest[j] = (
-            -np.inf if geom_types[j] == _PLANE else np.sqrt(ox * ox + oy * oy + oz * oz) - geom_rbound[g]
-        )
-    order = np.argsort(nearest)
-
-    for jj in range(k):
-        j = order[jj]
+    nearest = _nearest_first(pnt, geom_ids, geom_types, geom_xpos, geom_rbound)
+    for j in np.argsort(nearest):
         g = geom_ids[j]
         kind = geom_types[j]
         ox = pnt[0] - geom_xpos[g, 0]
@@ -196,130 +166,214 @@ def cast_rays(
         bound_m = geom_rbound[g]
         if centre_m > cutoff_m + bound_m:
             continue
-        m0, m1, m2 = geom_xmat[g, 0], geom_xmat[g, 1], geom_xmat[g, 2]
-        m3, m4, m5 = geom_xmat[g, 3], geom_xmat[g, 4], geom_xmat[g, 5]
-        m6, m7, m8 = geom_xmat[g, 6], geom_xmat[g, 7], geom_xmat[g, 8]
+        x = geom_xmat[g]
+        mat = (x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8])
         # Ray origin in the geom frame (mat' * (pnt - pos)); constant over the rays of this cast.
-        lx = m0 * ox + m3 * oy + m6 * oz
-        ly = m1 * ox + m4 * oy + m7 * oz
-        lz = m2 * ox + m5 * oy + m8 * oz
-        s0, s1, s2 = geom_size[g, 0], geom_size[g, 1], geom_size[g, 2]
+        lx = mat[0] * ox + mat[3] * oy + mat[6] * oz
+        ly = mat[1] * ox + mat[4] * oy + mat[7] * oz
+        lz = mat[2] * ox + mat[5] * oy + mat[8] * oz
+        size = (geom_size[g, 0], geom_size[g, 1], geom_size[g, 2])
         sin_bound = bound_m / centre_m if centre_m > bound_m else 1.0
         cos_bound = np.sqrt(1.0 - sin_bound * sin_bound)
         for c in range(n_chunks):
             if nearest[j] > chunk_far[c]:
                 continue
-            ux, uy, uz = cux[c], cuy[c], cuz[c]
+            axis = (cux[c], cuy[c], cuz[c])
             ca, sa = chunk_cos[c], chunk_sin[c]
             if kind != _PLANE and centre_m > bound_m:
                 # Outside the cone: the angle to the centre exceeds the half angle plus the sphere's angular
                 # radius (compared as cosines while that sum is below pi; o points from the centre).
-                cos_axis = -(ux * ox + uy * oy + uz * oz) / centre_m
+                cos_axis = -(axis[0] * ox + axis[1] * oy + axis[2] * oz) / centre_m
                 if (
                     sa * cos_bound + ca * sin_bound > 0.0
                     and cos_axis < ca * cos_bound - sa * sin_bound - 1e-12
                 ):
                     continue
-            if (
-                kind == _BOX
-                and ca >= 0.0
-                and _cone_turns_away(
-                    lx, ly, lz, s0, s1, s2, m0, m1, m2, m3, m4, m5, m6, m7, m8, ux, uy, uz, sa
-                )
-            ):
+            if kind == _BOX and ca >= 0.0 and _cone_turns_away((lx, ly, lz), size, mat, axis, sa):
                 continue
             start = c * chunk_size
             stop = min(start + chunk_size, n)
             if kind == _PLANE:
-                for i in range(start, stop):
-                    vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
-                    vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
-                    vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
-                    # Only the front face counts (MuJoCo): the ray must point against the plane's +z.
-                    front = vz <= -_MINVAL
-                    x = -lz / (vz if front else -1.0)
-                    qx = lx + x * vx
-                    qy = ly + x * vy
-                    inside = ((s0 <= 0.0) | (abs(qx) <= s0)) & ((s1 <= 0.0) | (abs(qy) <= s1))
-                    t = x if (front & (x >= 0.0) & inside) else -1.0
-                    _keep_nearer(i, t, g, dist, geomid)
+                _hit_plane(dxw, dyw, dzw, start, stop, mat, (lx, ly, lz), size, g, dist, geomid)
             elif kind == _SPHERE:
-                csph = ox * ox + oy * oy + oz * oz - s0 * s0
-                for i in range(start, stop):
-                    a = dxw[i] * dxw[i] + dyw[i] * dyw[i] + dzw[i] * dzw[i]
-                    b = dxw[i] * ox + dyw[i] * oy + dzw[i] * oz
-                    det = b * b - a * csph
-                    sq = np.sqrt(max(det, 0.0))
-                    t = _first_crossing((-b - sq) / a, (-b + sq) / a)
-                    t = t if det >= _MINVAL else -1.0
-                    _keep_nearer(i, t, g, dist, geomid)
+                _hit_sphere(dxw, dyw, dzw, start, stop, (ox, oy, oz), size, g, dist, geomid)
             elif kind == _CYLINDER:
-                ccyl = lx * lx + ly * ly - s0 * s0
-                for i in range(start, stop):
-                    vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
-                    vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
-                    vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
-                    iz = 1.0 / _safe(vz)
-                    z1 = (-s1 - lz) * iz
-                    z2 = (s1 - lz) * iz
-                    a = vx * vx + vy * vy
-                    b = vx * lx + vy * ly
-                    det = b * b - a * ccyl
-                    sq = np.sqrt(max(det, 0.0))
-                    ia = 1.0 / max(a, _MINVAL)
-                    # A ray along the axis is inside the round side for ever or never.
-                    along_axis = a <= _MINVAL
-                    r_near = -np.inf if along_axis else (-b - sq) * ia
-                    r_far = np.inf if along_axis else (-b + sq) * ia
-                    round_hit = (det >= _MINVAL) | (along_axis & (ccyl <= 0.0))
-                    t = _first_crossing(max(min(z1, z2), r_near), min(max(z1, z2), r_far))
-                    t = t if round_hit else -1.0
-                    _keep_nearer(i, t, g, dist, geomid)
+                _hit_cylinder(dxw, dyw, dzw, start, stop, mat, (lx, ly, lz), size, g, dist, geomid)
             elif kind == _BOX:
-                for i in range(start, stop):
-                    vx = m0 * dxw[i] + m3 * dyw[i] + m6 * dzw[i]
-                    vy = m1 * dxw[i] + m4 * dyw[i] + m7 * dzw[i]
-                    vz = m2 * dxw[i] + m5 * dyw[i] + m8 * dzw[i]
-                    ix = 1.0 / _safe(vx)
-                    iy = 1.0 / _safe(vy)
-                    iz = 1.0 / _safe(vz)
-                    x1 = (-s0 - lx) * ix
-                    x2 = (s0 - lx) * ix
-                    y1 = (-s1 - ly) * iy
-                    y2 = (s1 - ly) * iy
-                    z1 = (-s2 - lz) * iz
-                    z2 = (s2 - lz) * iz
-                    t_near = max(max(min(x1, x2), min(y1, y2)), min(z1, z2))
-                    t_far = min(min(max(x1, x2), max(y1, y2)), max(z1, z2))
-                    _keep_nearer(i, _first_crossing(t_near, t_far), g, dist, geomid)
+                _hit_box(dxw, dyw, dzw, start, stop, mat, (lx, ly, lz), size, g, dist, geomid)
             far = 0.0
             for i in range(start, stop):
                 far = max(far, dist[i] if dist[i] >= 0.0 else np.inf)
             chunk_far[c] = far
 
 
+_Vec3 = tuple[float, float, float]
+_Mat9 = tuple[float, float, float, float, float, float, float, float, float]
+
+
 @numba.njit(cache=True, inline="always")
-def _cone_turns_away(
-    lx: float, ly: float, lz: float, s0: float, s1: float, s2: float,
-    m0: float, m1: float, m2: float, m3: float, m4: float, m5: float, m6: float, m7: float, m8: float,
-    ux: float, uy: float, uz: float, sin_half_angle: float,
-) -> bool:  # fmt: skip
+def _rotate_rays(
+    rot: npt.NDArray[np.float64],
+    x: npt.NDArray[np.float64],
+    y: npt.NDArray[np.float64],
+    z: npt.NDArray[np.float64],
+    out: npt.NDArray[np.float64] | None,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """``rot @ (x, y, z)`` for each direction, as three component arrays (and into ``out`` (n, 3) if given)."""
+    n = x.shape[0]
+    wx, wy, wz = np.empty(n), np.empty(n), np.empty(n)
+    for i in range(n):
+        sx, sy, sz = x[i], y[i], z[i]
+        wx[i] = rot[0, 0] * sx + rot[0, 1] * sy + rot[0, 2] * sz
+        wy[i] = rot[1, 0] * sx + rot[1, 1] * sy + rot[1, 2] * sz
+        wz[i] = rot[2, 0] * sx + rot[2, 1] * sy + rot[2, 2] * sz
+    if out is not None:
+        for i in range(n):
+            out[i, 0] = wx[i]
+            out[i, 1] = wy[i]
+            out[i, 2] = wz[i]
+    return wx, wy, wz
+
+
+@numba.njit(cache=True, inline="always")
+def _nearest_first(
+    pnt: npt.NDArray[np.float64],
+    geom_ids: npt.NDArray[np.int32],
+    geom_types: npt.NDArray[np.int32],
+    geom_xpos: npt.NDArray[np.float64],
+    geom_rbound: npt.NDArray[np.float64],
+) -> npt.NDArray[np.float64]:
+    """The least distance at which each candidate geom can be hit (its bounding sphere's); planes -inf."""
+    nearest = np.empty(geom_ids.shape[0])
+    for j in range(geom_ids.shape[0]):
+        g = geom_ids[j]
+        ox = pnt[0] - geom_xpos[g, 0]
+        oy = pnt[1] - geom_xpos[g, 1]
+        oz = pnt[2] - geom_xpos[g, 2]
+        # Planes (their bounding radius reads 0) first and never culled by distance.
+        nearest[j] = (
+            -np.inf if geom_types[j] == _PLANE else np.sqrt(ox * ox + oy * oy + oz * oz) - geom_rbound[g]
+        )
+    return nearest
+
+
+# The four ray loops below are each one SIMD loop over a chunk of rays against one geom: the geom's matrix,
+# local origin and size arrive as scalars (tuples), so that nothing in the loop is reloaded from memory.
+
+
+@numba.njit(cache=True, inline="always")
+def _hit_plane(
+    dxw: npt.NDArray[np.float64], dyw: npt.NDArray[np.float64], dzw: npt.NDArray[np.float64], start: int,
+    stop: int, m: _Mat9, local: _Vec3, size: _Vec3, g: int, dist: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+) -> None:  # fmt: skip
+    lx, ly, lz = local
+    s0, s1 = size[0], size[1]
+    for i in range(start, stop):
+        vx = m[0] * dxw[i] + m[3] * dyw[i] + m[6] * dzw[i]
+        vy = m[1] * dxw[i] + m[4] * dyw[i] + m[7] * dzw[i]
+        vz = m[2] * dxw[i] + m[5] * dyw[i] + m[8] * dzw[i]
+        # Only the front face counts (MuJoCo): the ray must point against the plane's +z.
+        front = vz <= -_MINVAL
+        x = -lz / (vz if front else -1.0)
+        qx = lx + x * vx
+        qy = ly + x * vy
+        inside = ((s0 <= 0.0) | (abs(qx) <= s0)) & ((s1 <= 0.0) | (abs(qy) <= s1))
+        t = x if (front & (x >= 0.0) & inside) else -1.0
+        _keep_nearer(i, t, g, dist, geomid)
+
+
+@numba.njit(cache=True, inline="always")
+def _hit_sphere(
+    dxw: npt.NDArray[np.float64], dyw: npt.NDArray[np.float64], dzw: npt.NDArray[np.float64], start: int,
+    stop: int, origin: _Vec3, size: _Vec3, g: int, dist: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+) -> None:  # fmt: skip
+    ox, oy, oz = origin
+    c = ox * ox + oy * oy + oz * oz - size[0] * size[0]
+    for i in range(start, stop):
+        a = dxw[i] * dxw[i] + dyw[i] * dyw[i] + dzw[i] * dzw[i]
+        b = dxw[i] * ox + dyw[i] * oy + dzw[i] * oz
+        det = b * b - a * c
+        sq = np.sqrt(max(det, 0.0))
+        t = _first_crossing((-b - sq) / a, (-b + sq) / a)
+        t = t if det >= _MINVAL else -1.0
+        _keep_nearer(i, t, g, dist, geomid)
+
+
+@numba.njit(cache=True, inline="always")
+def _hit_cylinder(
+    dxw: npt.NDArray[np.float64], dyw: npt.NDArray[np.float64], dzw: npt.NDArray[np.float64], start: int,
+    stop: int, m: _Mat9, local: _Vec3, size: _Vec3, g: int, dist: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+) -> None:  # fmt: skip
+    lx, ly, lz = local
+    s0, s1 = size[0], size[1]
+    c = lx * lx + ly * ly - s0 * s0
+    for i in range(start, stop):
+        vx = m[0] * dxw[i] + m[3] * dyw[i] + m[6] * dzw[i]
+        vy = m[1] * dxw[i] + m[4] * dyw[i] + m[7] * dzw[i]
+        vz = m[2] * dxw[i] + m[5] * dyw[i] + m[8] * dzw[i]
+        # The caps as a slab along the axis, the round side as a quadratic: the interval inside both.
+        iz = 1.0 / _safe(vz)
+        z1 = (-s1 - lz) * iz
+        z2 = (s1 - lz) * iz
+        a = vx * vx + vy * vy
+        b = vx * lx + vy * ly
+        det = b * b - a * c
+        sq = np.sqrt(max(det, 0.0))
+        ia = 1.0 / max(a, _MINVAL)
+        # A ray along the axis is inside the round side for ever or never.
+        along_axis = a <= _MINVAL
+        r_near = -np.inf if along_axis else (-b - sq) * ia
+        r_far = np.inf if along_axis else (-b + sq) * ia
+        round_hit = (det >= _MINVAL) | (along_axis & (c <= 0.0))
+        t = _first_crossing(max(min(z1, z2), r_near), min(max(z1, z2), r_far))
+        t = t if round_hit else -1.0
+        _keep_nearer(i, t, g, dist, geomid)
+
+
+@numba.njit(cache=True, inline="always")
+def _hit_box(
+    dxw: npt.NDArray[np.float64], dyw: npt.NDArray[np.float64], dzw: npt.NDArray[np.float64], start: int,
+    stop: int, m: _Mat9, local: _Vec3, size: _Vec3, g: int, dist: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+) -> None:  # fmt: skip
+    lx, ly, lz = local
+    s0, s1, s2 = size
+    for i in range(start, stop):
+        vx = m[0] * dxw[i] + m[3] * dyw[i] + m[6] * dzw[i]
+        vy = m[1] * dxw[i] + m[4] * dyw[i] + m[7] * dzw[i]
+        vz = m[2] * dxw[i] + m[5] * dyw[i] + m[8] * dzw[i]
+        # Slabs: entry is the last of the three near planes, exit the first of the far ones.
+        ix = 1.0 / _safe(vx)
+        iy = 1.0 / _safe(vy)
+        iz = 1.0 / _safe(vz)
+        x1 = (-s0 - lx) * ix
+        x2 = (s0 - lx) * ix
+        y1 = (-s1 - ly) * iy
+        y2 = (s1 - ly) * iy
+        z1 = (-s2 - lz) * iz
+        z2 = (s2 - lz) * iz
+        t_near = max(max(min(x1, x2), min(y1, y2)), min(z1, z2))
+        t_far = min(min(max(x1, x2), max(y1, y2)), max(z1, z2))
+        _keep_nearer(i, _first_crossing(t_near, t_far), g, dist, geomid)
+
+
+@numba.njit(cache=True, inline="always")
+def _cone_turns_away(local: _Vec3, size: _Vec3, m: _Mat9, axis: _Vec3, sin_half_angle: float) -> bool:
     """Whether no ray of a cone (half angle below 90 deg) can reach the box: on an axis where the origin is
     outside the box's slab, every ray of the cone moves away from the slab. Large boxes (walls) have bounding
     spheres that cull nothing; this culls the walls behind and beside a chunk of rays."""
     for k in range(3):
-        lk = lx if k == 0 else (ly if k == 1 else lz)
-        sk = s0 if k == 0 else (s1 if k == 1 else s2)
-        if abs(lk) <= sk:
+        if abs(local[k]) <= size[k]:
             continue
         # The box's axis k in the world (column k of the geom matrix), pointed from the origin towards the box.
-        ex = m0 if k == 0 else (m1 if k == 1 else m2)
-        ey = m3 if k == 0 else (m4 if k == 1 else m5)
-        ez = m6 if k == 0 else (m7 if k == 1 else m8)
-        sign = -1.0 if lk > 0.0 else 1.0
+        sign = -1.0 if local[k] > 0.0 else 1.0
+        cos_ue = sign * (axis[0] * m[k] + axis[1] * m[3 + k] + axis[2] * m[6 + k])
         # The ray nearest to that axis makes angle (theta - half) with it: it approaches the slab only if that
         # is below 90 deg, i.e. cos(theta) > cos(90 deg + half) = -sin(half).
-        if sign * (ux * ex + uy * ey + uz * ez) <= -sin_half_angle - 1e-12:
+        if cos_ue <= -sin_half_angle - 1e-12:
             return True
     return False
 
