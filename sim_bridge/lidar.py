@@ -46,12 +46,17 @@ from pathlib import Path
 from typing import Final, Literal
 
 import mujoco
-import numba
 import numpy as np
 import numpy.typing as npt
 import ouster.sdk.core as core
 
-from sim_bridge.raycast import PrimitiveCaster, RayBundle, UnsupportedGeomError, cast_rays
+from sim_bridge.raycast import (
+    PrimitiveCaster,
+    RayBundle,
+    UnsupportedGeomError,
+    analytic_packet,
+    packet_ranges,
+)
 
 __all__ = [
     "LidarConfig",
@@ -504,27 +509,39 @@ class SimulatedOusterLidar:
         keep = np.zeros(rays, dtype=np.bool_)
         scratch = np.zeros((cfg.beams, cfg.columns), dtype=np.uint32)
         slot = self._slots[0]
-        data = self._data
         if self._caster is not None:
-            bundle = slot.bundle
-            caster = self._caster
-            _analytic_packet(
-                data.site_xpos[self._site_id], data.site_xmat[self._site_id], slot.origin_sensor_m,
-                bundle.x, bundle.y, bundle.z, bundle.chunk_axis, bundle.chunk_cos, bundle.chunk_sin,
-                bundle.chunk_size,
-                caster.geom_ids, caster.geom_types, data.geom_xpos, data.geom_xmat, caster.geom_size,
-                caster.geom_rbound, self._cutoff_m, self._dist, self._geomid, self._vec3, slot.range_offset_m,
-                noise, keep, cfg.min_range_m, cfg.max_range_m, self._range_m, self._valid, scratch, 0,
-            )  # fmt: skip
+            self._cast_analytic(slot, noise, keep, scratch)
             if self._emit_packets:
-                caster.normals(np.zeros(3), self._vec3, self._dist, self._geomid, self._normal.reshape(-1, 3))
+                self._caster.normals(
+                    np.zeros(3), self._vec3, self._dist, self._geomid, self._normal.reshape(-1, 3)
+                )
         else:
             self._dist[:] = -1.0
             self._geomid[:] = -1
-            _packet_ranges(
+            packet_ranges(
                 self._dist, self._geomid, slot.range_offset_m, noise, keep, cfg.min_range_m, cfg.max_range_m,
                 self._range_m, self._valid, scratch, 0,
             )  # fmt: skip
+
+    def _cast_analytic(
+        self,
+        slot: _PacketSlot,
+        noise_m: npt.NDArray[np.float32],
+        keep: npt.NDArray[np.bool_],
+        range_mm: npt.NDArray[np.uint32],
+    ) -> None:
+        """One packet with the analytic caster in one compiled call: the cast origin from the site's pose, the
+        rays, and the ranges written into ``range_mm`` at the slot's columns."""
+        assert self._caster is not None
+        caster, bundle, data, cfg = self._caster, slot.bundle, self._data, self.config
+        analytic_packet(
+            data.site_xpos[self._site_id], data.site_xmat[self._site_id], slot.origin_sensor_m,
+            bundle.x, bundle.y, bundle.z, bundle.chunk_axis, bundle.chunk_cos, bundle.chunk_sin,
+            bundle.chunk_size, caster.geom_ids, caster.geom_types, data.geom_xpos, data.geom_xmat,
+            caster.geom_size, caster.geom_rbound, self._cutoff_m, self._dist, self._geomid, self._vec3,
+            slot.range_offset_m, noise_m, keep, cfg.min_range_m, cfg.max_range_m, self._range_m, self._valid,
+            range_mm, slot.columns.start,
+        )  # fmt: skip
 
     def _resolve_body(self, exclude_body: str | int | None) -> int:
         if exclude_body is None:
@@ -745,40 +762,8 @@ class SimulatedOusterLidar:
             mujoco.mj_kinematics(self._model, self._data)
         data = self._data
         if self._caster is not None:
-            # One compiled call: the cast origin from the site pose, the rays, and the packet's ranges.
             caster = self._caster
-            bundle = slot.bundle
-            _analytic_packet(
-                data.site_xpos[self._site_id],
-                data.site_xmat[self._site_id],
-                slot.origin_sensor_m,
-                bundle.x,
-                bundle.y,
-                bundle.z,
-                bundle.chunk_axis,
-                bundle.chunk_cos,
-                bundle.chunk_sin,
-                bundle.chunk_size,
-                caster.geom_ids,
-                caster.geom_types,
-                data.geom_xpos,
-                data.geom_xmat,
-                caster.geom_size,
-                caster.geom_rbound,
-                self._cutoff_m,
-                self._dist,
-                self._geomid,
-                self._vec3,
-                slot.range_offset_m,
-                frame.noise_m[k],
-                frame.keep[k],
-                cfg.min_range_m,
-                cfg.max_range_m,
-                self._range_m,
-                self._valid,
-                frame.range_mm,
-                slot.columns.start,
-            )
+            self._cast_analytic(slot, frame.noise_m[k], frame.keep[k], frame.range_mm)
             pos_enu_m = frame.packet_position_enu_m[k]
             pos_enu_m[:] = data.site_xpos[self._site_id]
             rot_enu_sensor = data.site_xmat[self._site_id]
@@ -811,7 +796,7 @@ class SimulatedOusterLidar:
                 self._cutoff_m,
             )
             # A miss reports geomid -1 (and distance -1); noise and dropouts were drawn for the whole frame.
-            _packet_ranges(
+            packet_ranges(
                 self._dist,
                 self._geomid,
                 slot.range_offset_m,
@@ -893,92 +878,6 @@ class SimulatedOusterLidar:
         self._completed.append(frame)
         if self._on_frame is not None:
             self._on_frame(frame)
-
-
-@numba.njit(cache=True)
-def _packet_ranges(
-    dist_m: npt.NDArray[np.float64],
-    geomid: npt.NDArray[np.int32],
-    range_offset_m: npt.NDArray[np.float64],
-    noise_m: npt.NDArray[np.float32],
-    keep: npt.NDArray[np.bool_],
-    min_range_m: float,
-    max_range_m: float,
-    range_m: npt.NDArray[np.float64],
-    valid: npt.NDArray[np.bool_],
-    frame_range_mm: npt.NDArray[np.uint32],
-    first_column: int,
-) -> None:
-    """One packet's ray distances -> ranges (m), validity, and the frame's range image (mm, 0 = no return).
-
-    Ray ``i`` is pixel (row ``i // cpp``, column ``first_column + i % cpp``) of the staggered image, where cpp is
-    the packet's column count. A pixel is a return when the ray hit something, survived dropout, and its noisy
-    range lies in [min_range_m, max_range_m]; the range is rounded to the mm as the wire carries it.
-    """
-    rows = frame_range_mm.shape[0]
-    cpp = dist_m.shape[0] // rows
-    for i in range(dist_m.shape[0]):
-        r = dist_m[i] + range_offset_m[i]
-        r += np.float64(noise_m[i])
-        ok = (geomid[i] >= 0) & keep[i] & (r >= min_range_m) & (r <= max_range_m)
-        range_m[i] = r
-        valid[i] = ok
-        frame_range_mm[i // cpp, first_column + i % cpp] = (
-            np.uint32(np.rint(r * 1000.0)) if ok else np.uint32(0)
-        )
-
-
-@numba.njit(cache=True)
-def _analytic_packet(
-    site_pos: npt.NDArray[np.float64],
-    site_mat9: npt.NDArray[np.float64],
-    origin_sensor_m: npt.NDArray[np.float64],
-    dirs_x: npt.NDArray[np.float64],
-    dirs_y: npt.NDArray[np.float64],
-    dirs_z: npt.NDArray[np.float64],
-    chunk_axis: npt.NDArray[np.float64],
-    chunk_cos: npt.NDArray[np.float64],
-    chunk_sin: npt.NDArray[np.float64],
-    chunk_size: int,
-    geom_ids: npt.NDArray[np.int32],
-    geom_types: npt.NDArray[np.int32],
-    geom_xpos: npt.NDArray[np.float64],
-    geom_xmat: npt.NDArray[np.float64],
-    geom_size: npt.NDArray[np.float64],
-    geom_rbound: npt.NDArray[np.float64],
-    cutoff_m: float,
-    dist_m: npt.NDArray[np.float64],
-    geomid: npt.NDArray[np.int32],
-    vec_world: npt.NDArray[np.float64],
-    range_offset_m: npt.NDArray[np.float64],
-    noise_m: npt.NDArray[np.float32],
-    keep: npt.NDArray[np.bool_],
-    min_range_m: float,
-    max_range_m: float,
-    range_m: npt.NDArray[np.float64],
-    valid: npt.NDArray[np.bool_],
-    frame_range_mm: npt.NDArray[np.uint32],
-    first_column: int,
-) -> None:
-    """A whole packet with the analytic caster: origin from the site pose, ``cast_rays``, ``_packet_ranges``.
-
-    One compiled call instead of a dozen small numpy operations: at 320 packets a second their fixed costs
-    were larger than the casting.
-    """
-    rot = site_mat9.reshape(3, 3)
-    pnt = np.empty(3)
-    for a in range(3):
-        pnt[a] = site_pos[a] + (
-            rot[a, 0] * origin_sensor_m[0] + rot[a, 1] * origin_sensor_m[1] + rot[a, 2] * origin_sensor_m[2]
-        )
-    cast_rays(
-        pnt, rot, dirs_x, dirs_y, dirs_z, chunk_axis, chunk_cos, chunk_sin, chunk_size, geom_ids, geom_types,
-        geom_xpos, geom_xmat, geom_size, geom_rbound, cutoff_m, dist_m, geomid, vec_world,
-    )  # fmt: skip
-    _packet_ranges(
-        dist_m, geomid, range_offset_m, noise_m, keep, min_range_m, max_range_m, range_m, valid,
-        frame_range_mm, first_column,
-    )  # fmt: skip
 
 
 def _closest_point_to_lines(

@@ -34,7 +34,9 @@ __all__ = [
     "PrimitiveCaster",
     "RayBundle",
     "UnsupportedGeomError",
+    "analytic_packet",
     "cast_rays",
+    "packet_ranges",
     "surface_normals",
 ]
 
@@ -487,6 +489,94 @@ class RayBundle:
             cos_half[c] = max(-1.0, float(np.clip(part @ axes[c], -1.0, 1.0).min()) - 1e-12)
         sin_half = np.sqrt(np.maximum(0.0, 1.0 - cos_half * cos_half))
         return RayBundle(x, y, z, chunk_size, axes, cos_half, sin_half)
+
+
+# The simulated LiDAR's per-packet kernels live here, beside cast_rays, on purpose: numba's on-disk cache of a
+# kernel is invalidated by changes to its own file only, so a kernel calling cast_rays from another file would
+# go on running the old cast after an edit.
+
+
+@numba.njit(cache=True)
+def packet_ranges(
+    dist_m: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+    range_offset_m: npt.NDArray[np.float64],
+    noise_m: npt.NDArray[np.float32],
+    keep: npt.NDArray[np.bool_],
+    min_range_m: float,
+    max_range_m: float,
+    range_m: npt.NDArray[np.float64],
+    valid: npt.NDArray[np.bool_],
+    frame_range_mm: npt.NDArray[np.uint32],
+    first_column: int,
+) -> None:
+    """One packet's ray distances -> ranges (m), validity, and the frame's range image (mm, 0 = no return).
+
+    Ray ``i`` is pixel (row ``i // cpp``, column ``first_column + i % cpp``) of the staggered image, where cpp is
+    the packet's column count. A pixel is a return when the ray hit something, survived dropout, and its noisy
+    range lies in [min_range_m, max_range_m]; the range is rounded to the mm as the wire carries it.
+    """
+    rows = frame_range_mm.shape[0]
+    cpp = dist_m.shape[0] // rows
+    for i in range(dist_m.shape[0]):
+        r = dist_m[i] + range_offset_m[i]
+        r += np.float64(noise_m[i])
+        ok = (geomid[i] >= 0) & keep[i] & (r >= min_range_m) & (r <= max_range_m)
+        range_m[i] = r
+        valid[i] = ok
+        frame_range_mm[i // cpp, first_column + i % cpp] = (
+            np.uint32(np.rint(r * 1000.0)) if ok else np.uint32(0)
+        )
+
+
+@numba.njit(cache=True)
+def analytic_packet(
+    site_pos: npt.NDArray[np.float64],
+    site_mat9: npt.NDArray[np.float64],
+    origin_sensor_m: npt.NDArray[np.float64],
+    dirs_x: npt.NDArray[np.float64],
+    dirs_y: npt.NDArray[np.float64],
+    dirs_z: npt.NDArray[np.float64],
+    chunk_axis: npt.NDArray[np.float64],
+    chunk_cos: npt.NDArray[np.float64],
+    chunk_sin: npt.NDArray[np.float64],
+    chunk_size: int,
+    geom_ids: npt.NDArray[np.int32],
+    geom_types: npt.NDArray[np.int32],
+    geom_xpos: npt.NDArray[np.float64],
+    geom_xmat: npt.NDArray[np.float64],
+    geom_size: npt.NDArray[np.float64],
+    geom_rbound: npt.NDArray[np.float64],
+    cutoff_m: float,
+    dist_m: npt.NDArray[np.float64],
+    geomid: npt.NDArray[np.int32],
+    vec_world: npt.NDArray[np.float64],
+    range_offset_m: npt.NDArray[np.float64],
+    noise_m: npt.NDArray[np.float32],
+    keep: npt.NDArray[np.bool_],
+    min_range_m: float,
+    max_range_m: float,
+    range_m: npt.NDArray[np.float64],
+    valid: npt.NDArray[np.bool_],
+    frame_range_mm: npt.NDArray[np.uint32],
+    first_column: int,
+) -> None:
+    """A whole LiDAR packet with the analytic caster: the origin from the site pose, ``cast_rays``, then
+    ``packet_ranges``; one compiled call, so that a packet costs no small-array operations in Python."""
+    rot = site_mat9.reshape(3, 3)
+    pnt = np.empty(3)
+    for a in range(3):
+        pnt[a] = site_pos[a] + (
+            rot[a, 0] * origin_sensor_m[0] + rot[a, 1] * origin_sensor_m[1] + rot[a, 2] * origin_sensor_m[2]
+        )
+    cast_rays(
+        pnt, rot, dirs_x, dirs_y, dirs_z, chunk_axis, chunk_cos, chunk_sin, chunk_size, geom_ids, geom_types,
+        geom_xpos, geom_xmat, geom_size, geom_rbound, cutoff_m, dist_m, geomid, vec_world,
+    )  # fmt: skip
+    packet_ranges(
+        dist_m, geomid, range_offset_m, noise_m, keep, min_range_m, max_range_m, range_m, valid,
+        frame_range_mm, first_column,
+    )  # fmt: skip
 
 
 def _geom_visible(model: mujoco.MjModel, g: int) -> bool:

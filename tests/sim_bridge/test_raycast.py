@@ -351,7 +351,7 @@ from sim_bridge import lidar, raycast
 from sim_bridge.lidar import LidarConfig
 from sim_bridge.simulator import SimConfig, Simulator
 
-kernels = (lidar._analytic_packet, lidar._packet_ranges, raycast.surface_normals)
+kernels = (raycast.analytic_packet, raycast.packet_ranges, raycast.surface_normals)
 before = [len(k.signatures) for k in kernels]
 sim = Simulator(SimConfig(lidar=LidarConfig(), emit_lidar_packets=sys.argv[1] == "1"))
 sim.reset("room", seed=1_100_001, airborne=True)
