@@ -17,9 +17,9 @@ from training.expert.rrg import (
     RRGConfig,
     RRGGraph,
     RRGPlanner,
-    _connection_radius,
     path_length_m,
 )
+from training.expert.rrg_kernels import _connection_radius
 
 START = np.array([0.0, 0.0, 1.5])
 

@@ -55,15 +55,8 @@ import numpy as np
 import numpy.typing as npt
 
 from sim_bridge.worlds import World
-from training.expert.rrg import (
-    PlanResult,
-    RRGConfig,
-    RRGPlanner,
-    relaxed_clearance,
-    route_locate,
-    route_track,
-    shortcut_path,
-)
+from training.expert.rrg import PlanResult, RRGConfig, RRGPlanner, relaxed_clearance, shortcut_path
+from training.expert.rrg_kernels import route_locate, route_track
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -203,7 +196,7 @@ class Expert:
         self.checker = self.planner.checker
         self.rng = rng if rng is not None else np.random.default_rng(0)
         cfg = self.config
-        # What the tracking kernel (`training.expert.rrg.route_track`) takes of the command law.
+        # What the tracking kernel (`training.expert.rrg_kernels.route_track`) takes of the command law.
         self._track_params = np.array(
             [
                 cfg.lookahead_m,
@@ -380,7 +373,7 @@ class Expert:
 
         Located on the route, p becomes the route's progress; the clearance at p less a centimetre (or the
         route's margin) is the allowance of the chords p -> carrot and p -> next node, as at a planner's
-        terminal. The law runs in one kernel (`training.expert.rrg.route_track`).
+        terminal. The law runs in one kernel (`training.expert.rrg_kernels.route_track`).
         """
         route = self._route
         assert route is not None
