@@ -227,7 +227,7 @@ class SimulatedOusterLidar:
             max_queued_frames: Bound of the ``completed_frames`` queue; older unread frames are dropped.
             geomgroup: Optional 6 flags of geom groups to cast against (MuJoCo's ``geomgroup``); default all.
             caster: ``"analytic"`` casts with ``sim_bridge.raycast`` (closed forms for planes, boxes, cylinders
-                and spheres; the same hits as ``mj_multiRay`` to rounding, several times faster), ``"mujoco"``
+                and spheres; the same hits as ``mj_multiRay`` to rounding, cheaper), ``"mujoco"``
                 with ``mj_multiRay`` (any scene; the reference), ``"auto"`` analytic where every geom the rays
                 may hit is such a primitive. The one chosen is ``caster_name``.
 

@@ -35,7 +35,7 @@ _LUT_RANGE_FAR_MM = 101_000
 # The row lookup table is indexed by s = sin(el) = z / |v|; its bins are this many times narrower than the
 # narrowest row cell in s, so that a bin holds at most one row boundary and one comparison resolves it. With 16
 # bins per cell only about one bin in 16 holds a boundary, so that comparison is nearly always predicted right
-# (with 4 bins per cell the TSDF update was ~10 % slower). A row cell [a, b] is about cos(el) (b - a) wide in
+# (fewer bins per cell made the TSDF update measurably slower). A row cell [a, b] is about cos(el) (b - a) wide in
 # s, so the cap (4 MB of int32) rejects only fans spaced more finely than ~0.001-0.002 deg (or beams within a
 # few tenths of a degree of the poles) rather than projecting them wrongly.
 _ROW_LUT_OVERSAMPLING = 16
