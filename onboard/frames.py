@@ -73,6 +73,46 @@ def ned_to_enu(v_ned: npt.ArrayLike) -> FloatArray:
     return np.array([v[1], v[0], -v[2]])
 
 
+# PX4's CONSTANTS_RADIUS_OF_EARTH: the sphere its map projection (and the simulator's) uses.
+EARTH_RADIUS_M = 6371000.0
+
+
+def geodetic_to_ned(
+    lat_deg: float,
+    lon_deg: float,
+    alt_amsl_m: float,
+    origin_lat_deg: float,
+    origin_lon_deg: float,
+    origin_alt_amsl_m: float,
+) -> FloatArray:
+    """Position of a geodetic point in the local NED frame whose origin is a given geodetic point.
+
+    The azimuthal equidistant projection on a sphere that PX4's ``MapProjection::project`` uses (the local
+    frame of LOCAL_POSITION_NED, anchored at GPS_GLOBAL_ORIGIN); the vertical is the altitude difference.
+
+    Args:
+        lat_deg: latitude, degrees (WGS84).
+        lon_deg: longitude, degrees.
+        alt_amsl_m: altitude above mean sea level, m.
+        origin_lat_deg: the local frame origin's latitude, degrees.
+        origin_lon_deg: its longitude, degrees.
+        origin_alt_amsl_m: its altitude above mean sea level, m.
+
+    Returns:
+        (3,) x north, y east, z down, metres.
+    """
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    lat0, lon0 = math.radians(origin_lat_deg), math.radians(origin_lon_deg)
+    cos_dlon = math.cos(lon - lon0)
+    arg = min(1.0, max(-1.0, math.sin(lat0) * math.sin(lat) + math.cos(lat0) * math.cos(lat) * cos_dlon))
+    c = math.acos(arg)
+    # k -> 1 as the point nears the origin (c/sin c); the guard keeps the origin itself exact.
+    k = c / math.sin(c) if abs(c) > 1e-12 else 1.0
+    north = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * cos_dlon) * EARTH_RADIUS_M
+    east = k * math.cos(lat) * math.sin(lon - lon0) * EARTH_RADIUS_M
+    return np.array([north, east, -(alt_amsl_m - origin_alt_amsl_m)])
+
+
 def flu_to_frd(v_flu: npt.ArrayLike) -> FloatArray:
     """Converts a body-frame vector from FLU to FRD.
 

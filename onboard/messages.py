@@ -21,6 +21,7 @@ import numpy.typing as npt
 __all__ = [
     "AttitudeSample",
     "AutopilotStatus",
+    "GeodeticOrigin",
     "ImuSample",
     "LidarScan",
     "PositionSample",
@@ -164,3 +165,18 @@ class StatusText:
     severity: int
     text: str
     received_monotonic_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class GeodeticOrigin:
+    """The geodetic point at the origin of the autopilot's local frame (its GPS_GLOBAL_ORIGIN).
+
+    Attributes:
+        lat_deg: Latitude, degrees (WGS84).
+        lon_deg: Longitude, degrees.
+        alt_amsl_m: Altitude above mean sea level, m.
+    """
+
+    lat_deg: float
+    lon_deg: float
+    alt_amsl_m: float

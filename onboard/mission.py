@@ -193,6 +193,31 @@ def _fmt(v: FloatArray) -> str:
     return "(" + ", ".join(f"{x:.2f}" for x in v) + ")"
 
 
+def map_violation(goal_enu_m: npt.ArrayLike, mission_map: MissionMap) -> str | None:
+    """Says why one goal breaks the map, or None when it lies inside the bounds and outside every keep-out box.
+
+    Args:
+        goal_enu_m: (3,) goal, ENU metres.
+        mission_map: bounds and keep-out boxes.
+
+    Returns:
+        ``"(x, y, z) m is outside the map (x in [lo, hi], ...)"`` or ``"... is inside the obstacle ..."``;
+        None when the goal is allowed.
+    """
+    goal = np.asarray(goal_enu_m, dtype=np.float64).reshape(-1)
+    lo, hi = mission_map.bounds_min_enu_m, mission_map.bounds_max_enu_m
+    if lo is not None and hi is not None and not (np.all(goal >= lo) and np.all(goal <= hi)):
+        limits = ", ".join(f"{a} in [{lo[k]:.2f}, {hi[k]:.2f}]" for k, a in enumerate("xyz"))
+        return f"{_fmt(goal)} m is outside the map ({limits} m)"
+    for box in mission_map.keep_out:
+        if box.contains(goal):
+            return (
+                f"{_fmt(goal)} m is inside the obstacle {box.name!r} (keep-out box "
+                f"{_fmt(box.min_enu_m)} to {_fmt(box.max_enu_m)} m)"
+            )
+    return None
+
+
 def check_goals_in_map(goals: Sequence[FloatArray], mission_map: MissionMap) -> None:
     """Refuses goals the vehicle cannot or must not reach according to the map.
 
@@ -203,18 +228,10 @@ def check_goals_in_map(goals: Sequence[FloatArray], mission_map: MissionMap) -> 
     Raises:
         MissionError: the first goal outside the bounds or inside a keep-out box, with the limit it breaks.
     """
-    lo, hi = mission_map.bounds_min_enu_m, mission_map.bounds_max_enu_m
     for i, g in enumerate(goals):
-        goal = np.asarray(g, dtype=np.float64)
-        if lo is not None and hi is not None and not (np.all(goal >= lo) and np.all(goal <= hi)):
-            limits = ", ".join(f"{a} in [{lo[k]:.2f}, {hi[k]:.2f}]" for k, a in enumerate("xyz"))
-            raise MissionError(f"goal {i + 1} {_fmt(goal)} m is outside the map ({limits} m); refusing it")
-        for box in mission_map.keep_out:
-            if box.contains(goal):
-                raise MissionError(
-                    f"goal {i + 1} {_fmt(goal)} m is inside the obstacle {box.name!r} (keep-out box "
-                    f"{_fmt(box.min_enu_m)} to {_fmt(box.max_enu_m)} m); refusing it"
-                )
+        why = map_violation(g, mission_map)
+        if why is not None:
+            raise MissionError(f"goal {i + 1} {why}; refusing it")
 
 
 @dataclass(frozen=True)
@@ -346,12 +363,7 @@ class GoalSequencer:
         reach_radius_m: float = DEFAULT_REACH_RADIUS_M,
         on_complete: OnComplete = "hover",
     ) -> None:
-        if len(goals) == 0:
-            raise MissionError("GoalSequencer needs at least one goal")
-        self._goals = [
-            _goal(np.asarray(g, dtype=np.float64).reshape(-1).tolist(), f"goal {i + 1}")
-            for i, g in enumerate(goals)
-        ]
+        self._goals = self._checked(goals)
         if not (math.isfinite(reach_radius_m) and reach_radius_m > 0):
             raise MissionError(f"reach_radius_m must be > 0, got {reach_radius_m}")
         if on_complete not in ON_COMPLETE_CHOICES:
@@ -360,6 +372,37 @@ class GoalSequencer:
         self._on_complete = on_complete
         self._index = 0
         self._done = False
+
+    @staticmethod
+    def _checked(goals: Sequence[npt.ArrayLike]) -> list[FloatArray]:
+        if len(goals) == 0:
+            raise MissionError("GoalSequencer needs at least one goal")
+        return [
+            _goal(np.asarray(g, dtype=np.float64).reshape(-1).tolist(), f"goal {i + 1}")
+            for i, g in enumerate(goals)
+        ]
+
+    def replace(self, goals: Sequence[npt.ArrayLike]) -> None:
+        """Replaces every goal (in flight: a new goal or mission from the ground station) and starts over.
+
+        The reach radius and the end behaviour stay as configured; the first new goal becomes the current one
+        and ``done`` is cleared. Nothing changes when the new goals are refused.
+
+        Args:
+            goals: at least one (3,) ENU goal, metres.
+
+        Raises:
+            MissionError: no goals, a goal without exactly 3 numbers, or a non-finite number.
+        """
+        new = self._checked(goals)
+        self._goals = new
+        self._index = 0
+        self._done = False
+
+    @property
+    def goals_enu_m(self) -> list[FloatArray]:
+        """Every goal in order, reached ones included (copies)."""
+        return [g.copy() for g in self._goals]
 
     @classmethod
     def from_mission(cls, mission: Mission) -> GoalSequencer:

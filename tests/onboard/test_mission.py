@@ -175,3 +175,21 @@ def test_sequencer_refuses_bad_input(args: tuple[object, ...], message: str) -> 
     with pytest.raises(MissionError) as err:
         GoalSequencer(*args)  # type: ignore[arg-type]
     assert str(err.value) == message
+
+
+def test_goal_sequencer_replace_resets_progress_and_keeps_the_end_behaviour() -> None:
+    seq = GoalSequencer([(1.0, 0.0, 1.5), (2.0, 0.0, 1.5)], reach_radius_m=0.5, on_complete="land")
+    seq.update([1.0, 0.0, 1.5])
+    seq.update([2.0, 0.0, 1.5])
+    assert seq.done and seq.index == 1
+    seq.replace([(5.0, 5.0, 2.0)])
+    assert (seq.done, seq.index, len(seq)) == (False, 0, 1)
+    np.testing.assert_allclose(seq.goal_enu_m, [5.0, 5.0, 2.0])
+    up = seq.update([5.0, 5.2, 2.0])  # the radius stays 0.5 m, the end stays "land"
+    assert up.done and up.land
+    with pytest.raises(MissionError, match="at least one goal"):
+        seq.replace([])
+    with pytest.raises(MissionError, match="not finite"):
+        seq.replace([(math.nan, 0.0, 1.0)])
+    np.testing.assert_allclose(seq.goal_enu_m, [5.0, 5.0, 2.0])  # a refused replacement changes nothing
+    np.testing.assert_allclose(seq.goals_enu_m, [[5.0, 5.0, 2.0]])
