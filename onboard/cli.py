@@ -119,6 +119,14 @@ def build_arg_parser() -> argparse.ArgumentParser:
     )
     mission.add_argument("--no-land", action="store_true", help="hold at the last goal instead of landing")
     mission.add_argument(
+        "--max-goal-range",
+        type=float,
+        default=50.0,
+        metavar="M",
+        help="goals sent in flight (DO_REPOSITION, mission upload) farther than this from the vehicle are "
+        "refused, m; they are also checked against the map (--map or the mission's)",
+    )
+    mission.add_argument(
         "--startup",
         choices=("auto", "operator"),
         default="auto",
@@ -155,15 +163,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         policy = load_models(args.encoder, args.agent, args.decoder, threads=args.threads)
         geometry = LidarGeometry.from_metadata_json(args.lidar_metadata)
+        mission_map = None  # the flight area goals sent in flight are checked against, too
         if args.mission is not None:
             m = load_mission(args.mission)
             goal_list = list(m.goals)
             goals = GoalSequencer.from_mission(m)
+            mission_map = m.map
         else:
             goal_list = parse_goals(args.goals)
             goals = GoalSequencer(goal_list, args.reach_radius, "hover" if args.no_land else "land")
         if args.map is not None:
-            check_goals_in_map(goal_list, load_map(args.map))
+            mission_map = load_map(args.map)
+            check_goals_in_map(goal_list, mission_map)
         rate = args.rate or policy.agent_contract.control_rate_hz or 50.0
         core_cfg = CoreConfig(
             attitude=AttitudeParams(
@@ -182,7 +193,12 @@ def main(argv: list[str] | None = None) -> int:
         # before the sockets open, so that no packets pile up meanwhile).
         warm_up_s = core.warm_up()
         _LOG.info("warm-up: %.3f s (numba kernels compiled or loaded from cache, models run)", warm_up_s)
-        rt_cfg = RuntimeConfig(rate_hz=rate, startup=args.startup, land_at_end=not args.no_land)
+        rt_cfg = RuntimeConfig(
+            rate_hz=rate,
+            startup=args.startup,
+            land_at_end=not args.no_land,
+            max_goal_range_m=args.max_goal_range,
+        )
         estimator = StateEstimator(EstimatorConfig(lidar_clock=args.lidar_clock))
         link = AutopilotLink(args.autopilot, signing_key_path=args.signing_key)
         lidar = LidarReceiver(
@@ -194,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ModelLoadError, ConfigurationError, LidarMetadataError, MissionError, ValueError, OSError) as exc:
         print(f"latentpilot-onboard: refusing to start: {exc}", file=sys.stderr)
         return 2
-    runtime = OnboardRuntime(link, lidar, core, estimator, goals, rt_cfg)
+    runtime = OnboardRuntime(link, lidar, core, estimator, goals, rt_cfg, mission_map=mission_map)
     stop = threading.Event()
 
     def _on_signal(signum: int, _frame: FrameType | None) -> None:

@@ -17,6 +17,26 @@ Restarts (docs/reliability.md, "Fault injection"):
 * the autopilot restarted (its boot clock went back): whatever the phase, the runtime stops commanding and
   waits; it arms and flies again only when told, by a COMMAND_LONG MAV_CMD_MISSION_START addressed to this
   component (answered with COMMAND_ACK), or follows an operator who arms, takes off and switches to Offboard.
+
+Retasking in flight (new goals from the ground station, addressed to this component; README "Retasking in
+flight"):
+
+* MAV_CMD_DO_REPOSITION (192) as COMMAND_INT, in MAV_FRAME_LOCAL_NED (x, y metres * 1e4, z metres down) or
+  MAV_FRAME_LOCAL_ENU, or in a global frame once the autopilot's GPS_GLOBAL_ORIGIN is known; as COMMAND_LONG
+  (params 5-7: latitude, longitude, altitude AMSL) likewise only with that origin (``onboard.goal_input``). The
+  goal replaces the remaining goals; speed, flags and yaw (params 1-4) are ignored (the agent chooses the
+  speed, the heading stays held). An identical resend (a lost ACK) changes nothing and is accepted again.
+* A mission upload (MISSION_COUNT / MISSION_ITEM_INT, ``onboard.mission_upload``) replaces the whole goal list;
+  MISSION_REQUEST_LIST downloads it. The mission's end behaviour (land or hold) stays as configured.
+* Every goal must be finite, inside the mission map's bounds and outside its keep-out boxes (when a map is
+  configured: ``mission_map``), and within ``RuntimeConfig.max_goal_range_m`` of the vehicle; a refused one
+  gets MAV_RESULT_DENIED (or its MAV_MISSION_RESULT) and a STATUSTEXT with the reason; nothing changes.
+* Phases: in MISSION the new goals are flown at once; in HOVER_END (at the last goal, before the Land or Hold
+  is asked for) they are flown too, back in MISSION; in WAIT_AUTOPILOT, WAIT_READY, ARMING, TAKEOFF,
+  ENTER_OFFBOARD, OPERATOR, WAIT_OPERATOR and FAILSAFE_HOLD they only replace the goals, which are flown once the
+  mission (re)starts. LANDING, FAILSAFE_LAND, DONE, and HOVER_END once its Land or Hold is requested, refuse
+  them with MAV_RESULT_TEMPORARILY_REJECTED (MAV_MISSION_DENIED), as does a missing position estimate (the
+  range cannot be checked without one).
 """
 
 from __future__ import annotations
@@ -34,15 +54,18 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from pymavlink.dialects.v20 import common as mavlink2
 
 from onboard import frames
 from onboard.control.accel_to_attitude import AttitudeCommand, attitude_command_to_mavlink
 from onboard.core import PilotCore
 from onboard.estimation import EstimatedState, StateEstimator
-from onboard.io.autopilot_link import AutopilotLink, CommandHandle
+from onboard.goal_input import FrameContext, GoalLimits, GoalRefused, goal_from_position
+from onboard.io.autopilot_link import AutopilotLink, CommandHandle, IncomingCommand
 from onboard.io.lidar_receiver import LidarReceiver
 from onboard.messages import AutopilotStatus, LidarScan
-from onboard.mission import GoalSequencer
+from onboard.mission import GoalSequencer, MissionError, MissionMap
+from onboard.mission_upload import MissionReply, MissionServer
 from onboard.policy import InferenceError
 
 _LOG = logging.getLogger("latentpilot.onboard")
@@ -60,6 +83,7 @@ MAV_CMD_MISSION_START = 300
 _MAV_RESULT_ACCEPTED = 0
 _MAV_RESULT_TEMPORARILY_REJECTED = 1
 _MAV_RESULT_UNSUPPORTED = 3
+MAV_CMD_DO_REPOSITION = mavlink2.MAV_CMD_DO_REPOSITION
 # PX4 modes in which arming is refused (px4_mavlink.md section 4): leave them for Hold before arming.
 _PREVENTS_ARMING = frozenset({"AUTO.LAND", "AUTO.RTL", "AUTO.PRECLAND", "AUTO.FOLLOW_TARGET", "TERMINATION"})
 # DEBUG_FLOAT_ARRAY array_id of the latent vector (ground-station contract).
@@ -94,6 +118,21 @@ class Phase(enum.Enum):
 _STREAMING_PHASES: frozenset[Phase] = frozenset(
     {Phase.ENTER_OFFBOARD, Phase.MISSION, Phase.HOVER_END, Phase.OPERATOR}
 )
+# Phases in which a goal sent in flight only replaces the goals (flown once the mission starts or resumes), and
+# those in which it is flown at once; every other phase (landing, done) refuses it.
+_GOAL_UPDATE_PHASES: frozenset[Phase] = frozenset(
+    {
+        Phase.WAIT_AUTOPILOT,
+        Phase.WAIT_READY,
+        Phase.ARMING,
+        Phase.TAKEOFF,
+        Phase.ENTER_OFFBOARD,
+        Phase.OPERATOR,
+        Phase.WAIT_OPERATOR,
+        Phase.FAILSAFE_HOLD,
+    }
+)
+_GOAL_FLY_PHASES: frozenset[Phase] = frozenset({Phase.MISSION, Phase.HOVER_END})
 
 
 class Fault(enum.Flag):
@@ -127,6 +166,8 @@ class RuntimeConfig:
         ready_timeout_s: give up (exit non-zero) when telemetry or LiDAR never arrives.
         heartbeat_gap_restart_s: a "disarmed" HEARTBEAT after a silence this long, following an "armed" one, is
             an autopilot restart (PX4 sends HEARTBEAT at 1 Hz).
+        max_goal_range_m: a goal sent in flight (DO_REPOSITION, mission upload) farther than this from the
+            vehicle is refused, metres.
     """
 
     rate_hz: float = 50.0
@@ -141,6 +182,7 @@ class RuntimeConfig:
     health_rate_hz: float = 2.0
     ready_timeout_s: float = 30.0
     heartbeat_gap_restart_s: float = 2.5
+    max_goal_range_m: float = 50.0
 
     def __post_init__(self) -> None:
         if not (1.0 <= self.rate_hz <= 500.0):
@@ -156,6 +198,7 @@ class RuntimeConfig:
             "health_rate_hz",
             "ready_timeout_s",
             "heartbeat_gap_restart_s",
+            "max_goal_range_m",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -226,6 +269,9 @@ class RunSummary:
     timings_ms: dict[str, dict[str, float]] = field(default_factory=dict)
     events: list[str] = field(default_factory=list)
     warm_up_s: float = 0.0
+    goals_retasked: int = (
+        0  # in-flight goal changes accepted from the ground station (DO_REPOSITION, uploads)
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -330,6 +376,8 @@ class OnboardRuntime:
         sleep: how ``run()`` waits for the next tick (injectable for tests, with ``clock``).
         threaded_perception: integrate and encode scans on the perception thread (the default: off the tick's
             path). False does it inside the tick that received the scan: deterministic, for tests.
+        mission_map: the declared flight area (bounds, keep-out boxes) goals sent in flight are checked against;
+            None: only their range from the vehicle limits them.
     """
 
     def __init__(
@@ -343,6 +391,7 @@ class OnboardRuntime:
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         threaded_perception: bool = True,
+        mission_map: MissionMap | None = None,
     ) -> None:
         self.link = link
         self.lidar = lidar
@@ -384,6 +433,12 @@ class OnboardRuntime:
         self._hold_fault_since: float | None = (
             None  # bad inputs in a failsafe Hold since (Land after a while)
         )
+        # Retasking in flight: the checks, the mission protocol, and the goals reached before a replacement.
+        self._goal_limits = GoalLimits(mission_map, self.config.max_goal_range_m)
+        self._goal_authority = _RuntimeGoals(self)
+        self._mission_server = MissionServer(self._goal_authority, clock=clock)
+        self._incoming_mission: list[Any] = []
+        self._goals_reached_before = 0
 
     # --- public ---------------------------------------------------------------------------------------
 
@@ -494,6 +549,7 @@ class OnboardRuntime:
             for text in res.status_texts:
                 self.summary.events.append(f"autopilot: {text.text}")
             self._incoming.extend(getattr(res, "incoming_commands", ()))
+            self._incoming_mission.extend(getattr(res, "mission_messages", ()))
         except Exception as exc:
             errors.append(("autopilot link", exc))
         try:
@@ -579,7 +635,12 @@ class OnboardRuntime:
         )
 
     def _answer_commands(self, now: float) -> None:
-        """Answers the COMMAND_LONGs addressed to this component; MISSION_START resumes after a restart."""
+        """Answers the commands and mission-protocol messages addressed to this component.
+
+        MISSION_START resumes after an autopilot restart; DO_REPOSITION and a mission upload retask the vehicle
+        (module docstring, "Retasking in flight"). Each refusal's STATUSTEXT goes out before its answer, so the
+        ground station has the reason when the result arrives.
+        """
         incoming, self._incoming = self._incoming, []
         for cmd in incoming:
             result = _MAV_RESULT_UNSUPPORTED
@@ -589,9 +650,107 @@ class OnboardRuntime:
                     self._set_phase(Phase.WAIT_READY, now, "operator said resume: arming when ready")
                 else:
                     result = _MAV_RESULT_TEMPORARILY_REJECTED
+            elif cmd.command == MAV_CMD_DO_REPOSITION:
+                result = self._reposition(cmd, now)
             ack = getattr(self.link, "send_command_ack", None)
             if ack is not None:
                 ack(cmd, result)
+        self._answer_mission_protocol(now)
+
+    def _reposition(self, cmd: IncomingCommand, now: float) -> int:
+        """DO_REPOSITION: the goal replaces the remaining goals. Returns the MAV_RESULT."""
+        try:
+            self._check_goal_phase()
+            int_xy = cmd.frame is not None  # COMMAND_INT: x, y are scaled integers in their own frame
+            frame = mavlink2.MAV_FRAME_GLOBAL if cmd.frame is None else cmd.frame
+            p = cmd.params
+            goal = goal_from_position(frame, p[4], p[5], p[6], int_xy=int_xy, context=self._frame_context())
+            self._goal_limits.check(goal, self._position_now(now))
+            self._take_goals([goal], now, "DO_REPOSITION")
+        except GoalRefused as exc:
+            self._note(f"DO_REPOSITION refused: {exc.reason}", _SEV_WARNING)
+            return exc.command_result
+        except Exception as exc:  # a goal must never break the tick (and with it the setpoint stream)
+            _LOG.exception("DO_REPOSITION failed")
+            self._note(f"DO_REPOSITION refused: {type(exc).__name__}: {exc}", _SEV_WARNING)
+            return int(mavlink2.MAV_RESULT_FAILED)
+        return _MAV_RESULT_ACCEPTED
+
+    def _answer_mission_protocol(self, now: float) -> None:
+        self._goal_authority.now_s = now
+        messages, self._incoming_mission = self._incoming_mission, []
+        for m in messages:
+            try:
+                reply = self._mission_server.handle(m.msg, m.source_system, m.source_component)
+            except Exception as exc:  # as for commands: reported, never a tick error
+                _LOG.exception("mission protocol message %s failed", m.msg.get_type())
+                reply = MissionReply(notes=[f"mission protocol error: {type(exc).__name__}: {exc}"])
+            self._send_mission_reply(reply)
+        self._send_mission_reply(self._mission_server.service())
+
+    def _send_mission_reply(self, reply: MissionReply) -> None:
+        for text in reply.notes:
+            self._note(text, _SEV_WARNING)
+        send = getattr(self.link, "send_mission_message", None)
+        if send is not None:
+            for msg in reply.messages:
+                send(msg)
+
+    def _check_goal_phase(self) -> None:
+        """Raises ``GoalRefused`` (TEMPORARILY_REJECTED) when the phase takes no new goal."""
+        if self.phase in _GOAL_UPDATE_PHASES:
+            return
+        if self.phase in _GOAL_FLY_PHASES:
+            if self.phase is Phase.HOVER_END and self._pending is not None:
+                raise GoalRefused(
+                    "the end of the mission (Land or Hold) is already requested",
+                    mavlink2.MAV_MISSION_DENIED,
+                    mavlink2.MAV_RESULT_TEMPORARILY_REJECTED,
+                )
+            return
+        raise GoalRefused(
+            f"no new goals in phase {self.phase.value}",
+            mavlink2.MAV_MISSION_DENIED,
+            mavlink2.MAV_RESULT_TEMPORARILY_REJECTED,
+        )
+
+    def _frame_context(self) -> FrameContext:
+        origin = getattr(self.link, "global_origin", None)
+        home = getattr(self.link, "home_alt_amsl_m", None)
+        return FrameContext(origin, None if home is None else float(home))
+
+    def _position_now(self, now: float) -> npt.NDArray[np.float64] | None:
+        """The vehicle's position for a goal's range check, None without a fresh, valid estimate."""
+        try:
+            est = self.estimator.predict(now)
+        except Exception:  # the tick reports estimator errors; here it only means "no position"
+            return None
+        if not est.valid or not (est.age_s <= self.config.stale_state_s):
+            return None
+        return np.asarray(est.position_enu_m, dtype=np.float64)
+
+    def _take_goals(self, goals: list[npt.NDArray[np.float64]], now: float, source: str) -> None:
+        """Replaces the goals (already checked) and, at the end of the mission, flies them."""
+        current = self.goals.goals_enu_m
+        if (
+            not self.goals.done
+            and len(current) == len(goals)
+            and all(np.array_equal(a, b) for a, b in zip(current, goals, strict=True))
+        ):
+            return  # a resend of what is flown already (its ACK was lost): keep the progress
+        reached = self.goals.index + (1 if self.goals.done else 0)
+        try:
+            self.goals.replace(goals)
+        except MissionError as exc:
+            raise GoalRefused(str(exc)) from exc
+        self._goals_reached_before += reached
+        self.summary.goals_total = self._goals_reached_before + len(goals)
+        self.summary.goals_retasked += 1
+        first = ", ".join(f"{c:.2f}" for c in goals[0])
+        more = f" (+{len(goals) - 1} more)" if len(goals) > 1 else ""
+        self._note(f"{source} accepted: goal ({first}) m ENU{more}", _SEV_NOTICE)
+        if self.phase is Phase.HOVER_END:
+            self._set_phase(Phase.MISSION, now, f"new goals from {source}")
 
     def _wait_operator(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
@@ -759,8 +918,12 @@ class OnboardRuntime:
         if est.valid:
             update = self.goals.update(est.position_enu_m)
             if update.reached_now:
-                self.summary.goals_reached = update.index + (1 if update.done else 0)
-                self._note(f"goal {self.summary.goals_reached} of {len(self.goals)} reached", _SEV_NOTICE)
+                reached = update.index + (1 if update.done else 0)
+                # Goals reached before an in-flight replacement count too (summary.goals_total includes them).
+                self.summary.goals_reached = self._goals_reached_before + reached
+                self._note(
+                    f"goal {self.summary.goals_reached} of {self.summary.goals_total} reached", _SEV_NOTICE
+                )
             if update.done:
                 self._set_phase(Phase.HOVER_END, now, "last goal reached")
                 self._send_brake(est)
@@ -1004,3 +1167,28 @@ class OnboardRuntime:
             "scan_received_to_latent": self._worker.scan_to_latent_s.summary_ms(),
         }
         return s
+
+
+class _RuntimeGoals:
+    """The runtime's goal rules as the mission protocol asks for them (``mission_upload.GoalAuthority``)."""
+
+    def __init__(self, runtime: OnboardRuntime) -> None:
+        self._rt = runtime
+        self.now_s = 0.0  # the tick's time, set before each batch of mission messages
+
+    def frame_context(self) -> FrameContext:
+        return self._rt._frame_context()
+
+    def check_phase(self) -> None:
+        self._rt._check_goal_phase()
+
+    def check_goal(self, goal_enu_m: npt.NDArray[np.float64]) -> None:
+        self._rt._goal_limits.check(goal_enu_m, self._rt._position_now(self.now_s))
+
+    def accept_goals(self, goals_enu_m: list[npt.NDArray[np.float64]]) -> None:
+        # The phase may have changed while the items came in (the vehicle began to land).
+        self._rt._check_goal_phase()
+        self._rt._take_goals(goals_enu_m, self.now_s, "mission upload")
+
+    def current_goals(self) -> tuple[list[npt.NDArray[np.float64]], int]:
+        return self._rt.goals.goals_enu_m, self._rt.goals.index

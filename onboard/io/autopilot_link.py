@@ -14,6 +14,12 @@ Who is listened to (``shared/reference/px4_mavlink.md`` sections 1-4):
 * COMMAND_LONG / COMMAND_INT addressed to this component (or broadcast) are queued in
   ``PollResult.incoming_commands`` when they come from the autopilot or a ground station whose system id is in
   ``allowed_gcs_sysids``; the application answers them with ``send_command_ack``.
+* Mission-protocol messages (MISSION_COUNT, MISSION_ITEM_INT, MISSION_REQUEST_LIST, ...) addressed to this
+  component exactly (a mission for component 0 or the autopilot is not ours to answer) from the same senders are
+  queued in ``PollResult.mission_messages``; ``onboard.mission_upload`` answers them and ``send_mission_message``
+  sends the answers. Refused senders are counted in ``stats.rejected_mission_messages`` (and ``ignored_source``).
+* The autopilot's GPS_GLOBAL_ORIGIN and HOME_POSITION set ``global_origin`` and ``home_alt_amsl_m`` (for goals
+  sent in global frames).
 * Non-finite telemetry (NaN/inf in a field the sample needs) is dropped and counted, never passed on.
 
 Time: every sample carries the autopilot's own timestamp (``time_boot_ms`` / ``time_usec``, seconds since
@@ -46,6 +52,7 @@ from onboard import frames
 from onboard.messages import (
     AttitudeSample,
     AutopilotStatus,
+    GeodeticOrigin,
     ImuSample,
     PositionSample,
     StatusText,
@@ -57,6 +64,7 @@ __all__ = [
     "CommandHandle",
     "CommandState",
     "IncomingCommand",
+    "IncomingMissionMessage",
     "LinkStats",
     "PollResult",
     "load_signing_key",
@@ -219,10 +227,44 @@ class IncomingCommand:
         source_system: Sender's system id (answer with ``send_command_ack`` to it).
         source_component: Sender's component id.
         received_monotonic_s: Local receive time.
+        frame: The MAV_FRAME of a COMMAND_INT's x, y, z; None for a COMMAND_LONG (which has no frame field).
     """
 
     command: int
     params: tuple[float, ...]
+    source_system: int
+    source_component: int
+    received_monotonic_s: float
+    frame: int | None = None
+
+
+# The mission protocol's messages a vehicle answers (upload, download, clear).
+MISSION_PROTOCOL_TYPES: Final = frozenset(
+    {
+        "MISSION_COUNT",
+        "MISSION_ITEM_INT",
+        "MISSION_ITEM",
+        "MISSION_REQUEST_LIST",
+        "MISSION_REQUEST_INT",
+        "MISSION_REQUEST",
+        "MISSION_ACK",
+        "MISSION_CLEAR_ALL",
+    }
+)
+
+
+@dataclass(frozen=True, slots=True)
+class IncomingMissionMessage:
+    """A mission-protocol message addressed to this component by the autopilot or an allowed GCS.
+
+    Attributes:
+        msg: The pymavlink message (one of ``MISSION_PROTOCOL_TYPES``).
+        source_system: Sender's system id (answers are addressed to it).
+        source_component: Sender's component id.
+        received_monotonic_s: Local receive time.
+    """
+
+    msg: Any
     source_system: int
     source_component: int
     received_monotonic_s: float
@@ -240,6 +282,7 @@ class PollResult:
         status_texts: STATUSTEXTs from the autopilot.
         command_results: Commands that finished (acked, timed out, superseded) during this poll.
         incoming_commands: Commands addressed to us by allowed senders.
+        mission_messages: Mission-protocol messages addressed to us by allowed senders.
     """
 
     attitude: list[AttitudeSample] = field(default_factory=list)
@@ -249,6 +292,7 @@ class PollResult:
     status_texts: list[StatusText] = field(default_factory=list)
     command_results: list[CommandHandle] = field(default_factory=list)
     incoming_commands: list[IncomingCommand] = field(default_factory=list)
+    mission_messages: list[IncomingMissionMessage] = field(default_factory=list)
 
     def merge(self, newer: PollResult) -> None:
         """Appends a later result to this one (used to keep what blocking helpers read)."""
@@ -260,6 +304,7 @@ class PollResult:
         self.status_texts.extend(newer.status_texts)
         self.command_results.extend(newer.command_results)
         self.incoming_commands.extend(newer.incoming_commands)
+        self.mission_messages.extend(newer.mission_messages)
 
 
 @dataclass
@@ -275,6 +320,8 @@ class LinkStats:
             stream (a captured frame sent again), or a new stream more than a minute old.
         rejected_commands: COMMAND_LONG / COMMAND_INT addressed to this component by a sender that is neither
             the autopilot nor an allowed ground station (also counted in ``ignored_source``).
+        rejected_mission_messages: Mission-protocol messages addressed to this component by such a sender (also
+            counted in ``ignored_source``).
         ignored_source: Messages from a system/component other than the autopilot (and not an accepted
             command).
         not_for_us: Targeted messages (ACKs, commands) addressed to another system/component.
@@ -297,6 +344,7 @@ class LinkStats:
     bad_signature: int = 0
     replayed: int = 0
     rejected_commands: int = 0
+    rejected_mission_messages: int = 0
     ignored_source: int = 0
     not_for_us: int = 0
     non_finite: int = 0
@@ -465,6 +513,8 @@ class AutopilotLink:
         self._heartbeat: tuple[int, int, int, float] | None = None  # base_mode, custom_mode, status, time
         self._text_chunks: dict[int, tuple[int, list[str], float]] = {}
         self._text_id = 0
+        self.global_origin: GeodeticOrigin | None = None
+        self.home_alt_amsl_m: float | None = None
 
         key = load_signing_key(signing_key_path) if signing_key_path is not None else None
         conn: Any = mavutil.mavlink_connection(
@@ -650,6 +700,9 @@ class AutopilotLink:
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             self._handle_incoming_command(msg, src, now, result)
             return
+        if mtype in MISSION_PROTOCOL_TYPES:
+            self._handle_mission_message(msg, src, now, result)
+            return
         if src != (self.autopilot_sysid, self.autopilot_compid):
             self.stats.ignored_source += 1
             return
@@ -666,21 +719,52 @@ class AutopilotLink:
         if not self._addressed_to_us(msg.target_system, msg.target_component):
             self.stats.not_for_us += 1
             return
-        from_autopilot = src == (self.autopilot_sysid, self.autopilot_compid)
-        from_gcs = src[0] in self.allowed_gcs_sysids and (
-            self.allowed_gcs_compids is None or src[1] in self.allowed_gcs_compids
-        )
-        if not (from_autopilot or from_gcs):
+        if not self._allowed_sender(src):
             self.stats.ignored_source += 1
             self.stats.rejected_commands += 1
             return
+        frame: int | None = None
         if msg.get_type() == "COMMAND_LONG":
             params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
         else:
             params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+            frame = int(msg.frame)
         result.incoming_commands.append(
-            IncomingCommand(int(msg.command), tuple(float(p) for p in params), src[0], src[1], now)
+            IncomingCommand(int(msg.command), tuple(float(p) for p in params), src[0], src[1], now, frame)
         )
+
+    def _allowed_sender(self, src: tuple[int, int]) -> bool:
+        """The autopilot, or a ground station in ``allowed_gcs_sysids`` (and ``allowed_gcs_compids``)."""
+        from_autopilot = src == (self.autopilot_sysid, self.autopilot_compid)
+        from_gcs = src[0] in self.allowed_gcs_sysids and (
+            self.allowed_gcs_compids is None or src[1] in self.allowed_gcs_compids
+        )
+        return from_autopilot or from_gcs
+
+    def _handle_mission_message(self, msg: Any, src: tuple[int, int], now: float, result: PollResult) -> None:
+        # Exactly this component: a mission for component 0 (broadcast) or the autopilot is the autopilot's.
+        if msg.target_system not in (0, self.sysid) or msg.target_component != self.compid:
+            self.stats.not_for_us += 1
+            return
+        if not self._allowed_sender(src):
+            self.stats.ignored_source += 1
+            self.stats.rejected_mission_messages += 1
+            return
+        result.mission_messages.append(IncomingMissionMessage(msg, src[0], src[1], now))
+
+    def _on_gps_global_origin(self, msg: Any, now: float, result: PollResult) -> None:
+        lat_deg, lon_deg, alt_m = msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3
+        if not (_finite(lat_deg, lon_deg, alt_m) and abs(lat_deg) <= 90.0 and abs(lon_deg) <= 180.0):
+            self.stats.non_finite += 1
+            return
+        self.global_origin = GeodeticOrigin(lat_deg, lon_deg, alt_m)
+
+    def _on_home_position(self, msg: Any, now: float, result: PollResult) -> None:
+        alt_m = msg.altitude * 1e-3  # mm AMSL
+        if not _finite(alt_m):
+            self.stats.non_finite += 1
+            return
+        self.home_alt_amsl_m = float(alt_m)
 
     def _on_heartbeat(self, msg: Any, now: float, result: PollResult) -> None:
         self._heartbeat = (int(msg.base_mode), int(msg.custom_mode), int(msg.system_status), now)
@@ -838,6 +922,8 @@ class AutopilotLink:
         "HIGHRES_IMU": _on_highres_imu,
         "STATUSTEXT": _on_statustext,
         "COMMAND_ACK": _on_command_ack,
+        "GPS_GLOBAL_ORIGIN": _on_gps_global_origin,
+        "HOME_POSITION": _on_home_position,
     }
 
     # ------------------------------------------------------------------------------------------ sending
@@ -992,6 +1078,17 @@ class AutopilotLink:
         padded[: data.shape[0]] = [float(v) for v in data]
         time_usec = int((self._now() - self._start_s) * 1e6)
         return self._send(self._mav.debug_float_array_send, time_usec, raw, int(array_id) & 0xFFFF, padded)
+
+    def send_mission_message(self, msg: Any) -> bool:
+        """Sends a mission-protocol message built by ``onboard.mission_upload`` (already addressed).
+
+        Args:
+            msg: A pymavlink message object (MISSION_REQUEST_INT, MISSION_ACK, MISSION_COUNT, MISSION_ITEM_INT).
+
+        Returns:
+            True if sent.
+        """
+        return self._send(self._mav.send, msg)
 
     def send_command_ack(
         self, command: IncomingCommand, result: int, progress: int = 0, result_param2: int = 0

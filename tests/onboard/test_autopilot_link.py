@@ -609,3 +609,75 @@ def test_signed_link_rejects_unsigned_messages(tmp_path: Path) -> None:
     finally:
         fk.close()
         lk.close()
+
+
+# -------------------------------------------------------------------------------------- goals in flight
+
+
+def test_mission_messages_for_this_component_from_allowed_senders(
+    link: AutopilotLink, fake: FakeAutopilot
+) -> None:
+    gcs = fake.encoder(255, 190)
+    stranger = fake.encoder(42, 190)
+    count = mavlink2.MAVLink_mission_count_message(1, 191, 2, mavlink2.MAV_MISSION_TYPE_MISSION)
+    fake.send(count, gcs)
+    fake.send(count, stranger)  # not an allowed ground station
+    # For the autopilot, or broadcast to every component: the autopilot's mission, not ours to answer.
+    fake.send(mavlink2.MAVLink_mission_count_message(1, 1, 2, 0), gcs)
+    fake.send(mavlink2.MAVLink_mission_request_list_message(1, 0, 0), gcs)
+    fake.send(mavlink2.MAVLink_mission_clear_all_message(1, 191, 0), fake.mav)  # the autopilot may talk to us
+    res = _pump(link, lambda r: len(r.mission_messages) >= 2 and link.stats.not_for_us >= 2)
+    got = [(m.msg.get_type(), m.source_system, m.source_component) for m in res.mission_messages]
+    assert got == [("MISSION_COUNT", 255, 190), ("MISSION_CLEAR_ALL", 1, 1)]
+    assert res.mission_messages[0].msg.count == 2
+    assert link.stats.rejected_mission_messages == 1 and link.stats.ignored_source == 1
+    assert link.stats.not_for_us == 2
+
+
+def test_send_mission_message_is_addressed_as_built(link: AutopilotLink, fake: FakeAutopilot) -> None:
+    fake.send(fake.heartbeat())
+    assert link.wait_for_heartbeat(2.0) is not None
+    assert link.send_mission_message(mavlink2.MAVLink_mission_request_int_message(255, 190, 3, 0))
+    req = _fake_wait(fake, "MISSION_REQUEST_INT", link=link)
+    assert (req.get_srcSystem(), req.get_srcComponent()) == (1, 191)
+    assert (req.target_system, req.target_component, req.seq) == (255, 190, 3)
+
+
+def test_command_int_carries_its_frame_and_the_origin_is_read(
+    link: AutopilotLink, fake: FakeAutopilot
+) -> None:
+    gcs = fake.encoder(255, 190)
+    fake.send(
+        mavlink2.MAVLink_command_int_message(
+            1,
+            191,
+            mavlink2.MAV_FRAME_LOCAL_NED,
+            mavlink2.MAV_CMD_DO_REPOSITION,
+            0,
+            0,
+            -1,
+            0,
+            0,
+            math.nan,
+            40000,
+            -20000,
+            -1.5,
+        ),
+        gcs,
+    )
+    fake.send(
+        mavlink2.MAVLink_command_long_message(1, 191, mavlink2.MAV_CMD_DO_REPOSITION, 0, 0, 0, 0, 0, 1, 2, 3),
+        gcs,
+    )
+    fake.send(mavlink2.MAVLink_gps_global_origin_message(473977420, 85455940, 488000, 0))
+    fake.send(
+        mavlink2.MAVLink_home_position_message(473977420, 85455940, 488500, 0, 0, -0.5, [1, 0, 0, 0], 0, 0, 0)
+    )
+    res = _pump(link, lambda r: len(r.incoming_commands) == 2 and link.home_alt_amsl_m is not None)
+    by_type = {c.frame: c for c in res.incoming_commands}
+    assert set(by_type) == {mavlink2.MAV_FRAME_LOCAL_NED, None}  # None: a COMMAND_LONG has no frame
+    assert by_type[mavlink2.MAV_FRAME_LOCAL_NED].params[4:] == (40000.0, -20000.0, -1.5)
+    assert link.global_origin is not None
+    assert (link.global_origin.lat_deg, link.global_origin.lon_deg) == pytest.approx((47.397742, 8.545594))
+    assert link.global_origin.alt_amsl_m == pytest.approx(488.0)
+    assert link.home_alt_amsl_m == pytest.approx(488.5)
