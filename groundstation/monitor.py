@@ -11,10 +11,18 @@ Use ``Monitor`` from Python (tests, the SITL demo) or the CLI::
     latentpilot-gcs                                  # live terminal view; keys a/t/o/h/l/r, D disarm, q quit
     latentpilot-gcs --plain --duration 60 --tlog out/gcs/flight.tlog
     latentpilot-gcs --plain --command arm --command takeoff --command land@15 --duration 30
+    latentpilot-gcs --plain --command goto:0,4,1.5@20 --command "mission:2,2,1.5;-2,2,2" --duration 60
     latentpilot-gcs --signing-key ~/.latentpilot/mavlink.key       # MAVLink 2 signing (file mode 600)
 
 With a signing key every frame it sends is signed, and unsigned, wrongly signed or replayed frames are
 dropped and counted (``Monitor.rejected_signature``); see ``groundstation.signing``.
+
+Retasking the onboard computer in flight (README "Retasking in flight"): ``goto:E,N,U`` sends one goal as a
+COMMAND_INT MAV_CMD_DO_REPOSITION in MAV_FRAME_LOCAL_NED (x, y as metres * 1e4) to component 191, and
+``mission:E,N,U;E,N,U`` uploads a goal list to it with the MAVLink mission protocol (MISSION_COUNT, then a
+MAV_CMD_NAV_WAYPOINT MISSION_ITEM_INT in MAV_FRAME_LOCAL_NED for each MISSION_REQUEST_INT, until MISSION_ACK).
+Goals are ENU metres (east, north, up) in the vehicle's local frame, as ``latentpilot-onboard --goals`` takes
+them. The result is the ACK, with the onboard computer's STATUSTEXT as its reason.
 """
 
 from __future__ import annotations
@@ -30,7 +38,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -42,7 +50,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from groundstation.px4 import px4_mode_ids, result_name
 from groundstation.signing import PinnedUdpPeer, SignatureChecker, load_signing_key, refresh_signing_clock
-from groundstation.state import AUTOPILOT_COMPONENT, GcsState
+from groundstation.state import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, GcsState
 from groundstation.tlog import TlogWriter
 
 M = mavutil.mavlink
@@ -50,6 +58,8 @@ GCS_SYSTEM_ID = 255
 # MAV_COMP_ID_MISSIONPLANNER: the component id QGroundControl and MAVProxy use.
 GCS_COMPONENT_ID = 190
 COMMANDS = ("arm", "disarm", "takeoff", "offboard", "hold", "land", "rtl")
+# Scripted retasking of the onboard computer: NAME:E,N,U[;E,N,U...] (ENU metres).
+GOAL_COMMANDS = ("goto", "mission")
 KEYS: dict[str, str] = {
     "a": "arm",
     "D": "disarm",  # upper case: disarming in the air drops the vehicle, so no single lower-case slip
@@ -61,6 +71,59 @@ KEYS: dict[str, str] = {
 }
 _MAV_RESULT_IN_PROGRESS = 5
 _RADIO_STATUS = 109
+# MAVLink's integer encoding of local x, y (COMMAND_INT, MISSION_ITEM_INT): metres * 1e4.
+_LOCAL_INT_SCALE = 1e4
+_INT32_LIMIT = 2**31 - 1
+
+
+def _local_ned_ints(goal_enu_m: tuple[float, float, float]) -> tuple[int, int, float]:
+    """(x, y, z) of an ENU goal in MAV_FRAME_LOCAL_NED for integer fields: north, east * 1e4, and down in metres.
+
+    Raises:
+        ValueError: a coordinate too large for an int32 field.
+    """
+    east, north, up = goal_enu_m
+    x, y = round(north * _LOCAL_INT_SCALE), round(east * _LOCAL_INT_SCALE)
+    if not (abs(x) < _INT32_LIMIT and abs(y) < _INT32_LIMIT):
+        raise ValueError(f"goal {goal_enu_m} m is too far for MAVLink's local int32 fields (214 km)")
+    return x, y, -float(up)
+
+
+def mission_result_name(result: int | None) -> str:
+    """``ACCEPTED``, ``INVALID``, ... for a MAV_MISSION_RESULT; ``NO_ACK`` for None (timed out)."""
+    if result is None:
+        return "NO_ACK"
+    entry = mavlink2.enums["MAV_MISSION_RESULT"].get(int(result))
+    if entry is None or entry.name.endswith("ENUM_END"):
+        return f"MAV_MISSION_RESULT {result}"
+    return entry.name.removeprefix("MAV_MISSION_")
+
+
+def parse_goal_list(text: str) -> tuple[tuple[float, float, float], ...]:
+    """Parses ``"E,N,U;E,N,U"`` (ENU metres; a trailing ';' ignored) as the scripted goto/mission take it.
+
+    Raises:
+        ValueError: no goal, a goal without exactly three numbers, or a number that is not finite.
+    """
+    parts = [part.strip() for part in text.strip().split(";")]
+    if parts and parts[-1] == "":
+        parts.pop()
+    if not parts:
+        raise ValueError("no goal given (expected E,N,U in metres, ';' between goals)")
+    goals = []
+    for i, part in enumerate(parts):
+        try:
+            values = [float(v) for v in part.split(",")]
+        except ValueError:
+            raise ValueError(f"goal {i + 1} ({part!r}): expected three numbers E,N,U in metres") from None
+        if len(values) != 3:
+            raise ValueError(
+                f"goal {i + 1} ({part!r}): expected three numbers E,N,U in metres, got {len(values)}"
+            )
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"goal {i + 1} ({part!r}): the numbers must be finite")
+        goals.append((values[0], values[1], values[2]))
+    return tuple(goals)
 
 
 @dataclass
@@ -79,6 +142,9 @@ class CommandHandle:
         progress: the latest IN_PROGRESS percentage.
         done: an ACK (other than IN_PROGRESS) came, or every attempt timed out.
         finished_s: local time it became done.
+        target_component: where it goes (None: the configured autopilot component); its ACK must come from there.
+        frame: MAV_FRAME of a COMMAND_INT (params 5 and 6 then are its integer x, y); None: a COMMAND_LONG.
+        reason: the target's STATUSTEXT about it (the onboard computer says why it refused or what it took).
     """
 
     name: str
@@ -92,6 +158,9 @@ class CommandHandle:
     progress: int = 0
     done: bool = False
     finished_s: float | None = None
+    target_component: int | None = None
+    frame: int | None = None
+    reason: str = ""
 
     @property
     def accepted(self) -> bool:
@@ -113,33 +182,113 @@ class CommandHandle:
             else ""
         )
         tries = f"{self.attempts} {'try' if self.attempts == 1 else 'tries'}"
-        return f"{self.name}: {self.result_name} ({tries}{took})"
+        return f"{self.name}: {self.result_name} ({tries}{took})" + (
+            f": {self.reason}" if self.reason else ""
+        )
+
+
+@dataclass
+class MissionUploadHandle:
+    """A mission upload to the onboard computer in flight, and its outcome (the MISSION_ACK).
+
+    Attributes:
+        goals_enu_m: the goals, ENU metres (east, north, up) in the vehicle's local frame.
+        target_component: the component that takes the mission (191, the onboard computer).
+        max_retries: resends of the last message when nothing answers within the timeout.
+        timeout_s: wait for the next MISSION_REQUEST_INT or the MISSION_ACK, s.
+        name: "mission".
+        retries: resends so far (of the MISSION_COUNT, or of the item last requested).
+        items_sent: MISSION_ITEM_INTs sent, re-sends included.
+        first_sent_s: local time the MISSION_COUNT was first sent (None before it).
+        last_sent_s: local time of the latest send.
+        last_item: the item last requested (None before the first request).
+        result: MAV_MISSION_RESULT of the MISSION_ACK; None while pending or after a timeout.
+        done: the ACK came, or the retries ran out.
+        finished_s: local time it became done.
+        reason: the onboard computer's STATUSTEXT about the upload.
+    """
+
+    goals_enu_m: tuple[tuple[float, float, float], ...]
+    target_component: int = ONBOARD_COMPONENT
+    max_retries: int = 5
+    timeout_s: float = 1.5
+    name: str = "mission"
+    retries: int = 0
+    items_sent: int = 0
+    first_sent_s: float | None = None
+    last_sent_s: float | None = None
+    last_item: int | None = None
+    result: int | None = None
+    done: bool = False
+    finished_s: float | None = None
+    reason: str = ""
+
+    @property
+    def accepted(self) -> bool:
+        """True when the vehicle answered MAV_MISSION_ACCEPTED."""
+        return self.done and self.result == mavlink2.MAV_MISSION_ACCEPTED
+
+    @property
+    def result_name(self) -> str:
+        """``ACCEPTED``, ``INVALID``, ... (MAV_MISSION_RESULT), ``NO_ACK`` after a timeout, ``PENDING`` before."""
+        return "PENDING" if not self.done else mission_result_name(self.result)
+
+    def describe(self) -> str:
+        """A line for the operator: ``mission: ACCEPTED (3 goals, 0.21 s)``, with the reason when there is one."""
+        n = len(self.goals_enu_m)
+        what = f"{n} goal{'s' if n != 1 else ''}"
+        if not self.done:
+            return f"{self.name}: pending ({what}, {self.items_sent} items sent)"
+        took = (
+            f", {self.finished_s - self.first_sent_s:.2f} s"
+            if self.finished_s is not None and self.first_sent_s is not None
+            else ""
+        )
+        return f"{self.name}: {self.result_name} ({what}{took})" + (f": {self.reason}" if self.reason else "")
 
 
 @dataclass(frozen=True, slots=True)
 class ScriptedCommand:
-    """``NAME`` or ``NAME@T``: T seconds after the first autopilot heartbeat (else right after the previous)."""
+    """``NAME`` or ``NAME@T``: T seconds after the first autopilot heartbeat (else right after the previous).
+
+    ``goto:E,N,U`` and ``mission:E,N,U;E,N,U`` carry their goals (ENU metres) in ``goals_enu_m``.
+    """
 
     name: str
     at_s: float | None = None
+    goals_enu_m: tuple[tuple[float, float, float], ...] = ()
 
     @staticmethod
     def parse(text: str) -> ScriptedCommand:
-        """Parses ``arm``, ``land@15``.
+        """Parses ``arm``, ``land@15``, ``goto:0,4,1.5@20``, ``mission:2,2,1.5;-2,2,2``.
 
         Raises:
-            ValueError: unknown command or bad time.
+            ValueError: unknown command, bad goals or bad time.
         """
         name, sep, at = text.strip().partition("@")
+        name, colon, args = name.strip().partition(":")
         name = name.strip().lower()
-        if name not in COMMANDS:
-            raise ValueError(f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
+        goals: tuple[tuple[float, float, float], ...] = ()
+        if name in GOAL_COMMANDS:
+            if not colon:
+                raise ValueError(
+                    f"{name} needs goals: {name}:E,N,U" + (";E,N,U..." if name == "mission" else "")
+                )
+            goals = parse_goal_list(args)
+            if name == "goto" and len(goals) != 1:
+                raise ValueError(f"goto takes one goal E,N,U, got {len(goals)}; use mission: for several")
+        elif name not in COMMANDS or colon:
+            known = ", ".join((*COMMANDS, "goto:E,N,U", "mission:E,N,U;..."))
+            raise ValueError(f"unknown command {text.strip()!r}; known: {known}")
         if not sep:
-            return ScriptedCommand(name)
-        t = float(at)
+            return ScriptedCommand(name, None, goals)
+        try:
+            t = float(at)
+        except ValueError:
+            raise ValueError(f"command time must be a number of seconds, got {at!r}") from None
         if not (math.isfinite(t) and t >= 0):
             raise ValueError(f"command time must be >= 0 s, got {at!r}")
-        return ScriptedCommand(name, t)
+        return ScriptedCommand(name, t, goals)
 
 
 @dataclass
@@ -154,6 +303,10 @@ class MonitorConfig:
         heartbeat_rate_hz: our GCS HEARTBEAT rate (PX4 treats a silent GCS as lost after a few seconds).
         ack_timeout_s: wait per attempt before resending a command.
         command_attempts: sends per command before "NO_ACK" (QGroundControl retries 3 times).
+        onboard_component: the onboard computer's component id (goto and mission uploads go there).
+        mission_timeout_s: wait for each answer of a mission upload before resending, s (mavlink.io's default
+            protocol timeout, 1.5 s).
+        mission_retries: resends of one message of a mission upload before "NO_ACK" (mavlink.io: 5).
         record_sent: also record what we send (MAVProxy does), so the log shows the operator's commands.
         signing_key_path: MAVLink 2 signing key file (``groundstation.signing.load_signing_key``: mode 600,
             32 raw bytes or 64 hex digits); None: no signing.
@@ -166,6 +319,9 @@ class MonitorConfig:
     heartbeat_rate_hz: float = 1.0
     ack_timeout_s: float = 1.0
     command_attempts: int = 3
+    onboard_component: int = ONBOARD_COMPONENT
+    mission_timeout_s: float = 1.5
+    mission_retries: int = 5
     record_sent: bool = True
     signing_key_path: Path | None = None
 
@@ -217,6 +373,8 @@ class Monitor:
         self.tlog = TlogWriter(self.config.tlog_path, wall_clock) if self.config.tlog_path else None
         self.pending: list[CommandHandle] = []
         self.history: list[CommandHandle] = []
+        self.upload: MissionUploadHandle | None = None
+        self.uploads: list[MissionUploadHandle] = []
         self.events: deque[tuple[float, str]] = deque(maxlen=200)
         self.on_event: Callable[[str], None] | None = None
         self.received = 0
@@ -344,9 +502,15 @@ class Monitor:
         if self.tlog is not None:
             self.tlog.write(msg.get_msgbuf(), self._wall_clock())
         now = self._clock()
+        texts_before = self.state.statustext_count
         self.state.update(msg, now)
         if msg.get_type() == "COMMAND_ACK":
             self._on_ack(msg, now)
+        elif msg.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"):
+            self._on_mission_message(msg, now)
+        new_texts = self.state.statustext_count - texts_before
+        if new_texts > 0:
+            self._take_reasons(list(self.state.statustexts)[-new_texts:], now)
 
     def _service(self) -> None:
         now = self._clock()
@@ -366,6 +530,7 @@ class Monitor:
                     self._finish(handle, None, now)
                 else:
                     self._transmit(handle, now)
+        self._service_upload(now)
 
     # ------------------------------------------------------------------------------------------ commands
 
@@ -395,6 +560,178 @@ class Monitor:
         self._service()
         return handle
 
+    def goto(self, goal_enu_m: tuple[float, float, float]) -> CommandHandle:
+        """Sends the onboard computer a new goal (non-blocking; :meth:`poll` drives it).
+
+        A COMMAND_INT MAV_CMD_DO_REPOSITION in MAV_FRAME_LOCAL_NED to ``config.onboard_component``: x north and
+        y east as metres * 1e4, z down in metres; speed -1 (default), yaw NaN (unchanged). The onboard computer
+        replaces its remaining goals with it, or refuses it with the reason in a STATUSTEXT (``reason``).
+
+        Args:
+            goal_enu_m: (east, north, up) metres in the vehicle's local frame.
+
+        Returns:
+            The handle; ``done``, ``result`` and ``reason`` tell the outcome.
+
+        Raises:
+            ValueError: a coordinate that is not finite or does not fit the int32 fields.
+        """
+        if not all(math.isfinite(v) for v in goal_enu_m):
+            raise ValueError(f"goal {goal_enu_m} m is not three finite numbers")
+        x, y, z = _local_ned_ints(goal_enu_m)
+        handle = CommandHandle(
+            "goto",
+            M.MAV_CMD_DO_REPOSITION,
+            (-1.0, 0.0, 0.0, math.nan, float(x), float(y), z),
+            max_attempts=max(1, self.config.command_attempts),
+            target_component=self.config.onboard_component,
+            frame=M.MAV_FRAME_LOCAL_NED,
+        )
+        for old in [h for h in self.pending if h.command == handle.command]:
+            self._finish(old, None, self._clock(), superseded=True)
+        self.pending.append(handle)
+        east, north, up = goal_enu_m
+        self._event(f"goto: sending ({east:.2f}, {north:.2f}, {up:.2f}) m ENU")
+        self._service()
+        return handle
+
+    def upload_mission(self, goals_enu_m: Sequence[tuple[float, float, float]]) -> MissionUploadHandle:
+        """Uploads a goal list to the onboard computer with the mission protocol (non-blocking).
+
+        MISSION_COUNT to ``config.onboard_component``, then a MAV_CMD_NAV_WAYPOINT MISSION_ITEM_INT in
+        MAV_FRAME_LOCAL_NED for each MISSION_REQUEST_INT, until its MISSION_ACK. Without an answer within
+        ``config.mission_timeout_s`` the last message is sent again, at most ``config.mission_retries`` times.
+        A newer upload replaces one still running.
+
+        Args:
+            goals_enu_m: the goals, (east, north, up) metres in the vehicle's local frame.
+
+        Returns:
+            The handle; ``done``, ``result`` (MAV_MISSION_RESULT) and ``reason`` tell the outcome.
+
+        Raises:
+            ValueError: no goals, or a goal that is not finite or does not fit the int32 fields.
+        """
+        goals = tuple((float(e), float(n), float(u)) for e, n, u in goals_enu_m)
+        if not goals:
+            raise ValueError("a mission needs at least one goal")
+        for g in goals:
+            if not all(math.isfinite(v) for v in g):
+                raise ValueError(f"goal {g} m is not three finite numbers")
+            _local_ned_ints(g)
+        if self.upload is not None and not self.upload.done:
+            self._finish_upload(self.upload, None, self._clock(), "superseded by a newer upload")
+        handle = MissionUploadHandle(
+            goals,
+            target_component=self.config.onboard_component,
+            max_retries=max(0, self.config.mission_retries),
+            timeout_s=self.config.mission_timeout_s,
+        )
+        self.upload = handle
+        self._event(f"mission: sending {len(goals)} goals")
+        self._service()
+        return handle
+
+    def _send_mission_count(self, handle: MissionUploadHandle, now: float) -> None:
+        self._send(
+            self.conn.mav.mission_count_encode(
+                self.config.system_id,
+                handle.target_component,
+                len(handle.goals_enu_m),
+                M.MAV_MISSION_TYPE_MISSION,
+            )
+        )
+        handle.last_sent_s = now
+        if handle.first_sent_s is None:
+            handle.first_sent_s = now
+
+    def _send_mission_item(self, handle: MissionUploadHandle, seq: int, now: float) -> None:
+        x, y, z = _local_ned_ints(handle.goals_enu_m[seq])
+        self._send(
+            self.conn.mav.mission_item_int_encode(
+                self.config.system_id,
+                handle.target_component,
+                seq,
+                M.MAV_FRAME_LOCAL_NED,
+                M.MAV_CMD_NAV_WAYPOINT,
+                0,
+                1,
+                0.0,
+                0.0,
+                0.0,
+                math.nan,
+                x,
+                y,
+                z,
+                M.MAV_MISSION_TYPE_MISSION,
+            )
+        )
+        handle.items_sent += 1
+        handle.last_item = seq
+        handle.last_sent_s = now
+
+    def _service_upload(self, now: float) -> None:
+        up = self.upload
+        if up is None or up.done or not self.peer_known:
+            return
+        if up.last_sent_s is None:
+            self._send_mission_count(up, now)
+            return
+        if now - up.last_sent_s < up.timeout_s:
+            return
+        if up.retries >= up.max_retries:
+            self._finish_upload(up, None, now)
+            return
+        up.retries += 1
+        if up.last_item is None:
+            self._send_mission_count(up, now)
+        else:
+            self._send_mission_item(up, up.last_item, now)
+
+    def _on_mission_message(self, msg: Any, now: float) -> None:
+        up = self.upload
+        if up is None or up.done:
+            return
+        if (msg.get_srcSystem(), msg.get_srcComponent()) != (self.config.system_id, up.target_component):
+            return
+        if (int(msg.target_system), int(msg.target_component)) != (GCS_SYSTEM_ID, GCS_COMPONENT_ID):
+            return
+        if int(getattr(msg, "mission_type", M.MAV_MISSION_TYPE_MISSION)) != M.MAV_MISSION_TYPE_MISSION:
+            return
+        if msg.get_type() == "MISSION_ACK":
+            self._finish_upload(up, int(msg.type), now)
+            return
+        seq = int(msg.seq)
+        if 0 <= seq < len(up.goals_enu_m):
+            self._send_mission_item(up, seq, now)
+
+    def _finish_upload(
+        self, handle: MissionUploadHandle, result: int | None, now: float, why: str = ""
+    ) -> None:
+        handle.result = result
+        handle.done = True
+        handle.finished_s = now
+        if why and not handle.reason:
+            handle.reason = why
+        self.uploads.append(handle)
+        self._event(handle.describe())
+
+    def _take_reasons(self, texts: Sequence[Any], now: float) -> None:
+        """Gives each goto/mission the onboard computer's STATUSTEXT about it (its reason for a refusal)."""
+        recent = [h for h in self.history[-4:] if h.finished_s is not None and now - h.finished_s < 2.0]
+        gotos = [h for h in (*self.pending, *recent) if h.command == M.MAV_CMD_DO_REPOSITION and not h.reason]
+        uploads = [u for u in (self.upload, *self.uploads[-2:]) if u is not None and not u.reason]
+        uploads = [
+            u for u in uploads if not u.done or (u.finished_s is not None and now - u.finished_s < 2.0)
+        ]
+        for text in texts:
+            if text.component != self.config.onboard_component:
+                continue
+            if text.text.startswith("DO_REPOSITION ") and gotos:
+                gotos[0].reason = text.text
+            elif text.text.startswith(("mission upload ", "MISSION_CLEAR_ALL ")) and uploads:
+                uploads[0].reason = text.text
+
     def _command_params(
         self, name: str, altitude_m: float | None
     ) -> tuple[int, tuple[float, float, float, float, float, float, float]]:
@@ -422,14 +759,23 @@ class Monitor:
         raise ValueError(f"unknown command {name!r}; known: {', '.join(COMMANDS)}")
 
     def _transmit(self, handle: CommandHandle, now: float) -> None:
-        # The confirmation field counts retransmissions (MAVLink command protocol).
-        msg = self.conn.mav.command_long_encode(
-            self.config.system_id,
-            self.config.target_component,
-            handle.command,
-            min(handle.attempts, 255),
-            *handle.params,
-        )
+        target = self.config.target_component if handle.target_component is None else handle.target_component
+        if handle.frame is not None:
+            # COMMAND_INT has no confirmation field; x and y are its integer fields.
+            p = handle.params
+            msg = self.conn.mav.command_int_encode(
+                self.config.system_id, target, handle.frame, handle.command, 0, 0,
+                p[0], p[1], p[2], p[3], int(p[4]), int(p[5]), p[6],
+            )  # fmt: skip
+        else:
+            # The confirmation field counts retransmissions (MAVLink command protocol).
+            msg = self.conn.mav.command_long_encode(
+                self.config.system_id,
+                target,
+                handle.command,
+                min(handle.attempts, 255),
+                *handle.params,
+            )
         self._send(msg)
         handle.attempts += 1
         handle.last_sent_s = now
@@ -443,7 +789,11 @@ class Monitor:
         if int(getattr(msg, "target_system", 0)) not in (0, GCS_SYSTEM_ID):
             return
         for handle in self.pending:
-            if handle.command == int(msg.command):
+            target = (
+                self.config.target_component if handle.target_component is None else handle.target_component
+            )
+            # The component the command went to answers it (an ACK of the same MAV_CMD from another is not ours).
+            if handle.command == int(msg.command) and msg.get_srcComponent() == target:
                 if int(msg.result) == _MAV_RESULT_IN_PROGRESS:
                     handle.progress = int(getattr(msg, "progress", 0) or 0)
                     handle.last_sent_s = now  # the autopilot is working on it: do not resend
@@ -536,8 +886,8 @@ class _Script:
 
     items: list[ScriptedCommand]
     takeoff_alt_m: float | None = None
-    current: CommandHandle | None = None
-    done: list[CommandHandle] = field(default_factory=list)
+    current: CommandHandle | MissionUploadHandle | None = None
+    done: list[CommandHandle | MissionUploadHandle] = field(default_factory=list)
     t0: float | None = None
 
     def step(self, mon: Monitor, now: float) -> None:
@@ -557,7 +907,12 @@ class _Script:
             return
         self.items.pop(0)
         try:
-            self.current = mon.command(nxt.name, self.takeoff_alt_m if nxt.name == "takeoff" else None)
+            if nxt.name == "goto":
+                self.current = mon.goto(nxt.goals_enu_m[0])
+            elif nxt.name == "mission":
+                self.current = mon.upload_mission(nxt.goals_enu_m)
+            else:
+                self.current = mon.command(nxt.name, self.takeoff_alt_m if nxt.name == "takeoff" else None)
         except ValueError as exc:
             mon._event(f"{nxt.name}: not sent: {exc}")
 
@@ -645,8 +1000,14 @@ def build_arg_parser() -> argparse.ArgumentParser:
         "--command",
         action="append",
         default=[],
-        metavar="NAME[@T]",
-        help=f"operator command to send ({', '.join(COMMANDS)}); @T: T s after the first heartbeat; repeatable",
+        metavar="NAME[:E,N,U[;E,N,U]][@T]",
+        help=f"operator command to send ({', '.join(COMMANDS)}); @T: T s after the first heartbeat; repeatable. "
+        "Retasking the onboard computer (component 191) in flight: goto:E,N,U sends one goal, E,N,U = east, "
+        "north, up in metres in the vehicle's local frame (as latentpilot-onboard --goals), as COMMAND_INT "
+        "MAV_CMD_DO_REPOSITION in MAV_FRAME_LOCAL_NED; mission:E,N,U;E,N,U uploads a goal list with the MAVLink "
+        "mission protocol (MAV_CMD_NAV_WAYPOINT items, MAV_FRAME_LOCAL_NED). Each prints ACCEPTED or the refusal "
+        "(DENIED, TEMPORARILY_REJECTED; INVALID, UNSUPPORTED, ... for a mission) with the onboard computer's "
+        "reason, e.g. a goal outside its map or too far; quote a mission for the shell (';')",
     )
     p.add_argument(
         "--takeoff-alt", type=float, default=None, help="takeoff height above home (default MIS_TAKEOFF_ALT)"
