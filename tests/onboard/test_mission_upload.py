@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
 from onboard.goal_input import FrameContext, GeodeticOrigin, GoalLimits, GoalRefused, goal_from_position
@@ -424,3 +426,67 @@ def test_goal_limits() -> None:
         limits.check([math.inf, 0.0, 1.5], [0.0, 0.0, 1.5])
     with pytest.raises(ValueError, match="max_goal_range_m must be a positive number of metres"):
         GoalLimits(None, 0.0)
+
+
+# --- hostile sequences ----------------------------------------------------------------------------------
+
+_F32 = st.floats(allow_nan=True, allow_infinity=True, width=32)
+_I32 = st.integers(-(2**31), 2**31 - 1)
+_MSG = st.one_of(
+    st.builds(
+        lambda n, t: M.MAVLink_mission_count_message(*ME, n, t), st.integers(0, 65535), st.integers(0, 255)
+    ),
+    st.builds(
+        lambda seq, frame, cmd, x, y, z, t: M.MAVLink_mission_item_int_message(
+            *ME, seq, frame, cmd, 0, 1, 0.0, 0.0, 0.0, 0.0, x, y, z, t
+        ),
+        st.integers(0, 6),
+        st.sampled_from([0, 1, 3, 4, 5, 6, 8, 255]),
+        st.sampled_from([M.MAV_CMD_NAV_WAYPOINT] * 4 + [M.MAV_CMD_NAV_LAND, 65535]),
+        _I32,
+        _I32,
+        _F32,
+        st.sampled_from([0, 0, 0, 1, 255]),
+    ),
+    st.builds(
+        lambda seq, x, y, z: M.MAVLink_mission_item_message(
+            *ME, seq, M.MAV_FRAME_LOCAL_ENU, M.MAV_CMD_NAV_WAYPOINT, 0, 1, 0, 0, 0, 0, x, y, z
+        ),
+        st.integers(0, 6),
+        _F32,
+        _F32,
+        _F32,
+    ),
+    st.builds(lambda t: M.MAVLink_mission_request_list_message(*ME, t), st.integers(0, 255)),
+    st.builds(
+        lambda s, t: M.MAVLink_mission_request_int_message(*ME, s, t),
+        st.integers(0, 65535),
+        st.integers(0, 2),
+    ),
+    st.builds(lambda r: M.MAVLink_mission_ack_message(*ME, r, 0), st.integers(0, 255)),
+    st.just(M.MAVLink_mission_clear_all_message(*ME, 0)),
+)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(st.lists(st.tuples(_MSG, st.sampled_from([GCS, OTHER_GCS]), st.floats(0.0, 0.6)), max_size=30))
+def test_any_message_sequence_is_answered_and_leaves_only_checked_goals(
+    steps: list[tuple[Any, Any, float]],
+) -> None:
+    clock = Clock()
+    auth = Authority(GoalLimits(ROOM, 30.0))
+    server = MissionServer(auth, clock=clock)
+    for msg, partner, dt_s in steps:
+        clock.t += dt_s
+        for reply in (server.handle(msg, *partner), server.service()):
+            for out in reply.messages:
+                assert out.get_type() in (
+                    "MISSION_REQUEST_INT",
+                    "MISSION_ACK",
+                    "MISSION_COUNT",
+                    "MISSION_ITEM_INT",
+                )
+                out.pack(M.MAVLink(None, srcSystem=1, srcComponent=191))  # every answer encodes
+    for goal in auth.goals.goals_enu_m:
+        assert np.all(np.isfinite(goal))
+        auth.limits.check(goal, goal)  # inside the map (the range from itself is 0)
