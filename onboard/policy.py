@@ -439,3 +439,12 @@ def load_models(
     except InferenceError as e:
         raise ModelLoadError(f"warm-up inference failed: {e}") from e
     return policy
+
+
+def load_decoder(decoder_path: str | os.PathLike[str], threads: int = 1) -> DecoderSession:
+    """Opens a decoder alone (recordings, viewers), its graph checked against its own contract.
+
+    Raises:
+        ModelLoadError: as :func:`load_models`.
+    """
+    return DecoderSession(*_open_session(decoder_path, "decoder", threads))
