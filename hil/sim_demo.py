@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.px4_client import PX4_AUTO_SUB, PX4_MAIN_MODE, Px4Client
+from onboard.recording import rerun_available
 from sim_bridge.worlds import make_world
 
 _ACCEPTED = 0
@@ -283,6 +284,7 @@ def fly_onboard_mission(
     ports: dict[str, int] | None = None,
     onboard_duration_s: float = 120.0,
     spawn_xy_m: tuple[float, float] | None = None,
+    record: bool = False,
 ) -> tuple[bool, str]:
     """Part 2: SITL + onboard runtime + ground station; returns (ok, summary text).
 
@@ -294,6 +296,7 @@ def fly_onboard_mission(
         ports: the SITL's ports (``demo_ports``); None: PX4's defaults.
         onboard_duration_s: the onboard runtime's time limit.
         spawn_xy_m: where the vehicle boots (ENU, m); None: the world's default spawn.
+        record: the onboard runtime records the flight to ``out/flight.rrd`` (needs rerun-sdk).
     """
     ports = ports or demo_ports(free=False)
     encoder, agent, decoder, which = prepare_models(out)
@@ -353,6 +356,10 @@ def fly_onboard_mission(
             "--duration",
             str(onboard_duration_s),
         ]
+        recording = out / "flight.rrd"
+        recording.unlink(missing_ok=True)
+        if record:
+            onboard_cmd += ["--record", str(recording)]
         onboard = spawn(onboard_cmd, out / "onboard.log")
         procs.append(onboard)
         # Model loading and start-up come before the runtime's own --duration clock starts.
@@ -379,6 +386,14 @@ def fly_onboard_mission(
         f"ticks, stuck recovery on {summary.get('recovery_ticks', 0)}; collisions: {collisions}\n"
         f"report: {out / 'report' / 'report.md'} ({len(report.figures)} figures), tlog: {tlog}"
     )
+    rec = summary.get("recording") or {}
+    if rec:
+        dropped = sum(rec.get("dropped", {}).values()) + sum(rec.get("dropped_by_writer", {}).values())
+        text += (
+            f"\nrecording: {rec.get('path')} ({rec.get('bytes', 0) / 1e6:.1f} MB, {dropped} records dropped"
+            f"{', writer error: ' + rec['writer_error'] if rec.get('writer_error') else ''})"
+            f"\nsee what the vehicle saw: latentpilot-view {rec.get('path')}"
+        )
     ok = code == 0 and collisions == 0 and summary.get("ok", False)
     return ok, text
 
@@ -434,6 +449,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--free-ports", action="store_true", help="free loopback ports instead of PX4's (implied by --short)"
     )
+    p.add_argument(
+        "--no-record",
+        action="store_true",
+        help="do not record part 2's flight (recorded to OUT/flight.rrd when rerun-sdk is installed)",
+    )
     p.add_argument("--out", type=Path, default=Path("out/demo"))
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -468,6 +488,7 @@ def main(argv: list[str] | None = None) -> int:
         ports=demo_ports(free=args.short or args.free_ports),
         onboard_duration_s=60.0 if args.short else 120.0,
         spawn_xy_m=spawn_xy,
+        record=not args.no_record and rerun_available(),
     )
     print(text)
     print("demo OK" if ok else f"demo FAILED (logs in {args.out})")

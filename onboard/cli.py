@@ -36,6 +36,8 @@ from onboard.mission import (
 )
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import ModelLoadError, load_models
+from onboard.recording import FlightRecorder, RecorderConfig, RecorderError
+from onboard.recording.taps import static_info
 from onboard.runtime import OnboardRuntime, RuntimeConfig
 
 _MODELS_DIR = Path(__file__).parent / "models"
@@ -150,6 +152,27 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="never take over from the agent: without this, a vehicle that stops getting closer to its goal "
         "flies straight at it (through the guard) for a few seconds",
     )
+    rec = p.add_argument_group("flight recorder (needs rerun-sdk: the 'record' extra)")
+    rec.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="FILE.rrd",
+        help="record every tick, scan and event of the flight to this rerun file (open: latentpilot-view FILE)",
+    )
+    rec.add_argument(
+        "--record-live",
+        default=None,
+        metavar="URL",
+        help="stream the recording to a viewer as well (the URL latentpilot-view --live prints)",
+    )
+    rec.add_argument(
+        "--record-decoder",
+        type=Path,
+        default=None,
+        help="decode the latents into the recording as the flight goes (in the writer's process; "
+        "without it latentpilot-view decodes them afterwards)",
+    )
     p.add_argument("--duration", type=float, default=None, help="give up after this many seconds")
     p.add_argument("--summary-json", type=Path, default=None, help="write the run summary here")
     p.add_argument("--log-level", default="INFO")
@@ -164,11 +187,13 @@ def main(argv: list[str] | None = None) -> int:
         policy = load_models(args.encoder, args.agent, args.decoder, threads=args.threads)
         geometry = LidarGeometry.from_metadata_json(args.lidar_metadata)
         mission_map = None  # the flight area goals sent in flight are checked against, too
+        reach_radius_m = args.reach_radius
         if args.mission is not None:
             m = load_mission(args.mission)
             goal_list = list(m.goals)
             goals = GoalSequencer.from_mission(m)
             mission_map = m.map
+            reach_radius_m = m.reach_radius_m
         else:
             goal_list = parse_goals(args.goals)
             goals = GoalSequencer(goal_list, args.reach_radius, "hover" if args.no_land else "land")
@@ -193,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
         # before the sockets open, so that no packets pile up meanwhile).
         warm_up_s = core.warm_up()
         _LOG.info("warm-up: %.3f s (numba kernels compiled or loaded from cache, models run)", warm_up_s)
+        # Before the sockets open: the writer process takes a second to start.
+        recorder = _start_recorder(args, core, reach_radius_m)
         rt_cfg = RuntimeConfig(
             rate_hz=rate,
             startup=args.startup,
@@ -207,10 +234,20 @@ def main(argv: list[str] | None = None) -> int:
             port=args.lidar_port,
             min_column_fraction=args.lidar_min_column_fraction,
         )
-    except (ModelLoadError, ConfigurationError, LidarMetadataError, MissionError, ValueError, OSError) as exc:
+    except (
+        ModelLoadError,
+        ConfigurationError,
+        LidarMetadataError,
+        MissionError,
+        RecorderError,
+        ValueError,
+        OSError,
+    ) as exc:
         print(f"latentpilot-onboard: refusing to start: {exc}", file=sys.stderr)
         return 2
-    runtime = OnboardRuntime(link, lidar, core, estimator, goals, rt_cfg, mission_map=mission_map)
+    runtime = OnboardRuntime(
+        link, lidar, core, estimator, goals, rt_cfg, mission_map=mission_map, recorder=recorder
+    )
     stop = threading.Event()
 
     def _on_signal(signum: int, _frame: FrameType | None) -> None:
@@ -242,7 +279,32 @@ def main(argv: list[str] | None = None) -> int:
     )
     # The link's counters (signature rejections, replays, commands from unconfigured ids) for the operator.
     _LOG.info("autopilot link counters: %s", " ".join(f"{k}={v}" for k, v in asdict(link.stats).items()))
+    if summary.recording:
+        r = summary.recording
+        _LOG.info(
+            "recording: %s (%.1f MB); written %s, dropped %s%s; open it with: latentpilot-view %s",
+            r["path"] or args.record_live,
+            r["bytes"] / 1e6,
+            r["written"],
+            {k: v + r["dropped_by_writer"].get(k, 0) for k, v in r["dropped"].items()},
+            f"; writer error: {r['writer_error']}" if r["writer_error"] else "",
+            r["path"],
+        )
     return 0 if summary.ok else 1
+
+
+def _start_recorder(
+    args: argparse.Namespace, core: PilotCore, reach_radius_m: float
+) -> FlightRecorder | None:
+    """The flight recorder the flags ask for, started (its writer process up) before anything flies."""
+    if args.record is None and args.record_live is None:
+        return None
+    config = RecorderConfig(path=args.record, live_url=args.record_live, decoder_path=args.record_decoder)
+    models = {"encoder": str(args.encoder), "agent": str(args.agent)}
+    recorder = FlightRecorder(config, static_info(core, reach_radius_m, models))
+    recorder.start()
+    _LOG.info("flight recorder up: %s", args.record or args.record_live)
+    return recorder
 
 
 if __name__ == "__main__":

@@ -135,6 +135,9 @@ class Action:
         agent_s: time the agent, the guard and the conversion took.
         guarded: the collision guard changed the agent's acceleration this tick.
         recovering: the stuck recovery, not the agent, decided the acceleration this tick.
+        agent_accel_enu_m_s2: the agent's own output, before the recovery, the jerk limiter and the guard.
+        pre_guard_accel_enu_m_s2: after the recovery and the jerk limiter, what the guard was given.
+        guard_point_enu_m: the obstacle voxel whose constraint the guard enforced, when it changed the command.
     """
 
     accel_enu_m_s2: FloatArray
@@ -142,6 +145,9 @@ class Action:
     agent_s: float
     guarded: bool = False
     recovering: bool = False
+    agent_accel_enu_m_s2: FloatArray | None = None
+    pre_guard_accel_enu_m_s2: FloatArray | None = None
+    guard_point_enu_m: FloatArray | None = None
 
 
 class PilotCore:
@@ -368,6 +374,7 @@ class PilotCore:
         t0 = time.perf_counter()
         z = self.latents if latent is None else latent
         accel = self.policy.act(z, goal_enu_m, position_enu_m, velocity_enu_m_s)
+        agent_accel = accel
         recovering = False
         if self.recovery is not None:
             accel, recovering = self.recovery.step(
@@ -375,14 +382,26 @@ class PilotCore:
             )
         if self._jerk is not None:
             accel = self._jerk.step(accel)
+        pre_guard = accel
         guarded = False
+        guard_point = None
         if self.guard is not None:
             # After the jerk limiter: a brake must not wait for a smooth ramp.
             accel, guarded = self.guard.filter(
                 accel, position_enu_m, velocity_enu_m_s, self.policy.agent.a_max_m_s2, goal_enu_m
             )
+            guard_point = self.guard.last_blocking_point_enu_m
         cmd = accel_to_attitude(accel, yaw_enu_rad, self.config.attitude)
-        return Action(np.asarray(accel, dtype=np.float64), cmd, time.perf_counter() - t0, guarded, recovering)
+        return Action(
+            np.asarray(accel, dtype=np.float64),
+            cmd,
+            time.perf_counter() - t0,
+            guarded,
+            recovering,
+            agent_accel,
+            np.asarray(pre_guard, dtype=np.float64),
+            guard_point,
+        )
 
     def brake(self, velocity_enu_m_s: npt.ArrayLike, yaw_enu_rad: float) -> AttitudeCommand:
         """Returns the brake-and-hover setpoint: decelerate towards zero velocity, level out, hover thrust.

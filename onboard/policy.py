@@ -274,6 +274,11 @@ class ObservationBuilder:
             self._slices[s.name] = (slice(offset, offset + s.size), s.scale)
             offset += s.size
 
+    @property
+    def last_observation(self) -> npt.NDArray[np.float32]:
+        """The observation the last ``build`` made (the reused buffer: copy it to keep it)."""
+        return self._buffer
+
     def slice_of(self, name: str) -> slice:
         """Returns where a named input sits in the observation vector.
 

@@ -58,7 +58,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from onboard import frames
 from onboard.control.accel_to_attitude import AttitudeCommand, attitude_command_to_mavlink
-from onboard.core import PilotCore
+from onboard.core import Action, PilotCore, ScanUpdate
 from onboard.estimation import EstimatedState, StateEstimator
 from onboard.goal_input import FrameContext, GoalLimits, GoalRefused, goal_from_position
 from onboard.io.autopilot_link import AutopilotLink, CommandHandle, IncomingCommand
@@ -67,6 +67,8 @@ from onboard.messages import AutopilotStatus, LidarScan
 from onboard.mission import GoalSequencer, MissionError, MissionMap
 from onboard.mission_upload import MissionReply, MissionServer
 from onboard.policy import InferenceError
+from onboard.recording.recorder import EventRecord, FlightRecorder
+from onboard.recording.taps import scan_record, tick_record
 
 _LOG = logging.getLogger("latentpilot.onboard")
 
@@ -272,6 +274,8 @@ class RunSummary:
     goals_retasked: int = (
         0  # in-flight goal changes accepted from the ground station (DO_REPOSITION, uploads)
     )
+    # The flight recorder's counts (``onboard.recording.RecorderStats``) when one recorded; empty otherwise.
+    recording: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -307,6 +311,10 @@ class _PerceptionWorker:
         self.encode_s = _Ring()
         self.scan_to_latent_s = _Ring()
         self._clock = clock
+        # Set by the runtime when a flight recorder is attached: scans go to it from this thread.
+        self.recorder: FlightRecorder | None = None
+        self.time_origin_s = 0.0
+        self.record_errors = 0
 
     def start(self) -> None:
         if self._threaded:
@@ -360,6 +368,26 @@ class _PerceptionWorker:
         self.integrated += 1
         self.latent_time_s = job.local_time_s
         self.scan_to_latent_s.add(self._clock() - job.scan.received_monotonic_s)
+        if self.recorder is not None:
+            self._record(job, upd)
+
+    def _record(self, job: _ScanJob, upd: ScanUpdate) -> None:
+        assert self.recorder is not None
+        try:
+            every = self.recorder.config.voxels_every_n_scans
+            self.recorder.scan(
+                scan_record(
+                    job.local_time_s - self.time_origin_s,
+                    job.scan.range_m,
+                    self._core,
+                    job.mid_position_enu_m,
+                    job.mid_quat_enu_flu,
+                    upd,
+                    with_voxels=(self.integrated - 1) % every == 0,
+                )
+            )
+        except Exception:  # a recording must never cost a latent
+            self.record_errors += 1
 
 
 class OnboardRuntime:
@@ -378,6 +406,8 @@ class OnboardRuntime:
             path). False does it inside the tick that received the scan: deterministic, for tests.
         mission_map: the declared flight area (bounds, keep-out boxes) goals sent in flight are checked against;
             None: only their range from the vehicle limits them.
+        recorder: a started flight recorder (``onboard.recording``): every tick, scan and event goes to it
+            without blocking; ``run()`` closes it at the end and puts its counts in ``RunSummary.recording``.
     """
 
     def __init__(
@@ -392,6 +422,7 @@ class OnboardRuntime:
         sleep: Callable[[float], None] = time.sleep,
         threaded_perception: bool = True,
         mission_map: MissionMap | None = None,
+        recorder: FlightRecorder | None = None,
     ) -> None:
         self.link = link
         self.lidar = lidar
@@ -439,6 +470,14 @@ class OnboardRuntime:
         self._mission_server = MissionServer(self._goal_authority, clock=clock)
         self._incoming_mission: list[Any] = []
         self._goals_reached_before = 0
+        # The flight recorder and what this tick decided, for it.
+        self.recorder = recorder
+        self._worker.recorder = recorder
+        self._tick_est: EstimatedState | None = None
+        self._tick_action: Action | None = None
+        self._tick_setpoint: AttitudeCommand | None = None
+        self._tick_braking = False
+        self._record_errors = 0
 
     # --- public ---------------------------------------------------------------------------------------
 
@@ -456,6 +495,8 @@ class OnboardRuntime:
         self._start_s = self._clock()
         self._phase_since = self._start_s
         self._started = True
+        self._worker.time_origin_s = self._start_s
+        self._record_goals("mission start")
         self._worker.start()
         next_tick = self._start_s
         try:
@@ -480,6 +521,8 @@ class OnboardRuntime:
                 next_tick += period
         finally:
             self._worker.stop()
+            if self.recorder is not None:
+                self.summary.recording = asdict(self.recorder.close())
         return self._close_summary()
 
     def tick(self, now: float) -> None:
@@ -490,8 +533,11 @@ class OnboardRuntime:
             self._started = True
             self._phase_since = now
         self.summary.ticks += 1
+        self._tick_est, self._tick_action, self._tick_setpoint, self._tick_braking = None, None, None, False
         try:
             self._tick(now)
+            if self.recorder is not None:
+                self._record_tick(now)
         except Exception as exc:  # the flight loop must survive anything its inputs do to it
             self.summary.tick_errors += 1
             try:
@@ -505,6 +551,7 @@ class OnboardRuntime:
 
     def _tick(self, now: float) -> None:
         est = self._read_inputs(now)
+        self._tick_est = est
         self._check_autopilot_restart(now)
         self._answer_commands(now)
         status = self.link.status
@@ -749,6 +796,7 @@ class OnboardRuntime:
         first = ", ".join(f"{c:.2f}" for c in goals[0])
         more = f" (+{len(goals) - 1} more)" if len(goals) > 1 else ""
         self._note(f"{source} accepted: goal ({first}) m ENU{more}", _SEV_NOTICE)
+        self._record_goals(source)
         if self.phase is Phase.HOVER_END:
             self._set_phase(Phase.MISSION, now, f"new goals from {source}")
 
@@ -1052,6 +1100,7 @@ class OnboardRuntime:
                 action = self.core.act(
                     est.position_enu_m, est.velocity_enu_m_s, self._yaw(), self.goals.goal_enu_m
                 )
+                self._tick_action = action
                 cmd = action.command
                 self.summary.guarded_ticks += action.guarded
                 self.summary.recovery_ticks += action.recovering
@@ -1086,12 +1135,52 @@ class OnboardRuntime:
 
     def _send_brake(self, est: EstimatedState | None) -> None:
         self.summary.brake_ticks += 1
+        self._tick_braking = True
         velocity = est.velocity_enu_m_s if est is not None and est.valid else np.full(3, np.nan)
         self._send(self.core.brake(velocity, self._yaw()))
 
     def _send(self, cmd: AttitudeCommand) -> None:
+        self._tick_setpoint = cmd
         q, thrust, yaw_rate, mask = attitude_command_to_mavlink(cmd)
         self.link.send_attitude_target(q, thrust, yaw_rate if mask & 4 == 0 else None, mask)
+
+    # --- recording ------------------------------------------------------------------------------------
+
+    def _record_tick(self, now: float) -> None:
+        """Hands this tick to the recorder; a failure here is counted, never a tick error (nor a brake)."""
+        assert self.recorder is not None
+        est = self._tick_est
+        if est is None:
+            return
+        try:
+            self.recorder.tick(
+                tick_record(
+                    now - self._start_s,
+                    self.phase.value,
+                    est.position_enu_m,
+                    est.velocity_enu_m_s,
+                    est.quat_enu_flu,
+                    est.age_s,
+                    self.goals.goal_enu_m,
+                    self.core,
+                    self._tick_action,
+                    self._tick_setpoint,
+                    self._tick_braking,
+                    self._fault.value,
+                )
+            )
+        except Exception:
+            self._record_errors += 1
+            if self._record_errors == 1:
+                _LOG.exception("flight recorder: tick not recorded (counted; later ones are counted only)")
+
+    def _record_goals(self, why: str) -> None:
+        if self.recorder is None:
+            return
+        goals = tuple(tuple(float(c) for c in g) for g in self.goals.goals_enu_m)
+        self.recorder.event(
+            EventRecord(self._clock() - self._start_s, f"goals ({why}): {len(goals)}", goals)  # type: ignore[arg-type]
+        )
 
     # --- reporting ------------------------------------------------------------------------------------
 
@@ -1136,6 +1225,8 @@ class OnboardRuntime:
     def _note(self, text: str, severity: int) -> None:
         _LOG.info(text)
         self.summary.events.append(text)
+        if self.recorder is not None:
+            self.recorder.event(EventRecord(self._clock() - self._start_s, text))
         try:
             self.link.send_statustext(severity, text[:200])
         except Exception:  # a report must never stop the loop (or the brake that follows it)
@@ -1154,6 +1245,8 @@ class OnboardRuntime:
         s.scans_dropped_busy = self._worker.dropped_busy
         s.fault_events = dict(self._fault_counts)
         s.warm_up_s = float(self.core.warm_up_s or 0.0)
+        if s.recording:
+            s.recording["record_errors"] = self._record_errors + self._worker.record_errors
         for target, source in ((s.lidar_stats, self.lidar), (s.link_stats, self.link)):
             stats = getattr(source, "stats", None)
             if stats is not None and is_dataclass(stats) and not isinstance(stats, type):

@@ -101,6 +101,9 @@ class CollisionGuard:
         self.slide_ticks = 0
         self._slide_side = 0.0  # +1 / -1 along z x normal of the blocking obstacle, 0 before a block
         self._ticks_since_block = 0
+        # The obstacle voxel whose constraint bound the last filtered command (None when nothing did): what a
+        # flight recording shows as the guard's active constraint.
+        self.last_blocking_point_enu_m: FloatArray | None = None
 
     @property
     def obstacle_count(self) -> int:
@@ -147,6 +150,7 @@ class CollisionGuard:
             The filtered acceleration (a new array) and whether the guard changed it.
         """
         a = np.array(accel_enu_m_s2, dtype=np.float64)
+        self.last_blocking_point_enu_m = None
         # Counted on every tick, obstacles near or not, so that a slide's side is not carried to the next one.
         self._ticks_since_block += 1
         if self._ticks_since_block > self.config.slide_release_ticks:
@@ -180,6 +184,8 @@ class CollisionGuard:
         raw = a.copy()
         blocking = _project(a, u, bound)
         changed = blocking >= 0
+        if changed:
+            self.last_blocking_point_enu_m = pts[near][blocking]
         if changed and cfg.slide_accel_m_s2 > 0.0:
             slide = self._slide(raw, a, u[blocking], p, v, goal_enu_m)
             if slide is not None:

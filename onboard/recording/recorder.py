@@ -1,9 +1,9 @@
 """The flight recorder's flying side: what the tick and the perception thread hand over, and nothing more.
 
 The tick and the perception worker call :meth:`FlightRecorder.tick`, :meth:`FlightRecorder.scan` and
-:meth:`FlightRecorder.event` with references to arrays they never write again (or small copies). Each call puts
-one tuple on a bounded queue with ``put_nowait`` and returns: a full queue drops the record and counts it, so a
-slow disk or a stalled writer never holds up a tick. Serialising to the file (rerun's ``.rrd``, see
+:meth:`FlightRecorder.event` with references to arrays they never write again (or small copies). Each call
+sends one record on a non-blocking socket and returns: a full socket drops the record and counts it, so a slow
+disk or a stalled writer never holds up a tick. Serialising to the file (rerun's ``.rrd``, see
 ``onboard.recording.writer``) happens in a **child process**, not a thread: rerun's Python logging is mostly
 interpreter work, and a writer thread holding the GIL would delay the tick by up to the interpreter's switch
 interval (5 ms) whenever the tick wakes while the writer runs. The child is started with ``spawn`` (the flight
@@ -21,7 +21,9 @@ import contextlib
 import importlib.util
 import math
 import multiprocessing as mp
-import queue
+import pickle
+import select
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +36,8 @@ FloatArray = npt.NDArray[np.float64]
 
 # The kinds of record, in the order the counts are reported.
 KINDS: tuple[str, ...] = ("tick", "scan", "event")
+# The largest message on the recorder's socket: a scan with its grid is well under it.
+MAX_MESSAGE_BYTES = 1 << 20
 
 
 class RecorderError(RuntimeError):
@@ -48,11 +52,13 @@ class RecorderConfig:
         path: the ``.rrd`` file (parent folders are made); None streams only (``live_url``).
         live_url: a rerun viewer's gRPC address to stream to as well (``rerun+http://HOST:9876/proxy``, what
             ``latentpilot-view --live`` prints); None records to the file only.
-        queue_size: records waiting for the writer before new ones are dropped (about 5 s of a 50 Hz flight
-            with 10 Hz scans at the default).
+        queue_size: records the writer holds before it drops new ones (about 8 s of a 50 Hz flight with 10 Hz
+            scans at the default); what it dropped is counted in ``RecorderStats.dropped_by_writer``.
         point_stride_rows: every n-th LiDAR row goes into the recorded point cloud.
-        point_stride_columns: every n-th LiDAR column goes into it.
-        voxels_every_n_scans: the TSDF's occupied voxels in 3-D (and its grid) at every n-th scan.
+        point_stride_columns: every n-th LiDAR column goes into it (4 x 8: 1 024 points of an OS1-64 frame,
+            the largest channel of a recording all the same; docs/results/flight_recorder.md has the sizes).
+        voxels_every_n_scans: the TSDF's occupied voxels in 3-D at every n-th scan.
+        grid_every_n_voxel_scans: the whole TSDF state grid (free, occupied, unknown) at every n-th of those.
         tick_batch_s: ticks are written in batches this long (one call per channel per batch).
         application_id: rerun's application id (the viewer groups recordings by it).
         recording_name: shown in the viewer; the flight's start time by default.
@@ -64,9 +70,10 @@ class RecorderConfig:
     path: Path | None
     live_url: str | None = None
     queue_size: int = 512
-    point_stride_rows: int = 2
-    point_stride_columns: int = 4
-    voxels_every_n_scans: int = 2
+    point_stride_rows: int = 4
+    point_stride_columns: int = 8
+    voxels_every_n_scans: int = 5
+    grid_every_n_voxel_scans: int = 2
     tick_batch_s: float = 0.5
     application_id: str = "latentpilot"
     recording_name: str = ""
@@ -80,7 +87,12 @@ class RecorderConfig:
             raise RecorderError(f"recording path must end in .rrd (rerun's format), got {self.path}")
         if self.queue_size < 8:
             raise RecorderError(f"queue_size must be at least 8, got {self.queue_size}")
-        for name in ("point_stride_rows", "point_stride_columns", "voxels_every_n_scans"):
+        for name in (
+            "point_stride_rows",
+            "point_stride_columns",
+            "voxels_every_n_scans",
+            "grid_every_n_voxel_scans",
+        ):
             if getattr(self, name) < 1:
                 raise RecorderError(f"{name} must be at least 1, got {getattr(self, name)}")
         if not (math.isfinite(self.tick_batch_s) and 0.0 < self.tick_batch_s <= 10.0):
@@ -161,7 +173,8 @@ class ScanRecord:
 
     Attributes:
         time_s: the scan's (middle) time since the flight started, s.
-        range_m: (H, W) destaggered ranges, m (0: no return); the receiver's array, never written again.
+        range_m: (H, W) destaggered ranges, m (0: no return); the receiver's array, never written again (the
+            recorder keeps only the recorded rows and columns, ``point_stride_*``).
         sensor_position_enu_m: sensor pose at the scan's middle.
         sensor_quat_enu: (w, x, y, z).
         grid_state: (Z, Y, X) uint8 TSDF voxels: 0 observed free, 1 observed occupied, 2 unknown; None at
@@ -197,8 +210,9 @@ class RecorderStats:
     """What the recorder did: per kind, queued and dropped on the flying side, written by the writer.
 
     Attributes:
-        queued: records accepted onto the queue.
-        dropped: records dropped because the queue was full (the writer was behind).
+        queued: records handed to the writer's socket.
+        dropped: records dropped on the flying side because the socket was full (the writer stalled).
+        dropped_by_writer: records the writer received but dropped, its own queue being full.
         written: records the writer put in the file (from the writer at close; empty if it never reported).
         path: the file.
         bytes: its size at close.
@@ -208,6 +222,7 @@ class RecorderStats:
 
     queued: dict[str, int] = field(default_factory=lambda: dict.fromkeys(KINDS, 0))
     dropped: dict[str, int] = field(default_factory=lambda: dict.fromkeys(KINDS, 0))
+    dropped_by_writer: dict[str, int] = field(default_factory=dict)
     written: dict[str, int] = field(default_factory=dict)
     path: str = ""
     bytes: int = 0
@@ -220,7 +235,79 @@ _FIELDS: dict[str, tuple[str, ...]] = {
     "scan": ScanRecord.__slots__,
     "event": EventRecord.__slots__,
 }
-RECORD_TYPES: dict[str, type] = {"tick": TickRecord, "scan": ScanRecord, "event": EventRecord}
+# The vectors of a tick, in the order pack_tick lays them out, with their lengths.
+_TICK_VECTORS: tuple[tuple[str, int], ...] = (
+    ("position_enu_m", 3),
+    ("velocity_enu_m_s", 3),
+    ("quat_enu_flu", 4),
+    ("goal_enu_m", 3),
+    ("agent_accel_enu_m_s2", 3),
+    ("recovery_accel_enu_m_s2", 3),
+    ("flown_accel_enu_m_s2", 3),
+    ("guard_point_enu_m", 3),
+    ("setpoint_quat_enu_flu", 4),
+)
+_TICK_SCALARS: tuple[str, ...] = (
+    "time_s",
+    "state_age_s",
+    "setpoint_thrust_norm",
+    "guarded",
+    "recovering",
+    "braking",
+    "fault",
+)
+_TICK_PACKED = sum(n for _, n in _TICK_VECTORS) + len(_TICK_SCALARS)
+
+
+def pack_tick(record: TickRecord) -> tuple[bytes, str, bytes]:
+    """A tick as (its numbers as float64 bytes, phase, observation as float32 bytes): what crosses to the writer.
+
+    Bytes, not arrays: pickling a bytes object is a copy, pickling a small array costs tens of microseconds
+    of interpreter work, at the tick rate.
+    """
+    packed = np.empty(_TICK_PACKED)
+    at = 0
+    for name, n in _TICK_VECTORS:
+        packed[at : at + n] = getattr(record, name)
+        at += n
+    for name in _TICK_SCALARS:
+        packed[at] = float(getattr(record, name))
+        at += 1
+    return packed.tobytes(), record.phase, np.asarray(record.observation, dtype=np.float32).tobytes()
+
+
+def unpack_tick(fields: tuple[bytes, str, bytes]) -> TickRecord:
+    """The inverse of :func:`pack_tick`."""
+    raw, phase, observation = fields
+    packed = np.frombuffer(raw, dtype=np.float64)
+    values: dict[str, Any] = {"phase": phase, "observation": np.frombuffer(observation, dtype=np.float32)}
+    at = 0
+    for name, n in _TICK_VECTORS:
+        values[name] = packed[at : at + n]
+        at += n
+    for name in _TICK_SCALARS:
+        values[name] = float(packed[at])
+        at += 1
+    for name in ("guarded", "recovering", "braking"):
+        values[name] = bool(values[name])
+    values["fault"] = int(values["fault"])
+    return TickRecord(**values)
+
+
+def unpack(kind: str, fields: tuple[Any, ...]) -> TickRecord | ScanRecord | EventRecord:
+    """A record as it came off the queue."""
+    if kind == "tick":
+        return unpack_tick(fields)
+    if kind == "scan":
+        values = list(fields)
+        if values[4] is not None:
+            shape, unknown_bits, occupied_bits = values[4]
+            n = int(np.prod(shape))
+            grid = np.unpackbits(occupied_bits, count=n).reshape(shape)
+            grid[np.unpackbits(unknown_bits, count=n).reshape(shape).astype(bool)] = 2
+            values[4] = grid
+        return ScanRecord(*values)
+    return EventRecord(*fields)
 
 
 def rerun_available() -> bool:
@@ -228,8 +315,29 @@ def rerun_available() -> bool:
     return importlib.util.find_spec("rerun") is not None
 
 
+def send_message(sock: socket.socket, message: object) -> None:
+    """Sends one pickled message on a SOCK_SEQPACKET socket (raises BlockingIOError when it is full)."""
+    sock.send(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def receive_message(sock: socket.socket, timeout_s: float | None) -> Any:
+    """Receives one message; raises TimeoutError when none comes within ``timeout_s``, EOFError on close."""
+    ready, _, _ = select.select([sock], [], [], timeout_s)
+    if not ready:
+        raise TimeoutError
+    data = sock.recv(MAX_MESSAGE_BYTES)
+    if not data:
+        raise EOFError
+    return pickle.loads(data)
+
+
 class FlightRecorder:
     """Records a flight to a rerun file (and/or a live viewer) from a writer process.
+
+    The records cross on a Unix SOCK_SEQPACKET socket pair: each ``send`` is one whole record or nothing
+    (a full socket raises at once, the record is dropped and counted), with no thread on the flying side; the
+    writer drains it into a bounded queue of its own (``queue_size`` records) from a reader thread, so a
+    writer busy with rerun loses nothing while the kernel's buffer (about 200 kB) is small.
 
     Args:
         config: what to record and where.
@@ -250,10 +358,10 @@ class FlightRecorder:
         self._static = static
         self._start_timeout_s = start_timeout_s
         self._ctx = mp.get_context("spawn")
-        self._queue: Any = self._ctx.Queue(maxsize=config.queue_size)
-        self._result: Any = self._ctx.Queue(maxsize=4)
+        self._sock, self._child_sock = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         self._process: Any = None
         self._closed = False
+        self._started = False
 
     @property
     def pid(self) -> int | None:
@@ -275,14 +383,15 @@ class FlightRecorder:
                 raise RecorderError(f"cannot create the recording's folder: {exc}") from exc
         self._process = self._ctx.Process(
             target=writer.writer_main,
-            args=(self.config, self._static, self._queue, self._result),
+            args=(self.config, self._static, self._child_sock),
             name="flight-recorder",
             daemon=True,
         )
         self._process.start()
+        self._child_sock.close()  # the child has its own copy; ours would keep the pair open after it dies
         try:
-            status, detail = self._result.get(timeout=self._start_timeout_s)
-        except queue.Empty:
+            status, detail = receive_message(self._sock, self._start_timeout_s)
+        except (TimeoutError, EOFError, OSError):
             self._kill()
             raise RecorderError(
                 f"the recorder's writer did not start within {self._start_timeout_s:.0f} s"
@@ -290,34 +399,47 @@ class FlightRecorder:
         if status != "ready":
             self._kill()
             raise RecorderError(f"the recorder's writer failed to start: {detail}")
+        self._sock.setblocking(False)
+        self._started = True
 
-    def _put(self, kind: str, record: TickRecord | ScanRecord | EventRecord) -> None:
-        if self._closed:
+    def _put(self, kind: str, fields: tuple[Any, ...]) -> None:
+        if self._closed or not self._started:
             return
-        # A plain tuple of the fields: pickled by C code in the queue's feeder thread, where a dataclass would
-        # run Python-level __getstate__ there, holding the GIL the tick needs.
-        fields = tuple([getattr(record, name) for name in _FIELDS[kind]])
         try:
-            self._queue.put_nowait((kind, fields))
-        except queue.Full:
+            send_message(self._sock, (kind, fields))
+        except (BlockingIOError, OSError):
+            # Full (the writer is behind or stalled), or gone: the flight goes on, the loss is counted.
             self.stats.dropped[kind] += 1
             return
         self.stats.queued[kind] += 1
 
+    # Records go over as plain tuples (a dataclass would pickle through Python-level __getstate__), a
+    # tick's numbers as bytes (a small array costs tens of microseconds to pickle, a bytes object a copy).
+
     def tick(self, record: TickRecord) -> None:
-        """Hands over one tick; never blocks (a full queue drops it, counted)."""
-        self._put("tick", record)
+        """Hands over one tick; never blocks (a full socket drops it, counted)."""
+        self._put("tick", pack_tick(record))
 
     def scan(self, record: ScanRecord) -> None:
-        """Hands over one scan; never blocks."""
-        self._put("scan", record)
+        """Hands over one scan, its range image cut to the recorded rows and columns; never blocks."""
+        cfg = self.config
+        fields = [getattr(record, name) for name in _FIELDS["scan"]]
+        # A strided copy: an eighth of the image crosses to the writer, not the whole 128 kB.
+        fields[1] = np.ascontiguousarray(
+            record.range_m[:: cfg.point_stride_rows, :: cfg.point_stride_columns]
+        )
+        if record.grid_state is not None:
+            # Two bit planes (unknown, occupied): 16 kB instead of 64 kB in the socket's small buffer.
+            grid = record.grid_state
+            fields[4] = (grid.shape, np.packbits(grid == 2), np.packbits(grid == 1))
+        self._put("scan", tuple(fields))
 
     def event(self, record: EventRecord) -> None:
         """Hands over one event; never blocks."""
-        self._put("event", record)
+        self._put("event", tuple([getattr(record, name) for name in _FIELDS["event"]]))
 
     def close(self, timeout_s: float = 30.0) -> RecorderStats:
-        """Lets the writer drain the queue, flush and close the file; returns the counts.
+        """Lets the writer drain what it has, flush and close the file; returns the counts.
 
         A writer that does not finish within ``timeout_s`` is killed (what it had not flushed is lost, and
         ``writer_error`` says so). Safe to call twice.
@@ -326,26 +448,25 @@ class FlightRecorder:
             return self.stats
         self._closed = True
         t0 = time.monotonic()
-        if self._process is None:
+        if not self._started:
+            self._sock.close()
             return self.stats
+        self._sock.settimeout(timeout_s)
         try:
-            self._queue.put(("close", None), timeout=timeout_s)
-        except queue.Full:
-            self.stats.writer_error = f"writer stalled: the queue did not drain within {timeout_s:.0f} s"
-        if not self.stats.writer_error:
-            remaining = max(0.1, timeout_s - (time.monotonic() - t0))
-            try:
-                status, detail = self._result.get(timeout=remaining)
-                if status == "closed":
-                    self.stats.written = {k: int(v) for k, v in detail.items()}
-                else:
-                    self.stats.writer_error = str(detail)
-            except queue.Empty:
-                self.stats.writer_error = f"writer did not finish within {timeout_s:.0f} s"
+            send_message(self._sock, ("close", None))
+            status, detail = receive_message(self._sock, timeout_s)
+            if status == "closed":
+                self.stats.written = {k: int(v) for k, v in detail["written"].items()}
+                self.stats.dropped_by_writer = {k: int(v) for k, v in detail["dropped"].items()}
+            else:
+                self.stats.writer_error = str(detail)
+        except (TimeoutError, OSError):
+            self.stats.writer_error = f"the writer did not finish within {timeout_s:.0f} s"
+        except EOFError:
+            self.stats.writer_error = "the writer exited without closing the recording"
         self._process.join(timeout=5.0)
         self._kill()
-        # The feeder thread of the queue must not keep the flight process alive on exit.
-        self._queue.cancel_join_thread()
+        self._sock.close()
         if self.config.path is not None:
             with contextlib.suppress(OSError):
                 self.stats.bytes = Path(self.config.path).stat().st_size

@@ -11,8 +11,11 @@ its default blueprint.
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
 import signal
+import socket
+import threading
 import uuid
 from datetime import UTC, datetime
 from typing import Any
@@ -23,12 +26,14 @@ import numpy.typing as npt
 from onboard.recording import layout as L
 from onboard.recording.recorder import (
     KINDS,
-    RECORD_TYPES,
     EventRecord,
     RecorderConfig,
     ScanRecord,
     StaticInfo,
     TickRecord,
+    receive_message,
+    send_message,
+    unpack,
 )
 
 # Colours (RGBA) of the 3-D channels.
@@ -87,6 +92,7 @@ class _Writer:
         self._ticks: list[TickRecord] = []
         self._tick_index = 0
         self._scans = 0
+        self._voxel_scans = 0
         self._last_goal: tuple[float, ...] | None = None
         self._rays_origin = np.ascontiguousarray(
             static.ray_origins_sensor_m[:: config.point_stride_rows, :: config.point_stride_columns]
@@ -263,9 +269,7 @@ class _Writer:
     def _scan(self, s: ScanRecord) -> None:
         rr, rec, st = self.rr, self.rec, self.static
         rec.set_time(L.TIMELINE, duration=s.time_s)
-        r = np.asarray(s.range_m, dtype=np.float32)[
-            :: self.config.point_stride_rows, :: self.config.point_stride_columns
-        ].reshape(-1)
+        r = np.asarray(s.range_m, dtype=np.float32).reshape(-1)  # already cut to the recorded rays
         hit = r > 0.0
         pts = self._rays_origin[hit] + self._rays_dir[hit] * r[hit, None]
         world = rotate(s.sensor_quat_enu, pts.astype(np.float64)) + s.sensor_position_enu_m
@@ -279,7 +283,9 @@ class _Writer:
                 L.TSDF_OCCUPIED,
                 rr.Boxes3D(centers=occupied, half_sizes=[[0.5 * v] * 3], colors=_OCCUPIED_RGBA),
             )
-            rec.log(L.TSDF_GRID, rr.Tensor(s.grid_state, dim_names=("z", "y", "x")))
+            if self._voxel_scans % self.config.grid_every_n_voxel_scans == 0:
+                rec.log(L.TSDF_GRID, rr.Tensor(s.grid_state, dim_names=("z", "y", "x")))
+            self._voxel_scans += 1
             rec.log(L.GRID_ORIGIN, rr.AnyValues(origin_index_xyz=list(s.grid_origin_index)))
             if self._decoder is not None:
                 log_decoded(rec, self._decoder.decode(s.latent), s.grid_origin_index, v)
@@ -301,31 +307,71 @@ class _Writer:
             self.rec.disconnect()
 
 
-def writer_main(config: RecorderConfig, static: StaticInfo, records: Any, result: Any) -> None:
+def _yield_to_the_flight() -> None:
+    """Makes this process (and the threads it starts) the scheduler's last choice.
+
+    Each record the flight sends wakes the reader thread here; at normal priority the kernel may run it at
+    once on the sender's core, pre-empting the tick mid-way. SCHED_IDLE (Linux) runs it only when nothing else
+    wants the core; elsewhere the lowest nice level does what it can. Lowering one's own priority needs no
+    privileges.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        with contextlib.suppress(OSError):
+            os.nice(19)
+
+
+def writer_main(config: RecorderConfig, static: StaticInfo, sock: socket.socket) -> None:
     """The writer process: opens the sinks, reports "ready", writes records until "close", reports counts.
 
-    Every failure is reported on ``result`` as ``("error", text)``; nothing is raised into the void.
+    A reader thread drains the socket into a bounded queue as fast as records come (the flying side's
+    socket buffer is small), while this thread writes. Every failure is reported on the socket as
+    ``("error", text)``; nothing is raised into the void.
     """
     # Ctrl-C in the terminal reaches the whole process group; the flight process decides when to close.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _yield_to_the_flight()
     try:
         writer = _Writer(config, static)
     except Exception as exc:
-        result.put(("error", f"{type(exc).__name__}: {exc}"))
+        send_message(sock, ("error", f"{type(exc).__name__}: {exc}"))
         return
-    result.put(("ready", ""))
+    records: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=config.queue_size)
+    dropped = dict.fromkeys(KINDS, 0)
+
+    def read() -> None:
+        while True:
+            try:
+                kind, fields = receive_message(sock, None)
+            except (EOFError, OSError):
+                kind, fields = "close", None  # the flight process is gone: close what we have
+            if kind == "close":
+                records.put((kind, fields))  # blocking: the close must not be dropped
+                return
+            try:
+                records.put_nowait((kind, fields))
+            except queue.Full:
+                dropped[kind] += 1
+
+    send_message(sock, ("ready", ""))
+    reader = threading.Thread(target=read, name="recorder-reader", daemon=True)
+    reader.start()
     try:
         while True:
             try:
-                kind, record = records.get(timeout=config.tick_batch_s)
+                kind, fields = records.get(timeout=config.tick_batch_s)
             except queue.Empty:
                 writer.flush_ticks()  # a quiet spell: the live viewer still sees the newest ticks
                 continue
             if kind == "close":
                 break
-            writer.handle(kind, RECORD_TYPES[kind](*record))
+            writer.handle(kind, unpack(kind, fields))
         writer.close()
     except Exception as exc:
-        result.put(("error", f"{type(exc).__name__}: {exc}"))
+        with contextlib.suppress(OSError):
+            send_message(sock, ("error", f"{type(exc).__name__}: {exc}"))
         return
-    result.put(("closed", dict(writer.written)))
+    with contextlib.suppress(OSError):
+        sock.setblocking(True)
+        send_message(sock, ("closed", {"written": dict(writer.written), "dropped": dropped}))
