@@ -43,5 +43,14 @@ def test_demo_short_mode_passes_writes_its_reports_and_leaves_nothing_running(tm
     report_md = (out / "report" / "report.md").read_text()
     assert "png" in report_md
     assert list((out / "report").glob("*.png"))
+    # The flight recording (the test set-up installs rerun-sdk): the runtime's own counts say nothing was
+    # dropped, the file holds what it says, and the demo ends with the command that opens it.
+    rec = summary["recording"]
+    assert rec["path"] == str(out / "flight.rrd") and not rec["writer_error"]
+    assert rec["queued"]["tick"] == summary["ticks"] and rec["queued"]["scan"] == summary["scans_integrated"]
+    assert sum(rec["dropped"].values()) == 0 and sum(rec["dropped_by_writer"].values()) == 0
+    assert rec["written"] == rec["queued"]
+    assert (out / "flight.rrd").stat().st_size == rec["bytes"] > 100_000
+    assert f"latentpilot-view {out / 'flight.rrd'}" in text
     # Every SITL, onboard runtime and ground station it started is gone.
     assert processes_mentioning(str(tmp_path)) == []
