@@ -496,7 +496,6 @@ class OnboardRuntime:
         self._phase_since = self._start_s
         self._started = True
         self._worker.time_origin_s = self._start_s
-        self._record_goals("mission start")
         self._worker.start()
         next_tick = self._start_s
         try:
@@ -533,6 +532,8 @@ class OnboardRuntime:
             self._started = True
             self._phase_since = now
         self.summary.ticks += 1
+        if self.summary.ticks == 1:
+            self._record_goals("mission start")
         self._tick_est, self._tick_action, self._tick_setpoint, self._tick_braking = None, None, None, False
         try:
             self._tick(now)

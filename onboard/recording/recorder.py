@@ -63,6 +63,8 @@ class RecorderConfig:
         application_id: rerun's application id (the viewer groups recordings by it).
         recording_name: shown in the viewer; the flight's start time by default.
         airframe_half_size_m: half extents of the box drawn for the vehicle.
+        lossless: wait for the writer instead of dropping records: for offline replays and evaluation
+            episodes, which have no deadline; never in flight (a stalled writer would stall the tick).
         decoder_path: a decoder.onnx: the writer decodes each recorded latent into ``world/decoded`` (in its
             own process, at the voxel rate); None leaves that to ``latentpilot-view``, which decodes offline.
     """
@@ -78,6 +80,7 @@ class RecorderConfig:
     application_id: str = "latentpilot"
     recording_name: str = ""
     airframe_half_size_m: tuple[float, float, float] = (0.17, 0.17, 0.06)
+    lossless: bool = False
     decoder_path: Path | None = None
 
     def __post_init__(self) -> None:
@@ -399,7 +402,7 @@ class FlightRecorder:
         if status != "ready":
             self._kill()
             raise RecorderError(f"the recorder's writer failed to start: {detail}")
-        self._sock.setblocking(False)
+        self._sock.setblocking(self.config.lossless)
         self._started = True
 
     def _put(self, kind: str, fields: tuple[Any, ...]) -> None:

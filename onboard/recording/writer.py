@@ -350,7 +350,7 @@ def writer_main(config: RecorderConfig, static: StaticInfo, sock: socket.socket)
                 records.put((kind, fields))  # blocking: the close must not be dropped
                 return
             try:
-                records.put_nowait((kind, fields))
+                records.put((kind, fields), block=config.lossless)
             except queue.Full:
                 dropped[kind] += 1
 

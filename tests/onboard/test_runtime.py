@@ -376,6 +376,7 @@ class Rig:
         estimator: Any = None,
         autopilot: bool = True,
         sensor_minus_local_s: float = 0.0,
+        recorder: Any = None,
     ) -> None:
         self.clock = FakeClock()
         self.link = FakeLink(self.clock, autopilot=autopilot)
@@ -393,6 +394,7 @@ class Rig:
             self.config,
             clock=self.clock,
             threaded_perception=False,
+            recorder=recorder,
         )
         self.lidar_on = True
         self.sensor_minus_local_s = sensor_minus_local_s
