@@ -309,7 +309,8 @@ def _live(
         encoder=enc,
         agent=agent,
         decoder=dec,
-        onboard_args=["--rate", str(args.rate)],
+        onboard_args=["--rate", str(args.rate)]
+        + (["--record", str(out / "timing_flight.rrd")] if args.live_record else []),
         attach=attach,
     )
     res = run_hil(cfg, log=lambda line: print(f"  {line}"))
@@ -335,6 +336,7 @@ def _live(
         "onboard_thread_cores": res.onboard_thread_cores,
         "onboard_in_own_netns": res.onboard_in_own_netns,
         "collisions": res.collisions,
+        "recording": summary.get("recording") or None,
     }
     return lat, ticks, which, flight
 
@@ -367,6 +369,11 @@ def main(argv: list[str] | None = None) -> int:
     live.add_argument("--goals", default="3,0,1.5;0,0,1.5", help="the mission flown (then hover)")
     live.add_argument("--netns", action="store_true", help="run the runtime in its own network namespace")
     live.add_argument(
+        "--live-record",
+        action="store_true",
+        help="the runtime records the flight (latentpilot-onboard --record; into --live-out): its cost on the tick",
+    )
+    live.add_argument(
         "--autopilot", default=None, help="a running SITL's pymavlink URL (else one is started)"
     )
     live.add_argument("--lidar-port", type=int, default=7502, help="with --autopilot: the LiDAR port")
@@ -396,6 +403,14 @@ def main(argv: list[str] | None = None) -> int:
             f"onboard runtime live on cores {cores} for {args.live_seconds:.0f} s "
             f"({flight['scans_integrated']} scans integrated, {flight['reason']}), models: {which}"
         )
+        rec = flight["recording"]
+        if rec:
+            dropped = sum(rec["dropped"].values()) + sum(rec["dropped_by_writer"].values())
+            print(
+                f"flight recorder on: {rec['path']}, {rec['bytes'] / 1e6:.1f} MB "
+                f"({rec['bytes'] / 1e6 / (args.live_seconds / 60.0):.1f} MB per minute of flight), "
+                f"written {rec['written']}, {dropped} dropped"
+            )
     else:
         data = record(args.scans, args.cache, args.seed)
         data = {k: (v[: args.scans] if k != "metadata" else v) for k, v in data.items()}

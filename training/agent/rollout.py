@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal, TypeVar
 
@@ -34,7 +35,7 @@ from onboard import frames
 from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
 from onboard.control.collision_guard import CollisionGuardConfig
 from onboard.control.progress_recovery import ProgressRecoveryConfig
-from onboard.core import Action, CoreConfig, PilotCore
+from onboard.core import Action, CoreConfig, PilotCore, ScanUpdate
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import InferenceError, Policy
 from sim_bridge.lidar import LidarConfig, SimLidarFrame
@@ -267,7 +268,9 @@ class RolloutEngine:
         )
         return PilotCore(policy, self._geometry, cfg)
 
-    def _integrate(self, core: PilotCore, frame: SimLidarFrame, rec: _Recorder) -> None:
+    def _integrate(
+        self, core: PilotCore, frame: SimLidarFrame, rec: _Recorder
+    ) -> tuple[FloatArray, FloatArray, ScanUpdate]:
         # The pose at the middle of the revolution (as the runtime does); the sensor is mounted level, so the
         # vehicle's attitude is the sensor's and its position is the sensor's minus the rotated mount offset.
         mid = frame.packet_position_enu_m.shape[0] // 2
@@ -280,6 +283,7 @@ class RolloutEngine:
         size = self.config.neighbourhood_xyz
         corner = neighbourhood_corner(vehicle_voxel_zyx(core, vehicle_pos), size)
         rec.windows.append(ScanWindow(cut_window(core.occupancy, corner, size), update.latent, corner))
+        return vehicle_pos, quat, update
 
     def start(self, policy: Policy, spec: EpisodeSpec) -> Flight:
         """Resets the simulator for an episode and returns it, ready to be stepped tick by tick.
@@ -396,6 +400,9 @@ class Flight:
         self.dt_s = 1.0 / cfg.control_rate_hz
         self.yaw_enu_rad = 0.0  # reset() spawns at yaw 0 and the heading is held, as the onboard runtime does
         self.recorder = _Recorder(deque(maxlen=cfg.window_steps))
+        # Called with (frame, vehicle position, vehicle quaternion, the core's update) after each scan is
+        # integrated: what a flight recording of the episode taps (training.evaluation.recordings).
+        self.scan_listener: Callable[[SimLidarFrame, FloatArray, FloatArray, ScanUpdate], None] | None = None
         self._t0 = sim.time_s
         self.truth = sim.true_state
         self.seen = self.truth
@@ -414,7 +421,9 @@ class Flight:
         sim = self.engine.sim
         rec = self.recorder
         for frame in sim.take_lidar_frames():
-            self.engine._integrate(self.core, frame, rec)
+            position, quat, update = self.engine._integrate(self.core, frame, rec)
+            if self.scan_listener is not None:
+                self.scan_listener(frame, position, quat, update)
         truth = sim.true_state
         self.truth = truth
         self.seen = truth if self.engine.config.agent_state == "true" else sim.estimated_state

@@ -56,6 +56,13 @@ from training.console import line_buffered_stdout, positive_int
 from training.dataset.store import sha256_file
 from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
 from training.evaluation.episode_log import EpisodeLog, LoggedEpisode
+from training.evaluation.recordings import (
+    RecordedEpisode,
+    RecordingSelectionError,
+    choose,
+    parse_selectors,
+    record_episode,
+)
 from training.evaluation.wire import (
     WireConfig,
     compare,
@@ -108,6 +115,9 @@ class EvalConfig:
         ray_address: fly the in-process episodes on ``workers`` Ray actors instead of local processes (the same
             outcomes): "auto", "HOST:PORT", "ray://HOST:PORT" or "local" (``training.agent.rollout_pool``).
             The timing rows are then measured wherever the actors ran, and the report says so.
+        record_episodes: episodes to record, as ``training.evaluation.recordings`` selectors ("failures:3",
+            "all:2", "test:17"): after the evaluation they are flown again with the onboard flight recorder on,
+            into ``recordings/*.rrd`` (open with ``latentpilot-view``); agent and go-to-goal runs only.
     """
 
     episodes_per_set: int = 400
@@ -124,9 +134,11 @@ class EvalConfig:
     expert_alongside: bool = True
     workers: int = 1
     ray_address: str | None = None
+    record_episodes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         """Validates."""
+        parse_selectors(self.record_episodes)
         if self.episodes_per_set < 1 or self.layouts_per_set < 1:
             raise ValueError("episodes_per_set and layouts_per_set must be >= 1")
         if self.workers < 1:
@@ -340,6 +352,8 @@ def evaluate(
         raise ValueError(f"policy_kind must be one of {', '.join(POLICY_KINDS)}, got {policy_kind!r}")
     if policy_kind == "agent" and agent_path is None:
         raise ValueError("an agent evaluation needs agent_path")
+    if cfg.record_episodes and policy_kind == "expert":
+        raise ValueError("recorded episodes fly the onboard core: they need the agent or go-to-goal policy")
     if cfg.wire_episodes and policy_kind == "expert":
         # The expert is privileged (it plans on the true geometry): there is no process to fly it over the wire.
         raise ValueError("wire episodes fly the onboard runtime: they need the agent policy")
@@ -476,9 +490,50 @@ def evaluate(
             "plot": png.name,
             "wall_s": wire_wall_s,
         }
+    if cfg.record_episodes:
+        report["recordings"] = _record_chosen(
+            cfg, rollout, encoder, Path(agent), decoder_path, results, episodes, out, say
+        )
     (out / "evaluation.json").write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
     (out / "evaluation.md").write_text(markdown_report(report))
     return report
+
+
+def _episode_selector(text: str) -> str:
+    try:
+        parse_selectors([text])
+    except RecordingSelectionError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def _record_chosen(
+    cfg: EvalConfig,
+    rollout: RolloutConfig,
+    encoder: Path,
+    agent: Path,
+    decoder_path: str | os.PathLike[str] | None,
+    results: Sequence[EpisodeResult],
+    episodes: Sequence[tuple[str, int, EpisodeSpec]],
+    out: Path,
+    say: Any,
+) -> list[dict[str, Any]]:
+    """Flies the chosen episodes again with the flight recorder on; returns what the report lists."""
+    chosen = choose(parse_selectors(cfg.record_episodes), results, cfg.sets, cfg.episodes_per_set)
+    policy = load_models(encoder, agent, decoder_path)
+    rows = []
+    for k in chosen:
+        split, e, spec = episodes[k]
+        result = results[k]
+        name = f"{split}_{e:03d}_{result.outcome}"
+        path = out / "recordings" / f"{name}.rrd"
+        reflown, size = record_episode(
+            rollout, policy, spec, path, f"{split} {e} (layout {result.layout_seed})"
+        )
+        row = asdict(RecordedEpisode(split, e, str(path), result.raw_outcome, reflown, size))
+        rows.append(row)
+        say(f"recorded {split} {e}: {reflown} (evaluated: {result.raw_outcome}) -> {path}")
+    return rows
 
 
 def _fly_wire_twins(
@@ -668,6 +723,21 @@ def markdown_report(report: dict[str, Any]) -> str:
         lines += [f"![{s} layouts]({png})", ""]
     if report.get("wire"):
         lines += wire_markdown(report["wire"]["episodes"], report["wire"]["plot"])
+    if report.get("recordings"):
+        lines += [
+            "## Flight recordings",
+            "",
+            "Episodes flown again with the onboard flight recorder on (open one with the command beside it):",
+            "",
+            "| set | episode | outcome | re-flown | view |",
+            "|---|---|---|---|---|",
+        ]
+        for r in report["recordings"]:
+            lines.append(
+                f"| {r['set']} | {r['index']} | {r['outcome']} | {r['reflown_outcome']} | "
+                f"`latentpilot-view {r['path']}` |"
+            )
+        lines.append("")
     wall = f"Wall time of the evaluation: {report['wall_s']:.1f} s"
     if report.get("wire"):
         wall += f" in process, {report['wire']['wall_s']:.1f} s over the wire"
@@ -803,6 +873,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="also fly the first N episodes of each set over the SITL wire path (agent only), side by side",
     )
     parser.add_argument(
+        "--record-episodes",
+        nargs="+",
+        type=_episode_selector,
+        default=(),
+        metavar="SEL",
+        help="after the run, fly these episodes again with the flight recorder on, into OUT/recordings/*.rrd "
+        "(latentpilot-view FILE): failures:N (first N failures per set), all:N, or SET:INDEX",
+    )
+    parser.add_argument(
         "--wire-nice",
         type=int,
         default=0,
@@ -838,6 +917,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         expert_alongside=not args.no_expert_timing,
         workers=args.workers,
         ray_address=args.ray_address,
+        record_episodes=tuple(args.record_episodes),
     )
     report = evaluate(
         args.policy,
