@@ -1,0 +1,840 @@
+"""``latentpilot-view``: a flight recording (rerun ``.rrd``) in rerun's viewer, with the latent decoded.
+
+Three uses::
+
+    latentpilot-view out/flight.rrd [--decoder d.onnx]   # decode the latents, open the viewer with the layout
+    latentpilot-view out/flight.rrd --summary            # channels, counts, time span, events: no display
+    latentpilot-view --live [--port 9876]                # a viewer waiting for latentpilot-onboard --record-live
+
+**Recorded file.** The onboard recorder (``onboard.recording``) stores the encoder's latent at every scan
+(``perception/latent``) but usually not what it means: decoding costs the flying computer time, so it is left
+to the ground. When the recording has no ``world/decoded`` data, each latent is decoded with decoder.onnx
+(``groundstation.latent_view.LatentDecoder``, onnxruntime only) and its voxels at or above
+``onboard.recording.writer.DECODED_THRESHOLD`` are drawn as boxes at ``world/decoded``, at the latent's
+``flight_time``. The decoder's grid is vehicle-centred and world-axis-aligned (axes z, y, x, ENU): voxel
+(k, j, i) of a latent has its centre at ``(origin_index_xyz + (i, j, k) + 0.5) * voxel_size_m``, with the
+grid origin (corner voxel index, ``perception/grid_origin_index``) recorded at the same scan; the recorder
+writes the origin only with a scan's voxels, so a latent without one is placed at the origin recorded nearest
+in time (and counted). The boxes go to a companion file ``FLIGHT.decoded.rrd`` (rewritten at each opening)
+with the flight's application id and recording id, so that rerun's viewer merges the two files into one
+recording; the companion also carries the layout (``onboard.recording.layout.blueprint``) as the active
+blueprint. The viewer is rerun's own (the ``rerun``
+binary of rerun-sdk, run as a child process); ``--web`` serves rerun's web viewer instead, for a machine
+without a display, and ``--no-open`` writes the companion and prints the command that opens both files.
+
+**Live flight.** ``--live`` starts rerun's viewer listening for the recorder's gRPC stream with the layout
+loaded, and prints the address for ``latentpilot-onboard --record-live URL``
+(``RecorderConfig.live_url``). The live stream carries no decoded latents unless the recorder decodes them
+(``RecorderConfig.decoder_path``).
+
+**Summary.** :func:`summarize` reads a recording with rerun-sdk's own reader (``rerun.recording.load_archive``
+in 0.31, the ``record`` extra's pin; ``rerun.chunk.RrdReader`` in later releases) and reports, per channel, the rows and the ``flight_time`` span, the ticks, scans, voxel frames and decoded
+latents, and the events; ``--summary`` prints it.
+
+Expected failures (a missing or unreadable file, rerun-sdk or onnxruntime not installed, no decoder, a
+decoder that does not fit the recording) print one line on stderr and exit with 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import math
+import os
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from onboard.recording import layout as L
+
+PROG = "latentpilot-view"
+DEFAULT_GRPC_PORT = 9876  # rerun's viewer listens here by default
+DEFAULT_WEB_PORT = 9090  # rerun's web viewer's HTTP port by default
+DEFAULT_BIND = "127.0.0.1"
+COMPANION_SUFFIX = ".decoded.rrd"
+# The recording property the writer stores the grid in.
+PROPERTIES_ENTITY = "__properties/latentpilot"
+_RECORDING_INFO_ENTITY = "__properties"
+_INSTALL_HINT = "pip install 'latentpilot[record]' (rerun-sdk)"
+_NS_PER_S = 1_000_000_000
+
+
+class ViewerError(RuntimeError):
+    """An expected failure: the CLI prints its message as one line and exits with 2."""
+
+
+# ------------------------------------------------------------------------------------------ reading
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelSummary:
+    """One entity path of a recording.
+
+    Attributes:
+        entity_path: the path, as ``onboard.recording.layout`` spells it (no leading slash).
+        rows: temporal rows (one per log call; a tick channel written in several column groups has one row
+            per group per tick).
+        times: distinct ``flight_time`` values among them.
+        static_rows: rows without a time (names of series, the airframe, the world's axes).
+        first_s: earliest ``flight_time``, s; nan when it has none.
+        last_s: latest ``flight_time``, s; nan when it has none.
+    """
+
+    entity_path: str
+    rows: int
+    times: int
+    static_rows: int
+    first_s: float
+    last_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class RecordingSummary:
+    """What a recording holds, read without a display.
+
+    Attributes:
+        path: the file.
+        bytes: its size.
+        application_id: rerun's application id.
+        recording_id: rerun's recording id (a companion file has the flight's).
+        name: the recording's name ("" if none).
+        channels: entity path -> its rows and time span (recording properties left out).
+        ticks: distinct values of the ``tick`` sequence (control ticks recorded).
+        scans: rows of ``perception/latent`` (one per recorded scan).
+        voxel_frames: rows of ``world/tsdf/occupied`` (scans whose TSDF voxels were recorded).
+        decoded: rows of ``world/decoded`` in this file.
+        events: (flight_time s, text) of each ``events`` row, in time order.
+        properties: the "latentpilot" recording property (voxel_size_m, grid_shape_zyx, models, ...).
+        companion: the summary of ``FLIGHT.decoded.rrd`` beside it, when that exists with the same recording id.
+    """
+
+    path: Path
+    bytes: int
+    application_id: str
+    recording_id: str
+    name: str
+    channels: dict[str, ChannelSummary]
+    ticks: int
+    scans: int
+    voxel_frames: int
+    decoded: int
+    events: tuple[tuple[float, str], ...]
+    properties: dict[str, Any]
+    companion: RecordingSummary | None = None
+
+    @property
+    def has_decoded(self) -> bool:
+        """Decoded latents exist, in this file or its companion."""
+        return self.decoded > 0 or (self.companion is not None and self.companion.decoded > 0)
+
+    @property
+    def span_s(self) -> tuple[float, float]:
+        """(first, last) ``flight_time`` over all channels, s; (nan, nan) for a recording without times."""
+        firsts = [c.first_s for c in self.channels.values() if math.isfinite(c.first_s)]
+        lasts = [c.last_s for c in self.channels.values() if math.isfinite(c.last_s)]
+        return (min(firsts), max(lasts)) if firsts else (math.nan, math.nan)
+
+
+@dataclass
+class _Contents:
+    """One pass over a recording: the summary's figures, and the latents and grid origins when asked."""
+
+    application_id: str
+    recording_id: str
+    rows: dict[str, int] = field(default_factory=dict)
+    static_rows: dict[str, int] = field(default_factory=dict)
+    times_ns: dict[str, list[npt.NDArray[np.int64]]] = field(default_factory=dict)
+    ticks: list[npt.NDArray[np.int64]] = field(default_factory=list)
+    events: list[tuple[int, str]] = field(default_factory=list)
+    properties: dict[str, Any] = field(default_factory=dict)
+    name: str = ""
+    latents: list[tuple[int, npt.NDArray[np.float32]]] = field(default_factory=list)
+    origins: dict[int, tuple[int, int, int]] = field(default_factory=dict)
+
+
+def _import_rerun() -> Any:
+    try:
+        import rerun
+    except ImportError:
+        raise ViewerError(f"rerun-sdk is not installed: {_INSTALL_HINT}") from None
+    return rerun
+
+
+def _check_file(path: Path) -> None:
+    if not path.exists():
+        raise ViewerError(f"{path}: no such file")
+    if not path.is_file():
+        raise ViewerError(f"{path}: not a file")
+
+
+def _unwrap(value: Any) -> Any:
+    """A property as the writer gave it: AnyValues store every value as a list, a number as a list of one."""
+    single_number = isinstance(value, list) and len(value) == 1 and isinstance(value[0], int | float)
+    return value[0] if single_number else value
+
+
+def _first(cell: Any) -> Any:
+    """The single component instance of one row (None for an empty row)."""
+    return cell[0] if isinstance(cell, list) and cell else None
+
+
+def _open_chunks(path: Path) -> tuple[str, str, Iterable[Any]]:
+    """(application id, recording id, chunks) of the file's first recording, read by rerun-sdk's own reader.
+
+    rerun-sdk 0.31 (the ``record`` extra's pin) reads a file with ``rerun.recording.load_archive`` (the whole
+    file, into memory); later releases with ``rerun.chunk.RrdReader`` (chunk by chunk). Both give chunks with
+    ``entity_path``, ``num_rows``, ``is_static`` and ``to_record_batch()``.
+    """
+    _import_rerun()
+    _check_file(path)
+    try:
+        with warnings.catch_warnings():
+            # A file without a footer (a live stream saved by rerun --save) is read by a whole-file scan:
+            # rerun warns, but reads it.
+            warnings.simplefilter("ignore")
+            try:
+                from rerun.chunk import RrdReader
+            except ImportError:
+                from rerun.recording import load_archive
+
+                recordings = load_archive(path).all_recordings()
+                if not recordings:
+                    raise ViewerError(f"{path}: no rerun recording in it") from None
+                first = recordings[0]
+                return str(first.application_id()), str(first.recording_id()), first.chunks()
+            reader = RrdReader(path)
+            entries = reader.recordings()
+            if not entries:
+                raise ViewerError(f"{path}: no rerun recording in it")
+            entry = entries[0]
+            return str(entry.application_id), str(entry.recording_id), reader.stream(store=entry)
+    except ViewerError:
+        raise
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise ViewerError(f"{path}: not a readable rerun recording ({exc})") from None
+
+
+def _read(path: Path, *, with_latents: bool) -> _Contents:
+    """Reads every chunk of the file's first recording once (no viewer, no display)."""
+    import pyarrow as pa
+
+    application_id, recording_id, chunks = _open_chunks(path)
+    out = _Contents(application_id=application_id, recording_id=recording_id)
+    try:
+        for chunk in chunks:
+            _take(out, chunk, with_latents, pa)
+    except (RuntimeError, ValueError, OSError) as exc:
+        raise ViewerError(f"{path}: reading stopped part-way ({exc})") from None
+    return out
+
+
+def _take(out: _Contents, chunk: Any, with_latents: bool, pa: Any) -> None:
+    entity = str(chunk.entity_path).lstrip("/")
+    batch = chunk.to_record_batch()
+    names = set(batch.schema.names)
+    if entity == PROPERTIES_ENTITY:
+        for name in names - {"rerun.controls.RowId"}:
+            out.properties[name] = _unwrap(_first(batch.column(name).to_pylist()))
+        return
+    if entity == _RECORDING_INFO_ENTITY:
+        if "RecordingInfo:name" in names:
+            out.name = str(_first(_first(batch.column("RecordingInfo:name").to_pylist())) or "")
+        return
+    n = int(chunk.num_rows)
+    if chunk.is_static:
+        out.static_rows[entity] = out.static_rows.get(entity, 0) + n
+        return
+    out.rows[entity] = out.rows.get(entity, 0) + n
+    if L.TIMELINE not in names:
+        return
+    # Durations as int64 nanoseconds: pyarrow's timedelta conversion would round them to microseconds.
+    t_ns = np.asarray(
+        batch.column(L.TIMELINE).cast(pa.int64()).to_numpy(zero_copy_only=False), dtype=np.int64
+    )
+    out.times_ns.setdefault(entity, []).append(t_ns)
+    if L.TICK_SEQUENCE in names:
+        out.ticks.append(np.asarray(batch.column(L.TICK_SEQUENCE).to_numpy(zero_copy_only=False), np.int64))
+    if entity == L.EVENTS and "TextLog:text" in names:
+        for t, cell in zip(t_ns, batch.column("TextLog:text").to_pylist(), strict=True):
+            out.events.append((int(t), str(_first(cell) or "")))
+    if not with_latents:
+        return
+    if entity == L.LATENT and "BarChart:values" in names:
+        for t, cell in zip(t_ns, batch.column("BarChart:values").to_pylist(), strict=True):
+            tensor = _first(cell)
+            if tensor is not None:
+                out.latents.append((int(t), np.asarray(tensor["buffer"], dtype=np.float32)))
+    elif entity == L.GRID_ORIGIN and "origin_index_xyz" in names:
+        for t, cell in zip(t_ns, batch.column("origin_index_xyz").to_pylist(), strict=True):
+            if cell is not None and len(cell) == 3:
+                out.origins[int(t)] = (int(cell[0]), int(cell[1]), int(cell[2]))
+
+
+def companion_path(path: str | os.PathLike[str]) -> Path:
+    """Where the decoded latents of ``FLIGHT.rrd`` go: ``FLIGHT.decoded.rrd`` beside it."""
+    p = Path(path)
+    stem = p.name[: -len(".rrd")] if p.name.endswith(".rrd") else p.name
+    return p.with_name(stem + COMPANION_SUFFIX)
+
+
+def _summary_of(path: Path, c: _Contents, companion: RecordingSummary | None) -> RecordingSummary:
+    channels: dict[str, ChannelSummary] = {}
+    for entity in sorted(set(c.rows) | set(c.static_rows)):
+        parts = c.times_ns.get(entity, [])
+        t = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+        channels[entity] = ChannelSummary(
+            entity_path=entity,
+            rows=c.rows.get(entity, 0),
+            times=int(np.unique(t).size),
+            static_rows=c.static_rows.get(entity, 0),
+            first_s=float(t.min()) / _NS_PER_S if t.size else math.nan,
+            last_s=float(t.max()) / _NS_PER_S if t.size else math.nan,
+        )
+    ticks = int(np.unique(np.concatenate(c.ticks)).size) if c.ticks else 0
+    return RecordingSummary(
+        path=path,
+        bytes=path.stat().st_size,
+        application_id=c.application_id,
+        recording_id=c.recording_id,
+        name=c.name,
+        channels=channels,
+        ticks=ticks,
+        scans=c.rows.get(L.LATENT, 0),
+        voxel_frames=c.rows.get(L.TSDF_OCCUPIED, 0),
+        decoded=c.rows.get(L.DECODED, 0),
+        events=tuple((t / _NS_PER_S, text) for t, text in sorted(c.events)),
+        properties=dict(c.properties),
+        companion=companion,
+    )
+
+
+def summarize(path: str | os.PathLike[str], with_companion: bool = True) -> RecordingSummary:
+    """Reads a recording and reports what it holds (no viewer, no display).
+
+    Args:
+        path: the ``.rrd`` file.
+        with_companion: also summarise ``FLIGHT.decoded.rrd`` beside it, when it has the same recording id.
+
+    Returns:
+        The summary.
+
+    Raises:
+        ViewerError: the file is missing or not a rerun recording, or rerun-sdk is not installed.
+    """
+    p = Path(path)
+    contents = _read(p, with_latents=False)
+    companion = None
+    cp = companion_path(p)
+    if with_companion and not p.name.endswith(COMPANION_SUFFIX) and cp.is_file():
+        # An unreadable companion is left out: it is rewritten when the flight is opened.
+        with contextlib.suppress(ViewerError):
+            other = summarize(cp, with_companion=False)
+            if other.recording_id == contents.recording_id:
+                companion = other
+    return _summary_of(p, contents, companion)
+
+
+def _fmt_s(v: float) -> str:
+    return f"{v:9.3f}" if math.isfinite(v) else "        -"
+
+
+def format_summary(s: RecordingSummary) -> str:
+    """The summary as text, as ``--summary`` prints it."""
+    first, last = s.span_s
+    lines = [
+        f"recording {s.path} ({s.bytes / 1e3:.1f} kB)",
+        f"  application {s.application_id!r}, recording id {s.recording_id}"
+        + (f", name {s.name!r}" if s.name else ""),
+        (
+            f"  flight_time {first:.3f} .. {last:.3f} s ({last - first:.3f} s)"
+            if math.isfinite(first)
+            else "  flight_time: no timed data"
+        ),
+        f"  ticks {s.ticks}, scans {s.scans}, voxel frames {s.voxel_frames}, decoded latents {s.decoded}"
+        + (
+            f" (+ {s.companion.decoded} in {s.companion.path.name})"
+            if s.companion is not None and s.companion.decoded
+            else ""
+        ),
+    ]
+    if "grid_shape_zyx" in s.properties or "voxel_size_m" in s.properties:
+        lines.append(
+            f"  grid (z, y, x) {s.properties.get('grid_shape_zyx', '?')} of "
+            f"{s.properties.get('voxel_size_m', '?')} m voxels"
+        )
+    if s.properties.get("models"):
+        lines.append(f"  models {s.properties['models']}")
+    if not s.has_decoded and s.scans:
+        lines.append(f"  no decoded latents yet: {PROG} {shlex.quote(str(s.path))} decodes them")
+    width = max([len("channel"), *(len(k) for k in s.channels)])
+    lines += [
+        "",
+        f"  {'channel':<{width}}  {'rows':>7} {'times':>7} {'static':>6} {'first s':>9} {'last s':>9}",
+    ]
+    for c in s.channels.values():
+        lines.append(
+            f"  {c.entity_path:<{width}}  {c.rows:7d} {c.times:7d} {c.static_rows:6d} "
+            f"{_fmt_s(c.first_s)} {_fmt_s(c.last_s)}"
+        )
+    lines += ["", f"  events ({len(s.events)})"]
+    lines += [f"  {t:9.3f} s  {text}" for t, text in s.events]
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------ decoding
+
+
+@dataclass(frozen=True, slots=True)
+class CompanionResult:
+    """What :func:`write_companion` wrote.
+
+    Attributes:
+        path: the companion file.
+        recording_id: the flight's recording id, which the companion shares.
+        decoded: ``world/decoded`` entries written (one per recorded latent).
+        voxels: boxes drawn over all of them.
+        origin_from_nearest_scan: latents with no grid origin recorded at their own time, placed at the
+            origin recorded nearest in time (the recorder writes the origin only with the voxels, every
+            ``voxels_every_n_scans``-th scan); 0 when every scan has its origin.
+        non_finite: latents with non-finite values, written as an empty decoded grid.
+    """
+
+    path: Path
+    recording_id: str
+    decoded: int
+    voxels: int
+    origin_from_nearest_scan: int
+    non_finite: int
+
+
+def default_decoder() -> Path | None:
+    """The shipped decoder (``onboard/models/decoder.onnx``), found as ``latentpilot-gcs`` finds it."""
+    from groundstation.monitor import default_decoder_path
+
+    return default_decoder_path()
+
+
+def _load_decoder(path: Path) -> Any:
+    try:
+        from groundstation.latent_view import DecoderError, LatentDecoder
+    except ImportError as exc:  # onnxruntime
+        raise ViewerError(f"decoding needs onnxruntime ({exc})") from None
+    try:
+        return LatentDecoder(path)
+    except (DecoderError, ImportError) as exc:
+        raise ViewerError(str(exc)) from None
+
+
+def _check_decoder_fits(decoder: Any, c: _Contents, path: Path) -> float:
+    """The voxel edge to place boxes with, once the decoder is known to describe the recorded grid."""
+    info = decoder.info
+    recorded_shape = c.properties.get("grid_shape_zyx")
+    if recorded_shape is not None and tuple(int(v) for v in recorded_shape) != tuple(info.grid_shape):
+        raise ViewerError(
+            f"{decoder.path}: decodes a {tuple(info.grid_shape)} grid, {path} recorded "
+            f"{tuple(int(v) for v in recorded_shape)}: not the decoder of the models that flew"
+        )
+    voxel_m = float(c.properties.get("voxel_size_m", info.voxel_size_m))
+    if not math.isclose(voxel_m, info.voxel_size_m, rel_tol=1e-6):
+        raise ViewerError(
+            f"{decoder.path}: voxels of {info.voxel_size_m} m, {path} recorded {voxel_m} m voxels"
+        )
+    sizes = {int(z.shape[0]) for _, z in c.latents}
+    if sizes - {info.latent_size}:
+        raise ViewerError(
+            f"{path}: latents of {sorted(sizes)} values, {decoder.path} takes {info.latent_size}"
+            + (f" (models that flew: {c.properties['models']})" if c.properties.get("models") else "")
+        )
+    return voxel_m
+
+
+def _origin_at(
+    t_ns: int, origins: dict[int, tuple[int, int, int]], times: npt.NDArray[np.int64]
+) -> tuple[tuple[int, int, int], bool]:
+    """The grid origin recorded at ``t_ns``, else the one recorded nearest in time; and whether it was exact."""
+    exact = origins.get(t_ns)
+    if exact is not None:
+        return exact, True
+    i = int(np.searchsorted(times, t_ns))
+    candidates = [k for k in (i - 1, i) if 0 <= k < times.size]
+    nearest = min(candidates, key=lambda k: abs(int(times[k]) - t_ns))
+    return origins[int(times[nearest])], False
+
+
+def write_companion(
+    path: str | os.PathLike[str],
+    decoder_path: str | os.PathLike[str],
+    out: str | os.PathLike[str] | None = None,
+    batch_latents: int = 64,
+) -> CompanionResult:
+    """Decodes every recorded latent into ``world/decoded`` boxes, in a companion file of the same recording.
+
+    The boxes are those the recorder's own decoding draws (``onboard.recording.writer``: voxels at or above
+    ``DECODED_THRESHOLD``, its colour, half a voxel each way), sent as columns on ``flight_time`` only: logged one
+    by one, each would also be stamped on rerun's ``log_time`` with the time of decoding.
+
+    Args:
+        path: the flight's ``.rrd``.
+        decoder_path: decoder.onnx (the one of the encoder that flew).
+        out: the companion file; ``FLIGHT.decoded.rrd`` beside the flight by default.
+        batch_latents: latents per ``send_columns`` call (bounds the memory of a long flight).
+
+    Returns:
+        What was written.
+
+    Raises:
+        ViewerError: unreadable recording, no grid origin recorded, a decoder that does not load or does not
+            fit the recording, rerun-sdk or onnxruntime missing.
+    """
+    from onboard.recording import writer
+
+    rr = _import_rerun()
+    p = Path(path)
+    target = Path(out) if out is not None else companion_path(p)
+    contents = _read(p, with_latents=True)
+    if contents.latents and not contents.origins:
+        raise ViewerError(f"{p}: latents but no grid origin ({L.GRID_ORIGIN}) recorded: cannot place them")
+    decoder = _load_decoder(Path(decoder_path))
+    voxel_m = _check_decoder_fits(decoder, contents, p)
+    origin_times = np.array(sorted(contents.origins), dtype=np.int64)
+    latents = sorted(contents.latents, key=lambda item: item[0])
+    target.parent.mkdir(parents=True, exist_ok=True)
+    # Written beside the target and renamed at the end: a companion that exists is a complete one.
+    partial = target.with_name(f".{target.name}.{os.getpid()}.partial.rrd")
+    rec = rr.RecordingStream(
+        contents.application_id, recording_id=contents.recording_id, send_properties=False
+    )
+    nearest = non_finite = voxels = 0
+    try:
+        rec.save(str(partial))
+        rec.send_blueprint(L.blueprint(with_decoded=True), make_active=True, make_default=True)
+        # One size and colour for every box, static: the viewer repeats a single instance over all of them.
+        rec.log(
+            L.DECODED,
+            rr.Boxes3D.from_fields(half_sizes=[[0.5 * voxel_m] * 3], colors=[writer._DECODED_RGBA]),
+            static=True,
+        )
+        for start in range(0, len(latents), max(1, batch_latents)):
+            times_ns: list[int] = []
+            centres: list[npt.NDArray[np.float32]] = []
+            for t_ns, z in latents[start : start + max(1, batch_latents)]:
+                origin, exact = _origin_at(t_ns, contents.origins, origin_times)
+                nearest += not exact
+                if np.all(np.isfinite(z)):
+                    mask = decoder.decode(z) >= writer.DECODED_THRESHOLD
+                    centres.append(writer.voxel_centres_enu_m(mask, origin, voxel_m))
+                else:
+                    # An empty grid rather than none: the viewer would otherwise keep showing the previous one.
+                    centres.append(np.zeros((0, 3), dtype=np.float32))
+                    non_finite += 1
+                times_ns.append(t_ns)
+            counts = [int(c.shape[0]) for c in centres]
+            voxels += sum(counts)
+            rec.send_columns(
+                L.DECODED,
+                indexes=[rr.TimeColumn(L.TIMELINE, duration=np.array(times_ns, dtype="timedelta64[ns]"))],
+                columns=rr.Boxes3D.columns(centers=np.concatenate(centres)).partition(counts),
+            )
+        rec.flush()
+        rec.disconnect()
+        os.replace(partial, target)
+    except BaseException:
+        with contextlib.suppress(Exception):
+            rec.disconnect()
+        partial.unlink(missing_ok=True)
+        raise
+    return CompanionResult(target, contents.recording_id, len(latents), voxels, nearest, non_finite)
+
+
+# ------------------------------------------------------------------------------------------ the viewer
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` viewer binary of the installed rerun-sdk (its ``rerun_cli`` package), else on PATH.
+
+    Raises:
+        ViewerError: neither exists.
+    """
+    spec = importlib.util.find_spec("rerun_cli")
+    name = "rerun.exe" if sys.platform.startswith("win") else "rerun"
+    for location in (spec.submodule_search_locations or []) if spec is not None else []:
+        candidate = Path(location) / name
+        if candidate.is_file():
+            return str(candidate)
+    found = shutil.which("rerun")
+    if found is None:
+        raise ViewerError(f"rerun's viewer is not installed: {_INSTALL_HINT}")
+    return found
+
+
+def _url_host(bind: str) -> str:
+    """The host a client on this machine dials for a server bound to ``bind``."""
+    return "127.0.0.1" if bind in ("0.0.0.0", "", "::") else bind
+
+
+def live_url(port: int = DEFAULT_GRPC_PORT, host: str = "127.0.0.1") -> str:
+    """The gRPC address of a viewer, as the recorder takes it (``RecorderConfig.live_url``)."""
+    netloc = f"[{host}]" if ":" in host else host
+    return f"rerun+http://{netloc}:{port}/proxy"
+
+
+def web_viewer_url(web_port: int, grpc_port: int, host: str = "127.0.0.1") -> str:
+    """The web viewer's address, pointed at the gRPC server it is served with."""
+    netloc = f"[{host}]" if ":" in host else host
+    return f"http://{netloc}:{web_port}/?url={urllib.parse.quote(live_url(grpc_port, host), safe='')}"
+
+
+def open_command(
+    files: Sequence[str | os.PathLike[str]],
+    *,
+    web: bool = False,
+    port: int | None = None,
+    web_port: int = DEFAULT_WEB_PORT,
+    bind: str = DEFAULT_BIND,
+    executable: str | None = None,
+) -> list[str]:
+    """The command line that opens recordings in rerun's viewer (or serves them to its web viewer).
+
+    Args:
+        files: ``.rrd`` (and ``.rbl``) files; files of one recording id are merged by the viewer.
+        web: serve the web viewer over HTTP (and the files over gRPC) instead of opening a window.
+        port: the gRPC port (rerun's default when None).
+        web_port: the web viewer's HTTP port.
+        bind: the address the servers listen on with ``web`` (loopback by default; ``0.0.0.0`` for others).
+        executable: the rerun binary; :func:`rerun_executable` when None.
+    """
+    cmd = [executable or rerun_executable()]
+    if web:
+        cmd += ["--serve-web", "--bind", bind, "--port", str(port or DEFAULT_GRPC_PORT)]
+        cmd += ["--web-viewer-port", str(web_port)]
+    elif port is not None:
+        cmd += ["--port", str(port)]
+    return cmd + [str(f) for f in files]
+
+
+def live_command(
+    layout_rbl: str | os.PathLike[str],
+    *,
+    port: int = DEFAULT_GRPC_PORT,
+    web: bool = False,
+    web_port: int = DEFAULT_WEB_PORT,
+    bind: str = DEFAULT_BIND,
+    executable: str | None = None,
+) -> list[str]:
+    """The command line of a viewer that waits for a live flight's gRPC stream, with the layout loaded.
+
+    Args:
+        layout_rbl: the layout as a rerun blueprint file (:func:`write_layout`).
+        port: the gRPC port the recorder streams to.
+        web: serve the web viewer (and a gRPC server) instead of opening a window.
+        web_port: the web viewer's HTTP port.
+        bind: the address to listen on: loopback for a SITL on this machine, ``0.0.0.0`` (or this machine's
+            address) for a vehicle on the network.
+        executable: the rerun binary; :func:`rerun_executable` when None.
+    """
+    cmd = [executable or rerun_executable(), "--bind", bind, "--port", str(port)]
+    if web:
+        cmd += ["--serve-web", "--web-viewer-port", str(web_port)]
+    return [*cmd, str(layout_rbl)]
+
+
+def write_layout(path: str | os.PathLike[str], application_id: str = "latentpilot") -> Path:
+    """Writes the viewer layout (``onboard.recording.layout.blueprint()``) as a rerun blueprint file (.rbl)."""
+    _import_rerun()
+    p = Path(path)
+    L.blueprint(with_decoded=True).save(application_id, str(p))
+    return p
+
+
+def _viewer_env() -> dict[str, str]:
+    # RERUN_APP_ONLY tells the binary it runs as an app (no analytics opt-in prompt), as rerun.spawn does. Only
+    # the child gets it: with it in its environment, a Python process fails to import rerun-sdk (0.31 and 0.41).
+    return {**os.environ, "RERUN_APP_ONLY": "true"}
+
+
+def _spawn(command: Sequence[str]) -> subprocess.Popen[bytes]:
+    # A session of its own: Ctrl-C reaches this process, which then stops the viewer (and nothing else).
+    return subprocess.Popen(list(command), env=_viewer_env(), start_new_session=True)
+
+
+def wait_listening(host: str, port: int, process: Any, timeout_s: float) -> bool:
+    """Waits until something accepts TCP connections on (host, port); False if ``process`` exits or time runs out."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            return False
+        with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.5):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def stop(process: Any, timeout_s: float = 5.0) -> int:
+    """Stops a viewer this module started (SIGINT, as Ctrl-C would; then kill); returns its exit code."""
+    if process.poll() is None:
+        with contextlib.suppress(OSError):
+            process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=timeout_s)
+    return int(process.returncode)
+
+
+def _run_foreground(process: Any) -> int:
+    """Waits for the viewer to be closed; Ctrl-C stops it. Returns 0, or 1 if the viewer failed."""
+    try:
+        code = int(process.wait())
+    except KeyboardInterrupt:
+        stop(process)
+        return 0
+    if code != 0:
+        print(f"{PROG}: rerun's viewer exited with code {code} (no display here? try --web)", file=sys.stderr)
+        return 1
+    return 0
+
+
+# ------------------------------------------------------------------------------------------ CLI
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Returns the command-line parser of ``latentpilot-view``."""
+    p = argparse.ArgumentParser(
+        prog=PROG,
+        description=(
+            "Opens a flight recording (.rrd from the onboard recorder) in rerun's viewer with the latent decoded "
+            "beside the world, waits for a live flight (--live), or summarises a recording as text (--summary)."
+        ),
+        epilog=(
+            "live: latentpilot-view --live, then latentpilot-onboard --record-live URL with the URL it prints. "
+            "Files of one recording id are merged by the viewer: FLIGHT.rrd and its FLIGHT.decoded.rrd open as one."
+        ),
+    )
+    p.add_argument("recording", nargs="?", type=Path, help="the flight's .rrd")
+    p.add_argument("--live", action="store_true", help="start a viewer waiting for a live flight's stream")
+    p.add_argument("--summary", action="store_true", help="print what the recording holds; no viewer")
+    p.add_argument(
+        "--decoder",
+        type=Path,
+        default=None,
+        help="decoder.onnx for the recorded latents (default: the shipped onboard/models/decoder.onnx)",
+    )
+    p.add_argument("--no-decode", action="store_true", help="open the recording as it is, without decoding")
+    p.add_argument(
+        "--no-open", action="store_true", help="write FLIGHT.decoded.rrd and print the command that opens it"
+    )
+    p.add_argument("--web", action="store_true", help="serve rerun's web viewer instead of opening a window")
+    p.add_argument(
+        "--port", type=int, default=None, help=f"the viewer's gRPC port (default {DEFAULT_GRPC_PORT})"
+    )
+    p.add_argument(
+        "--web-port",
+        type=int,
+        default=DEFAULT_WEB_PORT,
+        help=f"the web viewer's HTTP port ({DEFAULT_WEB_PORT})",
+    )
+    p.add_argument(
+        "--bind",
+        default=DEFAULT_BIND,
+        help="address the live or web servers listen on (default loopback; 0.0.0.0 to serve other machines)",
+    )
+    return p
+
+
+def _open_recording(args: argparse.Namespace) -> int:
+    path: Path = args.recording
+    if args.summary:
+        print(format_summary(summarize(path)))
+        return 0
+    files = [path]
+    summary = summarize(path, with_companion=False)
+    if summary.decoded == 0 and summary.scans > 0 and not args.no_decode:
+        decoder_path = args.decoder or default_decoder()
+        if decoder_path is None:
+            raise ViewerError(
+                "no decoder: pass --decoder decoder.onnx (the shipped onboard/models/decoder.onnx is not "
+                "installed), or --no-decode"
+            )
+        result = write_companion(path, decoder_path)
+        files.append(result.path)
+        print(
+            f"wrote {result.path}: {result.decoded} decoded latents ({result.voxels} voxels), decoder {decoder_path}"
+        )
+        if result.origin_from_nearest_scan:
+            print(
+                f"  no grid origin recorded at {result.origin_from_nearest_scan} of {result.decoded} scans: "
+                "their latents are placed at the origin recorded nearest in time"
+            )
+        if result.non_finite:
+            print(f"  not finite: {result.non_finite} of {result.decoded} latents, drawn empty")
+    command = open_command(files, web=args.web, port=args.port, web_port=args.web_port, bind=args.bind)
+    if args.no_open:
+        print(f"open with: {shlex.join(command)}")
+        return 0
+    process = _spawn(command)
+    if args.web:
+        port = args.port or DEFAULT_GRPC_PORT
+        print(f"web viewer: {web_viewer_url(args.web_port, port, _url_host(args.bind))} (Ctrl-C stops it)")
+    return _run_foreground(process)
+
+
+def _live(args: argparse.Namespace) -> int:
+    port = args.port or DEFAULT_GRPC_PORT
+    host = _url_host(args.bind)
+    with tempfile.TemporaryDirectory(prefix="latentpilot-view-") as tmp:
+        layout = write_layout(Path(tmp) / "layout.rbl")
+        process = _spawn(
+            live_command(layout, port=port, web=args.web, web_port=args.web_port, bind=args.bind)
+        )
+        if not wait_listening(host, port, process, timeout_s=30.0):
+            code = stop(process)
+            raise ViewerError(
+                f"rerun's viewer did not come up on {host}:{port} (exit code {code}; port taken?)"
+            )
+        print(f"viewer listening on {live_url(port, host)}")
+        if args.web:
+            print(f"web viewer: {web_viewer_url(args.web_port, port, host)}")
+        print(f"give the runtime: latentpilot-onboard --record-live {live_url(port, host)}")
+        if args.bind in ("0.0.0.0", "::"):
+            print(f"  (from another machine: this machine's address instead of {host})")
+        return _run_foreground(process)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point.
+
+    Returns:
+        0; 1 when the viewer itself failed; 2 for bad arguments and expected failures (missing or unreadable
+        file, rerun-sdk or onnxruntime not installed, no decoder or one that does not fit).
+    """
+    p = build_arg_parser()
+    args = p.parse_args(argv)
+    if args.live == (args.recording is not None):
+        p.error("give either a recording (FLIGHT.rrd) or --live")
+    if args.live and (args.summary or args.no_open or args.decoder is not None):
+        p.error("--summary, --no-open and --decoder are for a recorded file, not --live")
+    try:
+        return _live(args) if args.live else _open_recording(args)
+    except ViewerError as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
