@@ -5,7 +5,9 @@ model where that helps (STATUSTEXT reassembly), and writes PNGs (matplotlib, Agg
 summary: the trajectory from above (over the world's obstacles when ``--world KIND --seed N`` names it and
 ``sim_bridge`` is installed), altitude and speed over time, the setpoint rate (ATTITUDE_TARGET per second), the
 onboard computer's timing and health figures over time, the mode timeline, and (with ``--decoder``) the last
-latent decoded into a top view.
+latent decoded into a top view. When the flight was recorded onboard (``--recording FLIGHT.rrd``, or a ``.rrd``
+with the tlog's stem beside it), the report says where the recording is and gives the ``latentpilot-view``
+command that opens it.
 
 This is the only ground-station module that imports matplotlib; it does so lazily, so :func:`load_flight` is
 usable without it.
@@ -13,6 +15,7 @@ usable without it.
 Usage::
 
     latentpilot-gcs-report out/gcs/flight.tlog --out out/gcs/report [--world room --seed 3] [--decoder d.onnx]
+        [--recording out/flight.rrd]
 """
 
 from __future__ import annotations
@@ -479,6 +482,7 @@ def build_report(
     world_kind: str | None = None,
     world_seed: int = 0,
     decoder: str | os.PathLike[str] | None = None,
+    recording: str | os.PathLike[str] | None = None,
 ) -> Report:
     """Writes the post-flight report of a tlog.
 
@@ -488,9 +492,15 @@ def build_report(
         world_kind: the sim_bridge world kind flown in, for the obstacles under the trajectory.
         world_seed: its seed.
         decoder: decoder.onnx, to draw the last latent.
+        recording: the onboard flight recording (rerun ``.rrd``) of the same flight; the report says where it
+            is and how to open it (``latentpilot-view``). When None, ``<tlog stem>.rrd`` beside the tlog is
+            used if it exists.
 
     Returns:
         The summary and the files.
+
+    Raises:
+        FileNotFoundError: ``recording`` was given and does not exist.
     """
     import matplotlib
 
@@ -519,9 +529,71 @@ def build_report(
         _plot_latent(log, figures["latent"], Path(decoder))
     elif decoder is not None:
         notes.append("no latent (DEBUG_FLOAT_ARRAY) in the log: latent view not drawn")
+    rrd = find_recording(tlog, recording)
     md = out / "report.md"
-    md.write_text(_markdown(log, summary, figures, notes, world_kind, world_seed))
+    text = _markdown(log, summary, figures, notes, world_kind, world_seed)
+    if rrd is not None:
+        summary["recording"] = str(rrd)
+        text += _recording_markdown(rrd)
+    md.write_text(text)
     return Report(summary, figures, md)
+
+
+def find_recording(
+    tlog: str | os.PathLike[str], recording: str | os.PathLike[str] | None = None
+) -> Path | None:
+    """The flight recording a report links to: ``recording`` if given, else ``<tlog stem>.rrd`` beside the tlog.
+
+    Raises:
+        FileNotFoundError: ``recording`` was given and does not exist.
+    """
+    if recording is not None:
+        p = Path(recording)
+        if not p.is_file():
+            raise FileNotFoundError(f"recording {p} not found")
+        return p.resolve()
+    beside = Path(tlog).with_suffix(".rrd")
+    return beside.resolve() if beside.is_file() else None
+
+
+def _recording_markdown(rrd: Path) -> str:
+    """The report's section on the flight recording: where it is, the command that opens it, what it holds."""
+    import shlex
+
+    quoted = shlex.quote(str(rrd))
+    lines = [
+        "",
+        "## Flight recording",
+        "",
+        f"Recording: `{rrd}` ({rrd.stat().st_size / 1e6:.1f} MB, rerun .rrd).",
+        "",
+        "Open it in rerun's viewer, the latent decoded beside the world (needs rerun-sdk, the `record` extra):",
+        "",
+        "```",
+        f"latentpilot-view {quoted}",
+        "```",
+        "",
+        f"Without a display: `latentpilot-view {quoted} --web` serves the web viewer; "
+        f"`latentpilot-view {quoted} --summary` prints what it holds.",
+    ]
+    # The summary needs rerun-sdk, which the ground station does not otherwise need: without it, the link stays.
+    try:
+        from groundstation.viewer import ViewerError, summarize
+
+        s = summarize(rrd)
+    except (ImportError, ViewerError) as exc:
+        lines += ["", f"(Not summarised here: {exc}.)"]
+    else:
+        first, last = s.span_s
+        span = f"{first:.1f} to {last:.1f} s" if math.isfinite(first) else "no timed data"
+        lines += [
+            "",
+            f"It holds {s.ticks} ticks and {s.scans} scans ({s.voxel_frames} with voxels), flight time {span}, "
+            f"{len(s.events)} events; decoded latents: "
+            + ("yes" if s.has_decoded else "not yet (latentpilot-view decodes them when it opens the file)")
+            + ".",
+        ]
+    return "\n".join(lines) + "\n"
 
 
 def _markdown(
@@ -602,10 +674,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--world", default=None, help="sim_bridge world kind flown in (draws its obstacles)")
     p.add_argument("--seed", type=int, default=0, help="world seed")
     p.add_argument("--decoder", type=Path, default=None, help="decoder.onnx, to draw the last latent")
+    p.add_argument(
+        "--recording",
+        type=Path,
+        default=None,
+        help="the flight's recording (.rrd) to link to (default: <tlog stem>.rrd beside the tlog, if any)",
+    )
     args = p.parse_args(argv)
     out = args.out or args.tlog.with_name(args.tlog.stem + "_report")
     try:
-        rep = build_report(args.tlog, out, args.world, args.seed, args.decoder)
+        rep = build_report(args.tlog, out, args.world, args.seed, args.decoder, args.recording)
     except (OSError, ValueError) as exc:
         print(f"latentpilot-gcs-report: {exc}", file=sys.stderr)
         return 1

@@ -583,3 +583,50 @@ def test_urls_for_the_runtime_and_the_browser() -> None:
     assert viewer.live_url(1234, "::1") == "rerun+http://[::1]:1234/proxy"
     assert viewer._url_host("0.0.0.0") == "127.0.0.1" and viewer._url_host("10.0.0.2") == "10.0.0.2"
     assert viewer.web_viewer_url(9090, 9876).startswith("http://127.0.0.1:9090/?url=rerun%2Bhttp")
+
+
+# ------------------------------------------------------------------------------------------ the report
+
+
+def _tiny_tlog(path: Path) -> Path:
+    """Two seconds of an autopilot hovering: enough for a report."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from groundstation.tlog import TlogWriter
+
+    ap = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    with TlogWriter(path) as w:
+        for i in range(20):
+            t = 1_750_000_000.0 + 0.1 * i
+            if i % 10 == 0:
+                w.write(ap.heartbeat_encode(2, 12, 129, 0, 4).pack(ap), t)
+            w.write(ap.local_position_ned_encode(100 * i, 0.0, 0.0, -1.5, 0.0, 0.0, 0.0).pack(ap), t)
+    return path
+
+
+def test_the_report_links_the_recording_beside_the_tlog_or_the_one_given(
+    flight: Path, tmp_path: Path
+) -> None:
+    from groundstation import report
+
+    tlog = _tiny_tlog(tmp_path / "flight.tlog")
+    rep = report.build_report(tlog, tmp_path / "no_recording")
+    assert "Flight recording" not in rep.markdown.read_text() and "recording" not in rep.summary
+
+    beside = tmp_path / "flight.rrd"
+    beside.write_bytes(flight.read_bytes())
+    rep = report.build_report(tlog, tmp_path / "beside")
+    md = rep.markdown.read_text()
+    assert rep.summary["recording"] == str(beside.resolve())
+    assert "## Flight recording" in md and f"Recording: `{beside.resolve()}`" in md
+    assert f"\nlatentpilot-view {beside.resolve()}\n" in md  # the exact command, in a code block
+    assert f"holds {TICKS} ticks and {len(SCANS)} scans" in md and "decoded latents: not yet" in md
+
+    elsewhere = tmp_path / "records" / "my flight.rrd"  # a space: the command quotes it
+    elsewhere.parent.mkdir()
+    elsewhere.write_bytes(flight.read_bytes())
+    out = tmp_path / "given"
+    assert report.main([str(tlog), "--out", str(out), "--recording", str(elsewhere)]) == 0
+    md = (out / "report.md").read_text()
+    assert f"latentpilot-view '{elsewhere.resolve()}'" in md and str(beside) not in md
+    assert report.main([str(tlog), "--out", str(out), "--recording", str(tmp_path / "missing.rrd")]) == 1
