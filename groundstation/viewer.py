@@ -661,6 +661,15 @@ def write_layout(path: str | os.PathLike[str], application_id: str = "latentpilo
     return p
 
 
+def _require_display() -> None:
+    """Fails early, before any decoding, where rerun's native viewer cannot open a window (Linux without X or
+    Wayland); elsewhere the viewer itself reports it."""
+    if sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ):
+        raise ViewerError("no display (DISPLAY, WAYLAND_DISPLAY) for rerun's viewer: use --web, or --no-open")
+
+
 def _viewer_env() -> dict[str, str]:
     # RERUN_APP_ONLY tells the binary it runs as an app (no analytics opt-in prompt), as rerun.spawn does. Only
     # the child gets it: with it in its environment, a Python process fails to import rerun-sdk (0.31 and 0.41).
@@ -764,6 +773,8 @@ def _open_recording(args: argparse.Namespace) -> int:
         return 0
     files = [path]
     summary = summarize(path, with_companion=False)
+    if not (args.web or args.no_open):
+        _require_display()
     if summary.decoded == 0 and summary.scans > 0 and not args.no_decode:
         decoder_path = args.decoder or default_decoder()
         if decoder_path is None:
@@ -797,6 +808,8 @@ def _open_recording(args: argparse.Namespace) -> int:
 def _live(args: argparse.Namespace) -> int:
     port = args.port or DEFAULT_GRPC_PORT
     host = _url_host(args.bind)
+    if not args.web:
+        _require_display()
     with tempfile.TemporaryDirectory(prefix="latentpilot-view-") as tmp:
         layout = write_layout(Path(tmp) / "layout.rbl")
         process = _spawn(

@@ -345,6 +345,7 @@ class FakeViewer:
 
 @pytest.fixture
 def spawned(monkeypatch: pytest.MonkeyPatch) -> list[FakeViewer]:
+    monkeypatch.setenv("DISPLAY", ":99")  # the fake viewer's display
     started: list[FakeViewer] = []
 
     def spawn(command: Any) -> FakeViewer:
@@ -436,8 +437,16 @@ def test_cli_error_paths_are_one_line_and_exit_2(
     with monkeypatch.context() as m:
         m.setitem(__import__("sys").modules, "rerun", None)
         fails([str(flight), "--summary"], "rerun-sdk is not installed")
+    # No display for the native viewer (Linux): refused before decoding anything.
+    with monkeypatch.context() as m:
+        m.delenv("DISPLAY", raising=False)
+        m.delenv("WAYLAND_DISPLAY", raising=False)
+        m.setattr(viewer.sys, "platform", "linux")
+        fails([str(flight)], "no display")
+        fails(["--live"], "no display")
     # No viewer binary.
     with monkeypatch.context() as m:
+        m.setenv("DISPLAY", ":99")
         m.setattr(viewer.importlib.util, "find_spec", lambda name: None)
         m.setattr(viewer.shutil, "which", lambda name: None)
         fails([str(flight), "--no-decode"], "viewer is not installed")
@@ -451,6 +460,7 @@ def test_cli_error_paths_are_one_line_and_exit_2(
 def test_a_viewer_that_fails_is_reported(
     flight: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    monkeypatch.setenv("DISPLAY", ":99")
     monkeypatch.setattr(viewer, "_spawn", lambda command: FakeViewer(list(command), code=101))
     assert viewer.main([str(flight), "--no-decode"]) == 1
     assert "exited with code 101" in capsys.readouterr().err
@@ -474,6 +484,7 @@ def test_live_starts_a_viewer_with_the_layout_and_prints_the_address_for_the_run
             return FakeViewer(list(command))
 
         monkeypatch.setattr(viewer, "_spawn", spawn)
+        monkeypatch.setenv("DISPLAY", ":99")
         assert viewer.main(["--live", "--port", str(port)]) == 0
     ((command, layout),) = seen
     assert command[:5] == [viewer.rerun_executable(), "--bind", "127.0.0.1", "--port", str(port)]
@@ -496,6 +507,7 @@ def test_live_reports_a_viewer_that_never_listens(
         return fake
 
     monkeypatch.setattr(viewer, "_spawn", exited)
+    monkeypatch.setenv("DISPLAY", ":99")
     assert viewer.main(["--live", "--port", str(port)]) == 2
     assert f"did not come up on 127.0.0.1:{port}" in capsys.readouterr().err
 
