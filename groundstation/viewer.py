@@ -49,10 +49,11 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.parse
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -706,10 +707,30 @@ def stop(process: Any, timeout_s: float = 5.0) -> int:
     return int(process.returncode)
 
 
-def _run_foreground(process: Any) -> int:
-    """Waits for the viewer to be closed; Ctrl-C stops it. Returns 0, or 1 if the viewer failed."""
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """SIGTERM and SIGHUP raise KeyboardInterrupt meanwhile: the viewer runs in a session of its own, and a
+    server left behind by a killed ``latentpilot-view`` would hold its ports."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGTERM, signal.SIGHUP)}
     try:
-        code = int(process.wait())
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _run_foreground(process: Any) -> int:
+    """Waits for the viewer to be closed; Ctrl-C (or SIGTERM) stops it. Returns 0, or 1 if the viewer failed."""
+    try:
+        with _terminate_as_interrupt():
+            code = int(process.wait())
     except KeyboardInterrupt:
         stop(process)
         return 0
@@ -802,6 +823,7 @@ def _open_recording(args: argparse.Namespace) -> int:
     if args.web:
         port = args.port or DEFAULT_GRPC_PORT
         print(f"web viewer: {web_viewer_url(args.web_port, port, _url_host(args.bind))} (Ctrl-C stops it)")
+    sys.stdout.flush()  # the address, before blocking on the viewer (stdout may be a pipe to a log)
     return _run_foreground(process)
 
 
@@ -815,7 +837,13 @@ def _live(args: argparse.Namespace) -> int:
         process = _spawn(
             live_command(layout, port=port, web=args.web, web_port=args.web_port, bind=args.bind)
         )
-        if not wait_listening(host, port, process, timeout_s=30.0):
+        try:
+            with _terminate_as_interrupt():
+                listening = wait_listening(host, port, process, timeout_s=30.0)
+        except KeyboardInterrupt:
+            stop(process)
+            return 0
+        if not listening:
             code = stop(process)
             raise ViewerError(
                 f"rerun's viewer did not come up on {host}:{port} (exit code {code}; port taken?)"
@@ -826,6 +854,7 @@ def _live(args: argparse.Namespace) -> int:
         print(f"give the runtime: latentpilot-onboard --record-live {live_url(port, host)}")
         if args.bind in ("0.0.0.0", "::"):
             print(f"  (from another machine: this machine's address instead of {host})")
+        sys.stdout.flush()  # the address, before blocking on the viewer (stdout may be a pipe to a log)
         return _run_foreground(process)
 
 

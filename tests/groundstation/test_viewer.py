@@ -9,6 +9,7 @@ headless servers (``--serve-web`` on loopback, bounded in time), read back by a 
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import socket
 import subprocess
@@ -642,3 +643,31 @@ def test_the_report_links_the_recording_beside_the_tlog_or_the_one_given(
     md = (out / "report.md").read_text()
     assert f"latentpilot-view '{elsewhere.resolve()}'" in md and str(beside) not in md
     assert report.main([str(tlog), "--out", str(out), "--recording", str(tmp_path / "missing.rrd")]) == 1
+
+
+@pytest.mark.network
+def test_a_terminated_live_viewer_takes_its_server_with_it() -> None:
+    import sys
+
+    grpc_port, web_port = _free_tcp_ports(2)
+    args = ["--live", "--web", "--port", str(grpc_port), "--web-port", str(web_port)]
+    cli = subprocess.Popen(
+        [sys.executable, "-m", "groundstation.viewer", *args],
+        stdout=subprocess.PIPE,
+        text=True,
+        # Buffered output, as a user's shell gives it: the address must come out before the viewer blocks.
+        env={k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"},
+    )
+    try:
+        assert cli.stdout is not None
+        lines = [cli.stdout.readline() for _ in range(3)]
+        assert lines[-1].startswith("give the runtime: latentpilot-onboard --record-live rerun+http://")
+        cli.terminate()
+        assert cli.wait(timeout=15) == 0
+    finally:
+        if cli.poll() is None:
+            cli.kill()
+            cli.wait()
+    # The rerun server the CLI started is gone: nothing listens on its port any more.
+    with pytest.raises(OSError), socket.create_connection(("127.0.0.1", grpc_port), timeout=1):
+        pass
