@@ -576,12 +576,13 @@ def _recording_markdown(rrd: Path) -> str:
         f"Without a display: `latentpilot-view {quoted} --web` serves the web viewer; "
         f"`latentpilot-view {quoted} --summary` prints what it holds.",
     ]
-    # The summary needs rerun-sdk, which the ground station does not otherwise need: without it, the link stays.
+    # The summary needs rerun-sdk, which the ground station does not otherwise need; without it, or with a file
+    # rerun cannot read, the report still links the recording and says why it has no summary.
     try:
-        from groundstation.viewer import ViewerError, summarize
+        from groundstation.viewer import summarize
 
         s = summarize(rrd)
-    except (ImportError, ViewerError) as exc:
+    except Exception as exc:
         lines += ["", f"(Not summarised here: {exc}.)"]
     else:
         first, last = s.span_s

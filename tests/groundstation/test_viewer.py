@@ -643,6 +643,11 @@ def test_the_report_links_the_recording_beside_the_tlog_or_the_one_given(
     md = (out / "report.md").read_text()
     assert f"latentpilot-view '{elsewhere.resolve()}'" in md and str(beside) not in md
     assert report.main([str(tlog), "--out", str(out), "--recording", str(tmp_path / "missing.rrd")]) == 1
+    # A file rerun cannot read: still linked, with the reason it is not summarised.
+    bad = tmp_path / "bad.rrd"
+    bad.write_text("not a flight recording at all\n")
+    section = report._recording_markdown(bad)
+    assert f"latentpilot-view {bad}" in section and "Not summarised here" in section
 
 
 @pytest.mark.network
