@@ -676,3 +676,9 @@ def test_a_terminated_live_viewer_takes_its_server_with_it() -> None:
     # The rerun server the CLI started is gone: nothing listens on its port any more.
     with pytest.raises(OSError), socket.create_connection(("127.0.0.1", grpc_port), timeout=1):
         pass
+
+
+def test_the_shipped_decoder_is_the_default() -> None:
+    shipped = viewer.default_decoder()
+    assert shipped is not None and shipped.is_file()
+    assert shipped.parts[-3:] == ("onboard", "models", "decoder.onnx")
