@@ -10,7 +10,7 @@ Three uses::
 (``perception/latent``) but usually not what it means: decoding costs the flying computer time, so it is left
 to the ground. When the recording has no ``world/decoded`` data, each latent is decoded with decoder.onnx
 (``groundstation.latent_view.LatentDecoder``, onnxruntime only) and its voxels at or above
-``onboard.recording.writer.DECODED_THRESHOLD`` are drawn as boxes at ``world/decoded``, at the latent's
+``onboard.recording.writer.DECODED_THRESHOLD`` that have a free neighbour (their surface) are drawn as boxes at ``world/decoded``, at the latent's
 ``flight_time``. The decoder's grid is vehicle-centred and world-axis-aligned (axes z, y, x, ENU): voxel
 (k, j, i) of a latent has its centre at ``(origin_index_xyz + (i, j, k) + 0.5) * voxel_size_m``, with the
 grid origin (corner voxel index, ``perception/grid_origin_index``) recorded at the same scan; the recorder
@@ -485,8 +485,8 @@ def write_companion(
 ) -> CompanionResult:
     """Decodes every recorded latent into ``world/decoded`` boxes, in a companion file of the same recording.
 
-    The boxes are those the recorder's own decoding draws (``onboard.recording.writer``: voxels at or above
-    ``DECODED_THRESHOLD``, its colour, half a voxel each way), sent as columns on ``flight_time`` only: logged one
+    The boxes are those the recorder's own decoding draws (``onboard.recording.writer.decoded_surface``: the
+    occupied voxels with a free neighbour, its colour, half a voxel each way), sent as columns on ``flight_time`` only: logged one
     by one, each would also be stamped on rerun's ``log_time`` with the time of decoding.
 
     Args:
@@ -527,7 +527,7 @@ def write_companion(
         # One size and colour for every box, static: the viewer repeats a single instance over all of them.
         rec.log(
             L.DECODED,
-            rr.Boxes3D.from_fields(half_sizes=[[0.5 * voxel_m] * 3], colors=[writer._DECODED_RGBA]),
+            rr.Boxes3D.from_fields(half_sizes=[[0.5 * voxel_m] * 3], colors=[writer.DECODED_RGBA]),
             static=True,
         )
         for start in range(0, len(latents), max(1, batch_latents)):
@@ -537,7 +537,7 @@ def write_companion(
                 origin, exact = _origin_at(t_ns, contents.origins, origin_times)
                 nearest += not exact
                 if np.all(np.isfinite(z)):
-                    mask = decoder.decode(z) >= writer.DECODED_THRESHOLD
+                    mask = writer.decoded_surface(decoder.decode(z))
                     centres.append(writer.voxel_centres_enu_m(mask, origin, voxel_m))
                 else:
                     # An empty grid rather than none: the viewer would otherwise keep showing the previous one.

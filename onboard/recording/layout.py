@@ -64,8 +64,8 @@ TICK_CHANNELS: tuple[str, ...] = (
     FLOWN_ARROW,
     GUARD_CONSTRAINT,
 )
-SCAN_CHANNELS: tuple[str, ...] = (LIDAR_POINTS, LATENT, PLOT_TIMING)
-VOXEL_CHANNELS: tuple[str, ...] = (TSDF_OCCUPIED, TSDF_GRID, GRID_ORIGIN)
+SCAN_CHANNELS: tuple[str, ...] = (LIDAR_POINTS, LATENT, PLOT_TIMING, GRID_ORIGIN)
+VOXEL_CHANNELS: tuple[str, ...] = (TSDF_OCCUPIED, TSDF_GRID)
 
 
 def blueprint(with_decoded: bool = True) -> Any:

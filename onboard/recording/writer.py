@@ -39,10 +39,10 @@ from onboard.recording.recorder import (
 # Colours (RGBA) of the 3-D channels.
 _LIDAR_RGBA = (80, 170, 255, 255)
 _OCCUPIED_RGBA = (255, 140, 40, 150)
-_DECODED_RGBA = (190, 80, 255, 150)
+DECODED_RGBA = (190, 80, 255, 150)
 _GOAL_RGBA = (40, 220, 90, 255)
 _GUARD_RGBA = (255, 40, 40, 255)
-# A decoded voxel is drawn where the decoder's occupancy probability is at least this.
+# A decoded voxel is occupied where the decoder's occupancy probability is at least this.
 DECODED_THRESHOLD = 0.5
 
 
@@ -67,6 +67,29 @@ def voxel_centres_enu_m(
     return ((idx + 0.5) * voxel_size_m).astype(np.float32)
 
 
+def decoded_surface(probabilities_zyx: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
+    """The occupied voxels of a decoded latent that a viewer can see: those with a free face-neighbour.
+
+    Unknown space decodes as occupied (the encoder's input counts it so), about two fifths of the grid in a
+    room; drawing only its surface keeps what is visible and cuts the boxes several-fold. Voxels on the
+    grid's faces count as surface, so the grid's own extent stays visible.
+    """
+    occupied = np.asarray(probabilities_zyx) >= DECODED_THRESHOLD
+    inner = np.ones_like(occupied)
+    inner[1:-1, 1:-1, 1:-1] = (
+        occupied[:-2, 1:-1, 1:-1]
+        & occupied[2:, 1:-1, 1:-1]
+        & occupied[1:-1, :-2, 1:-1]
+        & occupied[1:-1, 2:, 1:-1]
+        & occupied[1:-1, 1:-1, :-2]
+        & occupied[1:-1, 1:-1, 2:]
+    )
+    inner[0, :, :] = inner[-1, :, :] = False
+    inner[:, 0, :] = inner[:, -1, :] = False
+    inner[:, :, 0] = inner[:, :, -1] = False
+    return occupied & ~inner
+
+
 def log_decoded(
     rec: Any,
     probabilities_zyx: npt.NDArray[np.float32],
@@ -76,8 +99,8 @@ def log_decoded(
     """Logs a decoded latent as boxes at ``layout.DECODED`` (at the stream's current time); returns the count."""
     import rerun as rr
 
-    centres = voxel_centres_enu_m(probabilities_zyx >= DECODED_THRESHOLD, origin_index_xyz, voxel_m)
-    rec.log(L.DECODED, rr.Boxes3D(centers=centres, half_sizes=[[0.5 * voxel_m] * 3], colors=_DECODED_RGBA))
+    centres = voxel_centres_enu_m(decoded_surface(probabilities_zyx), origin_index_xyz, voxel_m)
+    rec.log(L.DECODED, rr.Boxes3D(centers=centres, half_sizes=[[0.5 * voxel_m] * 3], colors=DECODED_RGBA))
     return int(centres.shape[0])
 
 
@@ -276,6 +299,8 @@ class _Writer:
         rec.log(L.LIDAR_POINTS, rr.Points3D(world.astype(np.float32), radii=[0.02], colors=_LIDAR_RGBA))
         rec.log(L.LATENT, rr.BarChart(np.asarray(s.latent, dtype=np.float32)))
         rec.log(L.PLOT_TIMING, rr.Scalars([s.tsdf_ms, s.encode_ms]))
+        # At every scan: where each latent's grid sits (a viewer decoding the latents places them with it).
+        rec.log(L.GRID_ORIGIN, rr.AnyValues(origin_index_xyz=list(s.grid_origin_index)))
         if s.grid_state is not None:
             v = st.voxel_size_m
             occupied = voxel_centres_enu_m(s.grid_state == 1, s.grid_origin_index, v)
@@ -286,7 +311,6 @@ class _Writer:
             if self._voxel_scans % self.config.grid_every_n_voxel_scans == 0:
                 rec.log(L.TSDF_GRID, rr.Tensor(s.grid_state, dim_names=("z", "y", "x")))
             self._voxel_scans += 1
-            rec.log(L.GRID_ORIGIN, rr.AnyValues(origin_index_xyz=list(s.grid_origin_index)))
             if self._decoder is not None:
                 log_decoded(rec, self._decoder.decode(s.latent), s.grid_origin_index, v)
         self._scans += 1

@@ -257,3 +257,16 @@ def test_static_info_carries_the_sensor_and_the_layout(core: PilotCore) -> None:
     assert info.reach_radius_m == 1.5 and info.models == {"agent": "a.onnx"}
     assert set(info.observation_slices) >= {"latent", "goal_minus_position", "velocity"}
     assert EventRecord(0.0, "x").goals_enu_m == ()
+
+
+def test_a_decoded_latent_is_drawn_by_its_surface_only() -> None:
+    from onboard.recording.writer import decoded_surface
+
+    p = np.zeros((8, 10, 12), dtype=np.float32)
+    p[2:6, 3:7, 4:8] = 0.9  # a solid 4 x 4 x 4 block inside the grid
+    surface = decoded_surface(p)
+    assert surface.sum() == 4**3 - 2**3  # its hollow shell
+    assert not surface[3:5, 4:6, 5:7].any() and surface[2, 3, 4]
+    p[:] = 0.9  # all occupied (nothing observed yet): the grid's own faces remain
+    assert decoded_surface(p).sum() == 8 * 10 * 12 - 6 * 8 * 10
+    assert not decoded_surface(np.full((8, 10, 12), 0.4, dtype=np.float32)).any()  # below the threshold
