@@ -9,13 +9,13 @@ Three uses::
 **Recorded file.** The onboard recorder (``onboard.recording``) stores the encoder's latent at every scan
 (``perception/latent``) but usually not what it means: decoding costs the flying computer time, so it is left
 to the ground. When the recording has no ``world/decoded`` data, each latent is decoded with decoder.onnx
-(``groundstation.latent_view.LatentDecoder``, onnxruntime only) and its voxels at or above
-``onboard.recording.writer.DECODED_THRESHOLD`` that have a free neighbour (their surface) are drawn as boxes at ``world/decoded``, at the latent's
+(``groundstation.latent_view.LatentDecoder``, onnxruntime only); the surface of its occupied voxels
+(``onboard.recording.writer.decoded_surface``) is drawn as boxes at ``world/decoded``, at the latent's
 ``flight_time``. The decoder's grid is vehicle-centred and world-axis-aligned (axes z, y, x, ENU): voxel
 (k, j, i) of a latent has its centre at ``(origin_index_xyz + (i, j, k) + 0.5) * voxel_size_m``, with the
-grid origin (corner voxel index, ``perception/grid_origin_index``) recorded at the same scan; the recorder
-writes the origin only with a scan's voxels, so a latent without one is placed at the origin recorded nearest
-in time (and counted). The boxes go to a companion file ``FLIGHT.decoded.rrd`` (rewritten at each opening)
+grid origin (corner voxel index, ``perception/grid_origin_index``) that the recorder writes at the same scan;
+a latent without one (recordings from before the origin was written at every scan) is placed at the origin
+recorded nearest in time, and counted. The boxes go to a companion file ``FLIGHT.decoded.rrd`` (rewritten at each opening)
 with the flight's application id and recording id, so that rerun's viewer merges the two files into one
 recording; the companion also carries the layout (``onboard.recording.layout.blueprint``) as the active
 blueprint. The viewer is rerun's own (the ``rerun``
@@ -28,8 +28,9 @@ loaded, and prints the address for ``latentpilot-onboard --record-live URL``
 (``RecorderConfig.decoder_path``).
 
 **Summary.** :func:`summarize` reads a recording with rerun-sdk's own reader (``rerun.recording.load_archive``
-in 0.31, the ``record`` extra's pin; ``rerun.chunk.RrdReader`` in later releases) and reports, per channel, the rows and the ``flight_time`` span, the ticks, scans, voxel frames and decoded
-latents, and the events; ``--summary`` prints it.
+in 0.31, the ``record`` extra's pin; ``rerun.chunk.RrdReader`` in later releases) and reports, per channel,
+the rows and the ``flight_time`` span, the ticks, scans, voxel frames and decoded latents, and the events;
+``--summary`` prints it.
 
 Expected failures (a missing or unreadable file, rerun-sdk or onnxruntime not installed, no decoder, a
 decoder that does not fit the recording) print one line on stderr and exit with 2.
