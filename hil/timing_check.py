@@ -408,7 +408,8 @@ def main(argv: list[str] | None = None) -> int:
             dropped = sum(rec["dropped"].values()) + sum(rec["dropped_by_writer"].values())
             print(
                 f"flight recorder on: {rec['path']}, {rec['bytes'] / 1e6:.1f} MB "
-                f"({rec['bytes'] / 1e6 / (args.live_seconds / 60.0):.1f} MB per minute of flight), "
+                f"({rec['bytes'] / 1e6 / max(ticks['ticks'] / args.rate / 60.0, 1e-9):.1f} MB per minute of "
+                "flight), "
                 f"written {rec['written']}, {dropped} dropped"
             )
     else:

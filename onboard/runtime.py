@@ -478,6 +478,7 @@ class OnboardRuntime:
         self._tick_setpoint: AttitudeCommand | None = None
         self._tick_braking = False
         self._record_errors = 0
+        self._record_s = _Ring()  # what handing a tick to the recorder costs the tick
 
     # --- public ---------------------------------------------------------------------------------------
 
@@ -1153,6 +1154,7 @@ class OnboardRuntime:
         est = self._tick_est
         if est is None:
             return
+        t0 = self._clock()
         try:
             self.recorder.tick(
                 tick_record(
@@ -1174,6 +1176,7 @@ class OnboardRuntime:
             self._record_errors += 1
             if self._record_errors == 1:
                 _LOG.exception("flight recorder: tick not recorded (counted; later ones are counted only)")
+        self._record_s.add(self._clock() - t0)
 
     def _record_goals(self, why: str) -> None:
         if self.recorder is None:
@@ -1260,6 +1263,8 @@ class OnboardRuntime:
             "encoder": self._worker.encode_s.summary_ms(),
             "scan_received_to_latent": self._worker.scan_to_latent_s.summary_ms(),
         }
+        if self.recorder is not None:
+            s.timings_ms["recorder_tick"] = self._record_s.summary_ms()
         return s
 
 

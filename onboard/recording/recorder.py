@@ -60,6 +60,8 @@ class RecorderConfig:
         voxels_every_n_scans: the TSDF's occupied voxels in 3-D at every n-th scan.
         grid_every_n_voxel_scans: the whole TSDF state grid (free, occupied, unknown) at every n-th of those.
         tick_batch_s: ticks are written in batches this long (one call per channel per batch).
+        ticks_per_message: ticks that cross to the writer in one message: one send (a system call, at which
+            the tick can lose the GIL to the perception thread) every so many ticks instead of every tick.
         application_id: rerun's application id (the viewer groups recordings by it).
         recording_name: shown in the viewer; the flight's start time by default.
         airframe_half_size_m: half extents of the box drawn for the vehicle.
@@ -77,6 +79,7 @@ class RecorderConfig:
     voxels_every_n_scans: int = 5
     grid_every_n_voxel_scans: int = 2
     tick_batch_s: float = 0.5
+    ticks_per_message: int = 5
     application_id: str = "latentpilot"
     recording_name: str = ""
     airframe_half_size_m: tuple[float, float, float] = (0.17, 0.17, 0.06)
@@ -95,6 +98,7 @@ class RecorderConfig:
             "point_stride_columns",
             "voxels_every_n_scans",
             "grid_every_n_voxel_scans",
+            "ticks_per_message",
         ):
             if getattr(self, name) < 1:
                 raise RecorderError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -297,10 +301,10 @@ def unpack_tick(fields: tuple[bytes, str, bytes]) -> TickRecord:
     return TickRecord(**values)
 
 
-def unpack(kind: str, fields: tuple[Any, ...]) -> TickRecord | ScanRecord | EventRecord:
-    """A record as it came off the queue."""
+def unpack(kind: str, fields: Any) -> list[TickRecord] | ScanRecord | EventRecord:
+    """A message as it came off the socket: a batch of ticks, a scan or an event."""
     if kind == "tick":
-        return unpack_tick(fields)
+        return [unpack_tick(f) for f in fields]
     if kind == "scan":
         values = list(fields)
         if values[4] is not None:
@@ -365,6 +369,7 @@ class FlightRecorder:
         self._process: Any = None
         self._closed = False
         self._started = False
+        self._ticks: list[tuple[bytes, str, bytes]] = []
 
     @property
     def pid(self) -> int | None:
@@ -405,23 +410,33 @@ class FlightRecorder:
         self._sock.setblocking(self.config.lossless)
         self._started = True
 
-    def _put(self, kind: str, fields: tuple[Any, ...]) -> None:
+    def _put(self, kind: str, fields: Any, count: int = 1) -> None:
         if self._closed or not self._started:
             return
         try:
             send_message(self._sock, (kind, fields))
         except (BlockingIOError, OSError):
             # Full (the writer is behind or stalled), or gone: the flight goes on, the loss is counted.
-            self.stats.dropped[kind] += 1
+            self.stats.dropped[kind] += count
             return
-        self.stats.queued[kind] += 1
+        self.stats.queued[kind] += count
+
+    def _send_ticks(self) -> None:
+        ticks, self._ticks = self._ticks, []
+        if ticks:
+            self._put("tick", ticks, len(ticks))
 
     # Records go over as plain tuples (a dataclass would pickle through Python-level __getstate__), a
     # tick's numbers as bytes (a small array costs tens of microseconds to pickle, a bytes object a copy).
 
     def tick(self, record: TickRecord) -> None:
-        """Hands over one tick; never blocks (a full socket drops it, counted)."""
-        self._put("tick", pack_tick(record))
+        """Hands over one tick (sent with the next ``ticks_per_message - 1``); never blocks (a full socket drops
+        the batch, counted)."""
+        if self._closed or not self._started:
+            return
+        self._ticks.append(pack_tick(record))
+        if len(self._ticks) >= self.config.ticks_per_message:
+            self._send_ticks()
 
     def scan(self, record: ScanRecord) -> None:
         """Hands over one scan, its range image cut to the recorded rows and columns; never blocks."""
@@ -449,8 +464,10 @@ class FlightRecorder:
         """
         if self._closed:
             return self.stats
-        self._closed = True
         t0 = time.monotonic()
+        if self._started:
+            self._send_ticks()  # what the last, partial batch holds
+        self._closed = True
         if not self._started:
             self._sock.close()
             return self.stats

@@ -170,8 +170,8 @@ class _Writer:
 
     def handle(self, kind: str, record: Any) -> None:
         if kind == "tick":
-            self._ticks.append(record)
-            if record.time_s - self._ticks[0].time_s >= self.config.tick_batch_s:
+            self._ticks.extend(record)
+            if self._ticks and self._ticks[-1].time_s - self._ticks[0].time_s >= self.config.tick_batch_s:
                 self.flush_ticks()
         elif kind == "scan":
             self._scan(record)
@@ -376,7 +376,7 @@ def writer_main(config: RecorderConfig, static: StaticInfo, sock: socket.socket)
             try:
                 records.put((kind, fields), block=config.lossless)
             except queue.Full:
-                dropped[kind] += 1
+                dropped[kind] += len(fields) if kind == "tick" else 1  # a tick message is a batch
 
     send_message(sock, ("ready", ""))
     reader = threading.Thread(target=read, name="recorder-reader", daemon=True)
