@@ -171,9 +171,24 @@ def latency(core: Any, data: dict[str, np.ndarray]) -> dict[str, dict[str, float
     return {name: _stats(v) for name, v in stages.items()}
 
 
-def tick_loop(core: Any, data: dict[str, np.ndarray], ticks: int, rate_hz: float) -> dict[str, Any]:
-    """Runs the fixed-rate tick in real time with perception on a worker thread; counts missed deadlines."""
+def tick_loop(
+    core: Any,
+    data: dict[str, np.ndarray],
+    ticks: int,
+    rate_hz: float,
+    recorder: Any = None,
+    alternate_s: float | None = None,
+) -> dict[str, Any]:
+    """Runs the fixed-rate tick in real time with perception on a worker thread; counts missed deadlines.
+
+    With a started ``onboard.recording.FlightRecorder``, each tick and scan is handed to it as the runtime
+    does (``onboard.recording.taps``), inside the timed tick work. With ``alternate_s`` as well, the recorder
+    is on for ``alternate_s`` and off for the next ``alternate_s``, and the tick work is reported for each
+    half apart (``tick_work_recorder_on_ms`` / ``_off_ms``): a paired comparison within one run, which the
+    drift of a shared machine between two runs cannot blur.
+    """
     from onboard.control.accel_to_attitude import attitude_command_to_mavlink
+    from onboard.recording.taps import scan_record, tick_record
 
     period = 1.0 / rate_hz
     scan_every = max(1, round(rate_hz / 10.0))
@@ -190,8 +205,27 @@ def tick_loop(core: Any, data: dict[str, np.ndarray], ticks: int, rate_hz: float
                     return
                 k = jobs.pop()
                 jobs.clear()
-            core.integrate_scan(data["ranges"][k], data["positions"][k], data["quats"][k])
+            upd = core.integrate_scan(data["ranges"][k], data["positions"][k], data["quats"][k])
+            if recorder is not None and recording_now[0]:
+                scans_done[0] += 1
+                recorder.scan(
+                    scan_record(
+                        time.perf_counter() - t0,
+                        data["ranges"][k],
+                        core,
+                        data["positions"][k],
+                        data["quats"][k],
+                        upd,
+                        with_voxels=scans_done[0] % recorder.config.voxels_every_n_scans == 1,
+                    )
+                )
 
+    scans_done = [0]
+    recording_now = [recorder is not None]
+    on_work: list[float] = []
+    off_work: list[float] = []
+    per_window = max(1, round((alternate_s or 1.0) * rate_hz))
+    t0 = time.perf_counter()
     th = threading.Thread(target=worker, daemon=True)
     th.start()
     goal = np.array([0.0, 8.0, 1.5])
@@ -210,13 +244,34 @@ def tick_loop(core: Any, data: dict[str, np.ndarray], ticks: int, rate_hz: float
         if lateness > period:
             misses += 1
         k = (i // scan_every) % n
+        if recorder is not None and alternate_s is not None:
+            recording_now[0] = (i // per_window) % 2 == 0
         if i % scan_every == 0:
             with cv:
                 jobs.append(k)
                 cv.notify()
         action = core.act(data["positions"][k], data["velocities"][k], 0.0, goal)
         attitude_command_to_mavlink(action.command)
+        if recording_now[0]:
+            recorder.tick(
+                tick_record(
+                    now - t0,
+                    "mission",
+                    data["positions"][k],
+                    data["velocities"][k],
+                    data["quats"][k],
+                    0.0,
+                    goal,
+                    core,
+                    action,
+                    action.command,
+                    False,
+                    0,
+                )
+            )
         work.append(time.perf_counter() - now)
+        if alternate_s is not None:
+            (on_work if recording_now[0] else off_work).append(work[-1])
         next_tick += period
     done.set()
     with cv:
@@ -228,7 +283,21 @@ def tick_loop(core: Any, data: dict[str, np.ndarray], ticks: int, rate_hz: float
         "deadline_misses": misses,
         "start_lateness_ms": _stats(late),
         "tick_work_ms": _stats(work),
-    }
+    } | (
+        {"tick_work_recorder_on_ms": _stats(on_work), "tick_work_recorder_off_ms": _stats(off_work)}
+        if alternate_s is not None
+        else {}
+    )
+
+
+def _replay_recorder(args: argparse.Namespace, core: Any) -> Any:
+    """A started flight recorder for the replayed tick loop (``--record``)."""
+    from onboard.recording import FlightRecorder, RecorderConfig
+    from onboard.recording.taps import static_info
+
+    recorder = FlightRecorder(RecorderConfig(args.record), static_info(core, 1.0))
+    recorder.start()
+    return recorder
 
 
 def judge(
@@ -355,6 +424,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1_100_000)
     p.add_argument("--cache", type=Path, default=Path("out/bench/recorded_scans.npz"))
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="FILE.rrd",
+        help="replay: hand every tick and scan of the tick loop to the flight recorder, as the runtime does",
+    )
+    p.add_argument(
+        "--record-alternate-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="with --record: the recorder on for S seconds, off for S, ...; the tick work of each half apart",
+    )
     p.add_argument("--budget-p99-ms", type=float, default=8.0, help="pass/fail budget of the total p99")
     p.add_argument("--max-deadline-misses", type=int, default=0)
     p.add_argument(
@@ -420,7 +503,24 @@ def main(argv: list[str] | None = None) -> int:
             core, which = make_core(str(data["metadata"]), Path(tmp), args.arch4)
             core.integrate_scan(data["ranges"][0], data["positions"][0], data["quats"][0])  # warm-up (numba)
             lat = latency(core, data)
-            ticks = tick_loop(core, data, args.ticks, args.rate) if args.ticks else None
+            recorder = _replay_recorder(args, core) if args.record is not None else None
+            ticks = (
+                tick_loop(core, data, args.ticks, args.rate, recorder, args.record_alternate_s)
+                if args.ticks
+                else None
+            )
+            if recorder is not None:
+                rec = recorder.close()
+                dropped = sum(rec.dropped.values()) + sum(rec.dropped_by_writer.values())
+                print(
+                    f"flight recorder on: {rec.path}, {rec.bytes / 1e6:.1f} MB, written {rec.written}, {dropped} dropped"
+                )
+                if ticks is not None and "tick_work_recorder_on_ms" in ticks:
+                    on, off = ticks["tick_work_recorder_on_ms"], ticks["tick_work_recorder_off_ms"]
+                    print(
+                        f"tick work with the recorder on / off (alternating every {args.record_alternate_s:g} s): "
+                        f"p50 {on['p50']:.3f} / {off['p50']:.3f} ms, p99 {on['p99']:.3f} / {off['p99']:.3f} ms"
+                    )
         print(
             f"onboard pipeline on cores {sorted(cores)}, {data['ranges'].shape[0]} recorded scans, models: {which}"
         )
