@@ -483,8 +483,9 @@ def write_companion(
     decoder_path: str | os.PathLike[str],
     out: str | os.PathLike[str] | None = None,
     batch_latents: int = 64,
+    every_n: int = 1,
 ) -> CompanionResult:
-    """Decodes every recorded latent into ``world/decoded`` boxes, in a companion file of the same recording.
+    """Decodes the recorded latents into ``world/decoded`` boxes, in a companion file of the same recording.
 
     The boxes are those the recorder's own decoding draws (``onboard.recording.writer.decoded_surface``: the
     occupied voxels with a free neighbour, its colour, half a voxel each way), sent as columns on ``flight_time`` only: logged one
@@ -495,6 +496,8 @@ def write_companion(
         decoder_path: decoder.onnx (the one of the encoder that flew).
         out: the companion file; ``FLIGHT.decoded.rrd`` beside the flight by default.
         batch_latents: latents per ``send_columns`` call (bounds the memory of a long flight).
+        every_n: decode every n-th latent only (the first, then every n-th after it): a companion is about
+            27 MB per minute of flight at every latent of the shipped models (docs/results/flight_recorder.md).
 
     Returns:
         What was written.
@@ -514,7 +517,9 @@ def write_companion(
     decoder = _load_decoder(Path(decoder_path))
     voxel_m = _check_decoder_fits(decoder, contents, p)
     origin_times = np.array(sorted(contents.origins), dtype=np.int64)
-    latents = sorted(contents.latents, key=lambda item: item[0])
+    if every_n < 1:
+        raise ViewerError(f"decode every n-th latent: n must be at least 1, got {every_n}")
+    latents = sorted(contents.latents, key=lambda item: item[0])[::every_n]
     target.parent.mkdir(parents=True, exist_ok=True)
     # Written beside the target and renamed at the end: a companion that exists is a complete one.
     partial = target.with_name(f".{target.name}.{os.getpid()}.partial.rrd")
@@ -768,6 +773,13 @@ def build_arg_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-decode", action="store_true", help="open the recording as it is, without decoding")
     p.add_argument(
+        "--decode-every",
+        type=int,
+        default=1,
+        metavar="N",
+        help="decode every N-th latent only (a smaller companion file for a long flight; 1: all)",
+    )
+    p.add_argument(
         "--no-open", action="store_true", help="write FLIGHT.decoded.rrd and print the command that opens it"
     )
     p.add_argument("--web", action="store_true", help="serve rerun's web viewer instead of opening a window")
@@ -804,7 +816,7 @@ def _open_recording(args: argparse.Namespace) -> int:
                 "no decoder: pass --decoder decoder.onnx (the shipped onboard/models/decoder.onnx is not "
                 "installed), or --no-decode"
             )
-        result = write_companion(path, decoder_path)
+        result = write_companion(path, decoder_path, every_n=args.decode_every)
         files.append(result.path)
         print(
             f"wrote {result.path}: {result.decoded} decoded latents ({result.voxels} voxels), decoder {decoder_path}"

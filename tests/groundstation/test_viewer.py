@@ -682,3 +682,18 @@ def test_the_shipped_decoder_is_the_default() -> None:
     shipped = viewer.default_decoder()
     assert shipped is not None and shipped.is_file()
     assert shipped.parts[-3:] == ("onboard", "models", "decoder.onnx")
+
+
+def test_the_companion_can_decode_every_n_th_latent_only(flight_copy: Path, decoder: Path) -> None:
+    every = viewer.write_companion(flight_copy, decoder)
+    thinned = viewer.write_companion(
+        flight_copy, decoder, out=flight_copy.with_name("thin.decoded.rrd"), every_n=2
+    )
+    assert thinned.decoded == (every.decoded + 1) // 2
+    decoded_times = sorted(
+        t for e, static, b in _chunks(thinned.path) if e == L.DECODED and not static for t in _times_ns(b)
+    )
+    latent_times = sorted(t for e, static, b in _chunks(flight_copy) if e == L.LATENT for t in _times_ns(b))
+    assert decoded_times == latent_times[::2]
+    with pytest.raises(viewer.ViewerError, match="at least 1"):
+        viewer.write_companion(flight_copy, decoder, every_n=0)
