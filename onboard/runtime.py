@@ -533,10 +533,10 @@ class OnboardRuntime:
             self._started = True
             self._phase_since = now
         self.summary.ticks += 1
-        if self.summary.ticks == 1:
-            self._record_goals("mission start")
         self._tick_est, self._tick_action, self._tick_setpoint, self._tick_braking = None, None, None, False
         try:
+            if self.summary.ticks == 1:
+                self._record_goals("mission start")
             self._tick(now)
             if self.recorder is not None:
                 self._record_tick(now)

@@ -470,6 +470,7 @@ class FlightRecorder:
         self._closed = True
         if not self._started:
             self._sock.close()
+            self._child_sock.close()  # never handed to a writer (start() not called, or it failed)
             return self.stats
         self._sock.settimeout(timeout_s)
         try:
