@@ -60,15 +60,15 @@ from onboard import frames
 from onboard.control.accel_to_attitude import AttitudeCommand, attitude_command_to_mavlink
 from onboard.core import Action, PilotCore, ScanUpdate
 from onboard.estimation import EstimatedState, StateEstimator
-from onboard.goal_input import FrameContext, GoalLimits, GoalRefused, goal_from_position
-from onboard.io.autopilot_link import AutopilotLink, CommandHandle, IncomingCommand
+from onboard.flight_phase import Phase
+from onboard.io.autopilot_link import AutopilotLink, CommandHandle
 from onboard.io.lidar_receiver import LidarReceiver
 from onboard.messages import AutopilotStatus, LidarScan
-from onboard.mission import GoalSequencer, MissionError, MissionMap
-from onboard.mission_upload import MissionReply, MissionServer
+from onboard.mission import GoalSequencer, MissionMap
 from onboard.policy import InferenceError
 from onboard.recording.recorder import EventRecord, FlightRecorder
 from onboard.recording.taps import scan_record, tick_record
+from onboard.retasking import Retasking
 
 _LOG = logging.getLogger("latentpilot.onboard")
 
@@ -96,45 +96,10 @@ _HEALTH_TICK_WINDOW = 500
 _HEALTH_SCAN_WINDOW = 100
 
 
-class Phase(enum.Enum):
-    """Where the flight is."""
-
-    WAIT_AUTOPILOT = "wait_autopilot"
-    WAIT_READY = "wait_ready"
-    ARMING = "arming"
-    TAKEOFF = "takeoff"
-    ENTER_OFFBOARD = "enter_offboard"
-    MISSION = "mission"
-    HOVER_END = "hover_end"
-    LANDING = "landing"
-    FAILSAFE_HOLD = "failsafe_hold"
-    FAILSAFE_LAND = "failsafe_land"
-    OPERATOR = "operator"
-    WAIT_OPERATOR = (
-        "wait_operator"  # the autopilot restarted: nothing is commanded until the operator says so
-    )
-    DONE = "done"
-
-
 # Phases in which the runtime streams setpoints (a failing tick brakes there; elsewhere the autopilot flies).
 _STREAMING_PHASES: frozenset[Phase] = frozenset(
     {Phase.ENTER_OFFBOARD, Phase.MISSION, Phase.HOVER_END, Phase.OPERATOR}
 )
-# Phases in which a goal sent in flight only replaces the goals (flown once the mission starts or resumes), and
-# those in which it is flown at once; every other phase (landing, done) refuses it.
-_GOAL_UPDATE_PHASES: frozenset[Phase] = frozenset(
-    {
-        Phase.WAIT_AUTOPILOT,
-        Phase.WAIT_READY,
-        Phase.ARMING,
-        Phase.TAKEOFF,
-        Phase.ENTER_OFFBOARD,
-        Phase.OPERATOR,
-        Phase.WAIT_OPERATOR,
-        Phase.FAILSAFE_HOLD,
-    }
-)
-_GOAL_FLY_PHASES: frozenset[Phase] = frozenset({Phase.MISSION, Phase.HOVER_END})
 
 
 class Fault(enum.Flag):
@@ -465,11 +430,8 @@ class OnboardRuntime:
             None  # bad inputs in a failsafe Hold since (Land after a while)
         )
         # Retasking in flight: the checks, the mission protocol, and the goals reached before a replacement.
-        self._goal_limits = GoalLimits(mission_map, self.config.max_goal_range_m)
-        self._goal_authority = _RuntimeGoals(self)
-        self._mission_server = MissionServer(self._goal_authority, clock=clock)
+        self._retasking = Retasking(self, mission_map, self.config.max_goal_range_m, clock)
         self._incoming_mission: list[Any] = []
-        self._goals_reached_before = 0
         # The flight recorder and what this tick decided, for it.
         self.recorder = recorder
         self._worker.recorder = recorder
@@ -700,107 +662,12 @@ class OnboardRuntime:
                 else:
                     result = _MAV_RESULT_TEMPORARILY_REJECTED
             elif cmd.command == MAV_CMD_DO_REPOSITION:
-                result = self._reposition(cmd, now)
+                result = self._retasking.reposition(cmd, now)
             ack = getattr(self.link, "send_command_ack", None)
             if ack is not None:
                 ack(cmd, result)
-        self._answer_mission_protocol(now)
-
-    def _reposition(self, cmd: IncomingCommand, now: float) -> int:
-        """DO_REPOSITION: the goal replaces the remaining goals. Returns the MAV_RESULT."""
-        try:
-            self._check_goal_phase()
-            int_xy = cmd.frame is not None  # COMMAND_INT: x, y are scaled integers in their own frame
-            frame = mavlink2.MAV_FRAME_GLOBAL if cmd.frame is None else cmd.frame
-            p = cmd.params
-            goal = goal_from_position(frame, p[4], p[5], p[6], int_xy=int_xy, context=self._frame_context())
-            self._goal_limits.check(goal, self._position_now(now))
-            self._take_goals([goal], now, "DO_REPOSITION")
-        except GoalRefused as exc:
-            self._note(f"DO_REPOSITION refused: {exc.reason}", _SEV_WARNING)
-            return exc.command_result
-        except Exception as exc:  # a goal must never break the tick (and with it the setpoint stream)
-            _LOG.exception("DO_REPOSITION failed")
-            self._note(f"DO_REPOSITION refused: {type(exc).__name__}: {exc}", _SEV_WARNING)
-            return int(mavlink2.MAV_RESULT_FAILED)
-        return _MAV_RESULT_ACCEPTED
-
-    def _answer_mission_protocol(self, now: float) -> None:
-        self._goal_authority.now_s = now
         messages, self._incoming_mission = self._incoming_mission, []
-        for m in messages:
-            try:
-                reply = self._mission_server.handle(m.msg, m.source_system, m.source_component)
-            except Exception as exc:  # as for commands: reported, never a tick error
-                _LOG.exception("mission protocol message %s failed", m.msg.get_type())
-                reply = MissionReply(notes=[f"mission protocol error: {type(exc).__name__}: {exc}"])
-            self._send_mission_reply(reply)
-        self._send_mission_reply(self._mission_server.service())
-
-    def _send_mission_reply(self, reply: MissionReply) -> None:
-        for text in reply.notes:
-            self._note(text, _SEV_WARNING)
-        send = getattr(self.link, "send_mission_message", None)
-        if send is not None:
-            for msg in reply.messages:
-                send(msg)
-
-    def _check_goal_phase(self) -> None:
-        """Raises ``GoalRefused`` (TEMPORARILY_REJECTED) when the phase takes no new goal."""
-        if self.phase in _GOAL_UPDATE_PHASES:
-            return
-        if self.phase in _GOAL_FLY_PHASES:
-            if self.phase is Phase.HOVER_END and self._pending is not None:
-                raise GoalRefused(
-                    "the end of the mission (Land or Hold) is already requested",
-                    mavlink2.MAV_MISSION_DENIED,
-                    mavlink2.MAV_RESULT_TEMPORARILY_REJECTED,
-                )
-            return
-        raise GoalRefused(
-            f"no new goals in phase {self.phase.value}",
-            mavlink2.MAV_MISSION_DENIED,
-            mavlink2.MAV_RESULT_TEMPORARILY_REJECTED,
-        )
-
-    def _frame_context(self) -> FrameContext:
-        origin = getattr(self.link, "global_origin", None)
-        home = getattr(self.link, "home_alt_amsl_m", None)
-        return FrameContext(origin, None if home is None else float(home))
-
-    def _position_now(self, now: float) -> npt.NDArray[np.float64] | None:
-        """The vehicle's position for a goal's range check, None without a fresh, valid estimate."""
-        try:
-            est = self.estimator.predict(now)
-        except Exception:  # the tick reports estimator errors; here it only means "no position"
-            return None
-        if not est.valid or not (est.age_s <= self.config.stale_state_s):
-            return None
-        return np.asarray(est.position_enu_m, dtype=np.float64)
-
-    def _take_goals(self, goals: list[npt.NDArray[np.float64]], now: float, source: str) -> None:
-        """Replaces the goals (already checked) and, at the end of the mission, flies them."""
-        current = self.goals.goals_enu_m
-        if (
-            not self.goals.done
-            and len(current) == len(goals)
-            and all(np.array_equal(a, b) for a, b in zip(current, goals, strict=True))
-        ):
-            return  # a resend of what is flown already (its ACK was lost): keep the progress
-        reached = self.goals.index + (1 if self.goals.done else 0)
-        try:
-            self.goals.replace(goals)
-        except MissionError as exc:
-            raise GoalRefused(str(exc)) from exc
-        self._goals_reached_before += reached
-        self.summary.goals_total = self._goals_reached_before + len(goals)
-        self.summary.goals_retasked += 1
-        first = ", ".join(f"{c:.2f}" for c in goals[0])
-        more = f" (+{len(goals) - 1} more)" if len(goals) > 1 else ""
-        self._note(f"{source} accepted: goal ({first}) m ENU{more}", _SEV_NOTICE)
-        self._record_goals(source)
-        if self.phase is Phase.HOVER_END:
-            self._set_phase(Phase.MISSION, now, f"new goals from {source}")
+        self._retasking.answer_mission_protocol(messages, now)
 
     def _wait_operator(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
@@ -970,7 +837,7 @@ class OnboardRuntime:
             if update.reached_now:
                 reached = update.index + (1 if update.done else 0)
                 # Goals reached before an in-flight replacement count too (summary.goals_total includes them).
-                self.summary.goals_reached = self._goals_reached_before + reached
+                self.summary.goals_reached = self._retasking.goals_reached_before + reached
                 self._note(
                     f"goal {self.summary.goals_reached} of {self.summary.goals_total} reached", _SEV_NOTICE
                 )
@@ -1266,28 +1133,3 @@ class OnboardRuntime:
         if self.recorder is not None:
             s.timings_ms["recorder_tick"] = self._record_s.summary_ms()
         return s
-
-
-class _RuntimeGoals:
-    """The runtime's goal rules as the mission protocol asks for them (``mission_upload.GoalAuthority``)."""
-
-    def __init__(self, runtime: OnboardRuntime) -> None:
-        self._rt = runtime
-        self.now_s = 0.0  # the tick's time, set before each batch of mission messages
-
-    def frame_context(self) -> FrameContext:
-        return self._rt._frame_context()
-
-    def check_phase(self) -> None:
-        self._rt._check_goal_phase()
-
-    def check_goal(self, goal_enu_m: npt.NDArray[np.float64]) -> None:
-        self._rt._goal_limits.check(goal_enu_m, self._rt._position_now(self.now_s))
-
-    def accept_goals(self, goals_enu_m: list[npt.NDArray[np.float64]]) -> None:
-        # The phase may have changed while the items came in (the vehicle began to land).
-        self._rt._check_goal_phase()
-        self._rt._take_goals(goals_enu_m, self.now_s, "mission upload")
-
-    def current_goals(self) -> tuple[list[npt.NDArray[np.float64]], int]:
-        return self._rt.goals.goals_enu_m, self._rt.goals.index
