@@ -496,8 +496,8 @@ def write_companion(
         decoder_path: decoder.onnx (the one of the encoder that flew).
         out: the companion file; ``FLIGHT.decoded.rrd`` beside the flight by default.
         batch_latents: latents per ``send_columns`` call (bounds the memory of a long flight).
-        every_n: decode every n-th latent only (the first, then every n-th after it): a companion is about
-            27 MB per minute of flight at every latent of the shipped models (docs/results/flight_recorder.md).
+        every_n: decode every n-th latent only (the first, then every n-th after it), for a smaller companion
+            (its size: docs/results/flight_recorder.md).
 
     Returns:
         What was written.

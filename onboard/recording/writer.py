@@ -70,8 +70,8 @@ def voxel_centres_enu_m(
 def decoded_surface(probabilities_zyx: npt.NDArray[np.float32]) -> npt.NDArray[np.bool_]:
     """The occupied voxels of a decoded latent that a viewer can see: those with a free face-neighbour.
 
-    Unknown space decodes as occupied (the encoder's input counts it so), about two fifths of the grid in a
-    room; drawing only its surface keeps what is visible and cuts the boxes several-fold. Voxels on the
+    Unknown space decodes as occupied (the encoder's input counts it so), much of the grid before the vehicle
+    has looked round; drawing only its surface keeps what is visible and leaves out what is hidden inside. Voxels on the
     grid's faces count as surface, so the grid's own extent stays visible.
     """
     occupied = np.asarray(probabilities_zyx) >= DECODED_THRESHOLD

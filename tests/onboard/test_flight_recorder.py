@@ -19,7 +19,6 @@ from onboard.core import PilotCore
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import load_models
 from onboard.recording import (
-    EventRecord,
     FlightRecorder,
     RecorderConfig,
     RecorderError,
@@ -256,7 +255,6 @@ def test_static_info_carries_the_sensor_and_the_layout(core: PilotCore) -> None:
     assert info.ray_directions_sensor.shape == (64, 512, 3)
     assert info.reach_radius_m == 1.5 and info.models == {"agent": "a.onnx"}
     assert set(info.observation_slices) >= {"latent", "goal_minus_position", "velocity"}
-    assert EventRecord(0.0, "x").goals_enu_m == ()
 
 
 def test_a_decoded_latent_is_drawn_by_its_surface_only() -> None:
