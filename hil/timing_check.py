@@ -290,6 +290,41 @@ def tick_loop(
     )
 
 
+def _replay(
+    args: argparse.Namespace, cores: list[int]
+) -> tuple[dict[str, dict[str, float]], dict[str, Any] | None, str]:
+    """Replays recorded scans through the pipeline and (--ticks) the real-time tick; returns (latency, ticks, models)."""
+    data = record(args.scans, args.cache, args.seed)
+    data = {k: (v[: args.scans] if k != "metadata" else v) for k, v in data.items()}
+    os.sched_setaffinity(0, cores)
+    with tempfile.TemporaryDirectory() as tmp:
+        core, which = make_core(str(data["metadata"]), Path(tmp), args.arch4)
+        core.integrate_scan(data["ranges"][0], data["positions"][0], data["quats"][0])  # warm-up (numba)
+        lat = latency(core, data)
+        recorder = _replay_recorder(args, core) if args.record is not None else None
+        ticks = (
+            tick_loop(core, data, args.ticks, args.rate, recorder, args.record_alternate_s)
+            if args.ticks
+            else None
+        )
+        if recorder is not None:
+            rec = recorder.close()
+            dropped = sum(rec.dropped.values()) + sum(rec.dropped_by_writer.values())
+            print(
+                f"flight recorder on: {rec.path}, {rec.bytes / 1e6:.1f} MB, written {rec.written}, {dropped} dropped"
+            )
+            if ticks is not None and "tick_work_recorder_on_ms" in ticks:
+                on, off = ticks["tick_work_recorder_on_ms"], ticks["tick_work_recorder_off_ms"]
+                print(
+                    f"tick work with the recorder on / off (alternating every {args.record_alternate_s:g} s): "
+                    f"p50 {on['p50']:.3f} / {off['p50']:.3f} ms, p99 {on['p99']:.3f} / {off['p99']:.3f} ms"
+                )
+    print(
+        f"onboard pipeline on cores {sorted(cores)}, {data['ranges'].shape[0]} recorded scans, models: {which}"
+    )
+    return lat, ticks, which
+
+
 def _replay_recorder(args: argparse.Namespace, core: Any) -> Any:
     """A started flight recorder for the replayed tick loop (``--record``)."""
     from onboard.recording import FlightRecorder, RecorderConfig
@@ -496,34 +531,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"written {rec['written']}, {dropped} dropped"
             )
     else:
-        data = record(args.scans, args.cache, args.seed)
-        data = {k: (v[: args.scans] if k != "metadata" else v) for k, v in data.items()}
-        os.sched_setaffinity(0, cores)
-        with tempfile.TemporaryDirectory() as tmp:
-            core, which = make_core(str(data["metadata"]), Path(tmp), args.arch4)
-            core.integrate_scan(data["ranges"][0], data["positions"][0], data["quats"][0])  # warm-up (numba)
-            lat = latency(core, data)
-            recorder = _replay_recorder(args, core) if args.record is not None else None
-            ticks = (
-                tick_loop(core, data, args.ticks, args.rate, recorder, args.record_alternate_s)
-                if args.ticks
-                else None
-            )
-            if recorder is not None:
-                rec = recorder.close()
-                dropped = sum(rec.dropped.values()) + sum(rec.dropped_by_writer.values())
-                print(
-                    f"flight recorder on: {rec.path}, {rec.bytes / 1e6:.1f} MB, written {rec.written}, {dropped} dropped"
-                )
-                if ticks is not None and "tick_work_recorder_on_ms" in ticks:
-                    on, off = ticks["tick_work_recorder_on_ms"], ticks["tick_work_recorder_off_ms"]
-                    print(
-                        f"tick work with the recorder on / off (alternating every {args.record_alternate_s:g} s): "
-                        f"p50 {on['p50']:.3f} / {off['p50']:.3f} ms, p99 {on['p99']:.3f} / {off['p99']:.3f} ms"
-                    )
-        print(
-            f"onboard pipeline on cores {sorted(cores)}, {data['ranges'].shape[0]} recorded scans, models: {which}"
-        )
+        lat, ticks, which = _replay(args, cores)
     print(f"{'stage':<22}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'thesis ms':>11}")
     for name, s in lat.items():
         thesis = THESIS_MS.get(name, math.nan)

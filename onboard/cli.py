@@ -152,6 +152,15 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="never take over from the agent: without this, a vehicle that stops getting closer to its goal "
         "flies straight at it (through the guard) for a few seconds",
     )
+    _add_recorder_arguments(p)
+    p.add_argument("--duration", type=float, default=None, help="give up after this many seconds")
+    p.add_argument("--summary-json", type=Path, default=None, help="write the run summary here")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def _add_recorder_arguments(p: argparse.ArgumentParser) -> None:
+    """The flight recorder's flags (``onboard.recording``)."""
     rec = p.add_argument_group("flight recorder (needs rerun-sdk: the 'record' extra)")
     rec.add_argument(
         "--record",
@@ -173,10 +182,6 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="decode the latents into the recording as the flight goes (in the writer's process; "
         "without it latentpilot-view decodes them afterwards)",
     )
-    p.add_argument("--duration", type=float, default=None, help="give up after this many seconds")
-    p.add_argument("--summary-json", type=Path, default=None, help="write the run summary here")
-    p.add_argument("--log-level", default="INFO")
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:
