@@ -62,6 +62,7 @@ from training.evaluation.recordings import (
     choose,
     parse_selectors,
     record_episode,
+    recordings_markdown,
 )
 from training.evaluation.wire import (
     WireConfig,
@@ -724,20 +725,7 @@ def markdown_report(report: dict[str, Any]) -> str:
     if report.get("wire"):
         lines += wire_markdown(report["wire"]["episodes"], report["wire"]["plot"])
     if report.get("recordings"):
-        lines += [
-            "## Flight recordings",
-            "",
-            "Episodes flown again with the onboard flight recorder on (open one with the command beside it):",
-            "",
-            "| set | episode | outcome | re-flown | view |",
-            "|---|---|---|---|---|",
-        ]
-        for r in report["recordings"]:
-            lines.append(
-                f"| {r['set']} | {r['index']} | {r['outcome']} | {r['reflown_outcome']} | "
-                f"`latentpilot-view {r['path']}` |"
-            )
-        lines.append("")
+        lines += recordings_markdown(report["recordings"])
     wall = f"Wall time of the evaluation: {report['wall_s']:.1f} s"
     if report.get("wire"):
         wall += f" in process, {report['wire']['wall_s']:.1f} s over the wire"

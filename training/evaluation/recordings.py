@@ -164,3 +164,21 @@ def record_episode(
     if stats.writer_error:
         raise RuntimeError(f"recording {path}: {stats.writer_error}")
     return outcome, stats.bytes
+
+
+def recordings_markdown(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The report's section listing the recordings (``RecordedEpisode`` rows) with their view commands."""
+    lines = [
+        "## Flight recordings",
+        "",
+        "Episodes flown again with the onboard flight recorder on (open one with the command beside it):",
+        "",
+        "| set | episode | outcome | re-flown | view |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['set']} | {r['index']} | {r['outcome']} | {r['reflown_outcome']} | "
+            f"`latentpilot-view {r['path']}` |"
+        )
+    return [*lines, ""]
