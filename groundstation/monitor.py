@@ -48,15 +48,19 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from groundstation.mission_client import (
+    GCS_COMPONENT_ID,
+    GCS_SYSTEM_ID,
+    MissionUploader,
+    MissionUploadHandle,
+    local_ned_ints,
+)
 from groundstation.px4 import px4_mode_ids, result_name
 from groundstation.signing import PinnedUdpPeer, SignatureChecker, load_signing_key, refresh_signing_clock
 from groundstation.state import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, GcsState
 from groundstation.tlog import TlogWriter
 
 M = mavutil.mavlink
-GCS_SYSTEM_ID = 255
-# MAV_COMP_ID_MISSIONPLANNER: the component id QGroundControl and MAVProxy use.
-GCS_COMPONENT_ID = 190
 COMMANDS = ("arm", "disarm", "takeoff", "offboard", "hold", "land", "rtl")
 # Scripted retasking of the onboard computer: NAME:E,N,U[;E,N,U...] (ENU metres).
 GOAL_COMMANDS = ("goto", "mission")
@@ -71,32 +75,6 @@ KEYS: dict[str, str] = {
 }
 _MAV_RESULT_IN_PROGRESS = 5
 _RADIO_STATUS = 109
-# MAVLink's integer encoding of local x, y (COMMAND_INT, MISSION_ITEM_INT): metres * 1e4.
-_LOCAL_INT_SCALE = 1e4
-_INT32_LIMIT = 2**31 - 1
-
-
-def _local_ned_ints(goal_enu_m: tuple[float, float, float]) -> tuple[int, int, float]:
-    """(x, y, z) of an ENU goal in MAV_FRAME_LOCAL_NED for integer fields: north, east * 1e4, and down in metres.
-
-    Raises:
-        ValueError: a coordinate too large for an int32 field.
-    """
-    east, north, up = goal_enu_m
-    x, y = round(north * _LOCAL_INT_SCALE), round(east * _LOCAL_INT_SCALE)
-    if not (abs(x) < _INT32_LIMIT and abs(y) < _INT32_LIMIT):
-        raise ValueError(f"goal {goal_enu_m} m is too far for MAVLink's local int32 fields (214 km)")
-    return x, y, -float(up)
-
-
-def mission_result_name(result: int | None) -> str:
-    """``ACCEPTED``, ``INVALID``, ... for a MAV_MISSION_RESULT; ``NO_ACK`` for None (timed out)."""
-    if result is None:
-        return "NO_ACK"
-    entry = mavlink2.enums["MAV_MISSION_RESULT"].get(int(result))
-    if entry is None or entry.name.endswith("ENUM_END"):
-        return f"MAV_MISSION_RESULT {result}"
-    return entry.name.removeprefix("MAV_MISSION_")
 
 
 def parse_goal_list(text: str) -> tuple[tuple[float, float, float], ...]:
@@ -185,66 +163,6 @@ class CommandHandle:
         return f"{self.name}: {self.result_name} ({tries}{took})" + (
             f": {self.reason}" if self.reason else ""
         )
-
-
-@dataclass
-class MissionUploadHandle:
-    """A mission upload to the onboard computer in flight, and its outcome (the MISSION_ACK).
-
-    Attributes:
-        goals_enu_m: the goals, ENU metres (east, north, up) in the vehicle's local frame.
-        target_component: the component that takes the mission (191, the onboard computer).
-        max_retries: resends of the last message when nothing answers within the timeout.
-        timeout_s: wait for the next MISSION_REQUEST_INT or the MISSION_ACK, s.
-        name: "mission".
-        retries: resends so far (of the MISSION_COUNT, or of the item last requested).
-        items_sent: MISSION_ITEM_INTs sent, re-sends included.
-        first_sent_s: local time the MISSION_COUNT was first sent (None before it).
-        last_sent_s: local time of the latest send.
-        last_item: the item last requested (None before the first request).
-        result: MAV_MISSION_RESULT of the MISSION_ACK; None while pending or after a timeout.
-        done: the ACK came, or the retries ran out.
-        finished_s: local time it became done.
-        reason: the onboard computer's STATUSTEXT about the upload.
-    """
-
-    goals_enu_m: tuple[tuple[float, float, float], ...]
-    target_component: int = ONBOARD_COMPONENT
-    max_retries: int = 5
-    timeout_s: float = 1.5
-    name: str = "mission"
-    retries: int = 0
-    items_sent: int = 0
-    first_sent_s: float | None = None
-    last_sent_s: float | None = None
-    last_item: int | None = None
-    result: int | None = None
-    done: bool = False
-    finished_s: float | None = None
-    reason: str = ""
-
-    @property
-    def accepted(self) -> bool:
-        """True when the vehicle answered MAV_MISSION_ACCEPTED."""
-        return self.done and self.result == mavlink2.MAV_MISSION_ACCEPTED
-
-    @property
-    def result_name(self) -> str:
-        """``ACCEPTED``, ``INVALID``, ... (MAV_MISSION_RESULT), ``NO_ACK`` after a timeout, ``PENDING`` before."""
-        return "PENDING" if not self.done else mission_result_name(self.result)
-
-    def describe(self) -> str:
-        """A line for the operator: ``mission: ACCEPTED (3 goals, 0.21 s)``, with the reason when there is one."""
-        n = len(self.goals_enu_m)
-        what = f"{n} goal{'s' if n != 1 else ''}"
-        if not self.done:
-            return f"{self.name}: pending ({what}, {self.items_sent} items sent)"
-        took = (
-            f", {self.finished_s - self.first_sent_s:.2f} s"
-            if self.finished_s is not None and self.first_sent_s is not None
-            else ""
-        )
-        return f"{self.name}: {self.result_name} ({what}{took})" + (f": {self.reason}" if self.reason else "")
 
 
 @dataclass(frozen=True, slots=True)
@@ -373,8 +291,9 @@ class Monitor:
         self.tlog = TlogWriter(self.config.tlog_path, wall_clock) if self.config.tlog_path else None
         self.pending: list[CommandHandle] = []
         self.history: list[CommandHandle] = []
-        self.upload: MissionUploadHandle | None = None
-        self.uploads: list[MissionUploadHandle] = []
+        self._uploader = MissionUploader(
+            self.conn.mav, self._send, self.config.system_id, lambda: self.peer_known, self._event
+        )
         self.events: deque[tuple[float, str]] = deque(maxlen=200)
         self.on_event: Callable[[str], None] | None = None
         self.received = 0
@@ -507,7 +426,7 @@ class Monitor:
         if msg.get_type() == "COMMAND_ACK":
             self._on_ack(msg, now)
         elif msg.get_type() in ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"):
-            self._on_mission_message(msg, now)
+            self._uploader.on_message(msg, now)
         new_texts = self.state.statustext_count - texts_before
         if new_texts > 0:
             self._take_reasons(list(self.state.statustexts)[-new_texts:], now)
@@ -530,7 +449,7 @@ class Monitor:
                     self._finish(handle, None, now)
                 else:
                     self._transmit(handle, now)
-        self._service_upload(now)
+        self._uploader.service(now)
 
     # ------------------------------------------------------------------------------------------ commands
 
@@ -578,7 +497,7 @@ class Monitor:
         """
         if not all(math.isfinite(v) for v in goal_enu_m):
             raise ValueError(f"goal {goal_enu_m} m is not three finite numbers")
-        x, y, z = _local_ned_ints(goal_enu_m)
+        x, y, z = local_ned_ints(goal_enu_m)
         handle = CommandHandle(
             "goto",
             M.MAV_CMD_DO_REPOSITION,
@@ -618,109 +537,24 @@ class Monitor:
         for g in goals:
             if not all(math.isfinite(v) for v in g):
                 raise ValueError(f"goal {g} m is not three finite numbers")
-            _local_ned_ints(g)
-        if self.upload is not None and not self.upload.done:
-            self._finish_upload(self.upload, None, self._clock(), "superseded by a newer upload")
+            local_ned_ints(g)
         handle = MissionUploadHandle(
             goals,
             target_component=self.config.onboard_component,
             max_retries=max(0, self.config.mission_retries),
             timeout_s=self.config.mission_timeout_s,
         )
-        self.upload = handle
+        self._uploader.start(handle, self._clock())
         self._event(f"mission: sending {len(goals)} goals")
         self._service()
         return handle
-
-    def _send_mission_count(self, handle: MissionUploadHandle, now: float) -> None:
-        self._send(
-            self.conn.mav.mission_count_encode(
-                self.config.system_id,
-                handle.target_component,
-                len(handle.goals_enu_m),
-                M.MAV_MISSION_TYPE_MISSION,
-            )
-        )
-        handle.last_sent_s = now
-        if handle.first_sent_s is None:
-            handle.first_sent_s = now
-
-    def _send_mission_item(self, handle: MissionUploadHandle, seq: int, now: float) -> None:
-        x, y, z = _local_ned_ints(handle.goals_enu_m[seq])
-        self._send(
-            self.conn.mav.mission_item_int_encode(
-                self.config.system_id,
-                handle.target_component,
-                seq,
-                M.MAV_FRAME_LOCAL_NED,
-                M.MAV_CMD_NAV_WAYPOINT,
-                0,
-                1,
-                0.0,
-                0.0,
-                0.0,
-                math.nan,
-                x,
-                y,
-                z,
-                M.MAV_MISSION_TYPE_MISSION,
-            )
-        )
-        handle.items_sent += 1
-        handle.last_item = seq
-        handle.last_sent_s = now
-
-    def _service_upload(self, now: float) -> None:
-        up = self.upload
-        if up is None or up.done or not self.peer_known:
-            return
-        if up.last_sent_s is None:
-            self._send_mission_count(up, now)
-            return
-        if now - up.last_sent_s < up.timeout_s:
-            return
-        if up.retries >= up.max_retries:
-            self._finish_upload(up, None, now)
-            return
-        up.retries += 1
-        if up.last_item is None:
-            self._send_mission_count(up, now)
-        else:
-            self._send_mission_item(up, up.last_item, now)
-
-    def _on_mission_message(self, msg: Any, now: float) -> None:
-        up = self.upload
-        if up is None or up.done:
-            return
-        if (msg.get_srcSystem(), msg.get_srcComponent()) != (self.config.system_id, up.target_component):
-            return
-        if (int(msg.target_system), int(msg.target_component)) != (GCS_SYSTEM_ID, GCS_COMPONENT_ID):
-            return
-        if int(getattr(msg, "mission_type", M.MAV_MISSION_TYPE_MISSION)) != M.MAV_MISSION_TYPE_MISSION:
-            return
-        if msg.get_type() == "MISSION_ACK":
-            self._finish_upload(up, int(msg.type), now)
-            return
-        seq = int(msg.seq)
-        if 0 <= seq < len(up.goals_enu_m):
-            self._send_mission_item(up, seq, now)
-
-    def _finish_upload(
-        self, handle: MissionUploadHandle, result: int | None, now: float, why: str = ""
-    ) -> None:
-        handle.result = result
-        handle.done = True
-        handle.finished_s = now
-        if why and not handle.reason:
-            handle.reason = why
-        self.uploads.append(handle)
-        self._event(handle.describe())
 
     def _take_reasons(self, texts: Sequence[Any], now: float) -> None:
         """Gives each goto/mission the onboard computer's STATUSTEXT about it (its reason for a refusal)."""
         recent = [h for h in self.history[-4:] if h.finished_s is not None and now - h.finished_s < 2.0]
         gotos = [h for h in (*self.pending, *recent) if h.command == M.MAV_CMD_DO_REPOSITION and not h.reason]
-        uploads = [u for u in (self.upload, *self.uploads[-2:]) if u is not None and not u.reason]
+        up = self._uploader
+        uploads = [u for u in (up.current, *up.finished[-2:]) if u is not None and not u.reason]
         uploads = [
             u for u in uploads if not u.done or (u.finished_s is not None and now - u.finished_s < 2.0)
         ]

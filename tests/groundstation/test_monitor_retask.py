@@ -18,7 +18,8 @@ import numpy.typing as npt
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from groundstation.monitor import Monitor, MonitorConfig, ScriptedCommand, mission_result_name
+from groundstation.mission_client import mission_result_name
+from groundstation.monitor import Monitor, MonitorConfig, ScriptedCommand
 from onboard.goal_input import FrameContext, GoalLimits, GoalRefused, goal_from_position
 from onboard.mission import GoalSequencer, MissionMap
 from onboard.mission_upload import MissionServer
