@@ -579,7 +579,7 @@ def _recording_markdown(rrd: Path) -> str:
     # The summary needs rerun-sdk, which the ground station does not otherwise need; without it, or with a file
     # rerun cannot read, the report still links the recording and says why it has no summary.
     try:
-        from groundstation.viewer import summarize
+        from groundstation.recording_reader import summarize
 
         s = summarize(rrd)
     except Exception as exc:

@@ -24,7 +24,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from groundstation import viewer
+from groundstation import recording_reader, viewer
 from onboard.contract import ModelContract, write_contract
 from onboard.recording import layout as L
 from onboard.testing_models import IR_VERSION, OPSET
@@ -169,7 +169,7 @@ def flight_copy(flight: Path, tmp_path: Path) -> Path:
 
 def _chunks(path: Path) -> list[tuple[str, bool, Any]]:
     """(entity path, static, record batch) of every chunk of the file's one recording."""
-    _, _, chunks = viewer._open_chunks(path)
+    _, _, chunks = recording_reader.open_chunks(path)
     return [(str(c.entity_path).lstrip("/"), bool(c.is_static), c.to_record_batch()) for c in chunks]
 
 
@@ -284,8 +284,8 @@ def test_the_companion_decodes_every_latent_at_its_time_and_place_in_the_same_re
     assert result.non_finite == 1
     assert not list(flight_copy.parent.glob(".*partial*"))
 
-    flight_ids = viewer._open_chunks(flight_copy)[:2]
-    assert viewer._open_chunks(result.path)[:2] == flight_ids == ("latentpilot", result.recording_id)
+    flight_ids = recording_reader.open_chunks(flight_copy)[:2]
+    assert recording_reader.open_chunks(result.path)[:2] == flight_ids == ("latentpilot", result.recording_id)
     latent_times = sorted(t for e, static, b in _chunks(flight_copy) if e == L.LATENT for t in _times_ns(b))
     rows: list[tuple[int, list[list[float]]]] = []
     static_parts: dict[str, Any] = {}
@@ -565,7 +565,9 @@ def test_web_serves_the_recording_and_its_companion_as_one_recording(
         if not static:
             rows[entity] = rows.get(entity, 0) + batch.num_rows
     assert rows[L.LATENT] == rows[L.DECODED] == len(SCANS)
-    assert viewer._open_chunks(tmp_path / "client.rrd")[1] == viewer.summarize(flight_copy).recording_id
+    assert (
+        recording_reader.open_chunks(tmp_path / "client.rrd")[1] == viewer.summarize(flight_copy).recording_id
+    )
 
 
 @pytest.mark.network
