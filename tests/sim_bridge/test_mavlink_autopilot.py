@@ -245,7 +245,7 @@ def test_offboard_via_set_attitude_target_and_do_set_mode(h: Harness) -> None:
     q_ned = [math.cos(yaw_ned / 2), 0.0, 0.0, math.sin(yaw_ned / 2)]
     h.onboard.mav.set_attitude_target_send(0, 1, 1, 7, q_ned, 0, 0, 0, 0.6)
     h.onboard.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 129, 6, 0, 0, 0, 0, 0)
-    h.pump(0.02)
+    assert h.pump(0.5, lambda: len(h.of("onboard", "COMMAND_ACK")) >= 3)  # the ACK crosses loopback UDP
     assert h.of("onboard", "COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_ACCEPTED
     assert h.sim.commander.nav_state is NavState.OFFBOARD
     sp = h.sim.submitted[-1]
@@ -308,7 +308,7 @@ def test_unknown_command_unsupported(h: Harness) -> None:
 def test_command_int_takeoff(h: Harness) -> None:
     _hello(h, h.onboard)
     h.onboard.mav.command_int_send(1, 1, 0, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 0, 0, math.nan)
-    h.pump(0.02)
+    assert h.pump(0.5, lambda: bool(h.of("onboard", "COMMAND_ACK")))  # the ACK crosses loopback UDP
     assert h.of("onboard", "COMMAND_ACK")[-1].result == mavlink.MAV_RESULT_ACCEPTED
     assert h.sim.commander.nav_state is NavState.TAKEOFF
 
