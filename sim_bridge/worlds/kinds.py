@@ -25,6 +25,35 @@ Layouts (ENU, metres, floor at z = 0):
   episodes on validation layouts 0-19, `latentpilot-evaluate --policy go-to-goal --world baffles`; 35 % on
   validation layouts 20-39 and 45 % on test layouts with the stuck recovery, docs/results/baffles_dagger.md):
   the layout for telling a policy that plans from one that only avoids.
+* ``hall``: a wide hall, interior x in [-w/2, w/2] with the width w drawn per seed in `HALL_WIDTH_M`
+  (12-16 m), y in [-11, 11] like the room, 10 m walls, no ceiling. 6-10 (seeded) floor-standing obstacles of
+  mixed kind and size, "obstacle_cyl_NN" (r 0.2-1.5 m) and "obstacle_box_NN" (half widths 0.2-1 m, random
+  yaw), 4-8 m tall, scattered uniformly by random sequential addition with every footprint gap, to each other
+  and to the walls, at least `HALL_PASSAGE_M` (1.2 m). Wider than anything the encoder's data had (the room
+  and the corridor are 8 m wide): open space on both sides of an obstacle, and LiDAR returns from far walls.
+* ``poles``: thin-pole clutter in the room's 8 m x 22 m interior, 10 m walls, no ceiling. A seeded target of
+  18-30 floor-standing cylinders "pole_NN", radius 0.12-0.25 m, 6-8 m tall, placed by random sequential
+  addition until the target is met or no pole fits (a crowded draw stops near 27-30), footprints within the
+  middle 16 m of y (y in [-8, 8]) so that spawn-goal lines cross them, with footprint gaps of at least
+  `POLE_PASSAGE_M` (1.2 m) between poles and from the walls. Small targets that the LiDAR sees with few
+  beams, many of them at once.
+* ``trap``: a concave trap in the room's interior (8 m x 22 m, 10 m walls, no ceiling). One or two U-shaped
+  obstacles "trap_K_back", "trap_K_arm_west", "trap_K_arm_east", 6 m tall, each a back wall 2.5-4 m wide
+  (outer width) and two arms 1.5-3 m deep (inside depth), all 0.2-0.3 m thick; the arms overlap the back
+  wall's ends, so the U is closed on the north, east and west and open to -y. Trap 0's back wall is centred
+  at y in [-2.5, -0.5] and trap 1's (when there is one) at y in [5.5, 8], each centred within 0.5 m of x = 0
+  (footprint gaps to the walls and between traps >= 1.2 m by construction). ``default_spawn_enu_m`` lies on
+  trap 0's axis, `TRAP_SPAWN_STANDOFF_M` (3 m) south of its mouth, at 1.5 m: flying straight north from there
+  enters the cup. The layout for local minima: a pull towards a goal beyond the back wall, sliding along what
+  it meets, stays in the cup; leaving needs flying away from the goal first.
+* ``doorways``: two or three rooms in a row along y in the room's 8 m x 22 m interior (10 m walls, no
+  ceiling), separated by cross walls 0.2-0.3 m thick and 10 m tall, centred near the even split of y (+-0.75 m
+  jitter). Each cross wall K spans the full width as two boxes "cross_wall_K_west" and "cross_wall_K_east"
+  (each at least 0.5 m long) either side of one doorway 1.2-2.0 m wide; consecutive doorways' centres differ
+  in x by at least `DOORWAY_MIN_SHIFT_M` (2 m), so the straight line through one doorway usually meets the next
+  wall. Each room holds 0-2 medium obstacles, "obstacle_cyl_NN" (r 0.3-0.6 m) or "obstacle_box_NN" (half
+  widths 0.3-0.6 m, random yaw), 4-8 m tall, with footprint gaps >= 1.2 m to the walls, the cross walls and
+  each other. The way to a goal in another room goes through a narrow opening, usually off the line.
 * Test fixtures, closed rooms with interior x, y in [-10, 10], z in [0, 6], ceiling, and
   ``default_spawn_enu_m = (0, 0, 1.5)``. They ignore the seed for geometry (it is only recorded):
   ``empty`` has no obstacles (from the spawn, +y meets wall_north's face at y = 10); ``wall_ahead`` adds
@@ -68,6 +97,49 @@ CORRIDOR_PASSAGE_M = 1.2
 """Smallest 3-D gap between corridor obstacles, and horizontal gap between an obstacle and a wall."""
 CORRIDOR_OBSTACLE_COUNT = (30, 40)
 """Inclusive range of how many obstacles the corridor tries to place."""
+
+HALL_WIDTH_M = (12.0, 16.0)
+"""Range of the hall's interior width (x), drawn per seed; its length is the room's 22 m."""
+HALL_PASSAGE_M = 1.2
+"""Smallest footprint gap between hall obstacles, and between an obstacle and a wall."""
+HALL_OBSTACLE_COUNT = (6, 10)
+"""Inclusive range of how many obstacles the hall places."""
+
+POLE_COUNT = (18, 30)
+"""Inclusive range of the seeded target number of poles."""
+POLE_RADIUS_M = (0.12, 0.25)
+POLE_HEIGHT_M = (6.0, 8.0)
+POLE_SPAN_Y_M = 8.0
+"""Pole footprints lie within y in [-8, 8], the middle 16 m of the room."""
+POLE_PASSAGE_M = 1.2
+"""Smallest footprint gap between poles, and between a pole and a wall."""
+
+TRAP_WIDTH_M = (2.5, 4.0)
+"""Range of a trap's outer width (x): the length of its back wall."""
+TRAP_DEPTH_M = (1.5, 3.0)
+"""Range of a trap's inside depth (y): from the back wall's south face to the mouth."""
+TRAP_THICKNESS_M = (0.2, 0.3)
+TRAP_HEIGHT_M = 6.0
+TRAP_BACK_Y_M = ((-2.5, -0.5), (5.5, 8.0))
+"""Ranges of the back-wall centre y of trap 0 and trap 1."""
+TRAP_MAX_X_OFFSET_M = 0.5
+"""How far a trap's axis may be from the room's centre line x = 0."""
+TRAP_SPAWN_STANDOFF_M = 3.0
+"""How far south of trap 0's mouth the default spawn lies, on its axis."""
+
+DOORWAY_ROOM_COUNT = (2, 3)
+"""Inclusive range of how many rooms the cross walls make."""
+DOORWAY_WIDTH_M = (1.2, 2.0)
+DOORWAY_WALL_THICKNESS_M = (0.2, 0.3)
+DOORWAY_WALL_JITTER_M = 0.75
+"""How far a cross wall may move in y from the even split of the interior."""
+DOORWAY_MIN_JAMB_M = 0.5
+"""Shortest length of a cross wall's box either side of its doorway."""
+DOORWAY_MIN_SHIFT_M = 2.0
+"""Smallest x distance between the centres of consecutive doorways."""
+DOORWAY_OBSTACLES_PER_ROOM = (0, 2)
+DOORWAY_PASSAGE_M = 1.2
+"""Smallest footprint gap between a room's obstacles, its walls and its cross walls."""
 
 FIXTURE_INTERIOR_MIN_ENU_M: Vec3 = (-10.0, -10.0, 0.0)
 FIXTURE_INTERIOR_MAX_ENU_M: Vec3 = (10.0, 10.0, 6.0)
@@ -296,6 +368,221 @@ def make_corridor(seed: int) -> World:
     return _with_default_spawn(world, rng)
 
 
+# ------------------------------------------------------------------------------ scattered prisms
+
+
+def _random_prism(
+    rng: np.random.Generator,
+    index: int,
+    xy: tuple[float, float],
+    radius_m: tuple[float, float],
+    half_width_m: tuple[float, float],
+    height_m: tuple[float, float],
+) -> Box | Cylinder:
+    """Draws a floor-standing cylinder or yawed box (even odds) centred at xy."""
+    half_h_m = 0.5 * float(rng.uniform(*height_m))
+    if rng.random() < 0.5:
+        r_m = float(rng.uniform(*radius_m))
+        return Cylinder(f"obstacle_cyl_{index:02d}", (*xy, half_h_m), r_m, half_h_m, rgba=_RGBA_CYL)
+    hx_m, hy_m = (float(v) for v in rng.uniform(*half_width_m, size=2))
+    yaw_rad = float(rng.uniform(0.0, 0.5 * math.pi))
+    return Box(
+        f"obstacle_box_{index:02d}", (*xy, half_h_m), (hx_m, hy_m, half_h_m), yaw_rad=yaw_rad, rgba=_RGBA_BOX
+    )
+
+
+def _scatter(
+    draw: Callable[[int], Box | Cylinder],
+    target: int,
+    lo: Vec3,
+    hi: Vec3,
+    gap_m: float,
+    first_index: int = 0,
+) -> list[Box | Cylinder]:
+    """Random sequential addition: keeps drawn prisms gap_m from the walls of [lo, hi] and each other.
+
+    Args:
+        draw: Returns a candidate given its name index.
+        target: How many prisms to place.
+        lo: Lower corner of the box whose side faces the prisms keep gap_m from.
+        hi: Upper corner of that box.
+        gap_m: Smallest footprint gap.
+        first_index: Name index of the first prism.
+
+    Returns:
+        The placed prisms; fewer than target when `_LAYOUT_TRIES` candidates did not fit them all.
+    """
+    placed: list[Box | Cylinder] = []
+    for _ in range(_LAYOUT_TRIES):
+        if len(placed) == target:
+            break
+        candidate = draw(first_index + len(placed))
+        if wall_gap_m(candidate, lo, hi) >= gap_m and all(
+            footprint_gap_m(candidate, other) >= gap_m for other in placed
+        ):
+            placed.append(candidate)
+    return placed
+
+
+# ---------------------------------------------------------------------------------------------- hall
+
+
+def make_hall(seed: int) -> World:
+    """Builds the wide hall with scattered mixed obstacles for a seed (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    half_w_m = 0.5 * float(rng.uniform(*HALL_WIDTH_M))
+    lo: Vec3 = (-half_w_m, ROOM_INTERIOR_MIN_ENU_M[1], 0.0)
+    hi: Vec3 = (half_w_m, ROOM_INTERIOR_MAX_ENU_M[1], ROOM_INTERIOR_MAX_ENU_M[2])
+    target = int(rng.integers(HALL_OBSTACLE_COUNT[0], HALL_OBSTACLE_COUNT[1] + 1))
+
+    def draw(index: int) -> Box | Cylinder:
+        xy = rng.uniform(np.asarray(lo[:2]) + HALL_PASSAGE_M, np.asarray(hi[:2]) - HALL_PASSAGE_M)
+        return _random_prism(rng, index, (float(xy[0]), float(xy[1])), (0.2, 1.5), (0.2, 1.0), (4.0, 8.0))
+
+    placed = _scatter(draw, target, lo, hi, HALL_PASSAGE_M)
+    if len(placed) < HALL_OBSTACLE_COUNT[0]:  # pragma: no cover - the hall has room for far more
+        raise RuntimeError(f"hall seed {seed}: placed only {len(placed)} obstacles")
+    world = World("hall", seed, lo, hi, enclosure_walls(lo, hi), tuple(placed), has_ceiling=False)
+    return _with_default_spawn(world, rng)
+
+
+# --------------------------------------------------------------------------------------------- poles
+
+
+def make_poles(seed: int) -> World:
+    """Builds the room cluttered with thin poles for a seed (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = ROOM_INTERIOR_MIN_ENU_M, ROOM_INTERIOR_MAX_ENU_M
+    target = int(rng.integers(POLE_COUNT[0], POLE_COUNT[1] + 1))
+
+    def draw(index: int) -> Cylinder:
+        r_m = float(rng.uniform(*POLE_RADIUS_M))
+        half_h_m = 0.5 * float(rng.uniform(*POLE_HEIGHT_M))
+        x_m = float(rng.uniform(lo[0] + POLE_PASSAGE_M + r_m, hi[0] - POLE_PASSAGE_M - r_m))
+        y_m = float(rng.uniform(-POLE_SPAN_Y_M + r_m, POLE_SPAN_Y_M - r_m))
+        return Cylinder(f"pole_{index:02d}", (x_m, y_m, half_h_m), r_m, half_h_m, rgba=_RGBA_CYL)
+
+    placed = _scatter(draw, target, lo, hi, POLE_PASSAGE_M)
+    if len(placed) < POLE_COUNT[0]:  # pragma: no cover - the poles' area fits well over 18
+        raise RuntimeError(f"poles seed {seed}: placed only {len(placed)} poles")
+    world = World("poles", seed, lo, hi, enclosure_walls(lo, hi), tuple(placed), has_ceiling=False)
+    return _with_default_spawn(world, rng)
+
+
+# ---------------------------------------------------------------------------------------------- trap
+
+
+def _trap(
+    index: int, centre_x_m: float, back_y_m: float, width_m: float, depth_m: float, t_m: float
+) -> list[Box]:
+    """Builds one U of three boxes: a back wall centred at (centre_x_m, back_y_m), arms reaching to -y."""
+    half_h_m = 0.5 * TRAP_HEIGHT_M
+    arm_len_m = depth_m + t_m  # from the mouth to the back wall's north face: the arms overlap its ends
+    arm_y_m = back_y_m + 0.5 * t_m - 0.5 * arm_len_m
+    arm_x_m = 0.5 * (width_m - t_m)
+    return [
+        Box(
+            f"trap_{index}_back",
+            (centre_x_m, back_y_m, half_h_m),
+            (0.5 * width_m, 0.5 * t_m, half_h_m),
+            rgba=_RGBA_BOX,
+        ),
+        *(
+            Box(
+                f"trap_{index}_arm_{side}",
+                (centre_x_m + sign * arm_x_m, arm_y_m, half_h_m),
+                (0.5 * t_m, 0.5 * arm_len_m, half_h_m),
+                rgba=_RGBA_BOX,
+            )
+            for side, sign in (("west", -1.0), ("east", 1.0))
+        ),
+    ]
+
+
+def make_trap(seed: int) -> World:
+    """Builds the room with one or two concave U traps open to -y for a seed (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = ROOM_INTERIOR_MIN_ENU_M, ROOM_INTERIOR_MAX_ENU_M
+    n_traps = int(rng.integers(1, 3))
+    boxes: list[Box] = []
+    spawn_xy_m = (0.0, 0.0)
+    for index in range(n_traps):
+        width_m = float(rng.uniform(*TRAP_WIDTH_M))
+        depth_m = float(rng.uniform(*TRAP_DEPTH_M))
+        t_m = float(rng.uniform(*TRAP_THICKNESS_M))
+        # The room's walls stay ROOM_PASSAGE_M away: 4 - 2 - 0.5 >= 1.2 for the widest trap.
+        x_m = float(rng.uniform(-TRAP_MAX_X_OFFSET_M, TRAP_MAX_X_OFFSET_M))
+        back_y_m = float(rng.uniform(*TRAP_BACK_Y_M[index]))
+        boxes += _trap(index, x_m, back_y_m, width_m, depth_m, t_m)
+        if index == 0:
+            spawn_xy_m = (x_m, back_y_m - 0.5 * t_m - depth_m - TRAP_SPAWN_STANDOFF_M)
+    return World(
+        "trap",
+        seed,
+        lo,
+        hi,
+        enclosure_walls(lo, hi),
+        tuple(boxes),
+        has_ceiling=False,
+        default_spawn_enu_m=(*spawn_xy_m, DEFAULT_ALTITUDE_M),
+    )
+
+
+# ------------------------------------------------------------------------------------------ doorways
+
+
+def make_doorways(seed: int) -> World:
+    """Builds two or three rooms in a row joined by offset doorways for a seed (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = ROOM_INTERIOR_MIN_ENU_M, ROOM_INTERIOR_MAX_ENU_M
+    n_rooms = int(rng.integers(DOORWAY_ROOM_COUNT[0], DOORWAY_ROOM_COUNT[1] + 1))
+    half_h_m = 0.5 * hi[2]
+    walls: list[Box] = []
+    room_ys_m = [lo[1]]  # y of each room's south face, then the interior's north face
+    door_x_m: float | None = None
+    for k in range(n_rooms - 1):
+        t_m = float(rng.uniform(*DOORWAY_WALL_THICKNESS_M))
+        width_m = float(rng.uniform(*DOORWAY_WIDTH_M))
+        y_m = lo[1] + (k + 1) * (hi[1] - lo[1]) / n_rooms
+        y_m += float(rng.uniform(-DOORWAY_WALL_JITTER_M, DOORWAY_WALL_JITTER_M))
+        x_lim = (lo[0] + DOORWAY_MIN_JAMB_M + 0.5 * width_m, hi[0] - DOORWAY_MIN_JAMB_M - 0.5 * width_m)
+        for _ in range(_LAYOUT_TRIES):
+            x_m = float(rng.uniform(*x_lim))
+            if door_x_m is None or abs(x_m - door_x_m) >= DOORWAY_MIN_SHIFT_M:
+                break
+        else:  # pragma: no cover - the doorway's range is over twice the shift
+            raise RuntimeError(f"doorways seed {seed}: no doorway {DOORWAY_MIN_SHIFT_M} m from the last")
+        door_x_m = x_m
+        for side, (x_from, x_to) in (
+            ("west", (lo[0], x_m - 0.5 * width_m)),
+            ("east", (x_m + 0.5 * width_m, hi[0])),
+        ):
+            walls.append(
+                Box(
+                    f"cross_wall_{k}_{side}",
+                    (0.5 * (x_from + x_to), y_m, half_h_m),
+                    (0.5 * (x_to - x_from), 0.5 * t_m, half_h_m),
+                    rgba=_RGBA_BOX,
+                )
+            )
+        room_ys_m += [y_m - 0.5 * t_m, y_m + 0.5 * t_m]
+    room_ys_m.append(hi[1])
+    obstacles: list[Box | Cylinder] = []
+    for room in range(n_rooms):
+        room_lo: Vec3 = (lo[0], room_ys_m[2 * room], 0.0)
+        room_hi: Vec3 = (hi[0], room_ys_m[2 * room + 1], hi[2])
+
+        def draw(index: int, room_lo: Vec3 = room_lo, room_hi: Vec3 = room_hi) -> Box | Cylinder:
+            margin_m = DOORWAY_PASSAGE_M
+            xy = rng.uniform(np.asarray(room_lo[:2]) + margin_m, np.asarray(room_hi[:2]) - margin_m)
+            return _random_prism(rng, index, (float(xy[0]), float(xy[1])), (0.3, 0.6), (0.3, 0.6), (4.0, 8.0))
+
+        target = int(rng.integers(DOORWAY_OBSTACLES_PER_ROOM[0], DOORWAY_OBSTACLES_PER_ROOM[1] + 1))
+        obstacles += _scatter(draw, target, room_lo, room_hi, DOORWAY_PASSAGE_M, len(obstacles))
+    world = World("doorways", seed, lo, hi, enclosure_walls(lo, hi), (*walls, *obstacles), has_ceiling=False)
+    return _with_default_spawn(world, rng)
+
+
 # ------------------------------------------------------------------------------------------ fixtures
 
 
@@ -344,6 +631,10 @@ WORLD_KINDS: dict[str, Callable[[int], World]] = {
     "room": make_room,
     "corridor": make_corridor,
     "baffles": make_baffles,
+    "hall": make_hall,
+    "poles": make_poles,
+    "trap": make_trap,
+    "doorways": make_doorways,
     "empty": make_empty,
     "wall_ahead": make_wall_ahead,
     "pillar": make_pillar,
