@@ -151,7 +151,7 @@ def test_dataset_generation_survives_sigkill_and_repairs_corrupted_shards(tmp_pa
     code, out, generation_s = _timed_generation(ref)
     assert code == 0, out[-3000:]
     reference = _checksums(ref)
-    assert len(reference) == 5  # 3 train shards, 1 val shard with its observed mask
+    assert len(reference) == 7  # 3 train shards, 1 val shard with its observed mask and object labels (2)
 
     # fsync order: manifest (file, dir) at start, then per shard: shard file, its directory, manifest file,
     # its directory. First run, call 7: shard train/1 is in its temporary, not renamed. Second run (train/0

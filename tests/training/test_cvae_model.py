@@ -74,10 +74,10 @@ def test_forward_shapes_for_every_preset(name: str) -> None:
     with torch.no_grad():
         out = model(x, sample=False)
         prob = model.reconstruct(x)
-    assert out.logits.shape == (2, 1, 16, 64, 64)
+    assert out.logits.shape == (2, config.outputs, 16, 64, 64)
     assert out.mean.shape == out.log_var.shape == out.z.shape == (2, config.latent_size)
     assert torch.equal(out.z, out.mean)
-    assert prob.shape == (2, 1, 16, 64, 64)
+    assert prob.shape == (2, config.outputs, 16, 64, 64)
     assert float(prob.min()) >= 0.0 and float(prob.max()) <= 1.0
 
 

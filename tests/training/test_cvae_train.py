@@ -244,9 +244,9 @@ def test_early_stopping_returns_the_best_epoch(
     result = train(_tiny_config(epochs=10, patience=2, min_delta=1e12), *data, tmp_path, log=None)
     assert result.stopped_early and len(result.history) == 3 and result.best_epoch == 1
     again = evaluate(result.model, data[1])
-    assert again.loss == pytest.approx(result.history[0].val["loss"], rel=1e-5)
+    assert again["loss"] == pytest.approx(result.history[0].val["loss"], rel=1e-5)
     reloaded = load_model(tmp_path / LAST_CHECKPOINT)
-    assert evaluate(reloaded, data[1]).loss == pytest.approx(again.loss, rel=1e-6)
+    assert evaluate(reloaded, data[1])["loss"] == pytest.approx(again["loss"], rel=1e-6)
 
 
 def test_cli_small_run_writes_checkpoint_summary_plots_and_models(tmp_path: Path) -> None:

@@ -155,6 +155,7 @@ def test_manifest_records_checksums_seeds_kinds_revision_and_config(tiny_dataset
             assert verify_shard(tiny_dataset, r) is None
             assert r.occupancy.sha256 == sha256_file(tiny_dataset / r.occupancy.path)
             assert (r.observed is not None) == (split == "val")
+            assert r.has_object_labels == (split == "val")  # labels go with the observed mask
     # Bit-packed rows: 8 KiB per sample plus the .npy header.
     occ = m.records("train")[0].occupancy
     assert occ.bytes - 12 * 8192 <= 128

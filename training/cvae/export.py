@@ -6,7 +6,10 @@
   onboard ``EncoderSession`` reads the graph's input type and casts the uint8 occupancy grid into its float32
   input buffer.
 * ``decoder.onnx``: input ``z`` float32 (N, 50) -> output ``occupancy_prob`` float32 (N, 1, 16, 64, 64),
-  sigmoid probabilities.
+  sigmoid probabilities of the raw occupancy. A two-output model (``CvaeConfig.outputs == 2``) has a second
+  output ``inflated_prob`` of the same shape, the inflated occupancy (``training.cvae.targets``); it comes
+  second because the onboard loader uses a graph's first output, so every consumer of the raw
+  reconstruction (the ground station's decoded view, the recorder) works with either.
 
 The batch dimension is symbolic (the contract allows it; the onboard runtime binds batch 1, offline evaluation
 may run larger batches). The contract is written with ``onboard.contract.write_contract`` (the single
@@ -35,6 +38,7 @@ ENCODER_INPUT = "occupancy"
 ENCODER_OUTPUT = "z"
 DECODER_INPUT = "z"
 DECODER_OUTPUT = "occupancy_prob"
+DECODER_INFLATED_OUTPUT = "inflated_prob"
 
 
 class _EncoderMean(nn.Module):
@@ -47,6 +51,18 @@ class _EncoderMean(nn.Module):
     def forward(self, occupancy: torch.Tensor) -> torch.Tensor:
         mean, _ = self.encoder(occupancy)
         return mean
+
+
+class _DecoderHeads(nn.Module):
+    """A two-output decoder as deployed: z -> (raw occupancy probabilities, inflated ones)."""
+
+    def __init__(self, model: Cvae) -> None:
+        super().__init__()
+        self.decoder = model.decoder
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        prob = self.decoder(z)
+        return prob[:, :1], prob[:, 1:]
 
 
 def code_revision(repo: str | os.PathLike[str] | None = None) -> str:
@@ -134,7 +150,7 @@ def _export(
     example: torch.Tensor,
     path: str | os.PathLike[str],
     input_name: str,
-    output_name: str,
+    output_names: list[str],
     contract: ModelContract,
 ) -> None:
     p = Path(path)
@@ -150,8 +166,8 @@ def _export(
             (example,),
             str(tmp),
             input_names=[input_name],
-            output_names=[output_name],
-            dynamic_axes={input_name: {0: "batch"}, output_name: {0: "batch"}},
+            output_names=output_names,
+            dynamic_axes={input_name: {0: "batch"}, **{name: {0: "batch"} for name in output_names}},
             opset_version=OPSET,
             do_constant_folding=True,
             dynamo=False,
@@ -189,7 +205,7 @@ def export_encoder(
     """
     contract = _check_contract(model, contract or make_contract("encoder", model.config), "encoder")
     example = torch.zeros(1, 1, *model.config.grid_shape)
-    _export(_EncoderMean(_cpu_copy(model)), example, path, ENCODER_INPUT, ENCODER_OUTPUT, contract)
+    _export(_EncoderMean(_cpu_copy(model)), example, path, ENCODER_INPUT, [ENCODER_OUTPUT], contract)
     return contract
 
 
@@ -197,6 +213,8 @@ def export_decoder(
     model: Cvae, path: str | os.PathLike[str], contract: ModelContract | None = None
 ) -> ModelContract:
     """Writes ``decoder.onnx``: z (N, latent) float32 -> occupancy probabilities (N, 1, Z, Y, X).
+
+    A two-output model also gets the ``inflated_prob`` output (see the module docstring).
 
     Args:
         model: the trained CVAE.
@@ -211,5 +229,11 @@ def export_decoder(
     """
     contract = _check_contract(model, contract or make_contract("decoder", model.config), "decoder")
     example = torch.zeros(1, model.config.latent_size)
-    _export(_cpu_copy(model).decoder, example, path, DECODER_INPUT, DECODER_OUTPUT, contract)
+    copy = _cpu_copy(model)
+    if model.config.outputs == 2:
+        heads: nn.Module = _DecoderHeads(copy)
+        names = [DECODER_OUTPUT, DECODER_INFLATED_OUTPUT]
+    else:
+        heads, names = copy.decoder, [DECODER_OUTPUT]
+    _export(heads, example, path, DECODER_INPUT, names, contract)
     return contract

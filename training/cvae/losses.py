@@ -39,6 +39,7 @@ def weighted_bce_with_logits(
     target: torch.Tensor,
     occupied_weight: float = OCCUPIED_WEIGHT,
     free_weight: float = FREE_WEIGHT,
+    voxel_weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Per-sample weighted binary cross-entropy from logits.
 
@@ -47,6 +48,8 @@ def weighted_bce_with_logits(
         target: (N, ...) occupancy in {0, 1} (any dtype).
         occupied_weight: weight of voxels whose target is 1.
         free_weight: weight of voxels whose target is 0.
+        voxel_weight: optional per-voxel factor broadcast against ``logits`` (e.g. (Z, Y, X) near weights,
+            ``training.cvae.targets.near_weights``).
 
     Returns:
         (N,) the weighted sum over each sample's voxels.
@@ -55,6 +58,8 @@ def weighted_bce_with_logits(
     # From logits, not probabilities: log(sigmoid) saturates to -inf in float32 for confident wrong voxels.
     per_voxel = F.binary_cross_entropy_with_logits(logits, t, reduction="none")
     weights = free_weight + (occupied_weight - free_weight) * t
+    if voxel_weight is not None:
+        weights = weights * voxel_weight.to(device=logits.device, dtype=logits.dtype)
     return (weights * per_voxel).flatten(1).sum(dim=1)
 
 
@@ -71,21 +76,23 @@ def cvae_loss(
     beta: float = 1.0,
     occupied_weight: float = OCCUPIED_WEIGHT,
     free_weight: float = FREE_WEIGHT,
+    voxel_weight: torch.Tensor | None = None,
 ) -> CvaeLoss:
     """The full CVAE loss of a batch.
 
     Args:
-        logits: (N, 1, Z, Y, X) decoder logits.
-        target: (N, 1, Z, Y, X) occupancy in {0, 1}.
+        logits: (N, C, Z, Y, X) decoder logits (C output heads, summed).
+        target: (N, C, Z, Y, X) targets in {0, 1} (``training.cvae.targets.training_targets``).
         mean: (N, latent) posterior mean.
         log_var: (N, latent) posterior log-variance.
         beta: KL weight.
         occupied_weight: BCE weight of occupied voxels.
         free_weight: BCE weight of free voxels.
+        voxel_weight: optional per-voxel factor (see :func:`weighted_bce_with_logits`).
 
     Returns:
         The batch-mean loss terms.
     """
-    recon = weighted_bce_with_logits(logits, target, occupied_weight, free_weight).mean()
+    recon = weighted_bce_with_logits(logits, target, occupied_weight, free_weight, voxel_weight).mean()
     kl = kl_divergence(mean, log_var).mean()
     return CvaeLoss(recon + beta * kl, recon, kl)

@@ -39,8 +39,11 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 
+from training.cvae.folded import FoldedDecoder, FoldedEncoder, folded_flat_size
+
 GRID_SHAPE: tuple[int, int, int] = (16, 64, 64)
 KERNEL_SIZE = 3
+ARCHITECTURE_KINDS = ("conv3d", "folded2d")
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,11 @@ class CvaeConfig:
         max_pool: one 2x2x2 max pooling after the last convolution (table 3.2 "Maxpooling").
         grid_shape: input grid (z, y, x).
         kernel_size: convolution kernel edge (table 3.1: 3).
+        kind: "conv3d" (the thesis family of this module) or "folded2d" (``training.cvae.folded``: height
+            slices as channels, 2-D convolutions, a voxel-shuffle head).
+        subvoxel: folded2d only: the head predicts r x r voxel blocks at 1/r of the horizontal resolution.
+        outputs: decoder output channels: 1 (raw occupancy) or 2 (raw, then inflated occupancy,
+            ``training.cvae.targets``). conv3d supports 1 only.
     """
 
     name: str = "arch4"
@@ -64,6 +72,9 @@ class CvaeConfig:
     max_pool: bool = False
     grid_shape: tuple[int, int, int] = GRID_SHAPE
     kernel_size: int = KERNEL_SIZE
+    kind: str = "conv3d"
+    subvoxel: int = 1
+    outputs: int = 1
 
     def __post_init__(self) -> None:
         """Validates sizes so that a bad config fails here, not deep inside a forward pass."""
@@ -77,6 +88,14 @@ class CvaeConfig:
             raise ValueError(f"grid_shape must be 3 positive sizes, got {self.grid_shape}")
         if self.kernel_size % 2 != 1:
             raise ValueError(f"kernel_size must be odd (for 'same' padding), got {self.kernel_size}")
+        if self.kind not in ARCHITECTURE_KINDS:
+            raise ValueError(f"kind must be one of {ARCHITECTURE_KINDS}, got {self.kind!r}")
+        if self.outputs not in (1, 2) or (self.kind == "conv3d" and self.outputs != 1):
+            raise ValueError(f"outputs must be 1 (or 2 for folded2d), got {self.outputs} for {self.kind}")
+        if self.subvoxel < 1 or (self.kind == "conv3d" and self.subvoxel != 1):
+            raise ValueError(f"subvoxel must be >= 1 (1 for conv3d), got {self.subvoxel} for {self.kind}")
+        if self.kind == "folded2d" and self.max_pool:
+            raise ValueError("max_pool is a conv3d option; folded2d has none")
 
     @staticmethod
     def preset(name: str) -> CvaeConfig:
@@ -109,6 +128,10 @@ class CvaeConfig:
             max_pool=bool(data["max_pool"]),
             grid_shape=(int(data["grid_shape"][0]), int(data["grid_shape"][1]), int(data["grid_shape"][2])),
             kernel_size=int(data["kernel_size"]),
+            # Absent in contracts and checkpoints written before the folded family existed.
+            kind=str(data.get("kind", "conv3d")),
+            subvoxel=int(data.get("subvoxel", 1)),
+            outputs=int(data.get("outputs", 1)),
         )
 
     def with_grid(self, grid_shape: tuple[int, int, int]) -> CvaeConfig:
@@ -142,6 +165,12 @@ PRESETS: dict[str, CvaeConfig] = dict(
         _arch(12, (8, 16, 32, 64), (256, 256), 100, False),
     ]
 )
+# The folded family (training/cvae/folded.py): not in the thesis. "fold2d" predicts raw occupancy only (the
+# thesis's target), "fold2d_collision" also the inflated occupancy of training/cvae/targets.py.
+PRESETS["fold2d"] = CvaeConfig(
+    name="fold2d", conv_filters=(32, 64, 128, 128), dense=(256,), latent_size=50, kind="folded2d", subvoxel=2
+)
+PRESETS["fold2d_collision"] = replace(PRESETS["fold2d"], name="fold2d_collision", outputs=2)
 
 # "Total number of parameters" of table 3.2. The formula of this module reproduces arch2, 3, 4, 7, 8, 11 and
 # 12 exactly. For arch1, 5, 6, 9 and 10 no flattened size, pooling placement or dense/latent combination in
@@ -196,6 +225,8 @@ def expected_parameter_count(config: CvaeConfig) -> int:
     Returns:
         The total over encoder and decoder.
     """
+    if config.kind == "folded2d":
+        return _folded_parameter_count(config)
     k3 = config.kernel_size**3
     total = 0
     cin = 1
@@ -215,6 +246,32 @@ def expected_parameter_count(config: CvaeConfig) -> int:
         cin = f
     total += cin * 1 * k3 + 1  # stride-1 output layer
     return total
+
+
+def _folded_parameter_count(config: CvaeConfig) -> int:
+    """The folded family's count: 2-D convolutions ``cin * cout * k^2 + cout``, 4 x 4 transposed ones."""
+    k2 = config.kernel_size**2
+    flat = folded_flat_size(config)
+    total = 0
+    cin = config.grid_shape[0]
+    for f in config.conv_filters:
+        total += cin * f * k2 + f
+        cin = f
+    widths = [flat, *config.dense]
+    for a, b in itertools.pairwise(widths):
+        total += a * b + b
+    total += 2 * (widths[-1] * config.latent_size + config.latent_size)
+    dec = [config.latent_size, *reversed(config.dense), flat]
+    for a, b in itertools.pairwise(dec):
+        total += a * b + b
+    # Upsampling stages: from the deepest size to 1/subvoxel of the grid, doubling each time.
+    stages = len(config.conv_filters) - int(math.log2(config.subvoxel))
+    cin = config.conv_filters[-1]
+    for f in list(reversed(config.conv_filters[:-1]))[:stages]:
+        total += cin * f * 16 + f
+        cin = f
+    head = config.outputs * config.grid_shape[0] * config.subvoxel**2
+    return total + cin * head + head  # the 1 x 1 head
 
 
 def count_parameters(module: nn.Module) -> int:
@@ -335,14 +392,21 @@ class Cvae(nn.Module):
     """Encoder + reparameterised sampling + decoder.
 
     Args:
-        config: the architecture (default: thesis architecture #4).
+        config: the architecture (default: thesis architecture #4); ``config.kind`` picks the family.
     """
+
+    encoder: Encoder | FoldedEncoder
+    decoder: Decoder | FoldedDecoder
 
     def __init__(self, config: CvaeConfig | None = None) -> None:
         super().__init__()
         self.config = config or CvaeConfig()
-        self.encoder = Encoder(self.config)
-        self.decoder = Decoder(self.config)
+        if self.config.kind == "folded2d":
+            self.encoder = FoldedEncoder(self.config)
+            self.decoder = FoldedDecoder(self.config)
+        else:
+            self.encoder = Encoder(self.config)
+            self.decoder = Decoder(self.config)
 
     def forward(
         self, x: torch.Tensor, sample: bool = True, generator: torch.Generator | None = None
@@ -368,6 +432,6 @@ class Cvae(nn.Module):
 
     @torch.no_grad()
     def reconstruct(self, x: torch.Tensor) -> torch.Tensor:
-        """Deterministic reconstruction probabilities (decoder of the mean), (N, 1, Z, Y, X)."""
+        """Deterministic reconstruction probabilities (decoder of the mean), (N, outputs, Z, Y, X)."""
         mean, _ = self.encoder(x)
         return self.decoder(mean)

@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -47,155 +47,22 @@ import torch
 
 from training.atomic import atomic_write
 from training.console import line_buffered_stdout
+from training.cvae.data import (
+    ArrayDataset,
+    ObservedMaskDataset,
+    OccupancyDataset,
+    batch_tensor,
+    synthetic_grids,
+)
 from training.cvae.losses import FREE_WEIGHT, OCCUPIED_WEIGHT, cvae_loss
-from training.cvae.metrics import CvaeMetrics, MetricAccumulator
-from training.cvae.model import Cvae, CvaeConfig
+from training.cvae.model import PRESETS, Cvae, CvaeConfig
+from training.cvae.targets import INFLATION_M, near_weights, training_targets
+from training.cvae.validation import choose_thresholds, evaluate
 from training.heap import retain_freed_memory
 
 CHECKPOINT_FORMAT = 1
+__all__ = ["ArrayDataset", "ObservedMaskDataset", "OccupancyDataset", "evaluate", "synthetic_grids"]
 LAST_CHECKPOINT = "last.pt"
-
-
-# ----------------------------------------------------------------------------------------------------
-# Data
-# ----------------------------------------------------------------------------------------------------
-
-
-@runtime_checkable
-class OccupancyDataset(Protocol):
-    """What the trainer consumes: N binarised grids, fetched by batches of indices.
-
-    A ``numpy`` uint8 array or ``np.memmap`` of shape (N, Z, Y, X) satisfies it as is; a bit-packed store
-    only needs to unpack in ``__getitem__``. Values: 1 = occupied or unknown, 0 = free.
-    """
-
-    def __len__(self) -> int:
-        """Number of grids."""
-        ...
-
-    def __getitem__(self, index: npt.NDArray[np.intp]) -> npt.NDArray[np.uint8]:
-        """Returns the grids at ``index`` (sorted, unique), uint8 (len(index), Z, Y, X)."""
-        ...
-
-
-@runtime_checkable
-class ObservedMaskDataset(Protocol):
-    """Optional extra: datasets that know which voxels were observed (for the object recall)."""
-
-    def observed_mask(self, index: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
-        """Returns True where the voxel was observed, (len(index), Z, Y, X)."""
-        ...
-
-
-class ArrayDataset:
-    """An in-memory or memory-mapped dataset, optionally with an observed mask.
-
-    Args:
-        grids: uint8 (N, Z, Y, X).
-        observed: optional bool (N, Z, Y, X), True where observed.
-    """
-
-    def __init__(self, grids: npt.NDArray[np.uint8], observed: npt.NDArray[np.bool_] | None = None) -> None:
-        if grids.ndim != 4 or grids.dtype != np.uint8:
-            raise ValueError(f"grids must be uint8 (N, Z, Y, X), got {grids.dtype} {grids.shape}")
-        if observed is not None and observed.shape != grids.shape:
-            raise ValueError(f"observed {observed.shape} must match grids {grids.shape}")
-        self.grids = grids
-        self.observed = observed
-
-    def __len__(self) -> int:
-        """Number of grids."""
-        return int(self.grids.shape[0])
-
-    def __getitem__(self, index: npt.NDArray[np.intp]) -> npt.NDArray[np.uint8]:
-        """Grids at ``index``."""
-        return np.asarray(self.grids[index])
-
-    def observed_mask(self, index: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
-        """Observed mask at ``index`` (all True when none was given)."""
-        if self.observed is None:
-            return np.ones((len(index), *self.grids.shape[1:]), dtype=bool)
-        return np.asarray(self.observed[index])
-
-
-def synthetic_grids(
-    n: int,
-    seed: int,
-    grid_shape: tuple[int, int, int] = (16, 64, 64),
-    vertical_fov_deg: float = 22.5,
-) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.bool_]]:
-    """Random scenes rasterised the way the onboard binarisation sees them (unknown = occupied).
-
-    Each scene: an optional floor slab and side wall, and 1-5 boxes or vertical cylinders, none closer than
-    3 voxels to the vehicle at the grid centre. Unknown voxels: the horizontal shadow behind each obstacle (as
-    seen from the centre, up to the obstacle's top), the cones above and below the centre outside the LiDAR's
-    vertical field of view, and sometimes a fresh slab at one edge (the grid just scrolled). This is a
-    stand-in for the simulator data of ``training/dataset`` with the same statistics in spirit, not in detail.
-
-    Args:
-        n: number of grids.
-        seed: seed (the grids are a pure function of (n, seed, grid_shape)).
-        grid_shape: (Z, Y, X).
-        vertical_fov_deg: half vertical field of view of the simulated LiDAR.
-
-    Returns:
-        (grids uint8 (n, Z, Y, X), observed bool (n, Z, Y, X)).
-    """
-    rng = np.random.default_rng(seed)
-    nz, ny, nx = grid_shape
-    zc, yc, xc = nz / 2.0, ny / 2.0, nx / 2.0
-    z = np.arange(nz)[:, None, None] + 0.5 - zc
-    y = np.arange(ny)[None, :, None] + 0.5 - yc
-    x = np.arange(nx)[None, None, :] + 0.5 - xc
-    r_xy = np.sqrt(y**2 + x**2)  # (1, Y, X)
-    az = np.arctan2(y, x)  # (1, Y, X)
-    scale = max(min(ny, nx) / 64.0, 0.25)  # obstacle sizes scale with the grid (tests use small grids)
-    fov_unknown = np.abs(z) > np.tan(np.radians(vertical_fov_deg)) * r_xy + 0.5  # (Z, Y, X)
-    grids = np.zeros((n, *grid_shape), dtype=np.uint8)
-    observed = np.zeros((n, *grid_shape), dtype=bool)
-    for i in range(n):
-        occ = np.zeros(grid_shape, dtype=bool)
-        unknown = fov_unknown.copy()
-        if rng.random() < 0.5:
-            occ[: rng.integers(1, 3)] = True  # floor
-        if rng.random() < 0.4:  # a side wall, parallel to x, on one side
-            w = int(rng.integers(ny // 2 + max(2, ny // 10), ny - 1))
-            if rng.random() < 0.5:
-                occ[:, w:, :] = True
-            else:
-                occ[:, : ny - w, :] = True
-        for _ in range(int(rng.integers(1, 6))):
-            top = int(nz if rng.random() < 0.6 else rng.integers(nz // 4, nz))
-            for _attempt in range(10):
-                cy, cx = rng.uniform(-yc, yc), rng.uniform(-xc, xc)
-                if rng.random() < 0.5:
-                    hy, hx = rng.uniform(1.0, 6.0 * scale + 1), rng.uniform(1.0, 6.0 * scale + 1)
-                    foot = (np.abs(y - cy) <= hy) & (np.abs(x - cx) <= hx)
-                else:
-                    foot = (y - cy) ** 2 + (x - cx) ** 2 <= rng.uniform(1.5, 7.0 * scale + 1.5) ** 2
-                if not np.any(foot & (r_xy < 3.0)):
-                    break
-            else:
-                continue
-            occ[:top] |= foot[0]
-            # Shadow: columns behind the obstacle within its azimuth span, up to its top.
-            rel = np.angle(np.exp(1j * (az - math.atan2(cy, cx))))
-            span = np.abs(rel[foot])
-            r_min = float(np.min(r_xy[foot]))
-            shadow = (np.abs(rel) <= span.max()) & (r_xy > r_min) & ~foot
-            unknown[:top] |= shadow[0]
-        if rng.random() < 0.3:  # the grid scrolled: a fresh, unknown slab at one edge
-            k = int(rng.integers(1, 5))
-            edge = (
-                (slice(None), slice(0, k)),
-                (slice(None), slice(ny - k, ny)),
-                (slice(None), slice(None), slice(0, k)),
-                (slice(None), slice(None), slice(nx - k, nx)),
-            )[int(rng.integers(4))]
-            unknown[edge] = True
-        grids[i] = occ | unknown
-        observed[i] = ~unknown
-    return grids, observed
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -226,6 +93,11 @@ class TrainConfig:
             faster with it for this model, mostly in the full-resolution transposed convolutions).
         device: where the model trains: "cpu", "cuda" (or "cuda:N"), or "auto" (CUDA when torch sees a
             device). Not a fixed field of a resumed run: a run may start on a GPU and go on on a CPU.
+        inflation_m: radius of the inflated-occupancy target of a two-output decoder
+            (``training.cvae.targets``).
+        near_gain: voxel weights ``1 + near_gain * exp(-d / near_scale_m)`` by distance d from the vehicle
+            (0: the thesis's uniform weights).
+        near_scale_m: length scale of the near weights.
     """
 
     model: CvaeConfig = field(default_factory=CvaeConfig)
@@ -244,6 +116,15 @@ class TrainConfig:
     max_steps_per_epoch: int | None = None
     channels_last: bool = True
     device: str = "cpu"
+    inflation_m: float = INFLATION_M
+    near_gain: float = 0.0
+    near_scale_m: float = 1.5
+
+    def voxel_weight(self) -> torch.Tensor | None:
+        """The per-voxel loss factor of this configuration (None when uniform)."""
+        if self.near_gain == 0.0:
+            return None
+        return near_weights(self.model.grid_shape, self.near_gain, self.near_scale_m)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (stored in checkpoints and the contract)."""
@@ -253,7 +134,18 @@ class TrainConfig:
 
 
 # Fields that must match when resuming (the others, e.g. epochs or patience, may change between sessions).
-_RESUME_FIXED = ("model", "batch_size", "learning_rate", "beta", "occupied_weight", "free_weight", "seed")
+_RESUME_FIXED = (
+    "model",
+    "batch_size",
+    "learning_rate",
+    "beta",
+    "occupied_weight",
+    "free_weight",
+    "seed",
+    "inflation_m",
+    "near_gain",
+    "near_scale_m",
+)
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     # A minute on 2 cores: a few hundred synthetic grids, three epochs.
@@ -395,19 +287,6 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def _batch_tensor(
-    data: OccupancyDataset,
-    index: npt.NDArray[np.intp],
-    channels_last: bool = False,
-    device: torch.device | None = None,
-) -> torch.Tensor:
-    grids = np.ascontiguousarray(data[np.sort(index)])
-    x = torch.from_numpy(grids).unsqueeze(1)
-    # uint8 over the bus, float on the device: a quarter of the bytes to copy.
-    x = (x if device is None else x.to(device, non_blocking=True)).to(torch.float32)
-    return x.contiguous(memory_format=torch.channels_last_3d) if channels_last else x
-
-
 def _epoch_generators(
     seed: int, epoch: int, device: torch.device | None = None
 ) -> tuple[np.random.Generator, torch.Generator]:
@@ -441,69 +320,21 @@ def train_step(
         The batch's per-grid (total, reconstruction, KL) loss.
     """
     out = model(x, sample=True, generator=noise)
+    target = training_targets(x, model.config.outputs, config.inflation_m)
     loss = cvae_loss(
-        out.logits, x, out.mean, out.log_var, config.beta, config.occupied_weight, config.free_weight
+        out.logits,
+        target,
+        out.mean,
+        out.log_var,
+        config.beta,
+        config.occupied_weight,
+        config.free_weight,
+        config.voxel_weight(),
     )
     optimizer.zero_grad(set_to_none=True)
     loss.total.backward()
     optimizer.step()
     return np.array([loss.total.item(), loss.reconstruction.item(), loss.kl.item()])
-
-
-@torch.no_grad()
-def evaluate(
-    model: Cvae,
-    data: OccupancyDataset,
-    *,
-    batch_size: int = 64,
-    beta: float = 1.0,
-    occupied_weight: float = OCCUPIED_WEIGHT,
-    free_weight: float = FREE_WEIGHT,
-    object_recall: bool = True,
-    threshold: float = 0.5,
-    channels_last: bool = False,
-    device: torch.device | None = None,
-) -> CvaeMetrics:
-    """Validation metrics of a model on a dataset, with z = posterior mean.
-
-    Args:
-        model: the CVAE.
-        data: the grids; if it also implements :class:`ObservedMaskDataset`, the object recall ignores
-            unknown voxels.
-        batch_size: grids per batch.
-        beta: KL weight in the reported total loss.
-        occupied_weight: BCE weight of occupied voxels.
-        free_weight: BCE weight of free voxels.
-        object_recall: compute the object recall.
-        threshold: occupancy threshold of the reconstruction.
-        channels_last: feed channels-last-3d batches (speed only).
-        device: where the model is (None: the CPU).
-
-    Returns:
-        The metrics.
-    """
-    was_training = model.training
-    model.eval()
-    acc = MetricAccumulator(model.config.grid_shape, threshold=threshold, object_recall=object_recall)
-    has_mask = isinstance(data, ObservedMaskDataset)
-    n = len(data)
-    for start in range(0, n, batch_size):
-        index = np.arange(start, min(start + batch_size, n), dtype=np.intp)
-        x = _batch_tensor(data, index, channels_last, device)
-        out = model(x, sample=False)
-        loss = cvae_loss(out.logits, x, out.mean, out.log_var, beta, occupied_weight, free_weight)
-        prob = torch.sigmoid(out.logits)
-        observed = data.observed_mask(index) if has_mask else None  # type: ignore[attr-defined]
-        acc.add(
-            x[:, 0].contiguous().cpu().numpy(),
-            prob[:, 0].contiguous().cpu().numpy(),
-            observed,
-            float(loss.total),
-            float(loss.reconstruction),
-            float(loss.kl),
-        )
-    model.train(was_training)
-    return acc.result()
 
 
 def train(
@@ -540,7 +371,8 @@ def train(
     torch.manual_seed(config.seed)
     # Initialised on the CPU (the same weights for a seed on any device), then moved.
     model = Cvae(config.model).to(device)
-    if config.channels_last:
+    channels_last = config.channels_last and config.model.kind == "conv3d"
+    if channels_last:
         # Module.to accepts memory_format at runtime; torch's type stubs do not list it.
         model = model.to(memory_format=torch.channels_last_3d)  # type: ignore[call-overload]
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
@@ -599,7 +431,7 @@ def train(
         t0 = time.perf_counter()
         for step in range(steps):
             index = order[step * config.batch_size : (step + 1) * config.batch_size]
-            x = _batch_tensor(train_data, index, config.channels_last, device)
+            x = batch_tensor(train_data, index, channels_last, device)
             sums += len(index) * train_step(model, optimizer, x, noise, config)
             seen += len(index)
         train_seconds = time.perf_counter() - t0
@@ -612,7 +444,9 @@ def train(
             occupied_weight=config.occupied_weight,
             free_weight=config.free_weight,
             object_recall=config.object_recall,
-            channels_last=config.channels_last,
+            inflation_m=config.inflation_m,
+            voxel_weight=config.voxel_weight(),
+            channels_last=channels_last,
             device=device,
         )
         val_seconds = time.perf_counter() - t1
@@ -621,15 +455,15 @@ def train(
             train_loss=float(sums[0] / seen),
             train_reconstruction=float(sums[1] / seen),
             train_kl=float(sums[2] / seen),
-            val=val.to_dict(),
+            val=val,
             train_seconds=train_seconds,
             val_seconds=val_seconds,
             samples=seen,
         )
         history.append(record)
-        if val.loss < best_val - config.min_delta:
-            best_val, best_epoch, bad_epochs = val.loss, epoch, 0
-            best_metrics = val.to_dict()
+        if val["loss"] < best_val - config.min_delta:
+            best_val, best_epoch, bad_epochs = val["loss"], epoch, 0
+            best_metrics = dict(val)
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             bad_epochs += 1
@@ -655,9 +489,9 @@ def train(
         if log:
             log(
                 f"epoch {epoch:3d}  train {record.train_loss:9.3f} (rec {record.train_reconstruction:9.3f} "
-                f"kl {record.train_kl:7.3f})  val {val.loss:9.3f} (rec {val.reconstruction:9.3f} "
-                f"kl {val.kl:7.3f})  P {val.precision:.4f} R {val.recall:.4f} F1 {val.f1:.4f} "
-                f"objR {val.object_recall:.3f}  {train_seconds:6.1f} s train "
+                f"kl {record.train_kl:7.3f})  val {val['loss']:9.3f} (rec {val['reconstruction']:9.3f} "
+                f"kl {val['kl']:7.3f})  P {val['precision']:.4f} R {val['recall']:.4f} F1 {val['f1']:.4f} "
+                f"objR {val['object_recall']:.3f} {_class_recalls(val)} {train_seconds:6.1f} s train "
                 f"({1e3 * train_seconds / seen:.1f} ms/grid) {val_seconds:5.1f} s val"
                 + ("  [early stop]" if stopped_early else "")
             )
@@ -665,6 +499,43 @@ def train(
     model.load_state_dict(best_state)
     model = model.to("cpu").eval()
     return TrainResult(model, history, best_epoch, best_metrics, stopped_early, config)
+
+
+def final_validation(result: TrainResult, val_data: OccupancyDataset) -> dict[str, float]:
+    """The best model's validation metrics at the decision thresholds chosen on the same validation set.
+
+    The thresholds are the F1-best of :func:`training.cvae.validation.choose_thresholds`; the test set is
+    never used to choose anything.
+    """
+    config = result.config
+    thresholds = choose_thresholds(result.model, val_data, inflation_m=config.inflation_m)
+    return evaluate(
+        result.model,
+        val_data,
+        batch_size=config.val_batch_size,
+        beta=config.beta,
+        occupied_weight=config.occupied_weight,
+        free_weight=config.free_weight,
+        object_recall=config.object_recall,
+        threshold=thresholds["threshold"],
+        inflated_threshold=thresholds.get("inflated_threshold", 0.5),
+        inflation_m=config.inflation_m,
+        voxel_weight=config.voxel_weight(),
+    )
+
+
+def _class_recalls(val: dict[str, float]) -> str:
+    """The per-class object recalls of a validation, for the epoch's log line (empty without labels)."""
+    parts = []
+    for prefix, label in (("", "raw"), ("collision_", "inflated")):
+        key = f"{prefix}object_recall_objects"
+        if key in val and not math.isnan(val[key]):
+            parts.append(
+                f"{label} obj {val[key]:.3f} (thin {val.get(prefix + 'object_recall_thin', math.nan):.3f})"
+            )
+    if "inflated_f1" in val:
+        parts.append(f"inflated F1 {val['inflated_f1']:.4f}")
+    return " ".join(parts)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -687,7 +558,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Train the occupancy CVAE (thesis 3.5), then optionally export encoder/decoder ONNX.",
     )
     p.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default="small")
-    p.add_argument("--arch", default="arch4", help="table-3.2 architecture preset (arch1..arch12)")
+    p.add_argument(
+        "--arch",
+        default="arch4",
+        choices=sorted(PRESETS),
+        help="architecture: table-3.2 presets arch1..arch12, or the folded family fold2d / fold2d_collision "
+        "(training/cvae/folded.py)",
+    )
     p.add_argument("--train", help="training grids, .npy uint8 (N, 16, 64, 64) (memory-mapped)")
     p.add_argument("--val", help="validation grids, .npy uint8 (N, 16, 64, 64)")
     p.add_argument(
@@ -708,6 +585,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--beta", type=float)
     p.add_argument("--patience", type=int)
+    p.add_argument(
+        "--near-gain",
+        type=float,
+        help="voxel weights 1 + GAIN * exp(-d / scale) by distance d (m) from the vehicle (default 0: uniform)",
+    )
+    p.add_argument("--near-scale-m", type=float, help="length scale of the near weights, m (default 1.5)")
+    p.add_argument(
+        "--inflation-m",
+        type=float,
+        help="inflation radius of the second head's target, m (two-output architectures; default 0.4)",
+    )
     p.add_argument("--no-object-recall", action="store_true")
     p.add_argument("--no-resume", action="store_true", help="ignore an existing last.pt")
     p.add_argument("--export", action="store_true", help="write encoder.onnx and decoder.onnx")
@@ -741,6 +629,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("beta", args.beta),
         ("patience", args.patience),
         ("max_steps_per_epoch", args.max_steps),
+        ("near_gain", args.near_gain),
+        ("near_scale_m", args.near_scale_m),
+        ("inflation_m", args.inflation_m),
     ):
         if value is not None:
             overrides[name] = value
@@ -786,11 +677,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         flush=True,
     )
     result = train(config, train_data, val_data, out, resume=not args.no_resume)
+    final = final_validation(result, val_data)
     per_grid = result.seconds_per_sample()
     summary = {
         "arch": config.model.name,
         "best_epoch": result.best_epoch,
         "best_val": result.best_val,
+        "final_val": final,
         "stopped_early": result.stopped_early,
         "train_seconds_per_grid": per_grid,
         "extrapolated_seconds_per_100k_epoch": per_grid * 100_000,
@@ -817,7 +710,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from training.cvae.export import export_decoder, export_encoder, make_contract
 
         training_info = {"cvae": config.to_dict(), "data": description, "best_epoch": result.best_epoch}
-        metrics = {k: v for k, v in result.best_val.items() if k != "samples"}
+        metrics = {k: v for k, v in final.items() if k != "samples"}
         enc = make_contract("encoder", config.model, training=training_info, metrics=metrics)
         export_encoder(result.model, out / "encoder.onnx", enc)
         export_decoder(result.model, out / "decoder.onnx", replace(enc, role="decoder"))

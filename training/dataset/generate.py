@@ -20,6 +20,35 @@ episode ends and every sample from frames completed after the last collision-fre
 episode is counted in ``collisions`` (a sample taken while touching an obstacle would teach the encoder
 geometry the vehicle never sees).
 
+Object labels (the splits that store the observed mask, ``observed_splits``): the world's geometry is known
+exactly, so every sample also gets an object-id grid and an object-class grid, uint8 (Z, Y, X) like the
+occupancy. A voxel is labelled when it is occupied in the binarised grid (the only voxels any recall scores;
+free voxels stay 0 without being evaluated) and its centre lies inside a primitive of
+``World.obstacle_primitives()`` (floor, walls, ceiling, obstacles) or within ``label_tolerance_m`` of its
+surface: id = 1 + the index of the nearest such primitive by signed distance (the deepest inside, where
+solids overlap; the first on an exact tie), class = ``training.cvae.metrics.obstacle_class`` of it; 0
+elsewhere. The centres are the TSDF's own, ``(origin_index + (i, j, k) + 0.5) * voxel_size_m`` with the grid's
+origin at the moment the sample is taken (``LocalTsdf.voxel_centers_enu_m``, axes (z, y, x)). Only
+primitives whose bounding box (grown by the tolerance) meets the grid are evaluated, and each only at the
+occupied voxels inside that box (:class:`ObjectLabeller`).
+
+Label tolerance (default 0.2 m, one voxel edge): a voxel the surface passes through has its centre at most
+half the voxel diagonal (0.173 m) away, and the binarisation marks voxels up to the occupancy threshold
+(0.1 m) in front of a measured surface as occupied, give or take the range noise (about 3 cm) and the
+projective TSDF's nearest-pixel sampling at silhouettes. 0.2 m covers these with a little to spare and stays
+well short of the next voxel centre out. Measured on validation flights (occupied observed voxels inside the
+world's interior): in rooms every one lies within 0.151 m of a surface; in the corridor 97.6 % lie within
+0.2 m, and the rest (0.3-0.6 m away) are mostly the TSDF's solid band behind obstacles thinner than the
+0.8 m truncation, seen from the front: free in the world, so rightly unlabelled; no tolerance short of the
+obstacle's size would catch them without labelling free space. Shifting the grid origin by one voxel leaves
+8-10 % of those voxels farther than 0.2 m from any surface, instead of 0-2.4 %: the alignment test relies on
+that. Behind the 0.2 m enclosure walls the same band reaches past the wall's far face; those voxels are
+outside the world and stay unlabelled too.
+
+Cost, for the observed splits only: 1.9-2.7 ms of CPU a sample to label and compress both grids (corridor,
+room and baffles validation shards of 100 samples; 0.4 ms of it is zlib), against 10-16 ms to fly,
+integrate and binarise the sample on the same core; 2.2-3.5 KB a sample stored.
+
 Determinism: a shard is a pure function of (split, shard index, config): its random stream is seeded with
 ``SeedSequence([config.seed, split id, shard index])``, and episode ``e`` of shard ``s`` flies the world
 seed ``seeds_for(split, 1, offset=s * max_episodes_per_shard + e)``, so shards never share a layout and a
@@ -43,11 +72,53 @@ from onboard.perception.tsdf import LocalTsdf, TsdfConfig
 from sim_bridge.lidar import LidarConfig, SimLidarFrame
 from sim_bridge.simulator import SimConfig, Simulator
 from sim_bridge.state import PositionSetpoint
-from sim_bridge.worlds import SEED_RANGES, World, make_world, seeds_for
+from sim_bridge.worlds import (
+    SEED_RANGES,
+    Box,
+    Cylinder,
+    Floor,
+    Primitive,
+    Sphere,
+    World,
+    make_world,
+    seeds_for,
+)
+from training.cvae.metrics import (
+    MEDIUM_BELOW_M,
+    NO_OBJECT,
+    THIN_BELOW_M,
+    WALL_HALF_LENGTH_M,
+    ObstacleClass,
+    obstacle_class,
+)
 from training.dataset.packing import pack_grids
+from training.dataset.store import compress_label_grid, pack_label_streams
 
 SPLIT_IDS: dict[str, int] = {"train": 0, "val": 1, "test": 2}
 """Stable integer per split for seeding (dict order of SEED_RANGES must not matter)."""
+
+LABEL_TOLERANCE_M = 0.2
+"""Default ``GenerationConfig.label_tolerance_m``; the module docstring gives the reasons."""
+
+MAX_LABELLED_PRIMITIVES = 254
+"""Ids are uint8 with 0 for "none": a world with more primitives is refused rather than ids clipped (the
+corridor, the largest world, has at most 46)."""
+
+OBJECT_LABEL_VERSION = 1
+"""Version of the labelling rule; bump it when the rule or :func:`object_label_identity` changes."""
+
+
+def object_label_identity() -> dict[str, Any]:
+    """The labelling rule's part of a dataset's identity (stored labels are only comparable under one rule)."""
+    return {
+        "version": OBJECT_LABEL_VERSION,
+        "classes": {c.name: int(c) for c in ObstacleClass},
+        "thin_below_m": THIN_BELOW_M,
+        "medium_below_m": MEDIUM_BELOW_M,
+        "wall_half_length_m": WALL_HALF_LENGTH_M,
+        "id": "1 + index in World.obstacle_primitives(), 0 none; only occupied voxels are labelled",
+        "encoding": "per-sample zlib of the C-order uint8 (z, y, x) grid behind an int64 offset table",
+    }
 
 
 @dataclass(frozen=True)
@@ -71,7 +142,10 @@ class GenerationConfig:
         control_dt_s: setpoint period (50 Hz: smooth tracking; the LiDAR completes a frame every 0.1 s).
         max_episodes_per_shard: layout seeds reserved per shard (bounds the split's seed range use).
         observed_splits: splits whose shards also store the observed mask (weight > 0), 8 KiB more per
-            sample; the validation set needs it for the object recall (unknown space is not an obstacle).
+            sample, and the object-id and object-class grids (a few KiB compressed); the validation set
+            needs them for the object recalls (unknown space is not an obstacle).
+        label_tolerance_m: an occupied voxel whose centre is this close to a primitive's surface (or inside
+            it) carries its label (see the module docstring for the default).
     """
 
     samples_per_shard: int = 1000
@@ -89,6 +163,7 @@ class GenerationConfig:
     control_dt_s: float = 0.02
     max_episodes_per_shard: int = 1000
     observed_splits: tuple[str, ...] = ("val",)
+    label_tolerance_m: float = LABEL_TOLERANCE_M
 
     def __post_init__(self) -> None:
         if self.samples_per_shard < 1:
@@ -106,6 +181,8 @@ class GenerationConfig:
         lo, hi = self.cruise_speed_m_s
         if not 0 < lo <= hi:
             raise ValueError(f"cruise_speed_m_s must be 0 < lo <= hi, got {self.cruise_speed_m_s}")
+        if not (math.isfinite(self.label_tolerance_m) and self.label_tolerance_m >= 0.0):
+            raise ValueError(f"label_tolerance_m must be finite and >= 0, got {self.label_tolerance_m}")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (tuples become lists, the mix a mapping)."""
@@ -133,6 +210,9 @@ class ShardData:
         index: shard index within the split.
         occupancy: packed grids, uint8 (samples, 8192).
         observed: packed observed masks (same shape), or None when the split does not store them.
+        object_ids: object-id grids (``store.pack_label_streams`` layout), with the observed masks only.
+        object_classes: object-class grids, same layout, with ``object_ids``.
+        origin_index: int64 (samples, 3): the TSDF grid's origin (voxel index along x, y, z) of each sample.
         world_seeds: layout seed of each episode that contributed samples, in order.
         world_kinds: its world kind.
         episode_samples: samples each of those episodes contributed.
@@ -141,12 +221,16 @@ class ShardData:
         frames: LiDAR frames integrated (kept + warm-up + dropped).
         seconds: wall time of the generation.
         cpu_seconds: CPU time of the generating process (robust to other load on the machine).
+        label_cpu_seconds: the part of ``cpu_seconds`` spent labelling and compressing the labels.
     """
 
     split: str
     index: int
     occupancy: npt.NDArray[np.uint8]
     observed: npt.NDArray[np.uint8] | None
+    object_ids: npt.NDArray[np.uint8] | None = None
+    object_classes: npt.NDArray[np.uint8] | None = None
+    origin_index: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros((0, 3), np.int64))
     world_seeds: list[int] = field(default_factory=list)
     world_kinds: list[str] = field(default_factory=list)
     episode_samples: list[int] = field(default_factory=list)
@@ -155,6 +239,7 @@ class ShardData:
     frames: int = 0
     seconds: float = 0.0
     cpu_seconds: float = 0.0
+    label_cpu_seconds: float = 0.0
 
 
 @dataclass
@@ -167,6 +252,7 @@ class EpisodeResult:
         frames: frames integrated.
         collided: the simulator reported a contact.
         flown_m: path length flown by the vehicle.
+        origin_index: int64 (n, 3): the grid origin (``LocalTsdf.origin_index``) when each grid was taken.
     """
 
     grids: npt.NDArray[np.uint8]
@@ -174,6 +260,115 @@ class EpisodeResult:
     frames: int
     collided: bool
     flown_m: float
+    origin_index: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+
+
+def primitive_bounds(primitive: Primitive) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Axis-aligned bounding box (lower, upper corner; world ENU, m) of a primitive (the floor's is unbounded)."""
+    if isinstance(primitive, Floor):
+        return np.array([-np.inf, -np.inf, -np.inf]), np.array([np.inf, np.inf, primitive.height_m])
+    centre = np.asarray(primitive.center_enu_m, dtype=np.float64)
+    if isinstance(primitive, Box):
+        hx, hy, hz = primitive.half_size_m
+        c, s = abs(math.cos(primitive.yaw_rad)), abs(math.sin(primitive.yaw_rad))
+        half = np.array([c * hx + s * hy, s * hx + c * hy, hz])
+    elif isinstance(primitive, Cylinder):
+        half = np.array([primitive.radius_m, primitive.radius_m, primitive.half_height_m])
+    elif isinstance(primitive, Sphere):
+        half = np.full(3, primitive.radius_m)
+    else:
+        raise TypeError(f"no bounds for {type(primitive).__name__}")
+    return centre - half, centre + half
+
+
+class ObjectLabeller:
+    """Object-id and object-class grids of the samples of one world (privileged geometry; module docstring).
+
+    Args:
+        world: the layout the samples were taken in.
+        tsdf: the grid's configuration (shape, voxel size).
+        tolerance_m: label tolerance (``GenerationConfig.label_tolerance_m``).
+
+    Raises:
+        ValueError: the world has more than :data:`MAX_LABELLED_PRIMITIVES` primitives.
+    """
+
+    def __init__(self, world: World, tsdf: TsdfConfig, tolerance_m: float) -> None:
+        self.primitives = world.obstacle_primitives()
+        if len(self.primitives) > MAX_LABELLED_PRIMITIVES:
+            raise ValueError(
+                f"world {world.kind!r} seed {world.seed} has {len(self.primitives)} primitives; uint8 object "
+                f"ids hold at most {MAX_LABELLED_PRIMITIVES}"
+            )
+        self.tolerance_m = float(tolerance_m)
+        self.voxel_size_m = float(tsdf.voxel_size_m)
+        self.grid_shape_zyx = tsdf.grid_shape_zyx
+        self.class_of_id = np.array(
+            [NO_OBJECT, *(int(obstacle_class(p)) for p in self.primitives)], dtype=np.uint8
+        )
+        bounds = [primitive_bounds(p) for p in self.primitives]
+        # In voxel units, grown by the tolerance: a voxel whose centre is outside cannot be labelled by it.
+        self._lo = (np.array([b[0] for b in bounds]) - self.tolerance_m) / self.voxel_size_m
+        self._hi = (np.array([b[1] for b in bounds]) + self.tolerance_m) / self.voxel_size_m
+        self._best = np.empty(math.prod(self.grid_shape_zyx), dtype=np.float64)
+
+    def label(
+        self,
+        occupied: npt.NDArray[np.generic],
+        origin_index: npt.ArrayLike,
+        ids_out: npt.NDArray[np.uint8],
+        classes_out: npt.NDArray[np.uint8],
+    ) -> None:
+        """Labels the occupied voxels of one grid.
+
+        Args:
+            occupied: (Z, Y, X), nonzero at the voxels to label (the binarised occupancy).
+            origin_index: the grid's origin voxel index (i, j, k) along x, y, z (``LocalTsdf.origin_index``).
+            ids_out: uint8 (Z, Y, X), receives the object ids.
+            classes_out: uint8 (Z, Y, X), receives the object classes.
+
+        Raises:
+            ValueError: an output is not a C-contiguous uint8 array of the grid's shape.
+        """
+        nz, ny, nx = self.grid_shape_zyx
+        for out in (ids_out, classes_out):
+            if out.shape != self.grid_shape_zyx or out.dtype != np.uint8 or not out.flags.c_contiguous:
+                raise ValueError(f"label outputs must be C-contiguous uint8 {self.grid_shape_zyx}")
+        o = np.asarray(origin_index, dtype=np.int64).reshape(3)
+        v = self.voxel_size_m
+        ids = ids_out.reshape(-1)
+        classes = classes_out.reshape(-1)
+        ids.fill(NO_OBJECT)
+        classes.fill(NO_OBJECT)
+        best = self._best
+        best.fill(np.inf)
+        # The TSDF's own voxel centres (LocalTsdf.voxel_centers_enu_m: integer index, + 0.5, * v), per axis.
+        centres = [((np.arange(n) + o[a]) + 0.5) * v for a, n in enumerate((nx, ny, nz))]
+        # Voxel a along an axis has its centre at (a + o + 0.5) * v: the index range of each box's centres,
+        # widened by a hair so that rounding can only add a candidate, never lose one.
+        sizes = np.array([nx, ny, nz], dtype=np.float64)
+        a0 = np.clip(np.ceil(self._lo - o - 0.5 - 1e-6), 0, sizes).astype(np.int64)
+        a1 = np.clip(np.floor(self._hi - o - 0.5 + 1e-6) + 1, 0, sizes).astype(np.int64)
+        for p in np.flatnonzero(np.all(a1 > a0, axis=1)):
+            (i0, j0, k0), (i1, j1, k1) = a0[p], a1[p]
+            kk, jj, ii = np.nonzero(occupied[k0:k1, j0:j1, i0:i1])
+            if kk.size == 0:
+                continue
+            kk += k0
+            jj += j0
+            ii += i0
+            pts = np.empty((kk.size, 3), dtype=np.float64)
+            pts[:, 0] = centres[0][ii]
+            pts[:, 1] = centres[1][jj]
+            pts[:, 2] = centres[2][kk]
+            sd = self.primitives[p].signed_distance(pts)
+            flat = (kk * ny + jj) * nx + ii
+            better = (sd <= self.tolerance_m) & (sd < best[flat])
+            flat = flat[better]
+            best[flat] = sd[better]
+            # A later, nearer primitive overwrites both grids at the same voxels: they always agree.
+            ids[flat] = p + 1
+            classes[flat] = self.class_of_id[p + 1]
 
 
 def shard_rng(config: GenerationConfig, split: str, index: int) -> np.random.Generator:
@@ -305,7 +500,7 @@ class ShardGenerator:
             max_samples: stop once this many samples are kept.
 
         Returns:
-            The kept grids and observed masks, and counters.
+            The kept grids, observed masks and grid origins, and counters.
         """
         spawn = _sample_free_point(world, rng, config, config.path_margin_m + 0.3)
         yaw = float(rng.uniform(-math.pi, math.pi))
@@ -320,6 +515,7 @@ class ShardGenerator:
         shape = self.tsdf_config.grid_shape_zyx
         grids = np.empty((max_samples, *shape), dtype=np.uint8)
         observed = np.empty((max_samples, *shape), dtype=bool)
+        origins = np.empty((max_samples, 3), dtype=np.int64)
         kept = frames = 0
         collided = False
         flown_m = 0.0
@@ -357,8 +553,9 @@ class ShardGenerator:
                 if frames > config.warmup_frames and kept < max_samples:
                     tsdf.occupancy(out=grids[kept])
                     np.greater(tsdf.weights(), 0.0, out=observed[kept])
+                    origins[kept] = tsdf.origin_index
                     kept += 1
-        return EpisodeResult(grids[:kept], observed[:kept], frames, collided, flown_m)
+        return EpisodeResult(grids[:kept], observed[:kept], frames, collided, flown_m, origins[:kept].copy())
 
     def generate_shard(
         self,
@@ -391,6 +588,13 @@ class ShardGenerator:
         grids = np.empty((n, *shape), dtype=np.uint8)
         observed = np.empty((n, *shape), dtype=np.uint8) if store_observed else None
         out = ShardData(split, index, np.empty((0, 0), np.uint8), None)
+        out.origin_index = np.empty((n, 3), dtype=np.int64)
+        # Labels go with the observed mask (the recalls they serve need it), compressed sample by sample as
+        # they are made: uncompressed they would double the shard's memory.
+        id_streams: list[bytes] = []
+        class_streams: list[bytes] = []
+        ids = np.empty(shape, dtype=np.uint8)
+        classes = np.empty(shape, dtype=np.uint8)
         filled = 0
         while filled < n:
             kind = kinds[int(rng.choice(len(kinds), p=weights))]
@@ -403,8 +607,16 @@ class ShardGenerator:
             k = len(ep.grids)
             if k:
                 grids[filled : filled + k] = ep.grids
+                out.origin_index[filled : filled + k] = ep.origin_index
                 if observed is not None:
                     observed[filled : filled + k] = ep.observed
+                    l0 = time.process_time()
+                    labeller = ObjectLabeller(world, self.tsdf_config, config.label_tolerance_m)
+                    for grid, origin in zip(ep.grids, ep.origin_index, strict=True):
+                        labeller.label(grid, origin, ids, classes)
+                        id_streams.append(compress_label_grid(ids))
+                        class_streams.append(compress_label_grid(classes))
+                    out.label_cpu_seconds += time.process_time() - l0
                 out.world_seeds.append(seed)
                 out.world_kinds.append(kind)
                 out.episode_samples.append(k)
@@ -413,6 +625,9 @@ class ShardGenerator:
                     progress(k)
         out.occupancy = pack_grids(grids)
         out.observed = None if observed is None else pack_grids(observed)
+        if observed is not None:
+            out.object_ids = pack_label_streams(id_streams)
+            out.object_classes = pack_label_streams(class_streams)
         out.seconds = time.perf_counter() - t0
         out.cpu_seconds = time.process_time() - c0
         return out

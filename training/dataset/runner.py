@@ -35,13 +35,14 @@ from typing import Any
 from onboard.perception.tsdf import TsdfConfig
 from sim_bridge.lidar import LidarConfig
 from training.console import line_buffered_stdout
-from training.dataset.generate import GenerationConfig, ShardData, ShardGenerator
+from training.dataset.generate import GenerationConfig, ShardData, ShardGenerator, object_label_identity
 from training.dataset.packing import GRID_SHAPE_ZYX, packed_size
 from training.dataset.store import (
     DatasetConfigMismatch,
     FileRecord,
     Manifest,
     ShardRecord,
+    label_paths,
     npy_bytes,
     remove_stale_temporaries,
     sha256_bytes,
@@ -85,6 +86,8 @@ def dataset_identity(config: GenerationConfig) -> dict[str, Any]:
         "generation": config.to_dict(),
         "tsdf": asdict(TsdfConfig()),
         "lidar": asdict(LidarConfig()),
+        # The labelling rule: shards labelled under another rule (or none, before labels) do not mix.
+        "object_labels": object_label_identity(),
     }
     # JSON round trip: tuples become lists, so a fresh identity compares equal to a loaded one.
     result: dict[str, Any] = json.loads(json.dumps(identity))
@@ -261,19 +264,30 @@ class GenerationReport:
 def write_shard(root: str | os.PathLike[str], data: ShardData, revision: str) -> ShardRecord:
     """Writes a shard's files atomically and returns its record (the caller adds it to the manifest)."""
     occ_path, obs_path = shard_paths(data.split, data.index)
-    files: list[FileRecord] = []
-    for rel, array in ((occ_path, data.occupancy), (obs_path, data.observed)):
+    ids_path, cls_path = label_paths(data.split, data.index)
+    files: dict[str, FileRecord | None] = {}
+    for name, rel, array in (
+        ("occupancy", occ_path, data.occupancy),
+        ("observed", obs_path, data.observed),
+        ("object_ids", ids_path, data.object_ids),
+        ("object_classes", cls_path, data.object_classes),
+    ):
         if array is None:
+            files[name] = None
             continue
         blob = npy_bytes(array)
         write_atomic(Path(root) / rel, blob)
-        files.append(FileRecord(rel, sha256_bytes(blob), len(blob)))
+        files[name] = FileRecord(rel, sha256_bytes(blob), len(blob))
+    occupancy = files["occupancy"]
+    assert occupancy is not None
     return ShardRecord(
         split=data.split,
         index=data.index,
         samples=int(data.occupancy.shape[0]),
-        occupancy=files[0],
-        observed=files[1] if len(files) > 1 else None,
+        occupancy=occupancy,
+        observed=files["observed"],
+        object_ids=files["object_ids"],
+        object_classes=files["object_classes"],
         world_seeds=[int(s) for s in data.world_seeds],
         world_kinds=list(data.world_kinds),
         episode_samples=[int(n) for n in data.episode_samples],
@@ -282,6 +296,7 @@ def write_shard(root: str | os.PathLike[str], data: ShardData, revision: str) ->
         frames=data.frames,
         seconds=data.seconds,
         cpu_seconds=data.cpu_seconds,
+        label_cpu_seconds=data.label_cpu_seconds,
         code_revision=revision,
     )
 

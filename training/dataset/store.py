@@ -6,6 +6,16 @@ Layout of a dataset directory::
     train/shard-00000.occ.npy     # uint8 (samples, 8192): bit-packed occupancy, one row per sample
     val/shard-00000.occ.npy
     val/shard-00000.obs.npy       # optional: bit-packed observed mask (weight > 0), same shape
+    val/shard-00000.ids.npy       # optional (with the mask, format 2): object-id grids, zlib per sample
+    val/shard-00000.cls.npy       # optional: object-class grids, same encoding
+
+Object labels (format 2): per sample two uint8 (Z, Y, X) grids, the object id (0 none, else 1 + the index of
+the primitive in ``World.obstacle_primitives()``) and its ``training.cvae.metrics.ObstacleClass`` code, see
+``training.dataset.generate``. They are mostly zeros, so each sample's grid is zlib-compressed on its own
+(:func:`pack_label_grids`): a ``.npy`` file holding one flat uint8 array, an offset table of ``samples + 1``
+little-endian int64 (relative to the end of the table) followed by the streams, so the loader memory-maps it
+and decompresses only the rows of a batch. Format 1 datasets (no label files) still open; their labels are
+None.
 
 Crash safety: every file is written to a temporary name in the same directory, fsynced and moved into place
 with ``os.replace`` (atomic on POSIX), and the directory is fsynced, so a reader sees either the old file or
@@ -20,8 +30,10 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
 import os
-from collections.abc import Iterable, Mapping
+import zlib
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +45,13 @@ from training.atomic import atomic_write_bytes
 from training.dataset.packing import GRID_SHAPE_ZYX, packed_size, unpack_grids
 
 MANIFEST = "manifest.json"
-MANIFEST_FORMAT = 1
+MANIFEST_FORMAT = 2
+"""Format written. 2: shard records may carry object-label files (``object_ids``, ``object_classes``)."""
+READABLE_MANIFEST_FORMATS = (1, 2)
+"""Formats read: a format 1 manifest is a format 2 one without label files."""
+LABEL_ZLIB_LEVEL = 3
+"""zlib level of the label grids. Measured on corridor samples (both grids): level 1 gives 4.8 KB a sample,
+3 gives 3.1 KB at the same 0.4 ms, 6 gives 1.8 KB at 1.2 ms and 9 gives 1.4 KB at 5 ms."""
 _CHUNK = 1 << 20
 
 
@@ -90,6 +108,106 @@ def remove_stale_temporaries(root: str | os.PathLike[str]) -> list[Path]:
 
 
 # ----------------------------------------------------------------------------------------------------
+# Object-label grids
+# ----------------------------------------------------------------------------------------------------
+
+_OFFSET_DTYPE = np.dtype("<i8")
+
+
+def compress_label_grid(grid: npt.NDArray[np.uint8], level: int = LABEL_ZLIB_LEVEL) -> bytes:
+    """One sample's label grid as a zlib stream (C order)."""
+    return zlib.compress(np.ascontiguousarray(grid, dtype=np.uint8).tobytes(), level)
+
+
+def pack_label_streams(streams: Sequence[bytes]) -> npt.NDArray[np.uint8]:
+    """Joins per-sample streams of :func:`compress_label_grid` behind their offset table (module docstring).
+
+    Returns:
+        uint8 (8 * (N + 1) + total stream bytes,).
+    """
+    offsets = np.zeros(len(streams) + 1, dtype=_OFFSET_DTYPE)
+    np.cumsum([len(b) for b in streams], out=offsets[1:])
+    return np.frombuffer(offsets.tobytes() + b"".join(streams), dtype=np.uint8)
+
+
+def pack_label_grids(grids: npt.NDArray[np.uint8], level: int = LABEL_ZLIB_LEVEL) -> npt.NDArray[np.uint8]:
+    """Compresses label grids sample by sample into one flat array (the layout in the module docstring).
+
+    Args:
+        grids: uint8 (N, Z, Y, X).
+        level: zlib compression level.
+
+    Returns:
+        uint8 (8 * (N + 1) + total stream bytes,): the offset table, then the N zlib streams.
+
+    Raises:
+        ValueError: wrong dtype or rank.
+    """
+    if grids.dtype != np.uint8 or grids.ndim != 4:
+        raise ValueError(f"label grids must be uint8 (N, Z, Y, X), got {grids.dtype} {grids.shape}")
+    return pack_label_streams([compress_label_grid(g, level) for g in grids])
+
+
+def label_offsets(packed: npt.NDArray[np.uint8], samples: int) -> npt.NDArray[np.int64]:
+    """Checks and returns the offset table of :func:`pack_label_grids` output holding ``samples`` grids.
+
+    Returns:
+        int64 (samples + 1,): stream ``i`` is ``packed[8 * (samples + 1) + offsets[i] : ... + offsets[i + 1]]``.
+
+    Raises:
+        DatasetIntegrityError: not a 1-D uint8 array with a consistent table for that many samples.
+    """
+    head = 8 * (samples + 1)
+    if packed.dtype != np.uint8 or packed.ndim != 1 or samples < 0 or packed.size < head:
+        raise DatasetIntegrityError(
+            f"label array must be flat uint8 with a {head}-byte offset table, got {packed.dtype} {packed.shape}"
+        )
+    offsets = np.frombuffer(np.asarray(packed[:head]).tobytes(), dtype=_OFFSET_DTYPE).astype(np.int64)
+    if offsets[0] != 0 or np.any(np.diff(offsets) < 0) or offsets[-1] != packed.size - head:
+        raise DatasetIntegrityError("label array offset table is inconsistent with its length")
+    return offsets
+
+
+def unpack_label_rows(
+    packed: npt.NDArray[np.uint8],
+    offsets: npt.NDArray[np.int64],
+    rows: npt.ArrayLike,
+    grid_shape: tuple[int, int, int] = GRID_SHAPE_ZYX,
+    out: npt.NDArray[np.uint8] | None = None,
+) -> npt.NDArray[np.uint8]:
+    """Decompresses some rows of :func:`pack_label_grids` output.
+
+    Args:
+        packed: the flat array (a memory map works: only the rows' bytes are read).
+        offsets: its :func:`label_offsets`.
+        rows: sample indices.
+        grid_shape: (Z, Y, X).
+        out: optional uint8 (len(rows), Z, Y, X) destination.
+
+    Returns:
+        uint8 (len(rows), Z, Y, X).
+
+    Raises:
+        DatasetIntegrityError: a stream does not decompress to one grid.
+    """
+    r = np.asarray(rows, dtype=np.intp).reshape(-1)
+    if out is None:
+        out = np.empty((r.size, *grid_shape), dtype=np.uint8)
+    size = math.prod(grid_shape)
+    head = 8 * len(offsets)
+    for n, row in enumerate(r):
+        start, stop = head + int(offsets[row]), head + int(offsets[row + 1])
+        try:
+            raw = zlib.decompress(np.asarray(packed[start:stop]).tobytes())
+        except zlib.error as e:
+            raise DatasetIntegrityError(f"label row {int(row)} does not decompress: {e}") from e
+        if len(raw) != size:
+            raise DatasetIntegrityError(f"label row {int(row)} holds {len(raw)} voxels, expected {size}")
+        out[n] = np.frombuffer(raw, dtype=np.uint8).reshape(grid_shape)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
 # Manifest
 # ----------------------------------------------------------------------------------------------------
 
@@ -113,6 +231,8 @@ class ShardRecord:
         samples: rows in the shard.
         occupancy: the packed-occupancy file.
         observed: the packed observed-mask file, if stored.
+        object_ids: the object-id grids (:func:`pack_label_grids`), if stored (format 2, observed splits).
+        object_classes: the object-class grids, stored together with ``object_ids``.
         world_seeds: layout seed of each contributing episode.
         world_kinds: the world kind of each.
         episode_samples: samples each contributed.
@@ -121,6 +241,7 @@ class ShardRecord:
         frames: LiDAR frames integrated.
         seconds: generation wall time.
         cpu_seconds: generation CPU time (of the worker process).
+        label_cpu_seconds: the part of it spent computing and compressing object labels.
         code_revision: revision of the code that generated it.
     """
 
@@ -129,6 +250,8 @@ class ShardRecord:
     samples: int
     occupancy: FileRecord
     observed: FileRecord | None
+    object_ids: FileRecord | None = None
+    object_classes: FileRecord | None = None
     world_seeds: list[int] = field(default_factory=list)
     world_kinds: list[str] = field(default_factory=list)
     episode_samples: list[int] = field(default_factory=list)
@@ -137,6 +260,7 @@ class ShardRecord:
     frames: int = 0
     seconds: float = 0.0
     cpu_seconds: float = 0.0
+    label_cpu_seconds: float = 0.0
     code_revision: str = "unknown"
 
     @staticmethod
@@ -149,7 +273,8 @@ class ShardRecord:
         try:
             data = dict(d)
             data["occupancy"] = _file_record(data["occupancy"])
-            data["observed"] = None if data.get("observed") is None else _file_record(data["observed"])
+            for name in ("observed", "object_ids", "object_classes"):
+                data[name] = None if data.get(name) is None else _file_record(data[name])
             record = ShardRecord(**data)
         except (KeyError, TypeError) as e:
             raise ValueError(f"malformed shard record: {e!r}") from e
@@ -158,7 +283,7 @@ class ShardRecord:
         if not (
             isinstance(record.split, str)
             and all(_is_int(v) for v in ints)
-            and all(_is_number(v) for v in (record.seconds, record.cpu_seconds))
+            and all(_is_number(v) for v in (record.seconds, record.cpu_seconds, record.label_cpu_seconds))
             and isinstance(record.code_revision, str)
             and isinstance(record.world_seeds, list)
             and all(_is_int(v) for v in record.world_seeds)
@@ -167,13 +292,20 @@ class ShardRecord:
             and isinstance(record.episode_samples, list)
             and all(_is_int(v) for v in record.episode_samples)
             and len(record.world_kinds) == len(record.episode_samples)
+            and (record.object_ids is None) == (record.object_classes is None)
         ):
             raise ValueError(f"malformed shard record {record.split!r}/{record.index!r}: wrong field types")
         return record
 
     def files(self) -> list[FileRecord]:
         """The shard's files."""
-        return [self.occupancy] if self.observed is None else [self.occupancy, self.observed]
+        optional = (self.observed, self.object_ids, self.object_classes)
+        return [self.occupancy, *(f for f in optional if f is not None)]
+
+    @property
+    def has_object_labels(self) -> bool:
+        """Whether the shard stores object-id and object-class grids."""
+        return self.object_ids is not None and self.object_classes is not None
 
 
 def _is_int(v: object) -> bool:
@@ -198,6 +330,11 @@ def _file_record(d: Mapping[str, Any]) -> FileRecord:
 def shard_paths(split: str, index: int) -> tuple[str, str]:
     """Relative paths of a shard's occupancy and observed-mask files."""
     return f"{split}/shard-{index:05d}.occ.npy", f"{split}/shard-{index:05d}.obs.npy"
+
+
+def label_paths(split: str, index: int) -> tuple[str, str]:
+    """Relative paths of a shard's object-id and object-class files."""
+    return f"{split}/shard-{index:05d}.ids.npy", f"{split}/shard-{index:05d}.cls.npy"
 
 
 @dataclass
@@ -257,6 +394,8 @@ class Manifest:
                 "frames": sum(r.frames for r in recs),
                 "generation_seconds": sum(r.seconds for r in recs),
                 "generation_cpu_seconds": sum(r.cpu_seconds for r in recs),
+                "label_cpu_seconds": sum(r.label_cpu_seconds for r in recs),
+                "labelled_shards": sum(r.has_object_labels for r in recs),
                 "bytes": sum(f.bytes for r in recs for f in r.files()),
             }
         return out
@@ -280,8 +419,9 @@ class Manifest:
     @staticmethod
     def from_dict(d: Mapping[str, Any]) -> Manifest:
         """Inverse of :meth:`to_dict`."""
-        if d.get("format") != MANIFEST_FORMAT:
-            raise ValueError(f"manifest format {d.get('format')!r}, expected {MANIFEST_FORMAT}")
+        fmt = d.get("format")
+        if isinstance(fmt, bool) or fmt not in READABLE_MANIFEST_FORMATS:
+            raise ValueError(f"manifest format {fmt!r}, expected one of {READABLE_MANIFEST_FORMATS}")
         shards = {
             split: {int(i): ShardRecord.from_dict(r) for i, r in recs.items()}
             for split, recs in dict(d.get("shards", {})).items()
@@ -346,7 +486,9 @@ class ShardedOccupancyDataset:
     Implements the CVAE trainer's ``OccupancyDataset`` protocol (``__len__``, ``__getitem__(indices)``) and
     ``ObservedMaskDataset`` (``observed_mask``; all True when the split stores no mask, as the trainer's
     ``ArrayDataset`` does). Only the rows of a batch are read from disk: a 100 000-sample split costs a few
-    file handles of memory, not 0.8 GB.
+    file handles of memory, not 0.8 GB. Where every shard of the split stores object labels
+    (``has_object_labels``), :meth:`object_ids` and :meth:`object_classes` return them; otherwise (format 1
+    datasets, splits without an observed mask) they return None.
 
     Args:
         root: the dataset directory.
@@ -419,7 +561,25 @@ class ShardedOccupancyDataset:
                         f"{r.observed.path}: expected uint8 {occ.shape}, got {obs.dtype} {obs.shape}"
                     )
                 self._obs.append(obs)
+        # Labels only where every shard has them: a batch must not be labelled in one shard and not the next.
+        self._ids: list[tuple[npt.NDArray[np.uint8], npt.NDArray[np.int64]]] | None = None
+        self._cls: list[tuple[npt.NDArray[np.uint8], npt.NDArray[np.int64]]] | None = None
+        if all(r.has_object_labels for r in self.records):
+            self._ids, self._cls = [], []
+            for r in self.records:
+                assert r.object_ids is not None and r.object_classes is not None
+                self._ids.append(self._open_labels(r.object_ids, r.samples))
+                self._cls.append(self._open_labels(r.object_classes, r.samples))
         self._offsets = np.cumsum([0] + [r.samples for r in self.records], dtype=np.int64)
+
+    def _open_labels(
+        self, f: FileRecord, samples: int
+    ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.int64]]:
+        packed = np.load(self.root / f.path, mmap_mode="r", allow_pickle=False)
+        try:
+            return packed, label_offsets(packed, samples)
+        except DatasetIntegrityError as e:
+            raise DatasetIntegrityError(f"{f.path}: {e}") from e
 
     def __len__(self) -> int:
         """Number of samples."""
@@ -430,11 +590,15 @@ class ShardedOccupancyDataset:
         """Whether the split stores observed masks."""
         return self._obs is not None
 
-    def _gather(self, arrays: list[npt.NDArray[np.uint8]], index: npt.ArrayLike) -> npt.NDArray[np.uint8]:
+    def _check_index(self, index: npt.ArrayLike) -> npt.NDArray[np.intp]:
         idx = np.asarray(index, dtype=np.intp).reshape(-1)
         n = len(self)
         if idx.size and (idx.min() < 0 or idx.max() >= n):
             raise IndexError(f"indices must be in [0, {n}), got [{idx.min()}, {idx.max()}]")
+        return idx
+
+    def _gather(self, arrays: list[npt.NDArray[np.uint8]], index: npt.ArrayLike) -> npt.NDArray[np.uint8]:
+        idx = self._check_index(index)
         out = np.empty((idx.size, *self.grid_shape), dtype=np.uint8)
         shard = np.searchsorted(self._offsets, idx, side="right") - 1
         for s in np.unique(shard):
@@ -453,6 +617,35 @@ class ShardedOccupancyDataset:
         if self._obs is None:
             return np.ones((np.asarray(index).size, *self.grid_shape), dtype=bool)
         return self._gather(self._obs, index).astype(bool)
+
+    @property
+    def has_object_labels(self) -> bool:
+        """Whether every shard of the split stores object-id and object-class grids."""
+        return self._ids is not None
+
+    def _gather_labels(
+        self, labels: list[tuple[npt.NDArray[np.uint8], npt.NDArray[np.int64]]], index: npt.ArrayLike
+    ) -> npt.NDArray[np.uint8]:
+        idx = self._check_index(index)
+        out = np.empty((idx.size, *self.grid_shape), dtype=np.uint8)
+        shard = np.searchsorted(self._offsets, idx, side="right") - 1
+        for s in np.unique(shard):
+            sel = np.flatnonzero(shard == s)
+            packed, offsets = labels[s]
+            out[sel] = unpack_label_rows(packed, offsets, idx[sel] - self._offsets[s], self.grid_shape)
+        return out
+
+    def object_ids(self, index: npt.ArrayLike) -> npt.NDArray[np.uint8] | None:
+        """Object ids at ``index``, uint8 (len(index), Z, Y, X), or None without labels.
+
+        0 is no object, else 1 + the index of the primitive in that sample's ``World.obstacle_primitives()``
+        (only occupied voxels are labelled; see ``training.dataset.generate``).
+        """
+        return None if self._ids is None else self._gather_labels(self._ids, index)
+
+    def object_classes(self, index: npt.ArrayLike) -> npt.NDArray[np.uint8] | None:
+        """Object classes (``ObstacleClass`` codes, 0 none) at ``index``, like :meth:`object_ids`."""
+        return None if self._cls is None else self._gather_labels(self._cls, index)
 
     def shard_of(self, index: int) -> tuple[ShardRecord, int]:
         """The shard record and row of sample ``index``."""
