@@ -60,16 +60,20 @@ class PipelinePreset:
         data: dataset preset.
         train_preset: key of ``training.cvae.train.TRAIN_PRESETS``.
         plots: validation samples drawn as reconstruction PNGs.
+        arch: key of ``training.cvae.model.PRESETS``.
     """
 
     data: DatasetPreset
     train_preset: str
     plots: int
+    arch: str = "arch4"
 
 
 PIPELINE_PRESETS: dict[str, PipelinePreset] = {
     "small": PipelinePreset(DATASET_PRESETS["small"], "small", plots=4),
     "full": PipelinePreset(DATASET_PRESETS["full"], "full", plots=8),
+    # The collision-aware CVAE: the folded architecture with the inflated head on the mixed worlds.
+    "collision": PipelinePreset(DATASET_PRESETS["collision"], "collision", plots=8, arch="fold2d_collision"),
 }
 
 
@@ -114,7 +118,7 @@ def run_pipeline(
     *,
     data: DatasetPreset | None = None,
     train_overrides: Mapping[str, Any] | None = None,
-    arch: str = "arch4",
+    arch: str | None = None,
     plots: int | None = None,
     workers: int | None = None,
     ray_address: str | None = None,
@@ -129,7 +133,7 @@ def run_pipeline(
         preset: a key of :data:`PIPELINE_PRESETS` or a preset.
         data: dataset preset overriding the pipeline preset's.
         train_overrides: ``TrainConfig`` fields to override (e.g. ``{"epochs": 1}``).
-        arch: table-3.2 architecture.
+        arch: architecture (``training.cvae.model.PRESETS``; None: the preset's).
         plots: reconstruction PNGs (None: the preset's).
         workers: generation workers (None: all cores).
         ray_address: generate on Ray (see ``generate_dataset``).
@@ -144,7 +148,7 @@ def run_pipeline(
 
     from training.cvae.export import code_revision, export_decoder, export_encoder, make_contract
     from training.cvae.model import CvaeConfig, count_parameters
-    from training.cvae.train import LAST_CHECKPOINT, TRAIN_PRESETS, resolve_device, train
+    from training.cvae.train import LAST_CHECKPOINT, TRAIN_PRESETS, final_validation, resolve_device, train
 
     say = log or (lambda _msg: None)
     p = PIPELINE_PRESETS[preset] if isinstance(preset, str) else preset
@@ -184,7 +188,9 @@ def run_pipeline(
 
     # --- 2. train ---------------------------------------------------------------------------------------
     config = replace(
-        TRAIN_PRESETS[p.train_preset], model=CvaeConfig.preset(arch), **dict(train_overrides or {})
+        TRAIN_PRESETS[p.train_preset],
+        model=CvaeConfig.preset(arch or p.arch),
+        **dict(train_overrides or {}),
     )
     t1 = time.perf_counter()
     epochs_before = len(stages.get("train", {}).get("history_epochs", [])) if "train" in stages else 0
@@ -199,7 +205,6 @@ def run_pipeline(
         }
         stages_run.append("train")
     _save_state(out, state)
-    metrics = {k: float(v) for k, v in result.best_val.items()}
     ckpt_sha = sha256_file(cvae_dir / LAST_CHECKPOINT)
 
     # --- 3. export --------------------------------------------------------------------------------------
@@ -212,8 +217,11 @@ def run_pipeline(
     if done.get("checkpoint_sha256") == ckpt_sha and all(f.is_file() for f in (encoder, decoder, card)):
         say(f"export: {model_dir} is up to date with {cvae_dir / LAST_CHECKPOINT}; skipped")
         plot_paths = [Path(s) for s in done.get("plots", [])]
+        metrics = dict(done.get("metrics", result.best_val))
     else:
         t2 = time.perf_counter()
+        # The headline figures at the decision thresholds chosen on the validation set.
+        metrics = {k: float(v) for k, v in final_validation(result, val_data).items()}
         revision = code_revision()
         summary = manifest.summary()
         data_info = {
@@ -261,6 +269,7 @@ def run_pipeline(
             "seconds": export_seconds,
             "checkpoint_sha256": ckpt_sha,
             "plots": [str(x) for x in plot_paths],
+            "metrics": metrics,
         }
         metrics_doc = {
             "validation": metrics,
@@ -355,14 +364,9 @@ def _model_card(
         f"stopped early: {result_info['stopped_early']}, "
         f"{1e3 * float(result_info['train_seconds_per_grid']):.1f} ms per training grid",
         "",
-        "## Validation metrics (best epoch, posterior mean, threshold 0.5)",
+        "## Validation metrics (best epoch, posterior mean, thresholds chosen on validation)",
         "",
-        "| precision | recall | F1 | KL | reconstruction loss | total loss | object recall (near obstacles) | samples |",
-        "|---|---|---|---|---|---|---|---|",
-        f"| {_fmt(m.get('precision', math.nan))} | {_fmt(m.get('recall', math.nan))} | {_fmt(m.get('f1', math.nan))} "
-        f"| {_fmt(m.get('kl', math.nan), 3)} | {_fmt(m.get('reconstruction', math.nan), 3)} "
-        f"| {_fmt(m.get('loss', math.nan), 3)} | {_fmt(m.get('object_recall', math.nan), 3)} "
-        f"({int(m.get('near_objects', 0))}) | {int(m.get('samples', 0))} |",
+        *_metrics_table(m),
         "",
         "Thesis model #4 for reference: precision 0.9512, recall 0.9647, F1 0.9579.",
         "",
@@ -374,6 +378,46 @@ def _model_card(
     return "\n".join(lines) + "\n"
 
 
+def _metrics_table(m: Mapping[str, float]) -> list[str]:
+    """The card's metrics: the thesis columns, object recall by class, and the inflated head if any."""
+    nan = math.nan
+    lines = [
+        f"Raw head at threshold {_fmt(m.get('threshold', 0.5), 2)} against the raw binarised grid (the thesis's "
+        "metric); object recall = near obstacles (within 3 m) of which at least half the near voxels are "
+        "reconstructed (training/cvae/metrics.py).",
+        "",
+        "| precision | recall | F1 | KL | reconstruction loss | total loss | samples |",
+        "|---|---|---|---|---|---|---|",
+        f"| {_fmt(m.get('precision', nan))} | {_fmt(m.get('recall', nan))} | {_fmt(m.get('f1', nan))} "
+        f"| {_fmt(m.get('kl', nan), 3)} | {_fmt(m.get('reconstruction', nan), 3)} | {_fmt(m.get('loss', nan), 3)} "
+        f"| {int(m.get('samples', 0))} |",
+        "",
+        "| object recall | components (old rule) | all objects | thin | medium | large | walls |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for prefix, label in (("", "raw head"), ("collision_", "inflated head (covers the raw obstacle)")):
+        if f"{prefix}object_recall" not in m and f"{prefix}object_recall_objects" not in m:
+            continue
+        cells = [_fmt(m.get(f"{prefix}object_recall", nan), 3)]
+        for cls, count in (
+            ("objects", "near_labelled_objects"),
+            ("thin", "near_thin"),
+            ("medium", "near_medium"),
+            ("large", "near_large"),
+            ("wall", "near_wall"),
+        ):
+            cells.append(f"{_fmt(m.get(f'{prefix}object_recall_{cls}', nan), 3)} ({int(m.get(count, 0))})")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    if "inflated_f1" in m:
+        lines += [
+            "",
+            f"Inflated head at threshold {_fmt(m.get('inflated_threshold', 0.5), 2)} against the inflated grid: "
+            f"precision {_fmt(m['inflated_precision'])}, recall {_fmt(m['inflated_recall'])}, "
+            f"F1 {_fmt(m['inflated_f1'])}.",
+        ]
+    return lines
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``latentpilot-train-pipeline``."""
     p = argparse.ArgumentParser(
@@ -383,7 +427,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", required=True, help="run directory")
     add_generation_arguments(p)
-    p.add_argument("--arch", default="arch4", help="table-3.2 architecture (arch1..arch12)")
+    p.add_argument(
+        "--arch",
+        help="architecture: arch1..arch12 (table 3.2), fold2d or fold2d_collision (default: the preset's; "
+        "arch4 for small and full, fold2d_collision for collision)",
+    )
     p.add_argument("--epochs", type=int)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--patience", type=int)
@@ -400,6 +448,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     line_buffered_stdout()
     retain_freed_memory()  # for the training stage: see training.heap
     args = build_parser().parse_args(argv)
+    if args.arch is not None:
+        from training.cvae.model import PRESETS
+
+        if args.arch not in PRESETS:
+            raise SystemExit(
+                f"latentpilot-train-pipeline: unknown --arch {args.arch!r}; known: {', '.join(PRESETS)}"
+            )
     data = preset_with_overrides(
         args.preset,
         samples_per_shard=args.samples_per_shard,

@@ -83,3 +83,41 @@ def test_an_unusable_training_device_is_refused_before_the_data_stage(tmp_path: 
     with pytest.raises(ValueError, match="training device"):
         run_pipeline(tmp_path / "run", "small", train_overrides={"device": "cuda:99"}, log=None)
     assert not (tmp_path / "run" / "data").exists()
+
+
+@pytest.mark.slow
+def test_pipeline_collision_preset_trains_the_folded_two_head_model(tmp_path: Path) -> None:
+    import onnxruntime as ort
+
+    tiny_mix = DatasetPreset(
+        GenerationConfig(
+            samples_per_shard=16,
+            warmup_frames=3,
+            max_frames_per_episode=12,
+            world_mix=(("poles", 1.0), ("hall", 1.0), ("trap", 1.0)),
+        ),
+        {"train": 2, "val": 1},
+    )
+    result = run_pipeline(
+        tmp_path / "run",
+        "collision",
+        data=tiny_mix,
+        train_overrides={"epochs": 1, "batch_size": 8, "max_steps_per_epoch": 2},
+        plots=1,
+        workers=1,
+        progress=False,
+        log=None,
+    )
+    decoder = ort.InferenceSession(str(result.decoder))
+    assert [o.name for o in decoder.get_outputs()] == ["occupancy_prob", "inflated_prob"]
+    contract = read_contract(str(result.encoder))
+    assert contract.training["architecture"]["kind"] == "folded2d"
+    assert contract.training["cvae"]["near_gain"] > 0
+    # Thresholds were chosen on the validation split and the per-class figures reached the card.
+    assert 0.0 < result.metrics["threshold"] < 1.0
+    assert "inflated_f1" in result.metrics and "collision_object_recall" in result.metrics
+    card = result.model_card.read_text()
+    assert "thresholds chosen on validation" in card and "inflated head" in card
+    agent = tmp_path / "agent.onnx"
+    build_go_to_goal_agent(agent)
+    load_models(result.encoder, agent, result.decoder)  # the onboard loader accepts the pair

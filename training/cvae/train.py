@@ -152,9 +152,16 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     "small": TrainConfig(epochs=3, batch_size=32, patience=3),
     # The thesis setting: 100 000 training / 20 000 validation grids, run until the validation loss turns.
     "full": TrainConfig(epochs=200, batch_size=64, patience=10),
+    # The collision-aware CVAE (training.pipeline "collision"): the folded architecture with the inflated
+    # head and near weights; the folded step is cheap enough to run until the validation loss turns.
+    "collision": TrainConfig(model=PRESETS["fold2d_collision"], epochs=40, patience=3, near_gain=2.0),
 }
 # Synthetic data sizes used when no data files are given.
-SYNTHETIC_SIZES: dict[str, tuple[int, int]] = {"small": (256, 64), "full": (2000, 400)}
+SYNTHETIC_SIZES: dict[str, tuple[int, int]] = {
+    "small": (256, 64),
+    "full": (2000, 400),
+    "collision": (2000, 400),
+}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -560,10 +567,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default="small")
     p.add_argument(
         "--arch",
-        default="arch4",
         choices=sorted(PRESETS),
         help="architecture: table-3.2 presets arch1..arch12, or the folded family fold2d / fold2d_collision "
-        "(training/cvae/folded.py)",
+        "(training/cvae/folded.py); default: the preset's (arch4 for small and full)",
     )
     p.add_argument("--train", help="training grids, .npy uint8 (N, 16, 64, 64) (memory-mapped)")
     p.add_argument("--val", help="validation grids, .npy uint8 (N, 16, 64, 64)")
@@ -617,7 +623,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     base = TRAIN_PRESETS[args.preset]
     overrides: dict[str, Any] = {
-        "model": CvaeConfig.preset(args.arch),
+        "model": base.model if args.arch is None else CvaeConfig.preset(args.arch),
         "seed": args.seed,
         "threads": None if args.threads == 0 else args.threads,
         "object_recall": not args.no_object_recall,

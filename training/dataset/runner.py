@@ -69,11 +69,30 @@ class DatasetPreset:
         return self.generation.samples_per_shard * int(self.shards.get(split, 0))
 
 
+PERCEPTION_WORLD_MIX: tuple[tuple[str, float], ...] = (
+    ("corridor", 0.25),
+    ("room", 0.15),
+    ("hall", 0.15),
+    ("poles", 0.15),
+    ("trap", 0.10),
+    ("baffles", 0.10),
+    ("doorways", 0.10),
+)
+"""World kinds of the ``mix`` dataset and their weights (per episode)."""
+
 DATASET_PRESETS: dict[str, DatasetPreset] = {
     # Seconds on 2 cores: enough to exercise every stage of the pipeline end to end.
     "small": DatasetPreset(GenerationConfig(samples_per_shard=64), {"train": 2, "val": 1}),
     # Thesis 3.6.1: 100 000 training and 20 000 validation samples.
     "full": DatasetPreset(GenerationConfig(samples_per_shard=1000), {"train": 100, "val": 20}),
+    # The collision-aware CVAE's data (training.pipeline "collision"): what the vehicle will meet, not only
+    # the thesis's corridor: wide halls, thin poles, concave traps, baffles and doorways beside the corridor
+    # and the room (train and validation layouts only); 20 000 validation samples; 60-frame episodes for
+    # more layouts per sample.
+    "collision": DatasetPreset(
+        GenerationConfig(samples_per_shard=1000, world_mix=PERCEPTION_WORLD_MIX, max_frames_per_episode=60),
+        {"train": 40, "val": 20},
+    ),
 }
 
 

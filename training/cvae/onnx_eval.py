@@ -1,0 +1,104 @@
+"""Validation metrics of an exported encoder/decoder pair: the same figures as training's, from the ONNX files.
+
+Any shipped or candidate pair is measured on any dataset with exactly the code that scores a training run
+(``training.cvae.validation``): this is how the thesis-#4 row of a comparison is measured on a new validation
+set without its checkpoint. The encoder's graph outputs only the posterior mean, so the KL and the loss are
+not available (reported as NaN); every voxel and object figure is.
+
+Usage::
+
+    python -m training.cvae.onnx_eval --encoder onboard/models/encoder.onnx --decoder onboard/models/decoder.onnx \
+        --dataset DIR [--split val] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import torch
+from torch import nn
+
+from onboard.contract import read_contract
+from training.cvae.model import CvaeConfig, CvaeOutput
+from training.cvae.validation import choose_thresholds, evaluate
+
+
+class OnnxCvae(nn.Module):
+    """An exported pair behind the :class:`training.cvae.model.Cvae` interface that validation uses.
+
+    Args:
+        encoder: encoder.onnx.
+        decoder: decoder.onnx.
+        threads: onnxruntime intra-op threads.
+    """
+
+    def __init__(self, encoder: str | Path, decoder: str | Path, threads: int = 2) -> None:
+        super().__init__()
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        self._enc = ort.InferenceSession(str(encoder), options)
+        self._dec = ort.InferenceSession(str(decoder), options)
+        self.config = CvaeConfig.from_dict(read_contract(str(encoder)).training["architecture"])
+
+    def forward(self, x: torch.Tensor, sample: bool = False) -> CvaeOutput:
+        """Posterior mean and decoder probabilities as logits; log-variance NaN (not exported)."""
+        del sample  # the exported encoder has only the mean
+        feed = {self._enc.get_inputs()[0].name: x.to(torch.float32).contiguous().numpy()}
+        mean = self._enc.run(None, feed)[0]
+        outs = self._dec.run(None, {self._dec.get_inputs()[0].name: mean})
+        prob = np.clip(np.concatenate(outs[: self.config.outputs], axis=1).astype(np.float64), 1e-9, 1 - 1e-9)
+        logits = torch.from_numpy(np.log(prob) - np.log1p(-prob)).to(torch.float32)
+        z = torch.from_numpy(mean)
+        return CvaeOutput(logits, z, torch.full_like(z, math.nan), z)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line."""
+    p = argparse.ArgumentParser(
+        prog="python -m training.cvae.onnx_eval", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("--encoder", required=True, help="encoder.onnx")
+    p.add_argument("--decoder", required=True, help="decoder.onnx")
+    p.add_argument("--dataset", required=True, help="a generated dataset directory (latentpilot-gen-dataset)")
+    p.add_argument("--split", default="val", choices=("train", "val", "test"))
+    p.add_argument("--threshold", type=float, help="raw-head threshold (default: chosen on this split)")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", help="write the metrics here")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point."""
+    from training.dataset.store import ShardedOccupancyDataset
+
+    args = build_parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    try:
+        model = OnnxCvae(args.encoder, args.decoder, args.threads)
+        data = ShardedOccupancyDataset(args.dataset, args.split)
+    except (OSError, ValueError, KeyError) as exc:
+        raise SystemExit(f"onnx_eval: {exc}") from exc
+    chosen = {} if args.threshold is not None else choose_thresholds(model, data)  # type: ignore[arg-type]
+    metrics = evaluate(
+        model,  # type: ignore[arg-type]
+        data,
+        threshold=args.threshold if args.threshold is not None else chosen["threshold"],
+        inflated_threshold=chosen.get("inflated_threshold", 0.5),
+    )
+    metrics.update({f"chosen_{k}": v for k, v in chosen.items()})
+    text = json.dumps(metrics, indent=1, sort_keys=True)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
