@@ -195,3 +195,21 @@ def test_a_tiny_training_run_reduces_the_loss() -> None:
     losses = [r.train_loss for r in result.history]
     assert losses[-1] < losses[0]
     assert result.model.config.outputs == 2
+
+
+def test_onnx_pair_scores_like_the_torch_model(tmp_path: Path) -> None:
+    from training.cvae.onnx_eval import OnnxCvae
+    from training.cvae.validation import evaluate
+
+    torch.manual_seed(1)
+    model = Cvae(CvaeConfig.preset("fold2d_collision")).eval()
+    export_encoder(model, tmp_path / "encoder.onnx")
+    export_decoder(model, tmp_path / "decoder.onnx")
+    data = ArrayDataset(*synthetic_grids(12, seed=3))
+    torch_metrics = evaluate(model, data, batch_size=4, threshold=0.5)
+    onnx_metrics = evaluate(
+        OnnxCvae(tmp_path / "encoder.onnx", tmp_path / "decoder.onnx"), data, batch_size=4
+    )  # type: ignore[arg-type]
+    for key in ("precision", "recall", "f1", "object_recall", "inflated_f1", "collision_object_recall"):
+        assert onnx_metrics[key] == pytest.approx(torch_metrics[key], abs=1e-4), key
+    assert "kl" not in onnx_metrics  # the exported encoder has no log-variance: NaN, left out
