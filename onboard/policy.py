@@ -446,6 +446,15 @@ def load_models(
     return policy
 
 
+def load_encoder(encoder_path: str | os.PathLike[str], threads: int = 1) -> EncoderSession:
+    """Opens an encoder alone (offline evaluation, benchmarks), its graph checked against its own contract.
+
+    Raises:
+        ModelLoadError: as :func:`load_models`.
+    """
+    return EncoderSession(*_open_session(encoder_path, "encoder", threads))
+
+
 def load_decoder(decoder_path: str | os.PathLike[str], threads: int = 1) -> DecoderSession:
     """Opens a decoder alone (recordings, viewers), its graph checked against its own contract.
 

@@ -154,6 +154,7 @@ def run_pipeline(
     p = PIPELINE_PRESETS[preset] if isinstance(preset, str) else preset
     # Refused before the data stage, which takes minutes to hours: not after it.
     resolve_device(dict(train_overrides or {}).get("device", TRAIN_PRESETS[p.train_preset].device))
+    model_config = CvaeConfig.preset(arch or p.arch)  # KeyError naming the known ones
     data_preset = data or p.data
     n_plots = p.plots if plots is None else plots
     out = Path(out_dir)
@@ -189,7 +190,7 @@ def run_pipeline(
     # --- 2. train ---------------------------------------------------------------------------------------
     config = replace(
         TRAIN_PRESETS[p.train_preset],
-        model=CvaeConfig.preset(arch or p.arch),
+        model=model_config,
         **dict(train_overrides or {}),
     )
     t1 = time.perf_counter()
@@ -483,18 +484,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             resolve_device(args.device)
         except ValueError as exc:
             raise SystemExit(f"latentpilot-train-pipeline: {exc}") from exc
-    result = run_pipeline(
-        args.out,
-        args.preset,
-        data=data,
-        train_overrides=overrides,
-        arch=args.arch,
-        plots=args.plots,
-        workers=args.workers,
-        ray_address=args.ray_address,
-        progress=not args.no_progress,
-        command=shlex.join(["latentpilot-train-pipeline", *argv_list]),
-    )
+    try:
+        result = run_pipeline(
+            args.out,
+            args.preset,
+            data=data,
+            train_overrides=overrides,
+            arch=args.arch,
+            plots=args.plots,
+            workers=args.workers,
+            ray_address=args.ray_address,
+            progress=not args.no_progress,
+            command=shlex.join(["latentpilot-train-pipeline", *argv_list]),
+        )
+    except ValueError as exc:  # DatasetConfigMismatch, a checkpoint of another configuration, bad settings
+        raise SystemExit(f"latentpilot-train-pipeline: {exc}") from exc
     print(
         json.dumps(
             {

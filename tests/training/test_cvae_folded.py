@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -187,14 +188,55 @@ def test_export_parity_torch_vs_onnxruntime(tmp_path: Path) -> None:
     assert [o.name for o in dec.get_outputs()] == ["occupancy_prob", "inflated_prob"]
 
 
-def test_a_tiny_training_run_reduces_the_loss() -> None:
+def test_a_tiny_training_run_learns_both_heads(tmp_path: Path) -> None:
     grids, observed = synthetic_grids(96, grid_shape=(4, 16, 16), seed=5)
     data = ArrayDataset(grids, observed)
-    config = TrainConfig(model=_small(), epochs=4, batch_size=16, patience=10, near_gain=2.0, threads=1)
-    result = train(config, data, ArrayDataset(*synthetic_grids(32, grid_shape=(4, 16, 16), seed=6)), log=None)
+    val = ArrayDataset(*synthetic_grids(32, grid_shape=(4, 16, 16), seed=6))
+    config = TrainConfig(
+        model=_small(), epochs=12, batch_size=16, patience=20, near_gain=2.0, threads=1, learning_rate=3e-3
+    )
+    result = train(config, data, val, tmp_path, log=None)
     losses = [r.train_loss for r in result.history]
     assert losses[-1] < losses[0]
-    assert result.model.config.outputs == 2
+    # The second head learnt the inflated grid: scored against it, it beats the raw head.
+    x = torch.from_numpy(val[np.arange(len(val))]).unsqueeze(1).float()
+    inflated = inflate(x[:, 0], config.inflation_m).bool()
+    prob = result.model.reconstruct(x)
+
+    def bce(p: torch.Tensor) -> float:
+        return float(F.binary_cross_entropy(p.clamp(1e-6, 1 - 1e-6), inflated.float()))
+
+    assert bce(prob[:, 1]) < bce(prob[:, 0])
+    # The near weights are part of the objective.
+    plain = TrainConfig(model=_small(), near_gain=0.0).voxel_weight()
+    assert plain is None and config.voxel_weight() is not None
+
+
+def test_bad_loss_settings_are_refused_when_configured() -> None:
+    for field, value in (("near_gain", -1.0), ("near_scale_m", 0.0), ("inflation_m", float("nan"))):
+        with pytest.raises(ValueError, match=field):
+            TrainConfig(**{field: value})
+
+
+def test_a_checkpoint_from_before_the_folded_family_resumes(tmp_path: Path) -> None:
+    from training.cvae.train import LAST_CHECKPOINT, load_checkpoint, save_checkpoint
+
+    grids, observed = synthetic_grids(32, grid_shape=(4, 16, 16), seed=5)
+    data = ArrayDataset(grids, observed)
+    model = CvaeConfig(name="custom", conv_filters=(4, 8), dense=(8,), latent_size=3, grid_shape=(4, 16, 16))
+    config = TrainConfig(model=model, epochs=1, batch_size=16, threads=1)
+    train(config, data, data, tmp_path, log=None)
+    state = load_checkpoint(tmp_path / LAST_CHECKPOINT)
+    # What an older release wrote: no loss fields of this family, no kind/subvoxel/outputs in the model.
+    for key in ("inflation_m", "near_gain", "near_scale_m"):
+        del state["train_config"][key]
+    for key in ("kind", "subvoxel", "outputs"):
+        del state["train_config"]["model"][key]
+    save_checkpoint(tmp_path / LAST_CHECKPOINT, state)
+    lines: list[str] = []
+    result = train(replace(config, epochs=2), data, data, tmp_path, log=lines.append)
+    assert any("resumed" in line for line in lines)
+    assert [r.epoch for r in result.history] == [1, 2]
 
 
 def test_onnx_pair_scores_like_the_torch_model(tmp_path: Path) -> None:

@@ -171,6 +171,9 @@ PRESETS["fold2d"] = CvaeConfig(
     name="fold2d", conv_filters=(32, 64, 128, 128), dense=(256,), latent_size=50, kind="folded2d", subvoxel=2
 )
 PRESETS["fold2d_collision"] = replace(PRESETS["fold2d"], name="fold2d_collision", outputs=2)
+PRESETS["fold2d_collision_z100"] = replace(
+    PRESETS["fold2d_collision"], name="fold2d_collision_z100", latent_size=100
+)
 
 # "Total number of parameters" of table 3.2. The formula of this module reproduces arch2, 3, 4, 7, 8, 11 and
 # 12 exactly. For arch1, 5, 6, 9 and 10 no flattened size, pooling placement or dense/latent combination in

@@ -2,8 +2,9 @@
 
 Any shipped or candidate pair is measured on any dataset with exactly the code that scores a training run
 (``training.cvae.validation``): this is how the thesis-#4 row of a comparison is measured on a new validation
-set without its checkpoint. The encoder's graph outputs only the posterior mean, so the KL and the loss are
-not available (reported as NaN); every voxel and object figure is.
+set without its checkpoint. The encoder's graph outputs only the posterior mean, so the KL and the losses are
+not available (left out); every voxel and object figure is. Decision thresholds are chosen on the dataset's
+validation split (also when the test split is reported), unless given.
 
 Usage::
 
@@ -27,6 +28,7 @@ from torch import nn
 
 from onboard.contract import read_contract
 from training.cvae.model import CvaeConfig, CvaeOutput
+from training.cvae.targets import INFLATION_M
 from training.cvae.validation import choose_thresholds, evaluate
 
 
@@ -45,7 +47,10 @@ class OnnxCvae(nn.Module):
         options.intra_op_num_threads = threads
         self._enc = ort.InferenceSession(str(encoder), options)
         self._dec = ort.InferenceSession(str(decoder), options)
-        self.config = CvaeConfig.from_dict(read_contract(str(encoder)).training["architecture"])
+        training = read_contract(str(encoder)).training
+        self.config = CvaeConfig.from_dict(training["architecture"])
+        # The inflated head is scored against the target it was trained on.
+        self.inflation_m = float(training.get("cvae", {}).get("inflation_m", INFLATION_M))
 
     def forward(self, x: torch.Tensor, sample: bool = False) -> CvaeOutput:
         """Posterior mean and decoder probabilities as logits; log-variance NaN (not exported)."""
@@ -68,10 +73,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--decoder", required=True, help="decoder.onnx")
     p.add_argument("--dataset", required=True, help="a generated dataset directory (latentpilot-gen-dataset)")
     p.add_argument("--split", default="val", choices=("train", "val", "test"))
-    p.add_argument("--threshold", type=float, help="raw-head threshold (default: chosen on this split)")
+    p.add_argument(
+        "--threshold", type=float, help="raw-head threshold (default: chosen on the validation split)"
+    )
+    p.add_argument(
+        "--inflated-threshold",
+        type=float,
+        help="inflated-head threshold (default: chosen on the validation split)",
+    )
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument(
+        "--latency",
+        type=int,
+        default=0,
+        help="also time the encoder on this many validation grids, batch 1, one onnxruntime thread (as onboard)",
+    )
     p.add_argument("--json", help="write the metrics here")
     return p
+
+
+def encoder_latency_ms(encoder: str | Path, grids: np.ndarray, warmup: int = 20) -> dict[str, float]:
+    """Encoder wall time per grid, batch 1, one onnxruntime thread: p50, p99 and max over ``grids``.
+
+    The onboard runtime's ``EncoderSession`` is used, so the figure includes its uint8 -> float32 input copy.
+    """
+    import time
+
+    from onboard.policy import load_encoder
+
+    session = load_encoder(encoder, threads=1)
+    for grid in grids[:warmup]:
+        session.encode(grid)
+    times = []
+    for grid in grids:
+        t0 = time.perf_counter()
+        session.encode(grid)
+        times.append(time.perf_counter() - t0)
+    ms = 1e3 * np.asarray(times)
+    return {
+        "encoder_ms_p50": float(np.percentile(ms, 50)),
+        "encoder_ms_p99": float(np.percentile(ms, 99)),
+        "encoder_ms_max": float(ms.max()),
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -85,14 +128,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         data = ShardedOccupancyDataset(args.dataset, args.split)
     except (OSError, ValueError, KeyError) as exc:
         raise SystemExit(f"onnx_eval: {exc}") from exc
-    chosen = {} if args.threshold is not None else choose_thresholds(model, data)  # type: ignore[arg-type]
+    # Thresholds are chosen on the validation split, never on the split being reported (the test set).
+    need_choice = args.threshold is None or (model.config.outputs == 2 and args.inflated_threshold is None)
+    chosen: dict[str, float] = {}
+    if need_choice:
+        choice_data = data if args.split == "val" else ShardedOccupancyDataset(args.dataset, "val")
+        chosen = choose_thresholds(model, choice_data, inflation_m=model.inflation_m)  # type: ignore[arg-type]
+    threshold = args.threshold if args.threshold is not None else chosen["threshold"]
+    inflated = (
+        args.inflated_threshold
+        if args.inflated_threshold is not None
+        else chosen.get("inflated_threshold", 0.5)
+    )
     metrics = evaluate(
         model,  # type: ignore[arg-type]
         data,
-        threshold=args.threshold if args.threshold is not None else chosen["threshold"],
-        inflated_threshold=chosen.get("inflated_threshold", 0.5),
+        threshold=threshold,
+        inflated_threshold=inflated,
+        inflation_m=model.inflation_m,
     )
+    # Without the encoder's log-variance and the training weights, no loss figure is comparable with training's.
+    for key in ("loss", "reconstruction", "kl"):
+        metrics.pop(key, None)
     metrics.update({f"chosen_{k}": v for k, v in chosen.items()})
+    if args.latency > 0:
+        index = np.linspace(0, len(data) - 1, min(args.latency, len(data))).astype(np.intp)
+        metrics.update(encoder_latency_ms(args.encoder, data[np.unique(index)]))
     text = json.dumps(metrics, indent=1, sort_keys=True)
     print(text)
     if args.json:

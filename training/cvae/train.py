@@ -120,6 +120,15 @@ class TrainConfig:
     near_gain: float = 0.0
     near_scale_m: float = 1.5
 
+    def __post_init__(self) -> None:
+        """Refuses loss settings that would only fail inside the first training step."""
+        if not (math.isfinite(self.inflation_m) and self.inflation_m >= 0.0):
+            raise ValueError(f"inflation_m must be finite and >= 0, got {self.inflation_m}")
+        if not (math.isfinite(self.near_gain) and self.near_gain >= 0.0):
+            raise ValueError(f"near_gain must be finite and >= 0, got {self.near_gain}")
+        if not (math.isfinite(self.near_scale_m) and self.near_scale_m > 0.0):
+            raise ValueError(f"near_scale_m must be finite and > 0, got {self.near_scale_m}")
+
     def voxel_weight(self) -> torch.Tensor | None:
         """The per-voxel loss factor of this configuration (None when uniform)."""
         if self.near_gain == 0.0:
@@ -401,7 +410,9 @@ def train(
                 log(f"removed the temporary {stale.name} of an interrupted checkpoint write")
     if resume and ckpt_path is not None and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
-        saved = state["train_config"]
+        # A checkpoint written before a field existed has that field's default (what it trained with).
+        saved = {**TrainConfig().to_dict(), **state["train_config"]}
+        saved["model"] = CvaeConfig.from_dict(saved["model"]).to_dict()
         now = config.to_dict()
         diffs = [k for k in _RESUME_FIXED if saved[k] != now[k]]
         if diffs:
@@ -641,7 +652,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ):
         if value is not None:
             overrides[name] = value
-    config = replace(base, **overrides)
+    try:
+        config = replace(base, **overrides)
+    except ValueError as exc:
+        raise SystemExit(f"latentpilot-train-cvae: {exc}") from exc
     n_train, n_val = SYNTHETIC_SIZES[args.preset]
     description: dict[str, Any] = {}
     train_data: OccupancyDataset
@@ -682,7 +696,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"on {device}, threads {torch.get_num_threads() if config.threads is None else config.threads}",
         flush=True,
     )
-    result = train(config, train_data, val_data, out, resume=not args.no_resume)
+    try:
+        result = train(config, train_data, val_data, out, resume=not args.no_resume)
+    except ValueError as exc:  # a checkpoint of another configuration, empty data
+        raise SystemExit(f"latentpilot-train-cvae: {exc}") from exc
     final = final_validation(result, val_data)
     per_grid = result.seconds_per_sample()
     summary = {
