@@ -49,7 +49,7 @@ def voxel_shuffle(x: torch.Tensor, factors: tuple[int, int, int]) -> torch.Tenso
     rz, ry, rx = factors
     n, c_in, d, h, w = x.shape
     r = rz * ry * rx
-    if c_in % r:  # shapes are Python ints here, also while tracing for export
+    if not torch.jit.is_tracing() and c_in % r:  # a traced export has fixed, checked shapes
         raise ValueError(f"{c_in} channels are not divisible by the shuffle volume {r}")
     c = c_in // r
     y = x.reshape(n, c, rz, ry, rx, d, h, w).permute(0, 1, 5, 2, 6, 3, 7, 4)
