@@ -255,3 +255,19 @@ def test_onnx_pair_scores_like_the_torch_model(tmp_path: Path) -> None:
     for key in ("precision", "recall", "f1", "object_recall", "inflated_f1", "collision_object_recall"):
         assert onnx_metrics[key] == pytest.approx(torch_metrics[key], abs=1e-4), key
     assert "kl" not in onnx_metrics  # the exported encoder has no log-variance: NaN, left out
+
+
+def test_the_inflated_threshold_honours_a_precision_floor() -> None:
+    from training.cvae.validation import choose_thresholds
+
+    torch.manual_seed(2)
+    model = Cvae(_small()).eval()
+    data = ArrayDataset(*synthetic_grids(16, grid_shape=(4, 16, 16), seed=4))
+    f1_best = choose_thresholds(model, data)
+    loose = choose_thresholds(model, data, inflated_min_precision=0.0)
+    impossible = choose_thresholds(model, data, inflated_min_precision=1.01)
+    # A floor every threshold meets gives the lowest threshold (the highest recall); one none meets falls
+    # back to the F1-best; the raw head is untouched by it.
+    assert loose["inflated_threshold"] == pytest.approx(0.05)
+    assert impossible["inflated_threshold"] == f1_best["inflated_threshold"]
+    assert loose["threshold"] == f1_best["threshold"]

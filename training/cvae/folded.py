@@ -158,8 +158,8 @@ class FoldedDecoder(nn.Module):
                 f"folded2d: the decoder reaches {hw}, not {target_hw} = grid / subvoxel {r}; the grid "
                 f"{config.grid_shape} needs sizes that halve exactly through {len(config.conv_filters)} stages"
             )
-        # A 1 x 1 head: at the finest resolution a 3 x 3 kernel would cost as much as the rest of the
-        # decoder (benchmarks/bench_cvae_train.py); the transposed convolutions
+        # A 1 x 1 head: at the finest resolution a 3 x 3 kernel about doubled the training step (issue 17's
+        # measurements, docs/results/perception_obstacle_recall.md); the 4 x 4 transposed convolutions
         # before it already mix neighbouring columns.
         layers.append(nn.Conv2d(cin, config.outputs * z * r * r, 1))
         self.deconv = nn.Sequential(*layers)

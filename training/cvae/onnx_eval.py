@@ -83,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument(
+        "--inflated-min-precision",
+        type=float,
+        help="choose the inflated head's threshold as the lowest whose precision reaches this (default: F1-best)",
+    )
+    p.add_argument(
         "--latency",
         type=int,
         default=0,
@@ -133,7 +138,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     chosen: dict[str, float] = {}
     if need_choice:
         choice_data = data if args.split == "val" else ShardedOccupancyDataset(args.dataset, "val")
-        chosen = choose_thresholds(model, choice_data, inflation_m=model.inflation_m)  # type: ignore[arg-type]
+        chosen = choose_thresholds(
+            model,  # type: ignore[arg-type]
+            choice_data,
+            inflation_m=model.inflation_m,
+            inflated_min_precision=args.inflated_min_precision,
+        )
     threshold = args.threshold if args.threshold is not None else chosen["threshold"]
     inflated = (
         args.inflated_threshold

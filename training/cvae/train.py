@@ -20,7 +20,9 @@ Speed (architecture #4, batch 64, 2 threads, Xeon with AVX-512): forward + backw
 (16 -> 8 and 8 -> 1 channels), which oneDNN runs far below peak at such small channel counts. Measured: 11.5
 ms/grid with ``channels_last`` (29 ms/grid without) on an otherwise idle machine, i.e. ~19 minutes per
 100 000-grid epoch; a 3-minute epoch on 2 cores would need ~250 GFLOP/s sustained and is out of reach for
-this architecture in float32. ``main`` prints the measured ms/grid and the extrapolated epoch time.
+this architecture in float32. ``main`` prints the measured ms/grid and the extrapolated epoch time. The
+folded family (``training/cvae/folded.py``, presets ``fold2d*``) was designed around this cost; the two are
+timed side by side by ``benchmarks/bench_cvae_train.py``.
 
 Memory: ``main`` first calls ``training.heap.retain_freed_memory``. Without it glibc hands each step's
 128 MiB activation tensors back to the kernel and faults them in again the next step; on the 2-core AMD EPYC
@@ -98,6 +100,8 @@ class TrainConfig:
         near_gain: voxel weights ``1 + near_gain * exp(-d / near_scale_m)`` by distance d from the vehicle
             (0: the thesis's uniform weights).
         near_scale_m: length scale of the near weights.
+        inflated_min_precision: precision floor of the inflated head's decision threshold, chosen on
+            validation after training (``training.cvae.validation.choose_thresholds``; None: its F1-best).
     """
 
     model: CvaeConfig = field(default_factory=CvaeConfig)
@@ -119,6 +123,7 @@ class TrainConfig:
     inflation_m: float = INFLATION_M
     near_gain: float = 0.0
     near_scale_m: float = 1.5
+    inflated_min_precision: float | None = None
 
     def __post_init__(self) -> None:
         """Refuses loss settings that would only fail inside the first training step."""
@@ -163,7 +168,9 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     "full": TrainConfig(epochs=200, batch_size=64, patience=10),
     # The collision-aware CVAE (training.pipeline "collision"): the folded architecture with the inflated
     # head and near weights; the folded step is cheap enough to run until the validation loss turns.
-    "collision": TrainConfig(model=PRESETS["fold2d_collision"], epochs=40, patience=3, near_gain=2.0),
+    "collision": TrainConfig(
+        model=PRESETS["fold2d_collision"], epochs=40, patience=3, near_gain=2.0, inflated_min_precision=0.9
+    ),
 }
 # Synthetic data sizes used when no data files are given.
 SYNTHETIC_SIZES: dict[str, tuple[int, int]] = {
@@ -522,11 +529,17 @@ def train(
 def final_validation(result: TrainResult, val_data: OccupancyDataset) -> dict[str, float]:
     """The best model's validation metrics at the decision thresholds chosen on the same validation set.
 
-    The thresholds are the F1-best of :func:`training.cvae.validation.choose_thresholds`; the test set is
-    never used to choose anything.
+    The thresholds are those of :func:`training.cvae.validation.choose_thresholds` (the raw head's F1-best;
+    the inflated head's under ``config.inflated_min_precision``); the test set is never used to choose
+    anything.
     """
     config = result.config
-    thresholds = choose_thresholds(result.model, val_data, inflation_m=config.inflation_m)
+    thresholds = choose_thresholds(
+        result.model,
+        val_data,
+        inflation_m=config.inflation_m,
+        inflated_min_precision=config.inflated_min_precision,
+    )
     return evaluate(
         result.model,
         val_data,

@@ -10,8 +10,11 @@ Every figure uses z = the posterior mean (the latent the vehicle uses, thesis 3.
   obstacles by the inflated head, i.e. whether the region the vehicle must not enter still covers the
   obstacle (the collision-relevant question: a pole reconstructed as a fat column is kept; a pole missing from
   both heads is lost).
-* :func:`choose_thresholds` sweeps each head's decision threshold on the validation set and picks the one of
-  best F1 (``training.cvae.metrics.ThresholdSweep``); :func:`evaluate` then reports at those thresholds.
+* :func:`choose_thresholds` sweeps each head's decision threshold on the validation set
+  (``training.cvae.metrics.ThresholdSweep``). The raw head takes the threshold of best F1, the thesis's figure.
+  The inflated head answers a collision question, so given a precision floor it takes the lowest threshold
+  (the highest recall) whose voxel precision still reaches the floor, and the F1-best one when none does.
+  :func:`evaluate` then reports at those thresholds.
 """
 
 from __future__ import annotations
@@ -127,10 +130,20 @@ def choose_thresholds(
     *,
     batch_size: int = 64,
     inflation_m: float = INFLATION_M,
+    inflated_min_precision: float | None = None,
     channels_last: bool = False,
     device: torch.device | None = None,
 ) -> dict[str, float]:
-    """The F1-best decision threshold of each head on ``data`` (a validation set, never the test set).
+    """The decision threshold of each head on ``data`` (a validation set, never the test set).
+
+    Args:
+        model: the CVAE.
+        data: the validation grids.
+        batch_size: grids per batch.
+        inflation_m: inflation radius of the inflated target.
+        inflated_min_precision: the inflated head's precision floor (None: its F1-best threshold).
+        channels_last: feed channels-last-3d batches (speed only).
+        device: where the model is (None: the CPU).
 
     Returns:
         ``{"threshold": ..., "f1_at_threshold": ...}`` for the raw head, plus ``inflated_threshold`` and
@@ -152,5 +165,9 @@ def choose_thresholds(
     out = {"threshold": best.threshold, "f1_at_threshold": best.f1}
     if len(sweeps) == 2:
         best_inf = sweeps[1].best()
+        if inflated_min_precision is not None:
+            floor_ok = [c for c in sweeps[1].table() if c.precision >= inflated_min_precision]
+            if floor_ok:
+                best_inf = min(floor_ok, key=lambda c: c.threshold)
         out.update(inflated_threshold=best_inf.threshold, inflated_f1_at_threshold=best_inf.f1)
     return out
