@@ -522,28 +522,29 @@ def _live(args: argparse.Namespace) -> int:
         _require_display()
     with tempfile.TemporaryDirectory(prefix="latentpilot-view-") as tmp:
         layout = write_layout(Path(tmp) / "layout.rbl")
-        process = _spawn(
-            live_command(layout, port=port, web=args.web, web_port=args.web_port, bind=args.bind)
-        )
+        process: Any = None
         try:
+            # One SIGTERM-as-interrupt window from the spawn to the end: a SIGTERM that fell between two
+            # windows (after the address is printed, say) would kill this process and orphan the server.
             with _terminate_as_interrupt():
-                listening = wait_listening(host, port, process, timeout_s=30.0)
+                process = _spawn(
+                    live_command(layout, port=port, web=args.web, web_port=args.web_port, bind=args.bind)
+                )
+                if wait_listening(host, port, process, timeout_s=30.0):
+                    print(f"viewer listening on {live_url(port, host)}")
+                    if args.web:
+                        print(f"web viewer: {web_viewer_url(args.web_port, port, host)}")
+                    print(f"give the runtime: latentpilot-onboard --record-live {live_url(port, host)}")
+                    if args.bind in ("0.0.0.0", "::"):
+                        print(f"  (from another machine: this machine's address instead of {host})")
+                    sys.stdout.flush()  # the address, before blocking on the viewer (stdout may be a pipe)
+                    return _run_foreground(process)
         except KeyboardInterrupt:
-            stop(process)
+            if process is not None:
+                stop(process)
             return 0
-        if not listening:
-            code = stop(process)
-            raise ViewerError(
-                f"rerun's viewer did not come up on {host}:{port} (exit code {code}; port taken?)"
-            )
-        print(f"viewer listening on {live_url(port, host)}")
-        if args.web:
-            print(f"web viewer: {web_viewer_url(args.web_port, port, host)}")
-        print(f"give the runtime: latentpilot-onboard --record-live {live_url(port, host)}")
-        if args.bind in ("0.0.0.0", "::"):
-            print(f"  (from another machine: this machine's address instead of {host})")
-        sys.stdout.flush()  # the address, before blocking on the viewer (stdout may be a pipe to a log)
-        return _run_foreground(process)
+        code = stop(process)
+        raise ViewerError(f"rerun's viewer did not come up on {host}:{port} (exit code {code}; port taken?)")
 
 
 def main(argv: list[str] | None = None) -> int:
