@@ -36,18 +36,10 @@ Label tolerance (default 0.2 m, one voxel edge): a voxel the surface passes thro
 half the voxel diagonal (0.173 m) away, and the binarisation marks voxels up to the occupancy threshold
 (0.1 m) in front of a measured surface as occupied, give or take the range noise (about 3 cm) and the
 projective TSDF's nearest-pixel sampling at silhouettes. 0.2 m covers these with a little to spare and stays
-well short of the next voxel centre out. Measured on validation flights (occupied observed voxels inside the
-world's interior): in rooms every one lies within 0.151 m of a surface; in the corridor 97.6 % lie within
-0.2 m, and the rest (0.3-0.6 m away) are mostly the TSDF's solid band behind obstacles thinner than the
-0.8 m truncation, seen from the front: free in the world, so rightly unlabelled; no tolerance short of the
-obstacle's size would catch them without labelling free space. Shifting the grid origin by one voxel leaves
-8-10 % of those voxels farther than 0.2 m from any surface, instead of 0-2.4 %: the alignment test relies on
-that. Behind the 0.2 m enclosure walls the same band reaches past the wall's far face; those voxels are
-outside the world and stay unlabelled too.
-
-Cost, for the observed splits only: 1.9-2.7 ms of CPU a sample to label and compress both grids (corridor,
-room and baffles validation shards of 100 samples; 0.4 ms of it is zlib), against 10-16 ms to fly,
-integrate and binarise the sample on the same core; 2.2-3.5 KB a sample stored.
+well short of the next voxel centre out. Occupied voxels farther from every surface are mostly the TSDF's
+solid band behind obstacles thinner than the 0.8 m truncation, free in the world, so rightly unlabelled. How
+many voxels the tolerance labels, and what the labels cost per sample, are measured in
+``docs/results/perception_obstacle_recall.md`` ("Object labels").
 
 Determinism: a shard is a pure function of (split, shard index, config): its random stream is seeded with
 ``SeedSequence([config.seed, split id, shard index])``, and episode ``e`` of shard ``s`` flies the world
