@@ -408,13 +408,8 @@ def train(
     start_epoch = 0
     ckpt_path = None if out_dir is None else Path(out_dir) / LAST_CHECKPOINT
 
-    if ckpt_path is not None and ckpt_path.parent.is_dir():
-        # A process killed inside save_checkpoint leaves its temporary next to last.pt (the rename never
-        # happened, so last.pt is still the previous epoch's, complete); nothing ever reads it, so remove it.
-        for stale in ckpt_path.parent.glob(f".{LAST_CHECKPOINT}.*.tmp"):
-            stale.unlink(missing_ok=True)
-            if log:
-                log(f"removed the temporary {stale.name} of an interrupted checkpoint write")
+    if ckpt_path is not None:
+        _remove_stale_temporaries(ckpt_path, log)
     if resume and ckpt_path is not None and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
         # A checkpoint written before a field existed has that field's default (what it trained with).
@@ -512,18 +507,38 @@ def train(
                 },
             )
         if log:
-            log(
-                f"epoch {epoch:3d}  train {record.train_loss:9.3f} (rec {record.train_reconstruction:9.3f} "
-                f"kl {record.train_kl:7.3f})  val {val['loss']:9.3f} (rec {val['reconstruction']:9.3f} "
-                f"kl {val['kl']:7.3f})  P {val['precision']:.4f} R {val['recall']:.4f} F1 {val['f1']:.4f} "
-                f"objR {val['object_recall']:.3f} {_class_recalls(val)} {train_seconds:6.1f} s train "
-                f"({1e3 * train_seconds / seen:.1f} ms/grid) {val_seconds:5.1f} s val"
-                + ("  [early stop]" if stopped_early else "")
-            )
+            log(_epoch_line(record, stopped_early))
 
     model.load_state_dict(best_state)
     model = model.to("cpu").eval()
     return TrainResult(model, history, best_epoch, best_metrics, stopped_early, config)
+
+
+def _remove_stale_temporaries(ckpt_path: Path, log: Callable[[str], None] | None) -> None:
+    """Removes the temporaries of interrupted checkpoint writes beside ``ckpt_path``.
+
+    A process killed inside :func:`save_checkpoint` leaves its temporary next to last.pt (the rename never
+    happened, so last.pt is still the previous epoch's, complete); nothing ever reads it.
+    """
+    if not ckpt_path.parent.is_dir():
+        return
+    for stale in ckpt_path.parent.glob(f".{LAST_CHECKPOINT}.*.tmp"):
+        stale.unlink(missing_ok=True)
+        if log:
+            log(f"removed the temporary {stale.name} of an interrupted checkpoint write")
+
+
+def _epoch_line(record: EpochRecord, stopped_early: bool) -> str:
+    """The one log line of an epoch."""
+    val = record.val
+    return (
+        f"epoch {record.epoch:3d}  train {record.train_loss:9.3f} (rec {record.train_reconstruction:9.3f} "
+        f"kl {record.train_kl:7.3f})  val {val['loss']:9.3f} (rec {val['reconstruction']:9.3f} "
+        f"kl {val['kl']:7.3f})  P {val['precision']:.4f} R {val['recall']:.4f} F1 {val['f1']:.4f} "
+        f"objR {val['object_recall']:.3f} {_class_recalls(val)} {record.train_seconds:6.1f} s train "
+        f"({1e3 * record.train_seconds / record.samples:.1f} ms/grid) {record.val_seconds:5.1f} s val"
+        + ("  [early stop]" if stopped_early else "")
+    )
 
 
 def final_validation(result: TrainResult, val_data: OccupancyDataset) -> dict[str, float]:
