@@ -224,26 +224,7 @@ def run_pipeline(
         # The headline figures at the decision thresholds chosen on the validation set.
         metrics = {k: float(v) for k, v in final_validation(result, val_data).items()}
         revision = code_revision()
-        summary = manifest.summary()
-        data_info = {
-            "kind": "simulated binarised TSDF grids (training.dataset)",
-            "manifest_sha256": sha256_file(data_dir / "manifest.json"),
-            "code_revision": manifest.code_revision,
-            "splits": {
-                s: {
-                    k: summary[s][k]
-                    for k in (
-                        "samples",
-                        "layouts",
-                        "world_seed_min",
-                        "world_seed_max",
-                        "samples_by_world_kind",
-                    )
-                }
-                for s in summary
-            },
-            "generation": manifest.identity["generation"],
-        }
+        data_info = _data_info(manifest, data_dir)
         training_info = {"cvae": config.to_dict(), "data": data_info, "best_epoch": result.best_epoch}
         headline = {k: v for k, v in metrics.items() if k != "samples"}
         contract = make_contract(
@@ -295,6 +276,30 @@ def run_pipeline(
         say(f"exported {encoder}, {decoder} and {card}")
     _save_state(out, state)
     return PipelineResult(out, encoder, decoder, card, metrics, stages_run, plot_paths)
+
+
+def _data_info(manifest: Manifest, data_dir: Path) -> dict[str, Any]:
+    """What the contract and the card record of the training data."""
+    summary = manifest.summary()
+    return {
+        "kind": "simulated binarised TSDF grids (training.dataset)",
+        "manifest_sha256": sha256_file(data_dir / "manifest.json"),
+        "code_revision": manifest.code_revision,
+        "splits": {
+            s: {
+                k: summary[s][k]
+                for k in (
+                    "samples",
+                    "layouts",
+                    "world_seed_min",
+                    "world_seed_max",
+                    "samples_by_world_kind",
+                )
+            }
+            for s in summary
+        },
+        "generation": manifest.identity["generation"],
+    }
 
 
 def _fmt(v: float, digits: int = 4) -> str:
