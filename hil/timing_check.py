@@ -151,7 +151,13 @@ def latency(core: Any, data: dict[str, np.ndarray]) -> dict[str, dict[str, float
         t0 = time.perf_counter()
         upd = core.integrate_scan(data["ranges"][k], data["positions"][k], data["quats"][k])
         t1 = time.perf_counter()
-        accel = core.policy.act(core.latents, goal, data["positions"][k], data["velocities"][k])
+        accel = core.policy.act(
+            core.latents,
+            goal,
+            data["positions"][k],
+            data["velocities"][k],
+            core.near_field(data["positions"][k]),
+        )
         t2 = time.perf_counter()
         if core.guard is not None:
             accel, _ = core.guard.filter(

@@ -16,8 +16,10 @@ Contract version 1:
 Observation: the agent's input vector is the concatenation, in the listed order, of named slices, each
 multiplied by its ``scale`` before the network (``network_input = raw * scale``). Known names and sizes:
 ``latent`` (``latent_size``, frame "-"), ``goal_minus_position`` (3, ENU, metres), ``velocity`` (3, ENU, m/s),
-and the optional memory ``latent_history`` (``k * latent_size``, frame "-"): the latents of the k scans before
-the newest, newest first (thesis 5.3.2 and 5.3.5, stacked latents).
+the optional memory ``latent_history`` (``k * latent_size``, frame "-"): the latents of the k scans before
+the newest, newest first (thesis 5.3.2 and 5.3.5, stacked latents), and the optional ``near_field``
+(``NearFieldSpec.size``, frame ENU): the proximity of the nearest observed obstacle in each direction sector
+around the vehicle, which the contract's ``near_field`` spec defines (``onboard.perception.near_field``).
 
 Action: the agent graph outputs the *normalized* action ``u`` in [-1, 1] (a tanh); the runtime applies
 ``accel_enu_m_s2 = a_max_m_s2 * u``. The scaling lives in the contract and in the runtime, not in the graph,
@@ -29,6 +31,7 @@ Reading the contract needs only onnxruntime (the vehicle has no ``onnx`` package
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -53,6 +56,7 @@ OBSERVATION_FRAMES: dict[str, str] = {
     "latent_history": "-",
     "goal_minus_position": "ENU",
     "velocity": "ENU",
+    "near_field": "ENU",
 }
 ACTION_ACTIVATIONS: tuple[str, ...] = ("tanh",)
 
@@ -82,6 +86,38 @@ class LidarSpec:
     columns: int = 512
     vertical_fov_deg: tuple[float, float] = (-22.5, 22.5)
     rate_hz: float = 10.0
+
+
+@dataclass(frozen=True)
+class NearFieldSpec:
+    """The near-field observation: how close the nearest observed obstacle is in each direction sector.
+
+    Directions are from the vehicle, in world-aligned ENU axes (like every other observation slice): azimuth
+    sector ``k`` of ``azimuth_sectors`` is centred on ``k * 360 / azimuth_sectors`` degrees counter-clockwise
+    from east; elevation bands are the intervals between consecutive ``elevation_edges_deg``. Each cell holds
+    ``1 - r / range_m`` for the nearest observed, occupied voxel centre at distance ``r <= range_m`` in it, and
+    0 where there is none. The vector is band-major: band 0's sectors first. A minimum over a cell cannot lose
+    an obstacle however thin it is, which is why this channel exists beside the latent.
+
+    Attributes:
+        azimuth_sectors: sectors around the vertical axis.
+        elevation_edges_deg: increasing band edges, from -90 to 90 degrees.
+        range_m: cells see obstacles up to this distance.
+    """
+
+    azimuth_sectors: int = 16
+    elevation_edges_deg: tuple[float, ...] = (-90.0, -20.0, 20.0, 90.0)
+    range_m: float = 3.0
+
+    @property
+    def bands(self) -> int:
+        """Number of elevation bands."""
+        return len(self.elevation_edges_deg) - 1
+
+    @property
+    def size(self) -> int:
+        """Length of the near-field vector."""
+        return self.azimuth_sectors * self.bands
 
 
 @dataclass(frozen=True)
@@ -136,6 +172,7 @@ class ModelContract:
         observation: agent only: the observation layout, in order.
         action: agent only: the action layout.
         control_rate_hz: agent only: the rate the agent was trained to act at.
+        near_field: agent only, required exactly when the observation has a ``near_field`` slice: its cells.
         training: free-form description of the training data (worlds, seeds, sample counts, ...).
         code_revision: the code revision that produced the model.
         metrics: headline metrics (name -> value).
@@ -154,6 +191,7 @@ class ModelContract:
     observation: tuple[ObservationSlice, ...] | None = None
     action: ActionSpec | None = None
     control_rate_hz: float | None = None
+    near_field: NearFieldSpec | None = None
     training: Mapping[str, Any] = field(default_factory=dict)
     code_revision: str = "unknown"
     metrics: Mapping[str, float] = field(default_factory=dict)
@@ -176,8 +214,9 @@ class ModelContract:
         return 0
 
     def to_dict(self) -> dict[str, Any]:
-        """Returns the JSON-ready dictionary form."""
-        return {
+        """Returns the JSON-ready dictionary form (``near_field`` only when set, so older readers still parse
+        contracts without one)."""
+        data: dict[str, Any] = {
             "contract_version": self.contract_version,
             "role": self.role,
             "grid_shape": list(self.grid_shape),
@@ -212,6 +251,13 @@ class ModelContract:
             "code_revision": self.code_revision,
             "metrics": dict(self.metrics),
         }
+        if self.near_field is not None:
+            data["near_field"] = {
+                "azimuth_sectors": self.near_field.azimuth_sectors,
+                "elevation_edges_deg": list(self.near_field.elevation_edges_deg),
+                "range_m": self.near_field.range_m,
+            }
+        return data
 
     def to_json(self) -> str:
         """Returns the contract as a JSON string (what goes into the ONNX metadata)."""
@@ -259,7 +305,7 @@ class ModelContract:
                 f"contract_version: unsupported version {version} "
                 f"(this runtime reads version {CONTRACT_VERSION})"
             )
-        _check_keys(obj, _TOP_KEYS, "contract")
+        _check_keys(obj, _TOP_KEYS, "contract", optional=_OPTIONAL_TOP_KEYS)
         role = _as_str(obj["role"], "role")
         if role not in ROLES:
             raise ContractError(f"role: must be one of {list(ROLES)}, got {role!r}")
@@ -292,6 +338,18 @@ class ModelContract:
                 a_max_m_s2=_as_float(a["a_max_m_s2"], "action.a_max_m_s2"),
                 frame=_as_str(a["frame"], "action.frame"),
             )
+        near_field: NearFieldSpec | None = None
+        if obj.get("near_field") is not None:
+            nf = _as_object(obj["near_field"], "near_field")
+            _check_keys(nf, _NEAR_FIELD_KEYS, "near_field")
+            edges = _as_list(nf["elevation_edges_deg"], "near_field.elevation_edges_deg")
+            near_field = NearFieldSpec(
+                azimuth_sectors=_as_int(nf["azimuth_sectors"], "near_field.azimuth_sectors"),
+                elevation_edges_deg=tuple(
+                    _as_float(v, f"near_field.elevation_edges_deg[{i}]") for i, v in enumerate(edges)
+                ),
+                range_m=_as_float(nf["range_m"], "near_field.range_m"),
+            )
         metrics_obj = _as_object(obj["metrics"], "metrics")
         metrics = {str(k): _as_float(v, f"metrics.{k}") for k, v in metrics_obj.items()}
         return ModelContract(
@@ -318,6 +376,7 @@ class ModelContract:
             control_rate_hz=None
             if obj["control_rate_hz"] is None
             else _as_float(obj["control_rate_hz"], "control_rate_hz"),
+            near_field=near_field,
             training=_as_object(obj["training"], "training"),
             code_revision=_as_str(obj["code_revision"], "code_revision"),
             metrics=metrics,
@@ -342,6 +401,9 @@ _TOP_KEYS = (
     "code_revision",
     "metrics",
 )
+# Absent in contracts written before the near-field channel existed.
+_OPTIONAL_TOP_KEYS = ("near_field",)
+_NEAR_FIELD_KEYS = ("azimuth_sectors", "elevation_edges_deg", "range_m")
 _LIDAR_KEYS = ("name", "rows", "columns", "vertical_fov_deg", "rate_hz")
 _SLICE_KEYS = ("name", "size", "scale", "frame")
 _ACTION_KEYS = ("size", "activation", "a_max_m_s2", "frame")
@@ -356,13 +418,15 @@ def _reject_constant(name: str) -> float:
     raise ValueError(f"non-finite number {name} is not allowed")
 
 
-def _check_keys(obj: Mapping[str, Any], expected: Sequence[str], where: str) -> None:
+def _check_keys(
+    obj: Mapping[str, Any], expected: Sequence[str], where: str, optional: Sequence[str] = ()
+) -> None:
     missing = [k for k in expected if k not in obj]
     if missing:
         raise ContractError(
             f"{where}: missing field{'s' if len(missing) > 1 else ''} {', '.join(map(repr, missing))}"
         )
-    unknown = sorted(k for k in obj if k not in expected)
+    unknown = sorted(k for k in obj if k not in expected and k not in optional)
     if unknown:
         raise ContractError(
             f"{where}: unknown field{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))}"
@@ -487,11 +551,14 @@ def _validate(c: ModelContract) -> None:
             ("observation", c.observation),
             ("action", c.action),
             ("control_rate_hz", c.control_rate_hz),
+            ("near_field", c.near_field),
         ):
             _require(
                 value is None, f"{name}: only an agent contract states it (role is {c.role!r}); use null"
             )
 
+    if c.near_field is not None:
+        _validate_near_field(c.near_field)
     if c.observation is not None:
         _require(len(c.observation) > 0, "observation: must list at least one slice")
         seen: set[str] = set()
@@ -509,6 +576,16 @@ def _validate(c: ModelContract) -> None:
                     f"{where}.size: 'latent_history' holds whole latents (a positive multiple of "
                     f"latent_size {c.latent_size}), got {s.size!r}",
                 )
+            elif s.name == "near_field":
+                _require(
+                    c.near_field is not None,
+                    f"{where}: a 'near_field' slice needs the contract's 'near_field' spec",
+                )
+                expected = c.near_field.size if c.near_field is not None else -1
+                _require(
+                    s.size == expected,
+                    f"{where}.size: 'near_field' has size {expected} (sectors x bands), got {s.size!r}",
+                )
             else:
                 expected_size = c.latent_size if s.name == "latent" else 3
                 _require(
@@ -525,6 +602,10 @@ def _validate(c: ModelContract) -> None:
                 f"{where}.frame: {s.name!r} is in frame {expected_frame!r}, got {s.frame!r}",
             )
         _require("latent" in seen, "observation: must contain the 'latent' slice")
+        _require(
+            c.near_field is None or "near_field" in seen,
+            "near_field: the spec is set but the observation has no 'near_field' slice",
+        )
     if c.action is not None:
         _require(c.action.size == 3, f"action.size: must be 3 (an acceleration), got {c.action.size!r}")
         _require(
@@ -545,6 +626,25 @@ def _validate(c: ModelContract) -> None:
         json.dumps(dict(c.training), allow_nan=False)
     except (TypeError, ValueError, RecursionError) as e:
         raise ContractError(f"training: must be JSON-serialisable without NaN/inf: {e}") from e
+
+
+def _validate_near_field(nf: NearFieldSpec) -> None:
+    _require(
+        isinstance(nf.azimuth_sectors, int)
+        and not isinstance(nf.azimuth_sectors, bool)
+        and nf.azimuth_sectors > 0,
+        f"near_field.azimuth_sectors: must be a positive integer, got {nf.azimuth_sectors!r}",
+    )
+    edges = nf.elevation_edges_deg
+    _require(
+        len(edges) >= 2
+        and all(math.isfinite(e) for e in edges)
+        and edges[0] == -90.0
+        and edges[-1] == 90.0
+        and all(a < b for a, b in itertools.pairwise(edges)),
+        f"near_field.elevation_edges_deg: must increase from -90 to 90, got {list(edges)}",
+    )
+    _positive(nf.range_m, "near_field.range_m")
 
 
 # ----------------------------------------------------------------------------------------------------

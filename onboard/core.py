@@ -21,6 +21,7 @@ from onboard.control.collision_guard import CollisionGuard, CollisionGuardConfig
 from onboard.control.jerk_limiter import JerkLimiter
 from onboard.control.progress_recovery import ProgressRecovery, ProgressRecoveryConfig
 from onboard.perception.lidar_geometry import LidarGeometry
+from onboard.perception.near_field import near_field_proximity
 from onboard.perception.tsdf import LocalTsdf, TsdfConfig
 from onboard.policy import Policy
 
@@ -185,6 +186,10 @@ class PilotCore:
             self.latent[None, :], 1 + policy.observation.history_length, axis=0
         )
         self.scans_integrated = 0
+        # Observed obstacles of the newest scan that the near field reads (ENU voxel centres; none yet).
+        self.obstacles_enu_m: FloatArray = np.zeros((0, 3))
+        spec = policy.observation.near_field
+        self._near_field = np.zeros(0 if spec is None else spec.size, dtype=np.float32)
         # Per-column poses undo the motion during the 100 ms revolution (0.2 m, one voxel, at 2 m/s) but double
         # the TSDF cost (the voxel is projected twice); off by default to keep scan-to-setpoint within budget.
         self.deskew = False
@@ -235,7 +240,7 @@ class PilotCore:
         t0 = time.perf_counter()
         saved = (
             self.tsdf, self._occupancy, self.latent, self.latents, self.scans_integrated, self.deskew,
-            self._jerk, self.guard, self.recovery,
+            self._jerk, self.guard, self.recovery, self.obstacles_enu_m,
         )  # fmt: skip
         try:
             self.tsdf = LocalTsdf(self.tsdf.config, threads=self.config.tsdf_threads)
@@ -266,7 +271,7 @@ class PilotCore:
         finally:
             (
                 self.tsdf, self._occupancy, self.latent, self.latents, self.scans_integrated, self.deskew,
-                self._jerk, self.guard, self.recovery,
+                self._jerk, self.guard, self.recovery, self.obstacles_enu_m,
             ) = saved  # fmt: skip
         self.warm_up_s = time.perf_counter() - t0
         return self.warm_up_s
@@ -314,10 +319,7 @@ class PilotCore:
             )
         updated = self.tsdf.integrate(range_m, self.geometry, sensor_pos, sensor_quat, col_pos, col_quat)
         self.tsdf.occupancy(out=self._occupancy)
-        if self.guard is not None:
-            self.guard.update(
-                self._observed_obstacles_enu_m(self.guard.config.range_m + 0.5), vehicle_position_enu_m
-            )
+        self._update_obstacles(vehicle_position_enu_m)
         t1 = time.perf_counter()
         latent = self.policy.encoder.encode(self._occupancy)
         t2 = time.perf_counter()
@@ -331,22 +333,66 @@ class PilotCore:
         self.scans_integrated += 1
         return ScanUpdate(latent, updated, t1 - t0, t2 - t1)
 
-    def _observed_obstacles_enu_m(self, guard_range_m: float) -> FloatArray:
-        # Observed and occupied only: unknown space counts as occupied for the encoder, not for the guard.
-        # The grid was just recentred on the vehicle, so only a central block can be within the guard's range
-        # (about a fifth of the grid: this runs on every scan).
+    def _update_obstacles(self, vehicle_position_enu_m: npt.ArrayLike) -> None:
+        """Hands the newest observed obstacles to the guard and keeps those the near field reads."""
+        spec = self.policy.observation.near_field
+        if self.guard is None and spec is None:
+            return
+        guard_range_m = 0.0 if self.guard is None else self.guard.config.range_m + 0.5
+        # A voxel centre within range_m can sit in a block cell one voxel further out.
+        near_range_m = 0.0 if spec is None else spec.range_m + self.tsdf.config.voxel_size_m
+        block_ji, points = self._observed_obstacles_enu_m(max(guard_range_m, near_range_m))
+        if spec is not None:
+            self.obstacles_enu_m = points
+        if self.guard is not None:
+            if guard_range_m < near_range_m:
+                # The guard's own (smaller) block, in the same order, so that it sees what it always saw.
+                j0, j1, i0, i1 = self._central_block(guard_range_m)
+                keep = (
+                    (block_ji[:, 0] >= j0)
+                    & (block_ji[:, 0] < j1)
+                    & (block_ji[:, 1] >= i0)
+                    & (block_ji[:, 1] < i1)
+                )
+                points = points[keep]
+            self.guard.update(points, vehicle_position_enu_m)
+
+    def _central_block(self, range_m: float) -> tuple[int, int, int, int]:
+        """(y0, y1, x0, x1) of the grid's columns within ``range_m`` of its centre, plus a voxel."""
         cfg = self.tsdf.config
         _, ny, nx = cfg.grid_shape_zyx
-        half = math.ceil(guard_range_m / cfg.voxel_size_m) + 1
-        y0, x0 = max(0, ny // 2 - half), max(0, nx // 2 - half)
-        y1, x1 = min(ny, ny // 2 + half), min(nx, nx // 2 + half)
+        half = math.ceil(range_m / cfg.voxel_size_m) + 1
+        return (
+            max(0, ny // 2 - half),
+            min(ny, ny // 2 + half),
+            max(0, nx // 2 - half),
+            min(nx, nx // 2 + half),
+        )
+
+    def _observed_obstacles_enu_m(self, range_m: float) -> tuple[npt.NDArray[np.int64], FloatArray]:
+        """The observed, occupied voxels of the central block: their (y, x) grid indices and centres, ENU."""
+        # Observed and occupied only: unknown space counts as occupied for the encoder, not for the guard.
+        # The grid was just recentred on the vehicle, so only a central block can be within range (about a
+        # fifth of the grid for the guard: this runs on every scan).
+        cfg = self.tsdf.config
+        y0, y1, x0, x1 = self._central_block(range_m)
         block = (slice(None), slice(y0, y1), slice(x0, x1))
         mask = (self.tsdf.weights()[block] > 0.0) & (
             self.tsdf.distances_m()[block] < cfg.occupancy_threshold_m
         )
         k, j, i = np.nonzero(mask)
         idx = np.stack([i + x0, j + y0, k], axis=1) + np.asarray(self.tsdf.origin_index)
-        return (idx + 0.5) * cfg.voxel_size_m
+        return np.stack([j + y0, i + x0], axis=1), (idx + 0.5) * cfg.voxel_size_m
+
+    def near_field(self, position_enu_m: npt.ArrayLike) -> npt.NDArray[np.float32] | None:
+        """The near-field cells at a position, from the newest scan's obstacles (None: the agent reads none).
+
+        The returned array is reused by the next call.
+        """
+        spec = self.policy.observation.near_field
+        if spec is None:
+            return None
+        return near_field_proximity(self.obstacles_enu_m, position_enu_m, spec, out=self._near_field)
 
     @property
     def occupancy(self) -> npt.NDArray[np.uint8]:
@@ -373,7 +419,9 @@ class PilotCore:
         """
         t0 = time.perf_counter()
         z = self.latents if latent is None else latent
-        accel = self.policy.act(z, goal_enu_m, position_enu_m, velocity_enu_m_s)
+        accel = self.policy.act(
+            z, goal_enu_m, position_enu_m, velocity_enu_m_s, self.near_field(position_enu_m)
+        )
         agent_accel = accel
         recovering = False
         if self.recovery is not None:

@@ -267,6 +267,8 @@ class ObservationBuilder:
         self.contract = contract
         self.size = contract.observation_size
         self.history_length = contract.latent_history_length
+        # The near-field cells the layout asks for (None: the agent does not read the near field).
+        self.near_field = contract.near_field
         self._buffer = np.zeros(self.size, dtype=np.float32)
         self._slices: dict[str, tuple[slice, float]] = {}
         offset = 0
@@ -293,6 +295,7 @@ class ObservationBuilder:
         goal_enu_m: npt.ArrayLike,
         position_enu_m: npt.ArrayLike,
         velocity_enu_m_s: npt.ArrayLike,
+        near_field: npt.ArrayLike | None = None,
     ) -> FloatArray:
         """Fills the observation.
 
@@ -302,6 +305,8 @@ class ObservationBuilder:
             goal_enu_m: (3,) current goal, ENU.
             position_enu_m: (3,) vehicle position, ENU.
             velocity_enu_m_s: (3,) vehicle velocity, ENU.
+            near_field: the near-field cells (``onboard.perception.near_field``), which a contract with a
+                ``near_field`` slice requires; ignored otherwise.
 
         Returns:
             The internal float32 buffer (reused: valid until the next ``build``; copy it to keep it).
@@ -323,6 +328,11 @@ class ObservationBuilder:
                 raw[name] = goal - position
             elif name == "velocity":
                 raw[name] = _vec(velocity_enu_m_s, 3, "velocity_enu_m_s")
+            elif name == "near_field":
+                if near_field is None:
+                    raise ValueError("the agent's contract has a near_field slice: pass the near-field cells")
+                where = self._slices[name][0]
+                raw[name] = _vec(near_field, where.stop - where.start, "near_field")
         for name, value in raw.items():
             if not bool(np.all(np.isfinite(value))):
                 raise InferenceError(f"observation: {name} contains non-finite values {value.tolist()}")
@@ -384,6 +394,7 @@ class Policy:
         goal_enu_m: npt.ArrayLike,
         position_enu_m: npt.ArrayLike,
         velocity_enu_m_s: npt.ArrayLike,
+        near_field: npt.ArrayLike | None = None,
     ) -> npt.NDArray[np.float64]:
         """Builds the observation and runs the agent: the per-tick half of the pipeline.
 
@@ -393,7 +404,9 @@ class Policy:
         Raises:
             InferenceError: see :meth:`ObservationBuilder.build` and :meth:`AgentSession.act`.
         """
-        return self.agent.act(self.observation.build(latent, goal_enu_m, position_enu_m, velocity_enu_m_s))
+        return self.agent.act(
+            self.observation.build(latent, goal_enu_m, position_enu_m, velocity_enu_m_s, near_field)
+        )
 
 
 def load_models(
@@ -438,7 +451,9 @@ def load_models(
     try:
         z = policy.encoder.encode(np.zeros(enc_contract.grid_shape, dtype=np.uint8))
         stack = np.repeat(z[None, :], 1 + policy.observation.history_length, axis=0)
-        policy.act(stack, np.zeros(3), np.zeros(3), np.zeros(3))
+        spec = policy.observation.near_field
+        near = None if spec is None else np.zeros(spec.size, dtype=np.float32)
+        policy.act(stack, np.zeros(3), np.zeros(3), np.zeros(3), near)
         if policy.decoder is not None:
             policy.decoder.decode(z)
     except InferenceError as e:

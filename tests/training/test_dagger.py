@@ -219,3 +219,39 @@ def test_cli_refuses_an_unknown_world_or_a_negative_retry(
         main(["--encoder", str(encoder), "--out", str(tmp_path / "run"), *flags])
     assert message in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_a_world_mix_flies_its_families_in_turn_and_validates_on_each(encoder: Path, tmp_path: Path) -> None:
+    config = dataclasses.replace(
+        TINY, world_mix=("room", "poles", "trap"), episodes_per_iteration=4, val_layouts=2
+    )
+    trainer = DaggerTrainer(config, encoder, tmp_path / "run")
+    # Episode n of the run flies family n mod 3, across iterations too.
+    assert [s.world.kind for s in trainer._train_specs(0)] == ["room", "poles", "trap", "room"]
+    assert [s.world.kind for s in trainer._train_specs(1)] == ["poles", "trap", "room", "poles"]
+    assert [s.world.kind for s in trainer._val_specs()] == ["room"] * 2 + ["poles"] * 2 + ["trap"] * 2
+    assert trainer.contract().training["world_kind"] == "room,poles,trap"
+    with pytest.raises(ValueError, match="distinct layout families"):
+        dataclasses.replace(TINY, world_mix=("room", "room"))
+
+
+def test_a_near_field_run_records_the_cells_and_exports_their_contract(encoder: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    result = DaggerTrainer(dataclasses.replace(TINY, near_field=True, world_kind="poles"), encoder, out).run()
+    obs, _ = load_shard(out / "data" / "iter_000.npz")
+    c = read_contract(result.best_agent_path)
+    assert c.near_field is not None and c.observation is not None
+    assert obs.shape[1] == 56 + c.near_field.size == c.observation_size
+    cells = obs[:, 56:]
+    # Proximities: in [0, 1]; among poles something is near at some point, and not in every cell.
+    assert cells.min() >= 0.0 and cells.max() <= 1.0
+    assert cells.max() > 0.3 and (cells == 0.0).mean() > 0.3
+    load_models(encoder, result.best_agent_path)
+
+
+def test_cli_takes_a_world_list_and_refuses_an_unknown_family(
+    encoder: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit):
+        main(["--encoder", str(encoder), "--out", str(tmp_path / "run"), "--worlds", "room,maze"])
+    assert "expected layout families of" in capsys.readouterr().err

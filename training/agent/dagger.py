@@ -42,7 +42,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from onboard.contract import ModelContract, read_contract
+from onboard.contract import ModelContract, NearFieldSpec, read_contract
 from onboard.policy import Policy, load_models
 from sim_bridge.worlds import WORLD_KINDS, make_world, seeds_for
 from training.agent.model import AgentConfig, AgentMLP, ObservationScales, agent_contract, export_agent
@@ -70,12 +70,16 @@ class DaggerConfig:
         val_layouts: held-out validation layouts (val-split seeds; fixed for the run).
         val_episodes_per_layout: validation episodes per layout.
         world_kind: layout family of the training and validation layouts (a key of
-            ``sim_bridge.worlds.WORLD_KINDS``; "room": thesis 4.5.2).
+            ``sim_bridge.worlds.WORLD_KINDS``; "room": thesis 4.5.2), unless ``world_mix`` is given.
+        world_mix: layout families flown in turn (training episode n of the run on family
+            ``world_mix[n % len]``; ``val_layouts`` validation layouts of each family); empty: ``world_kind``.
         beta0: beta of the first iteration (1: pure expert).
         beta_decay: beta_i = beta0 * beta_decay**i.
         architecture: "large" (128-256-128) or "small" (256-128).
         latent_history: the memory remedy (thesis 5.3.2, 5.3.5): previous scans' latents stacked into the
             observation (0: the plain agent).
+        near_field: the observation ends with the near-field cells (``onboard.perception.near_field``, the
+            contract's default ``NearFieldSpec``).
         latent_noise_std: standard deviation of Gaussian noise added to the latent slices of each training
             minibatch (units of z; 0 disables). A regulariser: with ~100 layouts the MLP otherwise memorises
             the latents of the layouts it has seen.
@@ -110,10 +114,12 @@ class DaggerConfig:
     val_layouts: int = 10
     val_episodes_per_layout: int = 2
     world_kind: str = "room"
+    world_mix: tuple[str, ...] = ()
     beta0: float = 1.0
     beta_decay: float = 0.7
     architecture: str = "large"
     latent_history: int = 0
+    near_field: bool = False
     latent_noise_std: float = 0.0
     a_max_m_s2: float = 3.0
     epochs_per_iteration: int = 8
@@ -134,6 +140,11 @@ class DaggerConfig:
         """Validates."""
         if self.world_kind not in WORLD_KINDS:
             raise ValueError(f"world_kind {self.world_kind!r} unknown; known: {', '.join(WORLD_KINDS)}")
+        unknown = [k for k in self.world_mix if k not in WORLD_KINDS]
+        if unknown or len(set(self.world_mix)) != len(self.world_mix):
+            raise ValueError(
+                f"world_mix must list distinct layout families of {', '.join(WORLD_KINDS)}, got {self.world_mix}"
+            )
         if not (math.isfinite(self.expert_no_route_retry_s) and self.expert_no_route_retry_s >= 0.0):
             raise ValueError(f"expert_no_route_retry_s must be >= 0, got {self.expert_no_route_retry_s}")
         if self.iterations < 1 or self.episodes_per_iteration < 1:
@@ -152,6 +163,11 @@ class DaggerConfig:
     def beta(self, iteration: int) -> float:
         """beta_i of iteration i (0-based)."""
         return self.beta0 * self.beta_decay**iteration
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """The layout families this run flies, in turn."""
+        return self.world_mix or (self.world_kind,)
 
 
 PRESETS: dict[str, DaggerConfig] = {
@@ -399,6 +415,7 @@ class DaggerTrainer:
             latent_history=config.latent_history,
             a_max_m_s2=config.a_max_m_s2,
             scales=ObservationScales(),
+            near_field=NearFieldSpec() if config.near_field else None,
         )
         torch.manual_seed(config.seed)
         self.model = AgentMLP(self.agent_config)
@@ -423,7 +440,7 @@ class DaggerTrainer:
             control_rate_hz=cfg.control_rate_hz,
             training={
                 "method": "DAgger (thesis algorithm 5), BC loss MSE on a / a_max",
-                "world_kind": cfg.world_kind,
+                "world_kind": ",".join(cfg.kinds),
                 "train_layouts": f"train split, offsets {cfg.train_layout_offset}.."
                 f"{cfg.train_layout_offset + cfg.iterations * cfg.episodes_per_iteration - 1}",
                 "val_layouts": f"val split, first {cfg.val_layouts}",
@@ -446,18 +463,20 @@ class DaggerTrainer:
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, iteration, 0])
         first = cfg.train_layout_offset + iteration * cfg.episodes_per_iteration
+        kinds = cfg.kinds
         specs = []
-        for seed in seeds_for("train", cfg.episodes_per_iteration, offset=first):
-            specs.append(sample_episode(make_world(cfg.world_kind, seed), rng))
+        for n, seed in enumerate(seeds_for("train", cfg.episodes_per_iteration, offset=first), start=first):
+            specs.append(sample_episode(make_world(kinds[n % len(kinds)], seed), rng))
         return specs
 
     def _val_specs(self) -> list[Any]:
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, 1_000_003])
         specs = []
-        for seed in seeds_for("val", cfg.val_layouts):
-            world = make_world(cfg.world_kind, seed)
-            specs += [sample_episode(world, rng) for _ in range(cfg.val_episodes_per_layout)]
+        for kind in cfg.kinds:
+            for seed in seeds_for("val", cfg.val_layouts):
+                world = make_world(kind, seed)
+                specs += [sample_episode(world, rng) for _ in range(cfg.val_episodes_per_layout)]
         return specs
 
     def _checkpoint(self, iteration: int) -> Path:
@@ -671,6 +690,16 @@ def _revision() -> str:
 # ------------------------------------------------------------------------------------------------ CLI
 
 
+def _world_list(text: str) -> tuple[str, ...]:
+    kinds = tuple(k.strip() for k in text.split(",") if k.strip())
+    unknown = [k for k in kinds if k not in WORLD_KINDS]
+    if not kinds or unknown:
+        raise argparse.ArgumentTypeError(
+            f"expected layout families of {', '.join(sorted(WORLD_KINDS))}, comma-separated; got {text!r}"
+        )
+    return kinds
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``latentpilot-train-dagger --encoder encoder.onnx --out runs/dagger [--preset small|full]``.
 
@@ -691,6 +720,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--architecture", choices=["large", "small"])
     parser.add_argument(
         "--latent-history", type=int, help="memory: previous latents stacked into the observation"
+    )
+    parser.add_argument(
+        "--near-field",
+        action="store_true",
+        help="the observation ends with the near-field cells (proximity of the nearest observed obstacle per "
+        "direction sector, from the TSDF)",
+    )
+    parser.add_argument(
+        "--worlds",
+        type=_world_list,
+        metavar="KIND,KIND,...",
+        help="layout families flown in turn (overrides --world; validation on each)",
     )
     parser.add_argument("--latent-noise", type=float, help="latent noise std in training minibatches")
     parser.add_argument("--val-episodes", type=int, help="validation episodes per layout")
@@ -744,6 +785,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             "val_layouts": args.val_layouts,
             "architecture": args.architecture,
             "latent_history": args.latent_history,
+            "near_field": True if args.near_field else None,
+            "world_mix": args.worlds,
             "latent_noise_std": args.latent_noise,
             "val_episodes_per_layout": args.val_episodes,
             "epochs_per_iteration": args.epochs,

@@ -10,7 +10,9 @@ the contract's ``a_max_m_s2`` (DESIGN.md "Models"). Keeping a_max out of the gra
 divided by a_max and lets the runtime check the range of what it receives.
 
 The observation is the one the contract lays out (``[latent, goal - position, velocity]``, each slice times its
-scale; with memory, ``latent_history`` follows the latent: thesis 5.3.2/5.3.5, stacked latents). Training never builds observations itself: the rollouts read them from
+scale; with memory, ``latent_history`` follows the latent: thesis 5.3.2/5.3.5, stacked latents; with the near
+field, ``near_field`` comes last: ``onboard.perception.near_field``). Training never builds observations
+itself: the rollouts read them from
 ``onboard.policy.ObservationBuilder`` of the very contract exported here, so train-time and fly-time inputs
 cannot drift.
 """
@@ -28,7 +30,7 @@ import onnx
 import torch
 from torch import nn
 
-from onboard.contract import ActionSpec, ModelContract, ObservationSlice, write_contract
+from onboard.contract import ActionSpec, ModelContract, NearFieldSpec, ObservationSlice, write_contract
 
 OPSET = 17
 AGENT_INPUT = "observation"
@@ -49,11 +51,13 @@ class ObservationScales:
         latent: multiplier of z.
         goal_minus_position_1_m: multiplier of goal - position (ENU, m).
         velocity_s_m: multiplier of the velocity (ENU, m/s).
+        near_field: multiplier of the near-field proximities (already in [0, 1]).
     """
 
     latent: float = 1.0
     goal_minus_position_1_m: float = 0.1
     velocity_s_m: float = 0.5
+    near_field: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,7 @@ class AgentConfig:
             after the newest (0: the plain agent of 4.5.1).
         a_max_m_s2: the action scale written into the contract.
         scales: observation scaling written into the contract.
+        near_field: the near-field cells the observation ends with (None: no near field).
     """
 
     architecture: str = "large"
@@ -76,6 +81,7 @@ class AgentConfig:
     latent_history: int = 0
     a_max_m_s2: float = 3.0
     scales: ObservationScales = field(default_factory=ObservationScales)
+    near_field: NearFieldSpec | None = None
 
     def __post_init__(self) -> None:
         """Resolves ``hidden`` from the architecture name and validates."""
@@ -94,8 +100,9 @@ class AgentConfig:
 
     @property
     def observation_size(self) -> int:
-        """[latent, latent history (k latents), goal - position (3), velocity (3)]."""
-        return self.latent_size * (1 + self.latent_history) + 6
+        """[latent, latent history (k latents), goal - position (3), velocity (3), near field]."""
+        near = 0 if self.near_field is None else self.near_field.size
+        return self.latent_size * (1 + self.latent_history) + 6 + near
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (for checkpoints and the contract's training record)."""
@@ -109,6 +116,14 @@ class AgentConfig:
                 "latent": self.scales.latent,
                 "goal_minus_position_1_m": self.scales.goal_minus_position_1_m,
                 "velocity_s_m": self.scales.velocity_s_m,
+                "near_field": self.scales.near_field,
+            },
+            "near_field": None
+            if self.near_field is None
+            else {
+                "azimuth_sectors": self.near_field.azimuth_sectors,
+                "elevation_edges_deg": list(self.near_field.elevation_edges_deg),
+                "range_m": self.near_field.range_m,
             },
         }
 
@@ -123,6 +138,14 @@ class AgentConfig:
             latent_history=int(data.get("latent_history", 0)),
             a_max_m_s2=float(data["a_max_m_s2"]),
             scales=ObservationScales(**{k: float(v) for k, v in data["scales"].items()}),
+            # Checkpoints written before the near field had none.
+            near_field=None
+            if data.get("near_field") is None
+            else NearFieldSpec(
+                azimuth_sectors=int(data["near_field"]["azimuth_sectors"]),
+                elevation_edges_deg=tuple(float(e) for e in data["near_field"]["elevation_edges_deg"]),
+                range_m=float(data["near_field"]["range_m"]),
+            ),
         )
 
 
@@ -203,9 +226,15 @@ def agent_contract(
             ),
             ObservationSlice("goal_minus_position", 3, s.goal_minus_position_1_m, "ENU"),
             ObservationSlice("velocity", 3, s.velocity_s_m, "ENU"),
+            *(
+                (ObservationSlice("near_field", config.near_field.size, s.near_field, "ENU"),)
+                if config.near_field is not None
+                else ()
+            ),
         ),
         action=ActionSpec(size=3, activation="tanh", a_max_m_s2=config.a_max_m_s2, frame="ENU"),
         control_rate_hz=control_rate_hz,
+        near_field=config.near_field,
         training={"architecture": config.to_dict(), **dict(training or {})},
         code_revision=revision,
         metrics=dict(metrics or {}),

@@ -444,7 +444,11 @@ class Flight:
         """
         seen = self.seen
         return self.core.policy.observation.build(
-            self.core.latents, self.goal_enu_m, seen.position_enu_m, seen.velocity_enu_m_s
+            self.core.latents,
+            self.goal_enu_m,
+            seen.position_enu_m,
+            seen.velocity_enu_m_s,
+            self.core.near_field(seen.position_enu_m),
         ).copy()
 
     def student_action(self) -> Action:
