@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -49,27 +50,54 @@ def near_field_proximity(
     Raises:
         ValueError: wrong shapes.
     """
-    pts = np.asarray(points_enu_m, dtype=np.float64).reshape(-1, 3)
+    pts = np.ascontiguousarray(points_enu_m, dtype=np.float64).reshape(-1, 3)
     p = np.asarray(position_enu_m, dtype=np.float64)
     if p.shape != (3,):
         raise ValueError(f"position_enu_m must have shape (3,), got {p.shape}")
     if out is None:
         out = np.empty(spec.size, dtype=np.float32)
-    elif out.shape != (spec.size,):
-        raise ValueError(f"out must have shape ({spec.size},), got {out.shape}")
-    r_min_m = np.full(spec.size, spec.range_m, dtype=np.float64)
-    d = pts - p
-    r_m = np.sqrt(np.einsum("ij,ij->i", d, d))
-    near = r_m <= spec.range_m
-    if np.any(near):
-        d = d[near]
-        r_m = r_m[near]
-        width_rad = 2.0 * math.pi / spec.azimuth_sectors
-        azimuth_rad = np.arctan2(d[:, 1], d[:, 0])
-        sector = np.floor((azimuth_rad + 0.5 * width_rad) / width_rad).astype(np.int64) % spec.azimuth_sectors
-        elevation_deg = np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1])))
-        inner_edges = np.asarray(spec.elevation_edges_deg[1:-1], dtype=np.float64)
-        band = np.searchsorted(inner_edges, elevation_deg, side="right")
-        np.minimum.at(r_min_m, band * spec.azimuth_sectors + sector, r_m)
-    np.subtract(1.0, r_min_m / spec.range_m, out=out, casting="same_kind")
+    elif out.shape != (spec.size,) or out.dtype != np.float32:
+        raise ValueError(f"out must be a float32 array of shape ({spec.size},), got {out.dtype} {out.shape}")
+    inner_edges_deg = np.asarray(spec.elevation_edges_deg[1:-1], dtype=np.float64)
+    _fill(
+        pts, float(p[0]), float(p[1]), float(p[2]), spec.azimuth_sectors, inner_edges_deg, spec.range_m, out
+    )
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill(
+    points: FloatArray,
+    x_m: float,
+    y_m: float,
+    z_m: float,
+    sectors: int,
+    inner_edges_deg: FloatArray,
+    range_m: float,
+    out: npt.NDArray[np.float32],
+) -> None:
+    # One pass over the points (a tick's budget is 20 ms and this runs on every tick: numpy's temporaries
+    # cost ten times as much for the few thousand points of a cluttered room).
+    r_min = np.full(out.shape[0], range_m)
+    width_rad = 2.0 * math.pi / sectors
+    range2 = range_m * range_m
+    deg_per_rad = 180.0 / math.pi
+    for n in range(points.shape[0]):
+        dx = points[n, 0] - x_m
+        dy = points[n, 1] - y_m
+        dz = points[n, 2] - z_m
+        horizontal2 = dx * dx + dy * dy
+        r2 = horizontal2 + dz * dz
+        if r2 > range2:
+            continue
+        r = math.sqrt(r2)
+        sector = math.floor((math.atan2(dy, dx) + 0.5 * width_rad) / width_rad) % sectors
+        elevation_deg = math.atan2(dz, math.sqrt(horizontal2)) * deg_per_rad
+        band = 0
+        while band < inner_edges_deg.shape[0] and elevation_deg >= inner_edges_deg[band]:
+            band += 1
+        k = band * sectors + sector
+        if r < r_min[k]:
+            r_min[k] = r
+    for k in range(out.shape[0]):
+        out[k] = 1.0 - r_min[k] / range_m

@@ -99,8 +99,10 @@ def test_no_points_gives_zeros_and_out_is_filled() -> None:
     out = np.full(SPEC.size, 7.0, dtype=np.float32)
     assert near_field_proximity(np.zeros((0, 3)), np.zeros(3), SPEC, out=out) is out
     assert not out.any()
-    with pytest.raises(ValueError, match="out must have shape"):
+    with pytest.raises(ValueError, match="out must be a float32 array"):
         near_field_proximity(np.zeros((0, 3)), np.zeros(3), SPEC, out=np.zeros(3, dtype=np.float32))
+    with pytest.raises(ValueError, match="out must be a float32 array"):
+        near_field_proximity(np.zeros((0, 3)), np.zeros(3), SPEC, out=np.zeros(SPEC.size))
 
 
 # --- contract -----------------------------------------------------------------------------------------------
