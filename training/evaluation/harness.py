@@ -56,6 +56,13 @@ from training.console import line_buffered_stdout, positive_int
 from training.dataset.store import sha256_file
 from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
 from training.evaluation.episode_log import EpisodeLog, LoggedEpisode
+from training.evaluation.mission_metrics import (
+    UNKNOWN_BIN,
+    episode_mission,
+    mission_markdown,
+    mission_table,
+    trajectory_length_m,
+)
 from training.evaluation.plots import draw_world as _draw_world  # noqa: F401 (wire.py draws with it from here)
 from training.evaluation.plots import plot_trajectories
 from training.evaluation.recordings import (
@@ -155,7 +162,11 @@ class EvalConfig:
 
 @dataclass
 class EpisodeResult:
-    """One evaluated episode (what the JSON keeps)."""
+    """One evaluated episode (what the JSON keeps).
+
+    From ``astar_length_m`` on: its difficulty and mission metrics (`mission_metrics.episode_mission`; None
+    where one does not apply); the defaults stand for a record written before them.
+    """
 
     set: str
     layout_seed: int
@@ -173,6 +184,12 @@ class EpisodeResult:
     positions_enu_m: list[list[float]]
     ticks: int = 0
     recovery_ticks: int = 0
+    astar_length_m: float | None = None
+    path_ratio: float | None = None
+    difficulty_bin: str = UNKNOWN_BIN
+    line_blocked_fraction: float | None = None
+    mission_progress: float | None = None
+    goal_velocity_m_s: float | None = None
 
 
 def recovery_table(results: Sequence[EpisodeResult]) -> dict[str, Any]:
@@ -278,11 +295,15 @@ def _episode_result(
         final_goal_distance_m=record.final_goal_distance_m,
         similarity=similarity,
         collision_geoms=record.collision_geoms,
-        path_length_m=float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1))) if len(pos) else 0.0,
+        path_length_m=trajectory_length_m(pos),
         # Every 5th tick (10 Hz) is plenty for a plot and keeps the JSON small.
         positions_enu_m=[[round(float(c), 3) for c in p] for p in pos[::5]],
         ticks=record.ticks,
         recovery_ticks=record.recovery_ticks,
+        # Here, in the parent, once per episode: it depends on the geometry and the end point only.
+        **episode_mission(
+            spec.world, spec.spawn_enu_m, spec.goal_enu_m, pos, record.time_s, outcome == "goal"
+        ),
     )
     return result, timings
 
@@ -463,6 +484,7 @@ def evaluate(
         },
         "outcomes": {s: outcome_table([r for r in results if r.set == s], classified) for s in cfg.sets},
         "recovery": {s: recovery_table([r for r in results if r.set == s]) for s in cfg.sets},
+        "mission": {s: mission_table([asdict(r) for r in results if r.set == s]) for s in cfg.sets},
         "timing": {
             "tsdf": timing_stats(timings["tsdf"]),
             "encoder": timing_stats(timings["encoder"]),
@@ -674,6 +696,7 @@ def markdown_report(report: dict[str, Any]) -> str:
         lines.append("| " + " | ".join(str(table["counts"][o]) for o in names) + " |")
         lines.append("| " + " | ".join(_pct(table["percent"][o]) for o in names) + " |")
         lines.append("")
+        lines += mission_markdown(report["mission"][s]) if "mission" in report else []
         rec = report.get("recovery", {}).get(s)
         if rec and rec["ticks"] and report["policy_kind"] != "expert":
             lines += [
