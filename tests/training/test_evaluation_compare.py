@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from math import comb
 from pathlib import Path
 from typing import Any
@@ -10,7 +11,15 @@ from typing import Any
 import pytest
 
 from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
-from training.evaluation.compare import EvaluationFileError, compare_runs, load_run, main, sign_test_p
+from training.evaluation.compare import (
+    EvaluationFileError,
+    _only_set,
+    compare_missions,
+    compare_runs,
+    load_run,
+    main,
+    sign_test_p,
+)
 from training.evaluation.harness import main as evaluate_main
 
 
@@ -138,3 +147,80 @@ def test_one_set_of_a_run_with_several(tmp_path: Path) -> None:
     )
     assert json.loads((tmp_path / "t.json").read_text())["episodes"] == 2
     assert main([str(tmp_path / "a"), str(tmp_path / "b"), "--set", "val"]) == 2
+
+
+def _write_with_mission(
+    path: Path, rows: list[tuple[str, str, float | None, float | None]], label: str
+) -> Path:
+    """A run whose episodes record (outcome, difficulty bin, mission progress, goal velocity)."""
+    path.mkdir(parents=True, exist_ok=True)
+    episodes = [
+        _episode(i, o) | {"difficulty_bin": b, "mission_progress": p, "goal_velocity_m_s": v}
+        for i, (o, b, p, v) in enumerate(rows)
+    ]
+    (path / "evaluation.json").write_text(json.dumps({"label": label, "episodes": episodes}))
+    return path
+
+
+def test_paired_mission_differences_and_goals_per_difficulty_bin(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a = _write_with_mission(
+        tmp_path / "a",
+        [
+            ("goal", "straight", 1.0, 1.5),
+            ("goal", "straight", 1.0, 1.2),
+            ("goal", "hard", 1.0, 0.8),
+            ("timeout", "hard", 0.4, None),
+            ("timeout", "unreachable", None, None),
+        ],
+        "planner",
+    )
+    b = _write_with_mission(
+        tmp_path / "b",
+        [
+            ("goal", "straight", 1.0, 1.0),
+            ("agent_collision", "straight", 0.5, None),
+            ("timeout", "hard", 0.2, None),
+            ("goal", "hard", 1.0, 0.5),
+            ("timeout", "unreachable", None, None),
+        ],
+        "avoider",
+    )
+    runs = [load_run(a), load_run(b)]
+    keys, _ = compare_runs(runs)
+    (m,) = compare_missions(runs, keys)
+    # Progress over the 4 episodes both record it for: (0 + 0.5 + 0.8 - 0.6) / 4.
+    assert m.progress_pairs == 4 and m.progress_mean_difference == pytest.approx(0.175)
+    # Goal velocity over the one episode both reached.
+    assert m.goal_velocity_pairs == 1 and m.goal_velocity_mean_difference_m_s == pytest.approx(0.5)
+    assert m.by_difficulty["straight"] == {
+        "episodes": 2, "both": 1, "first_only": 1, "second_only": 0, "neither": 0, "p_value": 1.0
+    }  # fmt: skip
+    assert (m.by_difficulty["hard"]["first_only"], m.by_difficulty["hard"]["second_only"]) == (1, 1)
+    assert m.by_difficulty["unreachable"]["neither"] == 1 and m.by_difficulty["mild"]["episodes"] == 0
+    assert main([str(a), str(b), "--json", str(tmp_path / "cmp.json")]) == 0
+    text = capsys.readouterr().out
+    assert "| planner | avoider | 1 | 2 | 1 | 1 | 1 |" in text  # the goal table, as before
+    assert "| planner | avoider | 4 | +0.175 | 1 | +0.500 |" in text
+    assert "| planner | avoider | straight [1, 1.05) | 2 | 1 | 1 | 0 | 0 | 1 |" in text
+    assert "mild" not in text  # no row for a bin without episodes
+    saved = json.loads((tmp_path / "cmp.json").read_text())
+    assert saved["mission_pairs"][0]["by_difficulty"]["hard"]["episodes"] == 2
+    # One set of a run keeps its mission columns.
+    only = _only_set(runs[0], "test")
+    assert only.progress == runs[0].progress and only.difficulty_bins == runs[0].difficulty_bins
+
+
+def test_runs_without_mission_metrics_print_as_before(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    a = _write(tmp_path / "a", ["goal", "timeout"], "A")
+    b = _write(tmp_path / "b", ["timeout", "timeout"], "B")
+    assert main([str(a), str(b)]) == 0
+    text = capsys.readouterr().out
+    assert "progress" not in text and "difficulty" not in text
+    runs = [load_run(a), load_run(b)]
+    (m,) = compare_missions(runs, compare_runs(runs)[0])
+    assert m.progress_pairs == 0 and math.isnan(m.progress_mean_difference)
+    assert m.by_difficulty["unknown"]["first_only"] == 1
