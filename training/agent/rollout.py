@@ -39,6 +39,7 @@ from onboard.core import Action, CoreConfig, PilotCore, ScanUpdate
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import InferenceError, Policy
 from sim_bridge.lidar import LidarConfig, SimLidarFrame
+from sim_bridge.randomization import DomainRandomization, randomized_sim_config
 from sim_bridge.simulator import SimConfig, Simulator
 from sim_bridge.state import AttitudeSetpoint
 from sim_bridge.worlds import World
@@ -75,6 +76,10 @@ class RolloutConfig:
             False flies the agent's raw output, as the thesis did.
         progress_recovery: the core's stuck recovery (``onboard.control.progress_recovery``, the onboard
             runtime's default settings) flies towards the goal where the student stops making progress.
+        domain_randomization: each episode flies a vehicle drawn from these ranges
+            (``sim_bridge.randomization``) with the episode's ``sim_seed``, unless its spec asks for the
+            nominal vehicle; None (default) flies the engine's configuration as it is. Only the simulated
+            vehicle changes: the onboard core keeps the PX4 hover thrust parameter as its assumption.
     """
 
     control_rate_hz: float = 50.0
@@ -88,6 +93,7 @@ class RolloutConfig:
     neighbourhood_xyz: tuple[int, int, int] = NEIGHBOURHOOD_XYZ
     collision_guard: bool = True
     progress_recovery: bool = True
+    domain_randomization: DomainRandomization | None = None
 
     def __post_init__(self) -> None:
         """Validates the rates and limits."""
@@ -111,6 +117,8 @@ class EpisodeSpec:
         goal_enu_m: (3,) goal.
         sim_seed: seeds the simulator's noise (LiDAR, estimator).
         policy_seed: seeds the expert's planner and the beta coin flips.
+        nominal_vehicle: fly the engine's own vehicle even where the rollout configuration randomises it
+            (DAgger's validation episodes: scores comparable across runs).
     """
 
     world: World
@@ -118,6 +126,7 @@ class EpisodeSpec:
     goal_enu_m: FloatArray
     sim_seed: int
     policy_seed: int
+    nominal_vehicle: bool = False
 
 
 @dataclass
@@ -162,6 +171,8 @@ class EpisodeRecord:
         planning_s: times of the expert's fresh RRG plans.
         windows: the last ``window_steps`` scans' neighbourhoods.
         wall_s: wall-clock time of the episode.
+        vehicle: the randomised vehicle's drawn values (``randomized_sim_config``'s record; empty when the
+            episode flew the engine's own configuration).
     """
 
     outcome: str
@@ -186,6 +197,7 @@ class EpisodeRecord:
     windows: list[ScanWindow]
     wall_s: float
     recovery_ticks: int = 0
+    vehicle: dict[str, float] = field(default_factory=dict)
 
 
 def vehicle_voxel_zyx(core: PilotCore, position_enu_m: npt.ArrayLike) -> tuple[int, int, int]:
@@ -255,6 +267,17 @@ class RolloutEngine:
         self.sim = Simulator(self.sim_config)
         self._geometry: LidarGeometry | None = None
         self._sensor_offset_flu_m = np.asarray(self.sim_config.airframe.lidar_offset_flu_m, dtype=np.float64)
+
+    def vehicle_config(self, spec: EpisodeSpec) -> tuple[SimConfig, dict[str, float]]:
+        """The simulator configuration an episode flies, and its drawn values (empty: the engine's own).
+
+        With ``domain_randomization`` set, a vehicle drawn with the spec's ``sim_seed``: the same spec always
+        flies the same vehicle, and episodes with other seeds fly other ones.
+        """
+        randomization = self.config.domain_randomization
+        if randomization is None or spec.nominal_vehicle:
+            return self.sim_config, {}
+        return randomized_sim_config(self.sim_config, randomization, spec.sim_seed)
 
     def make_core(self, policy: Policy) -> PilotCore:
         """A fresh core (empty TSDF) for this vehicle: sensor mount and hover thrust from the simulator."""
@@ -386,6 +409,9 @@ class Flight:
         sim = engine.sim
         spawn = np.asarray(spec.spawn_enu_m, dtype=np.float64).reshape(3)
         self.goal_enu_m: FloatArray = np.asarray(spec.goal_enu_m, dtype=np.float64).reshape(3)
+        # Simulator.reset builds the vehicle, estimator and LiDAR from its config (its PX4 parameters, and with
+        # them the hover thrust the core assumes, were set at construction and stay).
+        sim.config, self.vehicle = engine.vehicle_config(spec)
         sim.reset(spec.world, seed=spec.sim_seed, spawn_enu_m=tuple(float(v) for v in spawn), airborne=True)  # type: ignore[arg-type]
         if engine._geometry is None:
             assert sim.lidar is not None
@@ -512,6 +538,7 @@ class Flight:
             windows=list(rec.windows),
             wall_s=time.perf_counter() - self._wall0,
             recovery_ticks=self.core.recovery.recovery_ticks if self.core.recovery is not None else 0,
+            vehicle=dict(self.vehicle),
         )
 
 
