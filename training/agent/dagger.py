@@ -44,6 +44,7 @@ import torch
 
 from onboard.contract import ModelContract, NearFieldSpec, read_contract
 from onboard.policy import Policy, load_models
+from sim_bridge.randomization import DomainRandomization
 from sim_bridge.worlds import WORLD_KINDS, make_world, seeds_for
 from training.agent.model import AgentConfig, AgentMLP, ObservationScales, agent_contract, export_agent
 from training.agent.rollout import EpisodeRecord, RolloutConfig, sample_episode
@@ -107,6 +108,10 @@ class DaggerConfig:
             (``ExpertConfig.no_route_retry_s``; 0: at the next tick, as the recorded runs did). Where a
             student holds the vehicle in states with no route every failed tick costs a full planning
             budget (about 1.7 s on the 2-core VM).
+        domain_randomization: the training rollouts fly a vehicle drawn per episode (mass, hover thrust,
+            estimator latency, LiDAR noise: ``sim_bridge.randomization``, the rollout configuration's ranges
+            or the defaults); the validation episodes fly the nominal vehicle, so that validation scores stay
+            comparable across runs.
     """
 
     iterations: int = 30
@@ -135,6 +140,7 @@ class DaggerConfig:
     progress_recovery: bool = False
     continue_from: tuple[str, ...] = ()
     expert_no_route_retry_s: float = 0.0
+    domain_randomization: bool = False
 
     def __post_init__(self) -> None:
         """Validates."""
@@ -407,6 +413,9 @@ class DaggerTrainer:
             collision_guard=config.collision_guard,
             progress_recovery=config.progress_recovery,
             expert=dataclasses.replace(base.expert, no_route_retry_s=config.expert_no_route_retry_s),
+            domain_randomization=(base.domain_randomization or DomainRandomization())
+            if config.domain_randomization
+            else None,
         )
         self.encoder_contract: ModelContract = read_contract(self.encoder_path)
         self.agent_config = AgentConfig(
@@ -476,7 +485,11 @@ class DaggerTrainer:
         for kind in cfg.kinds:
             for seed in seeds_for("val", cfg.val_layouts):
                 world = make_world(kind, seed)
-                specs += [sample_episode(world, rng) for _ in range(cfg.val_episodes_per_layout)]
+                # The nominal vehicle (the one pool's rollout configuration may randomise the training ones).
+                specs += [
+                    dataclasses.replace(sample_episode(world, rng), nominal_vehicle=True)
+                    for _ in range(cfg.val_episodes_per_layout)
+                ]
         return specs
 
     def _checkpoint(self, iteration: int) -> Path:
@@ -766,6 +779,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         type=float,
         help="after a failed plan the expert brakes this long before planning again (default 0: next tick)",
     )
+    parser.add_argument(
+        "--domain-randomization",
+        action="store_true",
+        help="training rollouts fly a vehicle drawn per episode (mass, hover thrust, estimator latency, "
+        "LiDAR noise); validation stays on the nominal one",
+    )
     parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
     parser.add_argument(
         "--workers",
@@ -800,6 +819,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "collision_guard": False if args.no_collision_guard else None,
             "progress_recovery": True if args.progress_recovery else None,
             "expert_no_route_retry_s": args.expert_retry_s,
+            "domain_randomization": True if args.domain_randomization else None,
         }.items()
         if v is not None
     }
