@@ -25,7 +25,7 @@ import numpy.typing as npt
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from onboard.contract import ActionSpec, ModelContract, ObservationSlice, write_contract
+from onboard.contract import ActionSpec, ModelContract, NearFieldSpec, ObservationSlice, write_contract
 
 OPSET = 17
 IR_VERSION = 8
@@ -171,6 +171,7 @@ def build_go_to_goal_agent(
     velocity_scale: float = 0.5,
     latent_size: int = 50,
     control_rate_hz: float = 50.0,
+    near_field: NearFieldSpec | None = None,
     contract_overrides: Mapping[str, Any] | None = None,
 ) -> ModelContract:
     """Writes the go-to-goal agent: observation (N, obs_size) -> normalized action (N, 3).
@@ -189,20 +190,31 @@ def build_go_to_goal_agent(
         velocity_scale: contract scale of velocity.
         latent_size: length of the (ignored) latent slice.
         control_rate_hz: contract control rate.
+        near_field: the observation ends with these near-field cells (zero weights: read, then ignored).
         contract_overrides: ModelContract fields to override.
 
     Returns:
         The contract written into the file.
     """
+    overrides = dict(contract_overrides or {})
+    if near_field is not None:
+        base = go_to_goal_contract(
+            latent_size=latent_size, goal_scale=goal_scale, velocity_scale=velocity_scale
+        )
+        assert base.observation is not None
+        overrides.setdefault(
+            "observation", (*base.observation, ObservationSlice("near_field", near_field.size, 1.0, "ENU"))
+        )
+        overrides.setdefault("near_field", near_field)
     contract = go_to_goal_contract(
         a_max_m_s2=a_max_m_s2,
         goal_scale=goal_scale,
         velocity_scale=velocity_scale,
         latent_size=latent_size,
         control_rate_hz=control_rate_hz,
-        **dict(contract_overrides or {}),
+        **overrides,
     )
-    obs_size = latent_size + 6
+    obs_size = contract.observation_size
     weights = np.zeros((obs_size, 3), dtype=np.float32)
     for i in range(3):
         weights[latent_size + i, i] = kp_1_s2 / (a_max_m_s2 * goal_scale)

@@ -16,10 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from onboard.contract import NearFieldSpec
 from onboard.control.jerk_limiter import JerkLimiter
 from onboard.core import ConfigurationError, CoreConfig, PilotCore
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import InferenceError, load_models
+from onboard.testing_models import build_go_to_goal_agent
 from sim_bridge import lidar as sim_lidar
 
 REPO = Path(__file__).resolve().parents[2]
@@ -32,7 +34,7 @@ _FRESH_PROCESS_CHECK = textwrap.dedent(
     import numpy as np
     from numba.core import event
     from onboard.core import CoreConfig, PilotCore
-    from onboard.perception import occupancy, tsdf
+    from onboard.perception import near_field, occupancy, tsdf
     from onboard.perception.lidar_geometry import LidarGeometry
     from onboard.policy import load_models
     from sim_bridge import lidar as sim_lidar
@@ -45,6 +47,8 @@ _FRESH_PROCESS_CHECK = textwrap.dedent(
         "tsdf._shift_in_place": tsdf._shift_in_place,
         "occupancy._binarize_kernel": occupancy._binarize_kernel,
     }
+    if sys.argv[3] == "near-field":
+        kernels["near_field._fill"] = near_field._fill
     geometry = LidarGeometry.from_metadata_json(sim_lidar.metadata_json(sim_lidar.make_sensor_info()))
     core = PilotCore(load_models(sys.argv[1], sys.argv[2]), geometry, CoreConfig(max_jerk_m_s3=40.0))
     before = {name: len(k.signatures) for name, k in kernels.items()}
@@ -132,11 +136,16 @@ def _assert_same_snapshot(a: dict[str, object], b: dict[str, object]) -> None:
             assert a[key] == b[key], key
 
 
+@pytest.mark.parametrize("agent", ["plain", "near-field"])
 def test_warm_up_compiles_every_kernel_so_that_the_first_scans_compile_nothing(
-    models: tuple[Path, Path],
+    models: tuple[Path, Path], agent: str, tmp_path: Path
 ) -> None:
+    agent_path = models[1]
+    if agent == "near-field":
+        agent_path = tmp_path / "near_field_agent.onnx"
+        build_go_to_goal_agent(agent_path, near_field=NearFieldSpec())
     res = subprocess.run(
-        [sys.executable, "-c", _FRESH_PROCESS_CHECK, str(models[0]), str(models[1])],
+        [sys.executable, "-c", _FRESH_PROCESS_CHECK, str(models[0]), str(agent_path), agent],
         cwd=REPO,
         capture_output=True,
         text=True,
