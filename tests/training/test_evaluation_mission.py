@@ -14,7 +14,7 @@ import pytest
 from onboard.testing_models import build_test_encoder
 from sim_bridge.worlds import WALL_AHEAD_FACE_Y_M, Box, World, enclosure_walls, make_world
 from training.evaluation.difficulty import DIFFICULTY_BINS, UNREACHABLE_BIN, episode_difficulty
-from training.evaluation.harness import EpisodeResult, main
+from training.evaluation.harness import EpisodeResult, EvalConfig, episode_specs, main
 from training.evaluation.mission_metrics import (
     UNKNOWN_BIN,
     episode_mission,
@@ -160,6 +160,13 @@ def test_the_harness_reports_each_episodes_difficulty_and_the_mission_table(tmp_
     assert main([*args, "--max-time-s", "1.0", "--no-expert-timing"]) == 0
     saved = json.loads((out / "evaluation.json").read_text())
     episodes = saved["episodes"]
+    # The episodes flown are the harness's own draw (what a difficulty survey of a layout family samples).
+    _, specs = episode_specs(
+        EvalConfig(episodes_per_set=2, layouts_per_set=1, sets=("test",), world_kind="wall_ahead")
+    )
+    for e, (_, _, spec) in zip(episodes, specs, strict=True):
+        np.testing.assert_allclose(e["spawn_enu_m"], spec.spawn_enu_m)
+        np.testing.assert_allclose(e["goal_enu_m"], spec.goal_enu_m)
     for e in episodes:
         # A function of the geometry only: the same from the layout, spawn and goal the report names.
         world = make_world("wall_ahead", e["layout_seed"])

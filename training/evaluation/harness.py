@@ -333,6 +333,24 @@ def _config_dict(cfg: EvalConfig) -> dict[str, Any]:
     }
 
 
+def episode_specs(
+    cfg: EvalConfig,
+) -> tuple[dict[tuple[str, int], World], list[tuple[str, int, EpisodeSpec]]]:
+    """The run's layouts by (set, seed), and its episodes as (set, index in the set, spec) in flight order."""
+    worlds: dict[tuple[str, int], World] = {}
+    episodes: list[tuple[str, int, EpisodeSpec]] = []
+    for split in cfg.sets:
+        layout_seeds = list(seeds_for(split, cfg.layouts_per_set, offset=cfg.layout_offset))
+        for e in range(cfg.episodes_per_set):
+            seed = layout_seeds[e % len(layout_seeds)]
+            world = worlds.get((split, seed)) or make_world(cfg.world_kind, seed)
+            worlds[(split, seed)] = world
+            episodes.append(
+                (split, e, sample_episode(world, np.random.default_rng([cfg.seed, SPLIT_INDEX[split], e])))
+            )
+    return worlds, episodes
+
+
 def evaluate(
     policy_kind: Literal["expert", "agent", "go-to-goal"],
     encoder_path: str | os.PathLike[str],
@@ -398,17 +416,7 @@ def evaluate(
     beta = 1.0 if policy_kind == "expert" else 0.0
     # The expert's episodes run the student beside it unexecuted: a recovery there would count ticks it never flew.
     rollout = replace(cfg.rollout, progress_recovery=False) if beta == 1.0 else cfg.rollout
-    worlds: dict[tuple[str, int], World] = {}
-    episodes: list[tuple[str, int, EpisodeSpec]] = []  # (set, index in the set, spec)
-    for split in cfg.sets:
-        layout_seeds = list(seeds_for(split, cfg.layouts_per_set, offset=cfg.layout_offset))
-        for e in range(cfg.episodes_per_set):
-            seed = layout_seeds[e % len(layout_seeds)]
-            world = worlds.get((split, seed)) or make_world(cfg.world_kind, seed)
-            worlds[(split, seed)] = world
-            episodes.append(
-                (split, e, sample_episode(world, np.random.default_rng([cfg.seed, SPLIT_INDEX[split], e])))
-            )
+    worlds, episodes = episode_specs(cfg)
     # The placeholder agent of an expert run lives in the temporary directory: worker processes open it too.
     with tempfile.TemporaryDirectory() as tmp:
         agent = Path(agent_path) if agent_path is not None else _placeholder_agent(encoder, Path(tmp))
