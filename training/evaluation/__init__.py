@@ -6,6 +6,11 @@
   cleanly).
 * `training.evaluation.episode_log`: the run's ``episodes.jsonl``, from which an interrupted evaluation resumes.
 * `training.evaluation.compare`: paired comparison of runs flown on the same episodes (``latentpilot-compare-evals``).
+* `training.evaluation.difficulty`: an episode's difficulty from its geometry (the shortest collision-free path, its
+  ratio to the straight line, and bins of that ratio).
+* `training.evaluation.mission_metrics`: mission progress, goal velocity, path over A* and time to goal per episode,
+  and their means and medians per difficulty bin (the harness's mission table).
+* `training.evaluation.plots`: the trajectory plots.
 """
 
 from training.evaluation.collisions import (

@@ -21,8 +21,8 @@ alongside every episode (it labels and, for the expert policy, flies): fresh RRG
 large MLP (architecture cost only).
 
 Outputs in ``out_dir``: ``evaluation.json``, ``evaluation.md`` (tables in the format of thesis tables
-4.4-4.11, plus the timing table) and ``trajectories_<set>.png`` (top view of each layout with its obstacles,
-paths coloured by outcome).
+4.4-4.11, a mission table by difficulty per set (`training.evaluation.mission_metrics`), the timing table) and
+``trajectories_<set>.png`` (top view of each layout with its obstacles, paths coloured by outcome).
 
 With ``wire_episodes = N`` (CLI ``--wire N``, agent policies only) the first N episodes of each layout set
 are flown again over the full SITL wire path (`training.evaluation.wire`: ``latentpilot-sim`` and
