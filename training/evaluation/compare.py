@@ -305,9 +305,9 @@ def compare_missions(runs: Sequence[EvaluationRun], keys: Sequence[EpisodeKey]) 
     bins_of = [r.column_of("difficulty_bins") for r in runs]
     # The difficulty depends on the geometry only: the first run that records an episode's bin names it.
     bins = [next((b[k] for b in bins_of if b[k] != UNKNOWN_BIN), UNKNOWN_BIN) for k in keys]
-    progress = [[r.column_of("progress")[k] for k in keys] for r in runs]
-    velocity = [[r.column_of("goal_velocity_m_s")[k] for k in keys] for r in runs]
-    reached = [[r.outcome_of()[k] == "goal" for k in keys] for r in runs]
+    progress = [[column[k] for k in keys] for column in (r.column_of("progress") for r in runs)]
+    velocity = [[column[k] for k in keys] for column in (r.column_of("goal_velocity_m_s") for r in runs)]
+    reached = [[outcomes[k] == "goal" for k in keys] for outcomes in (r.outcome_of() for r in runs)]
     order = [*DIFFICULTY_BINS, *sorted(set(bins) - set(DIFFICULTY_BINS))]
     out: list[PairedMission] = []
     for i in range(len(runs)):

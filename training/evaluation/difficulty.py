@@ -164,8 +164,9 @@ class GoalField:
     distance_m: FloatArray
     goal_cell: int
     predecessors: npt.NDArray[np.int32]
-    _nearest_free: list[npt.NDArray[np.intp]] = field(default_factory=list, repr=False)
-    _corners: list[FloatArray] = field(default_factory=list, repr=False)
+    # Built on first need (`_snapped_cell`, `corners_xy_m`); lists, so that the frozen field can hold them.
+    _nearest_free: list[npt.NDArray[np.intp]] = field(default_factory=list, init=False, repr=False)
+    _corners: list[FloatArray] = field(default_factory=list, init=False, repr=False)
 
     @property
     def goal_reachable(self) -> bool:
@@ -176,9 +177,6 @@ class GoalField:
         ij = np.floor((np.asarray(xy, dtype=np.float64) - self.origin_xy_m) / self.resolution_m).astype(int)
         nx, ny = self.free.shape
         return int(np.clip(ij[0], 0, nx - 1)), int(np.clip(ij[1], 0, ny - 1))
-
-    def _centre_of(self, i: int, j: int) -> FloatArray:
-        return self.origin_xy_m + (np.array([i, j], dtype=np.float64) + 0.5) * self.resolution_m
 
     def _snapped_cell(self, xy: FloatArray) -> tuple[int, int] | None:
         """The cell a start at xy searches from; None when it does not reach the goal.
@@ -389,8 +387,8 @@ def goal_field(
     distance = np.full(nx * ny, np.inf)
     predecessors = np.full(nx * ny, -9999, dtype=np.int32)
     goal_cell = -1
-    goal_xy = np.array([goal[0], goal[1], altitude_m])
-    if bool(world.is_free(goal_xy, settings.margin_m)[0]) and free.any():
+    goal_on_slice = np.array([goal[0], goal[1], altitude_m])
+    if bool(world.is_free(goal_on_slice, settings.margin_m)[0]) and free.any():
         gi, gj = np.clip(
             np.floor((goal[:2] - origin) / settings.resolution_m).astype(int), 0, [nx - 1, ny - 1]
         )
