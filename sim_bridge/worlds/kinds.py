@@ -45,7 +45,9 @@ Layouts (ENU, metres, floor at z = 0):
   (footprint gaps to the walls and between traps >= 1.2 m by construction). ``default_spawn_enu_m`` lies on
   trap 0's axis, `TRAP_SPAWN_STANDOFF_M` (3 m) south of its mouth, at 1.5 m: flying straight north from there
   enters the cup. The layout for local minima: a pull towards a goal beyond the back wall, sliding along what
-  it meets, stays in the cup; leaving needs flying away from the goal first.
+  it meets, stays in the cup; leaving needs flying away from the goal first. Its episodes pose exactly that
+  task (``World.spawn_goal_regions_xy_m``): spawns within `TRAP_SPAWN_JITTER_M` of the default spawn, goals
+  1-2.5 m north of trap 0's back wall and within 1.5 m of its axis.
 * ``doorways``: two or three rooms in a row along y in the room's 8 m x 22 m interior (10 m walls, no
   ceiling), separated by cross walls 0.2-0.3 m thick and 10 m tall, centred near the even split of y (+-0.75 m
   jitter). Each cross wall K spans the full width as two boxes "cross_wall_K_west" and "cross_wall_K_east"
@@ -126,6 +128,12 @@ TRAP_MAX_X_OFFSET_M = 0.5
 """How far a trap's axis may be from the room's centre line x = 0."""
 TRAP_SPAWN_STANDOFF_M = 3.0
 """How far south of trap 0's mouth the default spawn lies, on its axis."""
+TRAP_SPAWN_JITTER_M = 0.5
+"""Episode spawns lie within this of the default spawn, in x and in y."""
+TRAP_GOAL_HALF_WIDTH_M = 1.5
+"""Episode goals lie within this of trap 0's axis, in x ..."""
+TRAP_GOAL_BEYOND_M = (1.0, 2.5)
+"""... and this far north of its back wall's north face: the cup lies between every spawn and its goal."""
 
 DOORWAY_ROOM_COUNT = (2, 3)
 """Inclusive range of how many rooms the cross walls make."""
@@ -506,6 +514,7 @@ def make_trap(seed: int) -> World:
     n_traps = int(rng.integers(1, 3))
     boxes: list[Box] = []
     spawn_xy_m = (0.0, 0.0)
+    spawn_region = goal_region = (0.0, 0.0, 0.0, 0.0)  # set by trap 0, which every layout has
     for index in range(n_traps):
         width_m = float(rng.uniform(*TRAP_WIDTH_M))
         depth_m = float(rng.uniform(*TRAP_DEPTH_M))
@@ -516,6 +525,15 @@ def make_trap(seed: int) -> World:
         boxes += _trap(index, x_m, back_y_m, width_m, depth_m, t_m)
         if index == 0:
             spawn_xy_m = (x_m, back_y_m - 0.5 * t_m - depth_m - TRAP_SPAWN_STANDOFF_M)
+            j = TRAP_SPAWN_JITTER_M
+            spawn_region = (x_m - j, spawn_xy_m[1] - j, x_m + j, spawn_xy_m[1] + j)
+            north_face_y_m = back_y_m + 0.5 * t_m
+            goal_region = (
+                x_m - TRAP_GOAL_HALF_WIDTH_M,
+                north_face_y_m + TRAP_GOAL_BEYOND_M[0],
+                x_m + TRAP_GOAL_HALF_WIDTH_M,
+                north_face_y_m + TRAP_GOAL_BEYOND_M[1],
+            )
     return World(
         "trap",
         seed,
@@ -525,6 +543,7 @@ def make_trap(seed: int) -> World:
         tuple(boxes),
         has_ceiling=False,
         default_spawn_enu_m=(*spawn_xy_m, DEFAULT_ALTITUDE_M),
+        spawn_goal_regions_xy_m=(spawn_region, goal_region),
     )
 
 

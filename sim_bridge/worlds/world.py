@@ -87,6 +87,9 @@ class World:
         obstacles: Obstacles inside the interior.
         has_ceiling: Whether a ceiling closes the top at ``interior_max_enu_m[2]``.
         default_spawn_enu_m: Where a vehicle starts when nothing else is asked for.
+        spawn_goal_regions_xy_m: layouts that pose one task (a trap between spawn and goal) draw episodes
+            from two rectangles, ((x_lo, y_lo, x_hi, y_hi) of the spawns, the same of the goals), instead of
+            the thesis's distance-and-heading rule; None: that rule.
     """
 
     kind: str
@@ -97,6 +100,9 @@ class World:
     obstacles: tuple[Solid, ...]
     has_ceiling: bool
     default_spawn_enu_m: Vec3 = (0.0, 0.0, DEFAULT_ALTITUDE_M)
+    spawn_goal_regions_xy_m: (
+        tuple[tuple[float, float, float, float], tuple[float, float, float, float]] | None
+    ) = None
 
     def __post_init__(self) -> None:
         lo = tuple(float(v) for v in self.interior_min_enu_m)
@@ -267,7 +273,9 @@ class World:
     ) -> tuple[FloatArray, FloatArray]:
         """Samples one spawn and goal the way thesis 4.5.2 describes, by rejection.
 
-        The spawn is uniform over the interior at ``altitude_m``, ``spawn_clearance_m`` from every surface
+        Where the layout has ``spawn_goal_regions_xy_m``, the spawn and the goal are instead uniform over
+        their rectangles (the distance rule does not apply; every clearance rule does). Otherwise the spawn is
+        uniform over the interior at ``altitude_m``, ``spawn_clearance_m`` from every surface
         (the vehicle, 0.4 x 0.4 x 0.11 m, fits with room to drift) and ``spawn_wall_clearance_m`` from the
         side walls: in the thesis's evaluation a run starts where the previous goal was, so spawns obey
         the goal's wall rule by default (pass ``spawn_wall_clearance_m=0`` to drop it). The goal lies at a
@@ -368,6 +376,13 @@ class World:
             raise ValueError(
                 f"spawn clearance {xy_margin_m} m from the walls leaves no room in {self.kind!r}"
             )
+        goal_box: tuple[FloatArray, FloatArray] | None = None
+        if self.spawn_goal_regions_xy_m is not None:
+            (sx0, sy0, sx1, sy1), (gx0, gy0, gx1, gy1) = self.spawn_goal_regions_xy_m
+            lo, hi = np.maximum(lo, (sx0, sy0)), np.minimum(hi, (sx1, sy1))
+            goal_box = (np.array([gx0, gy0]), np.array([gx1, gy1]))
+            if np.any(lo > hi) or np.any(goal_box[0] > goal_box[1]):
+                raise ValueError(f"the spawn or goal region of {self.kind!r} (seed {self.seed}) is empty")
         budget = n * max_tries
         batch = min(budget, max(64, 4 * n))
         spawns: list[FloatArray] = []
@@ -377,11 +392,14 @@ class World:
             k = min(batch, budget)
             budget -= k
             spawn = np.column_stack([rng.uniform(lo, hi, size=(k, 2)), np.full(k, altitude_m)])
-            distance_m = rng.uniform(min_distance_m, max_distance_m, size=k)
-            heading_rad = rng.uniform(0.0, 2.0 * math.pi, size=k)
-            goal = spawn + distance_m[:, None] * np.column_stack(
-                [np.cos(heading_rad), np.sin(heading_rad), np.zeros(k)]
-            )
+            if goal_box is None:
+                distance_m = rng.uniform(min_distance_m, max_distance_m, size=k)
+                heading_rad = rng.uniform(0.0, 2.0 * math.pi, size=k)
+                goal = spawn + distance_m[:, None] * np.column_stack(
+                    [np.cos(heading_rad), np.sin(heading_rad), np.zeros(k)]
+                )
+            else:
+                goal = np.column_stack([rng.uniform(*goal_box, size=(k, 2)), np.full(k, altitude_m)])
             ok = self.is_free(spawn, spawn_clearance_m) & self._goal_ok(
                 goal, spawn_clearance_m, goal_wall_clearance_m, goal_obstacle_clearance_m
             )

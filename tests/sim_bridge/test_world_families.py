@@ -122,7 +122,8 @@ def test_spawn_goal_sampling_succeeds_with_the_usual_margins(kind: str) -> None:
         spawn, goal = world.sample_spawn_goal(np.random.default_rng(seed + 1))
         spawns, goals = np.vstack([spawns, spawn]), np.vstack([goals, goal])
         dist_m = np.linalg.norm(goals - spawns, axis=1)
-        assert np.all((dist_m >= 6.0 - 1e-9) & (dist_m <= 7.0 + 1e-9))
+        if kind != "trap":  # trap episodes come from their regions (the test above), not the distance rule
+            assert np.all((dist_m >= 6.0 - 1e-9) & (dist_m <= 7.0 + 1e-9))
         (x0, y0, _), (x1, y1, _) = world.interior_min_enu_m, world.interior_max_enu_m
         for pts in (spawns, goals):
             assert np.all(pts[:, 2] == ALTITUDE_M)
@@ -260,6 +261,26 @@ def test_trap_cups_are_closed_on_three_sides_and_open_to_minus_y() -> None:
             first, second = _prisms(world)[:3], _prisms(world)[3:]
             assert min(footprint_gap_m(a, b) for a in first for b in second) >= 1.2
     assert counts == {1, 2}
+
+
+def test_trap_episodes_put_the_first_cup_between_spawn_and_goal() -> None:
+    for world in _worlds("trap"):
+        axis_x, _, back_north_y, mouth_y, half_w = _trap_geometry(world, 0)
+        sx, sy, _ = world.default_spawn_enu_m
+        spawns, goals = world.sample_spawn_goals(np.random.default_rng(world.seed), 30)
+        again = world.sample_spawn_goals(np.random.default_rng(world.seed), 30)
+        np.testing.assert_array_equal(spawns, again[0])  # a pure function of the generator
+        assert np.all(np.abs(spawns[:, 0] - sx) <= 0.5) and np.all(np.abs(spawns[:, 1] - sy) <= 0.5)
+        assert np.all(np.abs(goals[:, 0] - axis_x) <= 1.5)
+        assert np.all((goals[:, 1] >= back_north_y + 1.0) & (goals[:, 1] <= back_north_y + 2.5))
+        assert np.all(spawns[:, 1] < mouth_y) and np.all(spawns[:, 2] == ALTITUDE_M)
+        for spawn, goal in zip(spawns, goals, strict=True):
+            # The straight line enters the cup through its mouth and meets its back wall: |x| stays inside
+            # the arms where it crosses the mouth and the back wall.
+            for y in (mouth_y, back_north_y):
+                x = spawn[0] + (goal[0] - spawn[0]) * (y - spawn[1]) / (goal[1] - spawn[1])
+                assert abs(x - axis_x) < half_w
+            assert not world.segment_is_free(spawn, goal, 0.0)
 
 
 def test_trap_default_spawn_is_south_of_the_first_cup_on_its_axis() -> None:
