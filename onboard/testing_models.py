@@ -172,6 +172,7 @@ def build_go_to_goal_agent(
     latent_size: int = 50,
     control_rate_hz: float = 50.0,
     near_field: NearFieldSpec | None = None,
+    near_field_gain_m_s2: float = 0.0,
     contract_overrides: Mapping[str, Any] | None = None,
 ) -> ModelContract:
     """Writes the go-to-goal agent: observation (N, obs_size) -> normalized action (N, 3).
@@ -190,7 +191,9 @@ def build_go_to_goal_agent(
         velocity_scale: contract scale of velocity.
         latent_size: length of the (ignored) latent slice.
         control_rate_hz: contract control rate.
-        near_field: the observation ends with these near-field cells (zero weights: read, then ignored).
+        near_field: the observation ends with these near-field cells.
+        near_field_gain_m_s2: each cell's proximity adds this to the pre-tanh east command (0: the cells are
+            read, then ignored), so that a test can see them reach the network.
         contract_overrides: ModelContract fields to override.
 
     Returns:
@@ -219,6 +222,7 @@ def build_go_to_goal_agent(
     for i in range(3):
         weights[latent_size + i, i] = kp_1_s2 / (a_max_m_s2 * goal_scale)
         weights[latent_size + 3 + i, i] = -kd_1_s / (a_max_m_s2 * velocity_scale)
+    weights[latent_size + 6 :, 0] = near_field_gain_m_s2 / a_max_m_s2
     graph = helper.make_graph(
         [
             helper.make_node("MatMul", ["observation", "W"], ["pre"]),

@@ -26,6 +26,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from onboard import frames
+from onboard.contract import NearFieldSpec
 from onboard.control.progress_recovery import ProgressRecoveryConfig
 from onboard.core import CoreConfig, PilotCore, ScanUpdate
 from onboard.estimation import EstimatedState, StateEstimator
@@ -35,6 +36,7 @@ from onboard.mission import GoalSequencer
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import InferenceError, load_models
 from onboard.runtime import OnboardRuntime, Phase, RuntimeConfig, _PerceptionWorker, _ScanJob
+from onboard.testing_models import build_go_to_goal_agent
 
 sim_lidar = pytest.importorskip("sim_bridge.lidar")
 
@@ -1034,6 +1036,31 @@ def test_operator_takeover_while_hovering_at_the_end_is_not_overridden_by_land(c
     rig.link.set_status(mode="POSCTL")
     rig.step_for(rig.config.hover_at_end_s + 1.0)
     assert "land" not in rig.link.names()
+
+
+def test_a_near_field_agent_flies_on_the_cells_of_the_newest_scan(
+    models: tuple[Path, Path], geometry: LidarGeometry, tmp_path: Path
+) -> None:
+    # The fake scans put a surface 5 m away all round: inside a 6 m near field. The agent's east command
+    # leans on the cells, so a runtime that fed it anything else would send another setpoint.
+    agent = tmp_path / "near_field_agent.onnx"
+    build_go_to_goal_agent(agent, near_field=NearFieldSpec(range_m=6.0), near_field_gain_m_s2=-2.0)
+    core = PilotCore(load_models(models[0], agent), geometry, NO_RECOVERY)
+    rig = Rig(core)
+    rig.fly_to_mission()
+    rig.step_for(0.5)
+    assert rig.rt.phase is Phase.MISSION and core.scans_integrated >= 5
+    est = rig.est.state
+    cells = core.near_field(est.position_enu_m)
+    assert cells is not None and cells.max() > 0.1
+    assert_agent(rig, rig.link.setpoints[-1], est)
+    blind = core.policy.act(
+        core.latents, rig.goals.goal_enu_m, est.position_enu_m, est.velocity_enu_m_s, 0 * cells
+    )
+    seen = core.policy.act(
+        core.latents, rig.goals.goal_enu_m, est.position_enu_m, est.velocity_enu_m_s, cells
+    )
+    assert seen[0] < blind[0] - 0.1
 
 
 def test_goals_reached_hover_then_land_then_done_ok(core: PilotCore) -> None:
