@@ -333,6 +333,16 @@ class PilotCore:
         self.scans_integrated += 1
         return ScanUpdate(latent, updated, t1 - t0, t2 - t1)
 
+    def reset_memory(self) -> None:
+        """Forgets the agent's memory: every row of the latent stack becomes the newest latent.
+
+        The stack a contract's ``latent_history`` reads then looks as it does after an episode's first scan
+        (which is how training saw it). The onboard runtime calls this at mission start and when a brake
+        begins (the scans during the brake refill the stack). A new array, like every scan's, so that a
+        reader never sees a half-written one.
+        """
+        self.latents = np.repeat(self.latent[None, :], self.latents.shape[0], axis=0)
+
     def _update_obstacles(self, vehicle_position_enu_m: npt.ArrayLike) -> None:
         """Hands the newest observed obstacles to the guard and keeps those the near field reads."""
         spec = self.policy.observation.near_field

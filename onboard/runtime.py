@@ -685,6 +685,9 @@ class OnboardRuntime:
         self._hold_confirmed = False
         self._hold_inputs_ok = False
         self._hold_fault_since = None
+        if phase is Phase.MISSION:
+            # The agent's memory starts with the mission, not with whatever the take-off showed it.
+            self.core.reset_memory()
         self._note(f"phase {phase.value}" + (f": {why}" if why else ""), _SEV_INFO)
 
     def _wait_autopilot(self, now: float, est: EstimatedState) -> None:
@@ -992,6 +995,9 @@ class OnboardRuntime:
             self._fault = fault
             if self._fault_since is None:
                 self._fault_since = now
+                # A brake begins: what the agent's memory held led into it. The scans during the brake refill
+                # it, so the agent resumes on what it saw since.
+                self.core.reset_memory()
         self._send_brake(est)
         if self.phase is Phase.MISSION and now - self._fault_since > self.config.brake_before_hold_s:
             self._note(f"fault persists ({fault.name}): asking for Hold", _SEV_CRITICAL)

@@ -171,6 +171,7 @@ def build_go_to_goal_agent(
     velocity_scale: float = 0.5,
     latent_size: int = 50,
     control_rate_hz: float = 50.0,
+    latent_history: int = 0,
     near_field: NearFieldSpec | None = None,
     near_field_gain_m_s2: float = 0.0,
     contract_overrides: Mapping[str, Any] | None = None,
@@ -191,6 +192,7 @@ def build_go_to_goal_agent(
         velocity_scale: contract scale of velocity.
         latent_size: length of the (ignored) latent slice.
         control_rate_hz: contract control rate.
+        latent_history: previous latents the observation stacks after the newest (ignored, like it).
         near_field: the observation ends with these near-field cells.
         near_field_gain_m_s2: each cell's proximity adds this to the pre-tanh east command (0: the cells are
             read, then ignored), so that a test can see them reach the network.
@@ -200,14 +202,16 @@ def build_go_to_goal_agent(
         The contract written into the file.
     """
     overrides = dict(contract_overrides or {})
-    if near_field is not None:
-        base = go_to_goal_contract(
-            latent_size=latent_size, goal_scale=goal_scale, velocity_scale=velocity_scale
+    if near_field is not None or latent_history:
+        latent, goal, velocity = (
+            go_to_goal_contract(
+                latent_size=latent_size, goal_scale=goal_scale, velocity_scale=velocity_scale
+            ).observation
+            or ()
         )
-        assert base.observation is not None
-        overrides.setdefault(
-            "observation", (*base.observation, ObservationSlice("near_field", near_field.size, 1.0, "ENU"))
-        )
+        history = (ObservationSlice("latent_history", latent_size * latent_history, 1.0, "-"),)
+        near = () if near_field is None else (ObservationSlice("near_field", near_field.size, 1.0, "ENU"),)
+        overrides.setdefault("observation", (latent, *history[: bool(latent_history)], goal, velocity, *near))
         overrides.setdefault("near_field", near_field)
     contract = go_to_goal_contract(
         a_max_m_s2=a_max_m_s2,
@@ -219,10 +223,11 @@ def build_go_to_goal_agent(
     )
     obs_size = contract.observation_size
     weights = np.zeros((obs_size, 3), dtype=np.float32)
+    goal_at = latent_size * (1 + latent_history)
     for i in range(3):
-        weights[latent_size + i, i] = kp_1_s2 / (a_max_m_s2 * goal_scale)
-        weights[latent_size + 3 + i, i] = -kd_1_s / (a_max_m_s2 * velocity_scale)
-    weights[latent_size + 6 :, 0] = near_field_gain_m_s2 / a_max_m_s2
+        weights[goal_at + i, i] = kp_1_s2 / (a_max_m_s2 * goal_scale)
+        weights[goal_at + 3 + i, i] = -kd_1_s / (a_max_m_s2 * velocity_scale)
+    weights[goal_at + 6 :, 0] = near_field_gain_m_s2 / a_max_m_s2
     graph = helper.make_graph(
         [
             helper.make_node("MatMul", ["observation", "W"], ["pre"]),

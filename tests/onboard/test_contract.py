@@ -131,7 +131,7 @@ def test_json_is_plain_json_with_the_documented_fields() -> None:
         (
             lambda d: d["observation"][2].update(name="attitude"),
             "observation[2].name: unknown observation 'attitude' "
-            "(known: latent, latent_history, goal_minus_position, velocity)",
+            "(known: latent, latent_history, goal_minus_position, velocity, near_field)",
         ),
         (
             lambda d: d["observation"][2].update(name="latent", size=50, frame="-"),

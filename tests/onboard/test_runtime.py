@@ -1063,6 +1063,45 @@ def test_a_near_field_agent_flies_on_the_cells_of_the_newest_scan(
     assert seen[0] < blind[0] - 0.1
 
 
+def test_the_agents_memory_is_reset_at_mission_start_and_when_a_brake_begins(
+    models: tuple[Path, Path], geometry: LidarGeometry, tmp_path: Path
+) -> None:
+    agent = tmp_path / "memory_agent.onnx"
+    build_go_to_goal_agent(agent, latent_history=2)
+    core = PilotCore(load_models(models[0], agent), geometry, NO_RECOVERY)
+    rig = Rig(core)
+
+    def scramble() -> None:
+        # Rows unlike each other and unlike the newest latent: what a reset must clear.
+        core.latents = core.latent[None, :] + np.arange(3, dtype=np.float32)[:, None] + 1.0
+
+    def reset() -> bool:
+        return bool(np.all(core.latents == core.latent[None, :]))
+
+    rig.link.set_status(armed=False, mode="AUTO.LOITER", landed=ON_GROUND)
+    rig.est.state = state()
+    rig.step_until(lambda: rig.rt.phase is Phase.ENTER_OFFBOARD, 10.0, "Offboard request")
+    # Scrambled before every tick, so the tick that starts the mission finds it scrambled. The fake scans are
+    # all the same from the same pose: a scan pushed after a reset keeps the rows equal, one without does not.
+    for _ in range(round(5.0 / DT)):
+        scramble()
+        rig.step()
+        if rig.rt.phase is Phase.MISSION:
+            break
+    assert rig.rt.phase is Phase.MISSION
+    assert reset() and core.latents.shape == (3, 50)
+    rig.step()
+    scramble()
+    rig.step()  # a tick with good inputs leaves the memory alone
+    assert not reset()
+    rig.est.state = state(valid=False)
+    rig.step()
+    assert rig.link.text_matching("brake-and-hover: STATE_STALE") and reset()
+    scramble()
+    rig.step()  # the same brake goes on: no second reset
+    assert not reset()
+
+
 def test_goals_reached_hover_then_land_then_done_ok(core: PilotCore) -> None:
     goals = ((6.0, 0.0, 1.5), (6.0, 5.0, 2.0))
     rig = Rig(core, goals=goals)
