@@ -63,6 +63,8 @@ def test_every_variant_flies_the_same_episodes_and_is_paired_with_the_baseline(
         rows = summary["families"][family]["variants"]
         assert set(rows) == {"pull_guard", "pull_alone", "go-to-goal_guard"}
         assert all(r["episodes"] == 2 for r in rows.values())
+        for r in rows.values():  # every episode falls in one difficulty bin
+            assert sum(int(v.split("/")[1]) for v in r["goals_by_difficulty"].values()) == 2
         paired = {(p["first"], p["second"]): p for p in summary["families"][family]["paired"]}
         assert set(paired) == {("pull_guard", "go-to-goal_guard"), ("pull_alone", "go-to-goal_guard")}
         # The same policy through the same layers flies the same episodes: no discordant pair.

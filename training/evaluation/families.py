@@ -27,6 +27,7 @@ from sim_bridge.worlds import WORLD_KINDS
 from training.agent.rollout import RolloutConfig
 from training.console import line_buffered_stdout, positive_int
 from training.evaluation.compare import EvaluationFileError, compare_runs, load_run
+from training.evaluation.difficulty import DIFFICULTY_BINS, UNREACHABLE_BIN
 from training.evaluation.harness import SPLIT_INDEX, EvalConfig, evaluate
 
 COLLISION_OUTCOMES = ("agent_collision", "encoder_collision", "collision")
@@ -78,8 +79,8 @@ def _mean(values: Sequence[float]) -> float:
     return sum(finite) / len(finite) if finite else math.nan
 
 
-def summarise(report: dict[str, Any]) -> dict[str, float]:
-    """Outcome shares (%) and mission means of one evaluation report (all its sets together)."""
+def summarise(report: dict[str, Any]) -> dict[str, Any]:
+    """Outcome shares (%), mission means and goals per difficulty bin of one report (all its sets together)."""
     episodes = report["episodes"]
     n = len(episodes)
     goals = [e for e in episodes if e["outcome"] == "goal"]
@@ -91,6 +92,11 @@ def summarise(report: dict[str, Any]) -> dict[str, float]:
         "mission_progress": _mean([e.get("mission_progress", math.nan) for e in episodes]),
         "goal_velocity_m_s": _mean([e.get("goal_velocity_m_s", math.nan) for e in goals]),
         "time_to_goal_s": _mean([e["time_s"] for e in goals]),
+        "goals_by_difficulty": {
+            b: f"{sum(e['outcome'] == 'goal' for e in group)}/{len(group)}"
+            for b in (*DIFFICULTY_BINS, UNREACHABLE_BIN)
+            if (group := [e for e in episodes if e.get("difficulty_bin") == b])
+        },
         "recovery_tick_share": _rate(
             sum(e.get("recovery_ticks", 0) for e in episodes), sum(e.get("ticks", 0) for e in episodes)
         ),
@@ -193,7 +199,8 @@ def markdown(summary: dict[str, Any]) -> str:
         f"{', '.join(cfg['sets'])} split(s) (layout offset {cfg['layout_offset']}, seed {cfg['seed']}), the same "
         "episodes for every variant of a family. Safety: alone = the policy's raw output; guard = through the "
         "collision guard; deployed = guard and stuck recovery (the onboard default). Goal velocity: A* length "
-        "over time, goals only (FlightBench).",
+        "over time, goals only (FlightBench). Goals by difficulty: goals/episodes per path-ratio bin "
+        "(training/evaluation/difficulty.py).",
     ]
     for family, block in summary["families"].items():
         lines += [
@@ -201,15 +208,17 @@ def markdown(summary: dict[str, Any]) -> str:
             f"## {family}",
             "",
             "| variant | episodes | goals % | collisions % | timeouts % | progress | goal velocity m/s | "
-            "time to goal s | recovery ticks % |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "time to goal s | recovery ticks % | goals by difficulty |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, r in block["variants"].items():
             lines.append(
                 f"| {name} | {r['episodes']} | {_cell(r['goal_percent'], '.1f')} | "
                 f"{_cell(r['collision_percent'], '.1f')} | {_cell(r['timeout_percent'], '.1f')} | "
                 f"{_cell(r['mission_progress'], '.2f')} | {_cell(r['goal_velocity_m_s'], '.2f')} | "
-                f"{_cell(r['time_to_goal_s'], '.1f')} | {_cell(r['recovery_tick_share'], '.1f')} |"
+                f"{_cell(r['time_to_goal_s'], '.1f')} | {_cell(r['recovery_tick_share'], '.1f')} | "
+                + (", ".join(f"{b} {v}" for b, v in r["goals_by_difficulty"].items()) or "-")
+                + " |"
             )
         if block["paired"]:
             lines += [
