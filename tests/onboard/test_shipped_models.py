@@ -61,8 +61,10 @@ def test_shipped_agent_passes_the_gate_with_the_shipped_encoder_and_its_card_des
         policy.encoder.encode(np.zeros(c.grid_shape, np.uint8))[None], 1 + c.latent_history_length, 0
     )
     here = np.array([0.0, 0.0, 1.5])
+    # Observed free space all round: no obstacle in any near-field cell, where the agent reads them.
+    near = None if c.near_field is None else np.zeros(c.near_field.size, np.float32)
     for direction in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]):
         d = np.array(direction)
-        accel = policy.act(stack, here + 5.0 * d, here, np.zeros(3))
+        accel = policy.act(stack, here + 5.0 * d, here, np.zeros(3), near)
         assert np.all(np.isfinite(accel)) and float(np.max(np.abs(accel))) <= c.action.a_max_m_s2 + 1e-9
         assert float(accel[:2] @ d[:2]) > 0.5, (direction, accel)
