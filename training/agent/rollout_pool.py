@@ -22,6 +22,8 @@ import multiprocessing
 import os
 import pickle
 import tempfile
+import threading
+import time
 from collections import deque
 from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -112,8 +114,21 @@ class _Flyer:
 _WORKER: dict[str, _Flyer] = {}
 
 
-def _start_worker(rollout: RolloutConfig) -> None:
+ORPHAN_CHECK_S = 1.0
+"""How often a worker process checks that the process that started it is still there."""
+
+
+def _start_worker(rollout: RolloutConfig, parent_pid: int) -> None:
     _WORKER["flyer"] = _Flyer(rollout)
+    threading.Thread(target=_exit_when_orphaned, args=(parent_pid,), daemon=True).start()
+
+
+def _exit_when_orphaned(parent_pid: int) -> None:
+    # A parent killed outright (SIGKILL, or SIGTERM without cleanup) cannot shut its pool down; its workers
+    # would fly on, or wait, for ever, holding cores a new run needs. Re-parented means the parent is gone.
+    while os.getppid() == parent_pid:
+        time.sleep(ORPHAN_CHECK_S)
+    os._exit(0)
 
 
 def _fly_in_worker(
@@ -227,7 +242,7 @@ class RolloutPool:
                 max_workers=self.workers,
                 mp_context=multiprocessing.get_context("spawn"),
                 initializer=_start_worker,
-                initargs=(self.rollout,),
+                initargs=(self.rollout, os.getpid()),
             )
         pending = deque(
             self._pool.submit(_fly_in_worker, models, spec, beta, expert_alongside) for spec in specs
