@@ -76,8 +76,8 @@ def _fill(
     range_m: float,
     out: npt.NDArray[np.float32],
 ) -> None:
-    # One pass over the points (a tick's budget is 20 ms and this runs on every tick: numpy's temporaries
-    # cost ten times as much for the few thousand points of a cluttered room).
+    # One pass over the points, no temporaries: this runs on every control tick (timings in
+    # docs/results/learned_policy_by_family.md).
     r_min = np.full(out.shape[0], range_m)
     width_rad = 2.0 * math.pi / sectors
     range2 = range_m * range_m
