@@ -360,6 +360,168 @@ def train_step(
     return np.array([loss.total.item(), loss.reconstruction.item(), loss.kl.item()])
 
 
+@dataclass
+class _Progress:
+    """Where a run stands after an epoch: what ``last.pt`` stores besides the model and optimizer states.
+
+    Attributes:
+        best_state: the best-validation weights (the initial ones before the first epoch).
+        epoch: the last finished epoch (0: none).
+        best_val: the best validation loss so far.
+        best_epoch: its epoch.
+        best_metrics: its validation metrics.
+        bad_epochs: epochs since the last improvement (the early-stopping counter).
+        history: every epoch so far, earlier sessions included.
+    """
+
+    best_state: dict[str, torch.Tensor]
+    epoch: int = 0
+    best_val: float = math.inf
+    best_epoch: int = 0
+    best_metrics: dict[str, float] = field(default_factory=dict)
+    bad_epochs: int = 0
+    history: list[EpochRecord] = field(default_factory=list)
+
+    def record(self, record: EpochRecord, model: Cvae, min_delta: float) -> None:
+        """Adds a finished epoch: keeps its weights when its validation loss beats the best by ``min_delta``."""
+        self.epoch = record.epoch
+        self.history.append(record)
+        val = record.val
+        if val["loss"] < self.best_val - min_delta:
+            self.best_val, self.best_epoch, self.bad_epochs = val["loss"], record.epoch, 0
+            self.best_metrics = dict(val)
+            self.best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            self.bad_epochs += 1
+
+    def checkpoint(
+        self, config: TrainConfig, model: Cvae, optimizer: torch.optim.Optimizer
+    ) -> dict[str, Any]:
+        """The ``last.pt`` dictionary (format :data:`CHECKPOINT_FORMAT`)."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "epoch": self.epoch,
+            "train_config": config.to_dict(),
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "best_val_loss": self.best_val,
+            "best_epoch": self.best_epoch,
+            "best_metrics": self.best_metrics,
+            "best_model": self.best_state,
+            "bad_epochs": self.bad_epochs,
+            "history": [asdict(r) for r in self.history],
+        }
+
+
+def _resume(
+    ckpt_path: Path,
+    config: TrainConfig,
+    model: Cvae,
+    optimizer: torch.optim.Optimizer,
+    log: Callable[[str], None] | None,
+) -> _Progress:
+    """Loads ``last.pt`` into the model, the optimizer and the global torch RNG; returns its progress.
+
+    Raises:
+        ValueError: the checkpoint's configuration differs in a field of ``_RESUME_FIXED``, or an unknown
+            checkpoint format.
+    """
+    state = load_checkpoint(ckpt_path)
+    # A checkpoint written before a field existed has that field's default (what it trained with).
+    saved = {**TrainConfig().to_dict(), **state["train_config"]}
+    saved["model"] = CvaeConfig.from_dict(saved["model"]).to_dict()
+    now = config.to_dict()
+    diffs = [k for k in _RESUME_FIXED if saved[k] != now[k]]
+    if diffs:
+        raise ValueError(
+            f"{ckpt_path}: cannot resume, configuration differs in "
+            + ", ".join(f"{k} (checkpoint {saved[k]!r}, now {now[k]!r})" for k in diffs)
+        )
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["torch_rng"])
+    progress = _Progress(
+        best_state=state["best_model"],
+        epoch=int(state["epoch"]),
+        best_val=float(state["best_val_loss"]),
+        best_epoch=int(state["best_epoch"]),
+        best_metrics=dict(state["best_metrics"]),
+        bad_epochs=int(state["bad_epochs"]),
+        history=[EpochRecord(**r) for r in state["history"]],
+    )
+    if log:
+        log(
+            f"resumed from {ckpt_path} after epoch {progress.epoch} "
+            f"(best {progress.best_val:.3f} @ {progress.best_epoch})"
+        )
+    return progress
+
+
+def _new_model(config: TrainConfig, device: torch.device) -> tuple[Cvae, bool]:
+    """The seeded initial model on ``device``, and whether it runs channels-last."""
+    torch.manual_seed(config.seed)
+    # Initialised on the CPU (the same weights for a seed on any device), then moved.
+    model = Cvae(config.model).to(device)
+    channels_last = config.channels_last and config.model.kind == "conv3d"
+    if channels_last:
+        # Module.to accepts memory_format at runtime; torch's type stubs do not list it.
+        model = model.to(memory_format=torch.channels_last_3d)  # type: ignore[call-overload]
+    return model, channels_last
+
+
+def _run_epoch(
+    epoch: int,
+    model: Cvae,
+    optimizer: torch.optim.Optimizer,
+    train_data: OccupancyDataset,
+    val_data: OccupancyDataset,
+    config: TrainConfig,
+    channels_last: bool,
+    device: torch.device,
+) -> EpochRecord:
+    """Trains one epoch (its shuffle and noise seeded by ``(seed, epoch)``), then validates."""
+    shuffle, noise = _epoch_generators(config.seed, epoch, device)
+    order = shuffle.permutation(len(train_data))
+    steps = math.ceil(len(train_data) / config.batch_size)
+    if config.max_steps_per_epoch is not None:
+        steps = min(steps, config.max_steps_per_epoch)
+    model.train()
+    sums = np.zeros(3)
+    seen = 0
+    t0 = time.perf_counter()
+    for step in range(steps):
+        index = order[step * config.batch_size : (step + 1) * config.batch_size]
+        x = batch_tensor(train_data, index, channels_last, device)
+        sums += len(index) * train_step(model, optimizer, x, noise, config)
+        seen += len(index)
+    train_seconds = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    val = evaluate(
+        model,
+        val_data,
+        batch_size=config.val_batch_size,
+        beta=config.beta,
+        occupied_weight=config.occupied_weight,
+        free_weight=config.free_weight,
+        object_recall=config.object_recall,
+        inflation_m=config.inflation_m,
+        voxel_weight=config.voxel_weight(),
+        channels_last=channels_last,
+        device=device,
+    )
+    return EpochRecord(
+        epoch=epoch,
+        train_loss=float(sums[0] / seen),
+        train_reconstruction=float(sums[1] / seen),
+        train_kl=float(sums[2] / seen),
+        val=val,
+        train_seconds=train_seconds,
+        val_seconds=time.perf_counter() - t1,
+        samples=seen,
+    )
+
+
 def train(
     config: TrainConfig,
     train_data: OccupancyDataset,
@@ -391,127 +553,33 @@ def train(
     device = resolve_device(config.device)
     if config.threads is not None:
         torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    # Initialised on the CPU (the same weights for a seed on any device), then moved.
-    model = Cvae(config.model).to(device)
-    channels_last = config.channels_last and config.model.kind == "conv3d"
-    if channels_last:
-        # Module.to accepts memory_format at runtime; torch's type stubs do not list it.
-        model = model.to(memory_format=torch.channels_last_3d)  # type: ignore[call-overload]
+    model, channels_last = _new_model(config, device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    history: list[EpochRecord] = []
-    best_val = math.inf
-    best_epoch = 0
-    best_metrics: dict[str, float] = {}
-    best_state = {k: v.clone() for k, v in model.state_dict().items()}
-    bad_epochs = 0
-    start_epoch = 0
+    progress = _Progress(best_state={k: v.clone() for k, v in model.state_dict().items()})
     ckpt_path = None if out_dir is None else Path(out_dir) / LAST_CHECKPOINT
 
     if ckpt_path is not None:
         _remove_stale_temporaries(ckpt_path, log)
     if resume and ckpt_path is not None and ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path)
-        # A checkpoint written before a field existed has that field's default (what it trained with).
-        saved = {**TrainConfig().to_dict(), **state["train_config"]}
-        saved["model"] = CvaeConfig.from_dict(saved["model"]).to_dict()
-        now = config.to_dict()
-        diffs = [k for k in _RESUME_FIXED if saved[k] != now[k]]
-        if diffs:
-            raise ValueError(
-                f"{ckpt_path}: cannot resume, configuration differs in "
-                + ", ".join(f"{k} (checkpoint {saved[k]!r}, now {now[k]!r})" for k in diffs)
-            )
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
-        start_epoch = int(state["epoch"])
-        best_val = float(state["best_val_loss"])
-        best_epoch = int(state["best_epoch"])
-        best_metrics = dict(state["best_metrics"])
-        best_state = state["best_model"]
-        bad_epochs = int(state["bad_epochs"])
-        history = [EpochRecord(**r) for r in state["history"]]
-        if log:
-            log(f"resumed from {ckpt_path} after epoch {start_epoch} (best {best_val:.3f} @ {best_epoch})")
+        progress = _resume(ckpt_path, config, model, optimizer, log)
 
-    stopped_early = bad_epochs >= config.patience
-    n = len(train_data)
-    for epoch in range(start_epoch + 1, config.epochs + 1):
+    stopped_early = progress.bad_epochs >= config.patience
+    for epoch in range(progress.epoch + 1, config.epochs + 1):
         if stopped_early:
             break
-        shuffle, noise = _epoch_generators(config.seed, epoch, device)
-        order = shuffle.permutation(n)
-        steps = math.ceil(n / config.batch_size)
-        if config.max_steps_per_epoch is not None:
-            steps = min(steps, config.max_steps_per_epoch)
-        model.train()
-        sums = np.zeros(3)
-        seen = 0
-        t0 = time.perf_counter()
-        for step in range(steps):
-            index = order[step * config.batch_size : (step + 1) * config.batch_size]
-            x = batch_tensor(train_data, index, channels_last, device)
-            sums += len(index) * train_step(model, optimizer, x, noise, config)
-            seen += len(index)
-        train_seconds = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        val = evaluate(
-            model,
-            val_data,
-            batch_size=config.val_batch_size,
-            beta=config.beta,
-            occupied_weight=config.occupied_weight,
-            free_weight=config.free_weight,
-            object_recall=config.object_recall,
-            inflation_m=config.inflation_m,
-            voxel_weight=config.voxel_weight(),
-            channels_last=channels_last,
-            device=device,
-        )
-        val_seconds = time.perf_counter() - t1
-        record = EpochRecord(
-            epoch=epoch,
-            train_loss=float(sums[0] / seen),
-            train_reconstruction=float(sums[1] / seen),
-            train_kl=float(sums[2] / seen),
-            val=val,
-            train_seconds=train_seconds,
-            val_seconds=val_seconds,
-            samples=seen,
-        )
-        history.append(record)
-        if val["loss"] < best_val - config.min_delta:
-            best_val, best_epoch, bad_epochs = val["loss"], epoch, 0
-            best_metrics = dict(val)
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        else:
-            bad_epochs += 1
-        stopped_early = bad_epochs >= config.patience
+        record = _run_epoch(epoch, model, optimizer, train_data, val_data, config, channels_last, device)
+        progress.record(record, model, config.min_delta)
+        stopped_early = progress.bad_epochs >= config.patience
         if ckpt_path is not None:
-            save_checkpoint(
-                ckpt_path,
-                {
-                    "format": CHECKPOINT_FORMAT,
-                    "epoch": epoch,
-                    "train_config": config.to_dict(),
-                    "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "torch_rng": torch.get_rng_state(),
-                    "best_val_loss": best_val,
-                    "best_epoch": best_epoch,
-                    "best_metrics": best_metrics,
-                    "best_model": best_state,
-                    "bad_epochs": bad_epochs,
-                    "history": [asdict(r) for r in history],
-                },
-            )
+            save_checkpoint(ckpt_path, progress.checkpoint(config, model, optimizer))
         if log:
             log(_epoch_line(record, stopped_early))
 
-    model.load_state_dict(best_state)
+    model.load_state_dict(progress.best_state)
     model = model.to("cpu").eval()
-    return TrainResult(model, history, best_epoch, best_metrics, stopped_early, config)
+    return TrainResult(
+        model, progress.history, progress.best_epoch, progress.best_metrics, stopped_early, config
+    )
 
 
 def _remove_stale_temporaries(ckpt_path: Path, log: Callable[[str], None] | None) -> None:
