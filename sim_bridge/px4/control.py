@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -36,6 +37,127 @@ MODE_RATES = 3
 _DGYRO_CUTOFF_HZ = 30.0
 # Integrator attenuation for large rate errors (RateControl.cpp: 400 deg/s).
 _I_FACTOR_RATE_RAD_S = math.radians(400.0)
+
+
+# --- gains and limits -----------------------------------------------------------------------------------
+# Each loop's gains are a NamedTuple here; the compiled kernels take them as float64 arrays laid out as the
+# tuple's fields (``as_array``), because unboxing a tuple costs ~10x a numpy array at every 1 kHz call. The
+# kernels index those arrays with the module constants below, derived from the field names, so that the two
+# cannot drift apart.
+
+
+class AttitudeGains(NamedTuple):
+    """mc_att_control's proportional gains, (rad/s) per rad of attitude error."""
+
+    roll_p: float
+    pitch_p: float
+    yaw_p: float
+
+    def as_array(self) -> FloatArray:
+        """Returns the (3,) array ``attitude_law`` takes."""
+        return np.array(self, dtype=np.float64)
+
+
+class AxisRateGains(NamedTuple):
+    """mc_rate_control's gains of one body axis: PID on the rate error, feed-forward on the setpoint."""
+
+    p: float
+    i: float
+    d: float
+    ff: float
+
+
+class RateGains(NamedTuple):
+    """mc_rate_control's gains of the three body axes (FLU)."""
+
+    roll: AxisRateGains
+    pitch: AxisRateGains
+    yaw: AxisRateGains
+
+    def as_array(self) -> FloatArray:
+        """Returns the (3, 4) array ``rate_law`` takes: rows roll, pitch, yaw; columns ``AxisRateGains``."""
+        return np.array(self, dtype=np.float64)
+
+
+class AxisGroupPositionGains(NamedTuple):
+    """mc_pos_control's gains of one axis group (horizontal or vertical).
+
+    Attributes:
+        pos_p: position error to velocity setpoint, (m/s)/m (MPC_XY_P, MPC_Z_P).
+        vel_p: velocity error to acceleration, (m/s^2)/(m/s) (MPC_*_VEL_P_ACC).
+        vel_i: integral of the velocity error, (m/s^2)/m (MPC_*_VEL_I_ACC).
+        vel_d: velocity derivative, (m/s^2)/(m/s^2) (MPC_*_VEL_D_ACC).
+    """
+
+    pos_p: float
+    vel_p: float
+    vel_i: float
+    vel_d: float
+
+
+class PositionGains(NamedTuple):
+    """mc_pos_control's gains: horizontal (ENU x, y) and vertical (ENU z)."""
+
+    xy: AxisGroupPositionGains
+    z: AxisGroupPositionGains
+
+    def as_array(self) -> FloatArray:
+        """Returns the (2, 4) array ``position_law`` takes: rows xy, z; columns ``AxisGroupPositionGains``."""
+        return np.array(self, dtype=np.float64)
+
+
+class PositionLimits(NamedTuple):
+    """mc_pos_control's limits.
+
+    Attributes:
+        vel_xy_max_m_s: horizontal speed limit (MPC_XY_VEL_MAX).
+        vel_up_max_m_s: climb rate limit (MPC_Z_VEL_MAX_UP).
+        vel_down_max_m_s: descent rate limit (MPC_Z_VEL_MAX_DN).
+        hover_thrust_norm: collective thrust that hovers (MPC_THR_HOVER).
+        thrust_min_norm: collective thrust floor (MPC_THR_MIN).
+        thrust_max_norm: collective thrust ceiling (MPC_THR_MAX).
+        tilt_max_rad: largest tilt of the thrust axis (MPC_TILTMAX_AIR).
+    """
+
+    vel_xy_max_m_s: float
+    vel_up_max_m_s: float
+    vel_down_max_m_s: float
+    hover_thrust_norm: float
+    thrust_min_norm: float
+    thrust_max_norm: float
+    tilt_max_rad: float
+
+    def as_array(self) -> FloatArray:
+        """Returns the (7,) array ``position_law`` takes."""
+        return np.array(self, dtype=np.float64)
+
+
+# Array indices of the fields above, as the kernels read them (numba folds module-level ints as constants).
+# rate_law's rows are the body axes in the order of the rate vector (RateGains: roll, pitch, yaw).
+def _index(fields: tuple[str, ...], name: str) -> int:
+    return fields.index(name)
+
+
+_ROLL_P = _index(AttitudeGains._fields, "roll_p")
+_PITCH_P = _index(AttitudeGains._fields, "pitch_p")
+_YAW_P = _index(AttitudeGains._fields, "yaw_p")
+_RATE_P = _index(AxisRateGains._fields, "p")
+_RATE_I = _index(AxisRateGains._fields, "i")
+_RATE_D = _index(AxisRateGains._fields, "d")
+_RATE_FF = _index(AxisRateGains._fields, "ff")
+_XY = _index(PositionGains._fields, "xy")
+_Z = _index(PositionGains._fields, "z")
+_POS_P = _index(AxisGroupPositionGains._fields, "pos_p")
+_VEL_P = _index(AxisGroupPositionGains._fields, "vel_p")
+_VEL_I = _index(AxisGroupPositionGains._fields, "vel_i")
+_VEL_D = _index(AxisGroupPositionGains._fields, "vel_d")
+_VEL_XY_MAX = _index(PositionLimits._fields, "vel_xy_max_m_s")
+_VEL_UP_MAX = _index(PositionLimits._fields, "vel_up_max_m_s")
+_VEL_DOWN_MAX = _index(PositionLimits._fields, "vel_down_max_m_s")
+_HOVER_THRUST = _index(PositionLimits._fields, "hover_thrust_norm")
+_THRUST_MIN = _index(PositionLimits._fields, "thrust_min_norm")
+_THRUST_MAX = _index(PositionLimits._fields, "thrust_max_norm")
+_TILT_MAX = _index(PositionLimits._fields, "tilt_max_rad")
 
 
 # --- quaternion helpers (w, x, y, z), local to the compiled kernels ---------------------------------------
@@ -121,7 +243,7 @@ def attitude_law(
         qd_in: desired attitude.
         yaw_rate_ff: yaw-rate feed-forward about world z (rad/s); NaN for none.
         yaw_weight: MC_YAW_WEIGHT.
-        gain: (MC_ROLL_P, MC_PITCH_P, MC_YAW_P).
+        gain: ``AttitudeGains.as_array()``.
         rate_max: per-axis rate limits, rad/s.
     """
     qd = _qnormalize(qd_in)
@@ -141,8 +263,8 @@ def attitude_law(
         np.array([math.cos(yaw_weight * math.acos(w0)), 0.0, 0.0, math.sin(yaw_weight * math.asin(w3))]),
     )
     qe = _qcanonical(_qmul(_qconj(q), qd))
-    k_yaw = gain[2] / yaw_weight if yaw_weight > 1e-4 else gain[2]
-    rates = np.array([2.0 * qe[1] * gain[0], 2.0 * qe[2] * gain[1], 2.0 * qe[3] * k_yaw])
+    k_yaw = gain[_YAW_P] / yaw_weight if yaw_weight > 1e-4 else gain[_YAW_P]
+    rates = np.array([2.0 * qe[1] * gain[_ROLL_P], 2.0 * qe[2] * gain[_PITCH_P], 2.0 * qe[3] * k_yaw])
     if math.isfinite(yaw_rate_ff):
         world_z_in_body = _qrotate(_qconj(q), np.array([0.0, 0.0, 1.0]))
         rates += world_z_in_body * yaw_rate_ff
@@ -165,7 +287,7 @@ def rate_law(
     """Returns normalized body torques (FLU) from PX4's rate PID; updates ``integ`` in place.
 
     Args:
-        gains: (3, 4) rows roll/pitch/yaw, columns P, I, D, FF.
+        gains: ``RateGains.as_array()``: rows roll, pitch, yaw; columns P, I, D, FF.
     """
     torque = np.empty(3)
     for i in range(3):
@@ -174,10 +296,12 @@ def rate_law(
             # PX4: an uncontrolled axis tracks the measured rate, i.e. zero error.
             sp = rates[i]
         e = sp - rates[i]
-        torque[i] = gains[i, 0] * e + integ[i] - gains[i, 2] * ang_accel[i] + gains[i, 3] * sp
+        torque[i] = (
+            gains[i, _RATE_P] * e + integ[i] - gains[i, _RATE_D] * ang_accel[i] + gains[i, _RATE_FF] * sp
+        )
         if not freeze_integrator:
             i_factor = max(0.0, 1.0 - (e / _I_FACTOR_RATE_RAD_S) ** 2)
-            integ[i] = min(max(integ[i] + i_factor * gains[i, 1] * e * dt, -int_lim[i]), int_lim[i])
+            integ[i] = min(max(integ[i] + i_factor * gains[i, _RATE_I] * e * dt, -int_lim[i]), int_lim[i])
     return torque
 
 
@@ -375,13 +499,13 @@ def position_law(
     NaN components of the setpoints mean "not controlled" on that axis.
 
     Args:
-        gains: (pos_xy_p, pos_z_p, vel_xy_p, vel_xy_i, vel_xy_d, vel_z_p, vel_z_i, vel_z_d).
-        limits: (vel_xy_max, vel_up_max, vel_down_max, hover_thrust, thr_min, thr_max, tilt_max_rad).
+        gains: ``PositionGains.as_array()``: rows horizontal, vertical; columns pos P, vel P, I, D.
+        limits: ``PositionLimits.as_array()``.
     """
     vel_sp = np.zeros(3)
     vel_active = np.zeros(3, dtype=np.bool_)
     for i in range(3):
-        kp = gains[0] if i < 2 else gains[1]
+        kp = gains[_XY if i < 2 else _Z, _POS_P]
         v = 0.0
         active = False
         if math.isfinite(pos_sp[i]):
@@ -394,15 +518,16 @@ def position_law(
         vel_active[i] = active
     # Velocity limits: horizontal norm, then climb/descent.
     vxy = math.sqrt(vel_sp[0] ** 2 + vel_sp[1] ** 2)
-    if vxy > limits[0]:
-        vel_sp[0] *= limits[0] / vxy
-        vel_sp[1] *= limits[0] / vxy
-    vel_sp[2] = min(max(vel_sp[2], -limits[2]), limits[1])
+    if vxy > limits[_VEL_XY_MAX]:
+        vel_sp[0] *= limits[_VEL_XY_MAX] / vxy
+        vel_sp[1] *= limits[_VEL_XY_MAX] / vxy
+    vel_sp[2] = min(max(vel_sp[2], -limits[_VEL_DOWN_MAX]), limits[_VEL_UP_MAX])
     acc = np.zeros(3)
     for i in range(3):
-        p = gains[2] if i < 2 else gains[5]
-        ki = gains[3] if i < 2 else gains[6]
-        kd = gains[4] if i < 2 else gains[7]
+        group = _XY if i < 2 else _Z
+        p = gains[group, _VEL_P]
+        ki = gains[group, _VEL_I]
+        kd = gains[group, _VEL_D]
         if vel_active[i]:
             e = vel_sp[i] - vel[i]
             acc[i] = p * e + vel_integ[i] - kd * vel_deriv[i]
@@ -412,17 +537,18 @@ def position_law(
                 vel_integ[i] = min(max(vel_integ[i], -GRAVITY_M_S2), GRAVITY_M_S2)
         if math.isfinite(acc_ff[i]):
             acc[i] += acc_ff[i]
-    hover = limits[3]
+    hover = limits[_HOVER_THRUST]
     # PX4 accelerationControl: the direction uses g for the vertical part, the magnitude uses a_z.
     body_z = np.array([acc[0], acc[1], GRAVITY_M_S2])
     body_z /= math.sqrt(body_z[0] ** 2 + body_z[1] ** 2 + body_z[2] ** 2)
     tilt = math.acos(min(max(body_z[2], -1.0), 1.0))
-    if tilt > limits[6]:
+    tilt_max = limits[_TILT_MAX]
+    if tilt > tilt_max:
         h = math.sqrt(body_z[0] ** 2 + body_z[1] ** 2)
-        s = math.sin(limits[6])
-        body_z = np.array([body_z[0] / h * s, body_z[1] / h * s, math.cos(limits[6])])
+        s = math.sin(tilt_max)
+        body_z = np.array([body_z[0] / h * s, body_z[1] / h * s, math.cos(tilt_max)])
     thrust = (acc[2] + GRAVITY_M_S2) * (hover / GRAVITY_M_S2) / body_z[2]
-    thrust = min(max(thrust, limits[4]), limits[5])
+    thrust = min(max(thrust, limits[_THRUST_MIN]), limits[_THRUST_MAX])
     return body_z, thrust
 
 
@@ -480,39 +606,36 @@ class MulticopterController:
     def refresh_params(self) -> None:
         """Re-reads gains and limits from the parameter table (call after a PARAM_SET)."""
         p = self._params
-        self._att_gain = np.array([p["MC_ROLL_P"], p["MC_PITCH_P"], p["MC_YAW_P"]])
+        self.attitude_gains = AttitudeGains(p["MC_ROLL_P"], p["MC_PITCH_P"], p["MC_YAW_P"])
+        self.rate_gains = RateGains(
+            roll=AxisRateGains(p["MC_ROLLRATE_P"], p["MC_ROLLRATE_I"], p["MC_ROLLRATE_D"], 0.0),
+            pitch=AxisRateGains(p["MC_PITCHRATE_P"], p["MC_PITCHRATE_I"], p["MC_PITCHRATE_D"], 0.0),
+            yaw=AxisRateGains(p["MC_YAWRATE_P"], p["MC_YAWRATE_I"], p["MC_YAWRATE_D"], 0.0),
+        )
+        self.position_gains = PositionGains(
+            xy=AxisGroupPositionGains(
+                p["MPC_XY_P"], p["MPC_XY_VEL_P_ACC"], p["MPC_XY_VEL_I_ACC"], p["MPC_XY_VEL_D_ACC"]
+            ),
+            z=AxisGroupPositionGains(
+                p["MPC_Z_P"], p["MPC_Z_VEL_P_ACC"], p["MPC_Z_VEL_I_ACC"], p["MPC_Z_VEL_D_ACC"]
+            ),
+        )
+        self.position_limits = PositionLimits(
+            vel_xy_max_m_s=p["MPC_XY_VEL_MAX"],
+            vel_up_max_m_s=p["MPC_Z_VEL_MAX_UP"],
+            vel_down_max_m_s=p["MPC_Z_VEL_MAX_DN"],
+            hover_thrust_norm=p["MPC_THR_HOVER"],
+            thrust_min_norm=p["MPC_THR_MIN"],
+            thrust_max_norm=p["MPC_THR_MAX"],
+            tilt_max_rad=math.radians(p["MPC_TILTMAX_AIR"]),
+        )
+        # The arrays the kernels take, built once per parameter change rather than at every call.
+        self._att_gain = self.attitude_gains.as_array()
         self._rate_max = np.radians([p["MC_ROLLRATE_MAX"], p["MC_PITCHRATE_MAX"], p["MC_YAWRATE_MAX"]])
-        self._rate_gains = np.array(
-            [
-                [p["MC_ROLLRATE_P"], p["MC_ROLLRATE_I"], p["MC_ROLLRATE_D"], 0.0],
-                [p["MC_PITCHRATE_P"], p["MC_PITCHRATE_I"], p["MC_PITCHRATE_D"], 0.0],
-                [p["MC_YAWRATE_P"], p["MC_YAWRATE_I"], p["MC_YAWRATE_D"], 0.0],
-            ]
-        )
+        self._rate_gains = self.rate_gains.as_array()
         self._int_lim = np.array([p["MC_RR_INT_LIM"], p["MC_PR_INT_LIM"], p["MC_YR_INT_LIM"]])
-        self._pos_gains = np.array(
-            [
-                p["MPC_XY_P"],
-                p["MPC_Z_P"],
-                p["MPC_XY_VEL_P_ACC"],
-                p["MPC_XY_VEL_I_ACC"],
-                p["MPC_XY_VEL_D_ACC"],
-                p["MPC_Z_VEL_P_ACC"],
-                p["MPC_Z_VEL_I_ACC"],
-                p["MPC_Z_VEL_D_ACC"],
-            ]
-        )
-        self._pos_limits = np.array(
-            [
-                p["MPC_XY_VEL_MAX"],
-                p["MPC_Z_VEL_MAX_UP"],
-                p["MPC_Z_VEL_MAX_DN"],
-                p["MPC_THR_HOVER"],
-                p["MPC_THR_MIN"],
-                p["MPC_THR_MAX"],
-                math.radians(p["MPC_TILTMAX_AIR"]),
-            ]
-        )
+        self._pos_gains = self.position_gains.as_array()
+        self._pos_limits = self.position_limits.as_array()
         self._yaw_weight = p["MC_YAW_WEIGHT"]
 
     def reset(self) -> None:
@@ -681,7 +804,7 @@ def warm_up() -> None:
         nan3,
         np.zeros(3),
         np.zeros(3),
-        np.ones(8),
+        np.ones((2, 4)),
         np.array([12.0, 3.0, 1.5, 0.5, 0.12, 1.0, 0.7]),
         0.004,
         False,

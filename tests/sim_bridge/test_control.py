@@ -9,14 +9,20 @@ import pytest
 
 from sim_bridge.airframe import AirframeConfig
 from sim_bridge.px4.control import (
+    AttitudeGains,
+    AxisGroupPositionGains,
+    MulticopterController,
+    PositionGains,
+    PositionLimits,
     allocate,
     attitude_from_thrust_dir,
     attitude_law,
     mixer_matrix,
     position_law,
 )
+from sim_bridge.px4.params import Params
 
-GAIN = np.array([6.5, 6.5, 2.8])
+GAIN = AttitudeGains(roll_p=6.5, pitch_p=6.5, yaw_p=2.8).as_array()
 RATE_MAX = np.radians([220.0, 220.0, 200.0])
 LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
 
@@ -99,9 +105,24 @@ def test_allocation_at_full_thrust_keeps_roll_authority() -> None:
     np.testing.assert_allclose(u - u.mean(), unconstrained - unconstrained.mean(), atol=1e-9)
 
 
+def _limits(tilt_max_rad: float) -> np.ndarray:
+    return PositionLimits(
+        vel_xy_max_m_s=12.0,
+        vel_up_max_m_s=3.0,
+        vel_down_max_m_s=1.5,
+        hover_thrust_norm=0.5,
+        thrust_min_norm=0.12,
+        thrust_max_norm=1.0,
+        tilt_max_rad=tilt_max_rad,
+    ).as_array()
+
+
 def test_position_law_at_rest_on_setpoint_hovers_level() -> None:
-    limits = np.array([12.0, 3.0, 1.5, 0.5, 0.12, 1.0, math.radians(45)])
-    gains = np.array([0.95, 1.0, 1.8, 0.4, 0.2, 4.0, 2.0, 0.0])
+    limits = _limits(tilt_max_rad=math.radians(45))
+    gains = PositionGains(
+        xy=AxisGroupPositionGains(pos_p=0.95, vel_p=1.8, vel_i=0.4, vel_d=0.2),
+        z=AxisGroupPositionGains(pos_p=1.0, vel_p=4.0, vel_i=2.0, vel_d=0.0),
+    ).as_array()
     body_z, thrust = position_law(
         np.array([1.0, 2.0, 3.0]),
         np.zeros(3),
@@ -120,8 +141,11 @@ def test_position_law_at_rest_on_setpoint_hovers_level() -> None:
 
 
 def test_position_law_limits_tilt() -> None:
-    limits = np.array([12.0, 3.0, 1.5, 0.5, 0.12, 1.0, math.radians(30)])
-    gains = np.array([0.95, 1.0, 1.8, 0.4, 0.2, 4.0, 2.0, 0.0])
+    limits = _limits(tilt_max_rad=math.radians(30))
+    gains = PositionGains(
+        xy=AxisGroupPositionGains(pos_p=0.95, vel_p=1.8, vel_i=0.4, vel_d=0.2),
+        z=AxisGroupPositionGains(pos_p=1.0, vel_p=4.0, vel_i=2.0, vel_d=0.0),
+    ).as_array()
     body_z, _ = position_law(
         np.zeros(3),
         np.zeros(3),
@@ -158,3 +182,37 @@ def test_attitude_from_thrust_dir_has_that_axis_and_heading(yaw: float) -> None:
     assert math.atan2(forward[1], forward[0]) == pytest.approx(
         math.atan2(math.sin(yaw), math.cos(yaw)), abs=1e-9
     )
+
+
+def test_gains_are_read_from_the_px4_parameters_they_are_named_after() -> None:
+    params = Params()
+    ctrl = MulticopterController(AirframeConfig(), params)
+    assert ctrl.attitude_gains.yaw_p == params["MC_YAW_P"]
+    assert ctrl.rate_gains.pitch.d == params["MC_PITCHRATE_D"]
+    assert ctrl.rate_gains.yaw.i == params["MC_YAWRATE_I"]
+    assert ctrl.position_gains.xy.vel_d == params["MPC_XY_VEL_D_ACC"]
+    assert ctrl.position_gains.z.pos_p == params["MPC_Z_P"]
+    assert ctrl.position_limits.vel_down_max_m_s == params["MPC_Z_VEL_MAX_DN"]
+    assert ctrl.position_limits.tilt_max_rad == pytest.approx(math.radians(params["MPC_TILTMAX_AIR"]))
+
+
+def test_a_position_gain_reaches_its_axis_group_only() -> None:
+    # GIVEN a horizontal position error and a vertical one WHEN only the vertical P gain is zero THEN the
+    # vertical error commands no climb while the horizontal one still tilts: the rows are not swapped.
+    base = AxisGroupPositionGains(pos_p=1.0, vel_p=2.0, vel_i=0.0, vel_d=0.0)
+    gains = PositionGains(xy=base, z=base._replace(pos_p=0.0)).as_array()
+    body_z, thrust = position_law(
+        np.zeros(3),
+        np.zeros(3),
+        np.array([1.0, 0.0, 1.0]),
+        np.full(3, np.nan),
+        np.full(3, np.nan),
+        np.zeros(3),
+        np.zeros(3),
+        gains,
+        _limits(tilt_max_rad=math.radians(45)),
+        0.004,
+        False,
+    )
+    assert body_z[0] > 0.1
+    assert thrust == pytest.approx(0.5 / body_z[2])
