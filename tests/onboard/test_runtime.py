@@ -30,12 +30,21 @@ from onboard.contract import NearFieldSpec
 from onboard.control.progress_recovery import ProgressRecoveryConfig
 from onboard.core import CoreConfig, PilotCore, ScanUpdate
 from onboard.estimation import EstimatedState, StateEstimator
-from onboard.io.autopilot_link import CommandHandle, CommandState, PollResult
-from onboard.messages import AttitudeSample, AutopilotStatus, LidarScan, PositionSample, StatusText
+from onboard.io.autopilot_link import CommandHandle, CommandState, IncomingCommand, LinkStats, PollResult
+from onboard.io.lidar_receiver import LidarReceiverStats
+from onboard.messages import (
+    AttitudeSample,
+    AutopilotStatus,
+    GeodeticOrigin,
+    LidarScan,
+    PositionSample,
+    StatusText,
+)
 from onboard.mission import GoalSequencer
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import InferenceError, load_models
-from onboard.runtime import OnboardRuntime, Phase, RuntimeConfig, _PerceptionWorker, _ScanJob
+from onboard.runtime import AutopilotPort, EstimatorPort, LidarPort, OnboardRuntime, Phase, RuntimeConfig
+from onboard.runtime.perception_worker import PerceptionWorker, ScanJob
 from onboard.testing_models import build_go_to_goal_agent
 
 sim_lidar = pytest.importorskip("sim_bridge.lidar")
@@ -131,6 +140,11 @@ class FakeLink:
         self.autopilot_texts: list[str] = []
         self.takeoff_polls = 10
         self.land_polls = 10
+        self.stats = LinkStats()
+        self.global_origin: GeodeticOrigin | None = None
+        self.home_alt_amsl_m: float | None = None
+        self.acks: list[tuple[int, int]] = []  # (command, MAV_RESULT) of every COMMAND_ACK sent
+        self.mission_out: list[Any] = []
         self._takeoff_left: int | None = None
         self._land_left: int | None = None
 
@@ -260,6 +274,14 @@ class FakeLink:
         self.latents.append(np.array(values, dtype=np.float64))
         return True
 
+    def send_command_ack(self, cmd: IncomingCommand, result: int) -> bool:
+        self.acks.append((cmd.command, int(result)))
+        return True
+
+    def send_mission_message(self, msg: Any) -> bool:
+        self.mission_out.append(msg)
+        return True
+
     # --- helpers for the tests ---------------------------------------------------------------------------
 
     def names(self) -> list[str]:
@@ -276,6 +298,7 @@ class FakeLidar:
     def __init__(self) -> None:
         self.scans: list[LidarScan] = []
         self.error: Exception | None = None
+        self.stats = LidarReceiverStats()
 
     def poll(self) -> list[LidarScan]:
         if self.error is not None:
@@ -305,11 +328,19 @@ def state(
 NO_STATE = state(position=(0.0, 0.0, 0.0), age_s=math.inf, valid=False, yaw=0.0)
 
 
+class FakeAutopilotClock:
+    """The estimator's autopilot clock as the runtime watches it: a count of its resets (a reboot)."""
+
+    def __init__(self) -> None:
+        self.resets = 0
+
+
 class FakeEstimator:
     """Returns whatever estimate the test sets; LiDAR stamps are local time in ns; every pose is known."""
 
     def __init__(self) -> None:
         self.state = NO_STATE
+        self.autopilot_clock = FakeAutopilotClock()
 
     def add_samples(self, attitude: Any = (), position: Any = ()) -> None:
         pass
@@ -331,6 +362,11 @@ class FakeEstimator:
 
     def predict(self, tick_time_s: float) -> EstimatedState:
         return self.state
+
+
+def _the_fakes_are_ports(clock: FakeClock) -> tuple[AutopilotPort, LidarPort, EstimatorPort]:
+    """Never called: mypy checks here that the fakes offer what the runtime's ports require."""
+    return FakeLink(clock), FakeLidar(), FakeEstimator()
 
 
 # A cylinder of wall 5 m around the sensor: a plausible frame, cheap to build once.
@@ -388,10 +424,10 @@ class Rig:
         self.goals = GoalSequencer(goals)
         self.config = config or RuntimeConfig()
         self.rt = OnboardRuntime(
-            cast(Any, self.link),
-            cast(Any, self.lidar),
+            self.link,
+            self.lidar,
             core,
-            cast(Any, self.est),
+            self.est,
             self.goals,
             self.config,
             clock=self.clock,
@@ -954,8 +990,8 @@ def test_perception_thread_survives_a_scan_that_fails_to_integrate() -> None:
                 raise RuntimeError("kernel failed")
             return ScanUpdate(np.zeros(50, dtype=np.float32), 1, 0.001, 0.001)
 
-    def job(t: float) -> _ScanJob:
-        return _ScanJob(
+    def job(t: float) -> ScanJob:
+        return ScanJob(
             make_scan(t),
             np.zeros(3),
             np.array([1.0, 0.0, 0.0, 0.0]),
@@ -969,7 +1005,7 @@ def test_perception_thread_survives_a_scan_that_fails_to_integrate() -> None:
         while not predicate() and time.monotonic() < end:
             time.sleep(0.001)
 
-    worker = _PerceptionWorker(cast(Any, FlakyCore()))
+    worker = PerceptionWorker(cast(Any, FlakyCore()))
     worker.start()
     try:
         worker.submit(job(T0))
@@ -1177,10 +1213,10 @@ def test_run_counts_missed_deadlines_with_a_jumping_clock(core: PilotCore) -> No
         clock.t += seconds
 
     rt = OnboardRuntime(
-        cast(Any, rig.link),
-        cast(Any, rig.lidar),
+        rig.link,
+        rig.lidar,
         core,
-        cast(Any, rig.est),
+        rig.est,
         rig.goals,
         RuntimeConfig(),
         clock=clock,
@@ -1221,10 +1257,10 @@ def test_run_without_missed_deadlines_counts_none(core: PilotCore) -> None:
         clock.t += seconds
 
     rt = OnboardRuntime(
-        cast(Any, rig.link),
-        cast(Any, rig.lidar),
+        rig.link,
+        rig.lidar,
         core,
-        cast(Any, rig.est),
+        rig.est,
         rig.goals,
         RuntimeConfig(rate_hz=100.0),
         clock=clock,
@@ -1255,10 +1291,10 @@ def test_run_warms_the_core_up_once_before_its_first_tick(core: PilotCore) -> No
 
     def runtime() -> OnboardRuntime:
         return OnboardRuntime(
-            cast(Any, rig.link),
-            cast(Any, rig.lidar),
+            rig.link,
+            rig.lidar,
             core,
-            cast(Any, rig.est),
+            rig.est,
             rig.goals,
             RuntimeConfig(ready_timeout_s=3.0),
             clock=clock,

@@ -50,10 +50,10 @@ class RetaskRig(Rig):
     def __init__(self, core: PilotCore, config: RuntimeConfig | None = None, **kw: Any) -> None:
         super().__init__(core, config, **kw)
         self.rt = OnboardRuntime(
-            cast(Any, self.link),
-            cast(Any, self.lidar),
+            self.link,
+            self.lidar,
             core,
-            cast(Any, self.est),
+            self.est,
             self.goals,
             self.config,
             clock=self.clock,
