@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -48,6 +48,9 @@ from training.dataset.runner import (
 )
 from training.dataset.store import Manifest, ShardedOccupancyDataset, sha256_file, write_atomic
 from training.heap import retain_freed_memory
+
+if TYPE_CHECKING:
+    from training.cvae.train import TrainConfig, TrainResult
 
 STATE_FILE = "pipeline_state.json"
 
@@ -144,19 +147,13 @@ def run_pipeline(
     Returns:
         The exported files and metrics.
     """
-    import torch
+    from training.cvae.model import CvaeConfig
+    from training.cvae.train import LAST_CHECKPOINT, TRAIN_PRESETS, resolve_device
 
-    from training.cvae.export import code_revision, export_decoder, export_encoder, make_contract
-    from training.cvae.model import CvaeConfig, count_parameters
-    from training.cvae.train import LAST_CHECKPOINT, TRAIN_PRESETS, final_validation, resolve_device, train
-
-    say = log or (lambda _msg: None)
     p = PIPELINE_PRESETS[preset] if isinstance(preset, str) else preset
     # Refused before the data stage, which takes minutes to hours: not after it.
     resolve_device(dict(train_overrides or {}).get("device", TRAIN_PRESETS[p.train_preset].device))
     model_config = CvaeConfig.preset(arch or p.arch)  # KeyError naming the known ones
-    data_preset = data or p.data
-    n_plots = p.plots if plots is None else plots
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     data_dir, cvae_dir, model_dir = out / "data", out / "cvae", out / "model"
@@ -165,7 +162,39 @@ def run_pipeline(
     state["command"] = command if command is not None else shlex.join(sys.argv)
     stages_run: list[str] = []
 
-    # --- 1. data ----------------------------------------------------------------------------------------
+    if _data_stage(data_dir, data or p.data, stages, workers, ray_address, progress, log):
+        stages_run.append("data")
+    _save_state(out, state)
+    manifest = Manifest.load(data_dir)
+    train_data = ShardedOccupancyDataset(data_dir, "train")
+    val_data = ShardedOccupancyDataset(data_dir, "val")
+
+    config = replace(TRAIN_PRESETS[p.train_preset], model=model_config, **dict(train_overrides or {}))
+    result, trained = _train_stage(config, train_data, val_data, cvae_dir, stages, log)
+    if trained:
+        stages_run.append("train")
+    _save_state(out, state)
+
+    exported = _Export(result, val_data, manifest, data_dir, model_dir, p.plots if plots is None else plots)
+    metrics, plot_paths, did_export = _export_stage(exported, state, cvae_dir / LAST_CHECKPOINT, log)
+    if did_export:
+        stages_run.append("export")
+    _save_state(out, state)
+    return PipelineResult(
+        out, exported.encoder, exported.decoder, exported.card, metrics, stages_run, plot_paths
+    )
+
+
+def _data_stage(
+    data_dir: Path,
+    data_preset: DatasetPreset,
+    stages: dict[str, Any],
+    workers: int | None,
+    ray_address: str | None,
+    progress: bool,
+    log: Callable[[str], None] | None,
+) -> bool:
+    """Stage 1: generates (or completes) the dataset; records it in ``stages``; returns whether it did work."""
     t0 = time.perf_counter()
     report: GenerationReport = generate_dataset(
         data_dir,
@@ -181,101 +210,164 @@ def run_pipeline(
             "seconds": time.perf_counter() - t0,
             "generation": {k: v for k, v in report.to_dict().items() if k != "root"},
         }
-        stages_run.append("data")
-    _save_state(out, state)
-    manifest = Manifest.load(data_dir)
-    train_data = ShardedOccupancyDataset(data_dir, "train")
-    val_data = ShardedOccupancyDataset(data_dir, "val")
+        return True
+    return False
 
-    # --- 2. train ---------------------------------------------------------------------------------------
-    config = replace(
-        TRAIN_PRESETS[p.train_preset],
-        model=model_config,
-        **dict(train_overrides or {}),
-    )
+
+def _train_stage(
+    config: TrainConfig,
+    train_data: ShardedOccupancyDataset,
+    val_data: ShardedOccupancyDataset,
+    cvae_dir: Path,
+    stages: dict[str, Any],
+    log: Callable[[str], None] | None,
+) -> tuple[TrainResult, bool]:
+    """Stage 2: trains (or resumes, or returns the finished run); records it; returns it and whether it ran.
+
+    The recorded time adds this session's to the earlier sessions' of the same run, so that the card
+    reports the time the training took, not the time of the session that finished it.
+    """
+    from training.cvae.train import train
+
     t1 = time.perf_counter()
     epochs_before = len(stages.get("train", {}).get("history_epochs", [])) if "train" in stages else 0
     result = train(config, train_data, val_data, cvae_dir, resume=True, log=log)
-    epochs_after = len(result.history)
-    if epochs_after != epochs_before or "train" not in stages:
+    if len(result.history) != epochs_before or "train" not in stages:
         prior = stages.get("train", {}).get("seconds", 0.0) if epochs_before else 0.0
         stages["train"] = {
             "seconds": prior + time.perf_counter() - t1,
             "history_epochs": [r.epoch for r in result.history],
             "config": config.to_dict(),
         }
-        stages_run.append("train")
-    _save_state(out, state)
-    ckpt_sha = sha256_file(cvae_dir / LAST_CHECKPOINT)
+        return result, True
+    return result, False
 
-    # --- 3. export --------------------------------------------------------------------------------------
-    encoder, decoder, card = (
-        model_dir / "encoder.onnx",
-        model_dir / "decoder.onnx",
-        model_dir / "MODEL_CARD.md",
-    )
+
+@dataclass
+class _Export:
+    """What the export stage reads, and where it writes.
+
+    Attributes:
+        result: the trained CVAE.
+        val_data: the validation split (final metrics and the reconstruction plots).
+        manifest: the dataset's manifest (recorded in the contract and the card).
+        data_dir: the dataset directory.
+        model_dir: where the models, plots, metrics and card go.
+        n_plots: reconstruction PNGs to draw.
+    """
+
+    result: TrainResult
+    val_data: ShardedOccupancyDataset
+    manifest: Manifest
+    data_dir: Path
+    model_dir: Path
+    n_plots: int
+
+    @property
+    def encoder(self) -> Path:
+        """encoder.onnx."""
+        return self.model_dir / "encoder.onnx"
+
+    @property
+    def decoder(self) -> Path:
+        """decoder.onnx."""
+        return self.model_dir / "decoder.onnx"
+
+    @property
+    def card(self) -> Path:
+        """MODEL_CARD.md."""
+        return self.model_dir / "MODEL_CARD.md"
+
+
+def _export_stage(
+    ex: _Export, state: dict[str, Any], checkpoint: Path, log: Callable[[str], None] | None
+) -> tuple[dict[str, float], list[Path], bool]:
+    """Stage 3: the ONNX models, plots, metrics and card, unless they were made from ``checkpoint`` as it is.
+
+    Returns:
+        The exported model's validation metrics, the plots, and whether the stage did work.
+    """
+    from training.cvae.export import code_revision, export_decoder, export_encoder, make_contract
+    from training.cvae.model import count_parameters
+    from training.cvae.train import final_validation
+
+    ckpt_sha = sha256_file(checkpoint)
+    say = log or (lambda _msg: None)
+    stages: dict[str, Any] = state["stages"]
+    result = ex.result
     done = stages.get("export", {})
-    if done.get("checkpoint_sha256") == ckpt_sha and all(f.is_file() for f in (encoder, decoder, card)):
-        say(f"export: {model_dir} is up to date with {cvae_dir / LAST_CHECKPOINT}; skipped")
-        plot_paths = [Path(s) for s in done.get("plots", [])]
-        metrics = dict(done.get("metrics", result.best_val))
-    else:
-        t2 = time.perf_counter()
-        # The headline figures at the decision thresholds chosen on the validation set.
-        metrics = {k: float(v) for k, v in final_validation(result, val_data).items()}
-        revision = code_revision()
-        data_info = _data_info(manifest, data_dir)
-        training_info = {"cvae": config.to_dict(), "data": data_info, "best_epoch": result.best_epoch}
-        headline = {k: v for k, v in metrics.items() if k != "samples"}
-        contract = make_contract(
-            "encoder", config.model, training=training_info, metrics=headline, revision=revision
-        )
-        export_encoder(result.model, encoder, contract)
-        export_decoder(result.model, decoder, replace(contract, role="decoder"))
-        from training.cvae.plots import plot_history, plot_reconstructions
+    if done.get("checkpoint_sha256") == ckpt_sha and all(
+        f.is_file() for f in (ex.encoder, ex.decoder, ex.card)
+    ):
+        say(f"export: {ex.model_dir} is up to date with {checkpoint}; skipped")
+        return dict(done.get("metrics", result.best_val)), [Path(s) for s in done.get("plots", [])], False
+    t2 = time.perf_counter()
+    config = result.config
+    # The headline figures at the decision thresholds chosen on the validation set.
+    metrics = {k: float(v) for k, v in final_validation(result, ex.val_data).items()}
+    revision = code_revision()
+    training_info = {
+        "cvae": config.to_dict(),
+        "data": _data_info(ex.manifest, ex.data_dir),
+        "best_epoch": result.best_epoch,
+    }
+    headline = {k: v for k, v in metrics.items() if k != "samples"}
+    contract = make_contract(
+        "encoder", config.model, training=training_info, metrics=headline, revision=revision
+    )
+    export_encoder(result.model, ex.encoder, contract)
+    export_decoder(result.model, ex.decoder, replace(contract, role="decoder"))
+    plot_paths = _plots(result, ex.val_data, ex.n_plots, ex.model_dir)
+    stages["export"] = {
+        "seconds": time.perf_counter() - t2,
+        "checkpoint_sha256": ckpt_sha,
+        "plots": [str(x) for x in plot_paths],
+        "metrics": metrics,
+    }
+    metrics_doc = {
+        "validation": metrics,
+        "best_epoch": result.best_epoch,
+        "epochs": len(result.history),
+        "stopped_early": result.stopped_early,
+        "train_seconds_per_grid": result.seconds_per_sample(),
+        "parameters": count_parameters(result.model),
+    }
+    write_atomic(ex.model_dir / "metrics.json", (json.dumps(metrics_doc, indent=1) + "\n").encode())
+    card_text = _model_card(
+        state=state,
+        manifest=ex.manifest,
+        config=config,
+        result_info=metrics_doc,
+        revision=revision,
+        files={p_.name: sha256_file(p_) for p_ in (ex.encoder, ex.decoder)},
+        plots=[x.relative_to(ex.model_dir) for x in plot_paths],
+    )
+    write_atomic(ex.card, card_text.encode())
+    say(f"exported {ex.encoder}, {ex.decoder} and {ex.card}")
+    return metrics, plot_paths, True
 
-        # Evenly spaced validation samples: different layouts, not one episode's consecutive frames.
-        k = min(n_plots, len(val_data))
-        index = np.unique(np.linspace(0, len(val_data) - 1, k).astype(np.intp)) if k else np.zeros(0, np.intp)
-        plot_paths = []
-        if len(index):
-            grids = val_data[index]
-            with torch.no_grad():
-                recon = result.model.reconstruct(
-                    torch.from_numpy(np.ascontiguousarray(grids)).unsqueeze(1).float()
-                )
-            plot_paths = plot_reconstructions(grids, recon[:, 0].numpy(), model_dir / "reconstructions")
-        plot_paths.append(plot_history(result.history, model_dir / "history.png"))
-        export_seconds = time.perf_counter() - t2
-        stages["export"] = {
-            "seconds": export_seconds,
-            "checkpoint_sha256": ckpt_sha,
-            "plots": [str(x) for x in plot_paths],
-            "metrics": metrics,
-        }
-        metrics_doc = {
-            "validation": metrics,
-            "best_epoch": result.best_epoch,
-            "epochs": len(result.history),
-            "stopped_early": result.stopped_early,
-            "train_seconds_per_grid": result.seconds_per_sample(),
-            "parameters": count_parameters(result.model),
-        }
-        write_atomic(model_dir / "metrics.json", (json.dumps(metrics_doc, indent=1) + "\n").encode())
-        card_text = _model_card(
-            state=state,
-            manifest=manifest,
-            config=config,
-            result_info=metrics_doc,
-            revision=revision,
-            files={p_.name: sha256_file(p_) for p_ in (encoder, decoder)},
-            plots=[x.relative_to(model_dir) for x in plot_paths],
-        )
-        write_atomic(card, card_text.encode())
-        stages_run.append("export")
-        say(f"exported {encoder}, {decoder} and {card}")
-    _save_state(out, state)
-    return PipelineResult(out, encoder, decoder, card, metrics, stages_run, plot_paths)
+
+def _plots(
+    result: TrainResult, val_data: ShardedOccupancyDataset, n_plots: int, model_dir: Path
+) -> list[Path]:
+    """Reconstruction PNGs of ``n_plots`` validation samples and the loss history plot."""
+    import torch
+
+    from training.cvae.plots import plot_history, plot_reconstructions
+
+    # Evenly spaced validation samples: different layouts, not one episode's consecutive frames.
+    k = min(n_plots, len(val_data))
+    index = np.unique(np.linspace(0, len(val_data) - 1, k).astype(np.intp)) if k else np.zeros(0, np.intp)
+    plot_paths = []
+    if len(index):
+        grids = val_data[index]
+        with torch.no_grad():
+            recon = result.model.reconstruct(
+                torch.from_numpy(np.ascontiguousarray(grids)).unsqueeze(1).float()
+            )
+        plot_paths = plot_reconstructions(grids, recon[:, 0].numpy(), model_dir / "reconstructions")
+    plot_paths.append(plot_history(result.history, model_dir / "history.png"))
+    return plot_paths
 
 
 def _data_info(manifest: Manifest, data_dir: Path) -> dict[str, Any]:
