@@ -31,6 +31,7 @@ from typing import Literal, TypeVar
 import numpy as np
 import numpy.typing as npt
 
+from configflags import flag
 from onboard import frames
 from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
 from onboard.control.collision_guard import CollisionGuardConfig
@@ -85,14 +86,14 @@ class RolloutConfig:
     control_rate_hz: float = 50.0
     goal_radius_m: float = 1.0
     timeout_s_per_m: float = 3.0
-    max_time_s: float | None = None
+    max_time_s: float | None = field(default=None, metadata=flag(aliases=("--max-time-s",)))
     agent_state: Literal["estimated", "true"] = "estimated"
     expert: ExpertConfig = field(default_factory=lambda: ExpertConfig(commit=True))
     mix_hold_s: float = 0.0
     window_steps: int = WINDOW_STEPS
     neighbourhood_xyz: tuple[int, int, int] = NEIGHBOURHOOD_XYZ
-    collision_guard: bool = True
-    progress_recovery: bool = True
+    collision_guard: bool = field(default=True, metadata=flag(aliases=("--collision-guard",)))
+    progress_recovery: bool = field(default=True, metadata=flag(aliases=("--progress-recovery",)))
     domain_randomization: DomainRandomization | None = None
 
     def __post_init__(self) -> None:

@@ -35,31 +35,29 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
+from configflags import add_config_flags, config_from_args, flag
 from onboard.contract import read_contract
 from onboard.policy import Policy, load_models
 from sim_bridge.worlds import World, make_world, seeds_for
 from training.agent.rollout import EpisodeRecord, EpisodeSpec, RolloutConfig, sample_episode
 from training.agent.rollout_pool import ModelFiles, RolloutPool
-from training.console import line_buffered_stdout, positive_int
+from training.console import add_list_flag, line_buffered_stdout, positive_int
 from training.dataset.store import sha256_file
 from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
 from training.evaluation.episode_log import EpisodeLog, LoggedEpisode
 from training.evaluation.mission_metrics import (
-    UNKNOWN_BIN,
     episode_mission,
-    mission_markdown,
     mission_table,
     trajectory_length_m,
 )
@@ -71,33 +69,24 @@ from training.evaluation.recordings import (
     choose,
     parse_selectors,
     record_episode,
-    recordings_markdown,
 )
-from training.evaluation.wire import (
-    WireConfig,
-    compare,
-    fly_wire_episode,
-    plot_wire_comparison,
-    wire_markdown,
+from training.evaluation.report import (  # noqa: F401 (re-exported: first defined here)
+    GO_TO_GOAL_KD_1_S,
+    GO_TO_GOAL_KP_1_S2,
+    OUTCOME_COLOURS,
+    OUTCOME_TITLES,
+    OUTCOMES,
+    EpisodeResult,
+    markdown_report,
+    outcome_table,
+    recovery_table,
+    timing_stats,
 )
+from training.evaluation.wire import WireConfig, compare, fly_wire_episode, plot_wire_comparison
 
-OUTCOMES: tuple[str, ...] = ("goal", "agent_collision", "encoder_collision", "timeout", "collision")
-"""Outcome classes; "collision" (unclassified) appears only when no decoder was given."""
-OUTCOME_TITLES: dict[str, str] = {
-    "goal": "Reached Goals",
-    "agent_collision": "Agent-Caused Collisions",
-    "encoder_collision": "Encoder-Caused Collisions",
-    "timeout": "Timeouts",
-    "collision": "Collisions (unclassified)",
-}
-OUTCOME_COLOURS: dict[str, str] = {
-    "goal": "tab:green",
-    "agent_collision": "tab:red",
-    "encoder_collision": "tab:purple",
-    "timeout": "tab:orange",
-    "collision": "tab:red",
-}
 SPLIT_INDEX = {"train": 0, "val": 1, "test": 2}
+_ROLLOUT_FLAGS = ("max_time_s", "collision_guard", "progress_recovery")
+"""The episode rules an evaluation sets from the command line (the others keep ``RolloutConfig``'s)."""
 
 
 @dataclass(frozen=True)
@@ -130,21 +119,22 @@ class EvalConfig:
             into ``recordings/*.rrd`` (open with ``latentpilot-view``); agent and go-to-goal runs only.
     """
 
-    episodes_per_set: int = 400
-    layouts_per_set: int = 20
-    sets: tuple[str, ...] = ("train", "test")
-    world_kind: str = "room"
+    episodes_per_set: int = field(default=400, metadata=flag(aliases=("--episodes",)))
+    layouts_per_set: int = field(default=20, metadata=flag(aliases=("--layouts",)))
+    # Space-separated on the command line (``--sets train test``): added by ``add_list_flag``.
+    sets: tuple[str, ...] = field(default=("train", "test"), metadata=flag(skip=True))
+    world_kind: str = field(default="room", metadata=flag(aliases=("--world",)))
     layout_offset: int = 0
     seed: int = 0
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     similarity_threshold: float = SIMILARITY_THRESHOLD
     max_plot_layouts: int = 12
-    wire_episodes: int = 0
+    wire_episodes: int = field(default=0, metadata=flag(aliases=("--wire",), metavar="N"))
     wire: WireConfig = field(default_factory=WireConfig)
-    expert_alongside: bool = True
-    workers: int = 1
+    expert_alongside: bool = field(default=True, metadata=flag(aliases=("--expert-timing",)))
+    workers: int = field(default=1, metadata=flag(parse=positive_int))
     ray_address: str | None = None
-    record_episodes: tuple[str, ...] = ()
+    record_episodes: tuple[str, ...] = field(default=(), metadata=flag(skip=True))
 
     def __post_init__(self) -> None:
         """Validates."""
@@ -158,78 +148,6 @@ class EvalConfig:
         unknown = [s for s in self.sets if s not in SPLIT_INDEX]
         if unknown or len(set(self.sets)) != len(self.sets):
             raise ValueError(f"sets must be distinct names of {sorted(SPLIT_INDEX)}, got {self.sets}")
-
-
-@dataclass
-class EpisodeResult:
-    """One evaluated episode (what the JSON keeps).
-
-    From ``astar_length_m`` on: its difficulty and mission metrics (`mission_metrics.episode_mission`; None
-    where one does not apply); the defaults stand for a record written before them.
-    """
-
-    set: str
-    layout_seed: int
-    spawn_enu_m: list[float]
-    goal_enu_m: list[float]
-    outcome: str
-    raw_outcome: str
-    time_s: float
-    timeout_s: float
-    distance_m: float
-    final_goal_distance_m: float
-    similarity: float | None
-    collision_geoms: list[str]
-    path_length_m: float
-    positions_enu_m: list[list[float]]
-    ticks: int = 0
-    recovery_ticks: int = 0
-    astar_length_m: float | None = None
-    path_ratio: float | None = None
-    difficulty_bin: str = UNKNOWN_BIN
-    line_blocked_fraction: float | None = None
-    mission_progress: float | None = None
-    goal_velocity_m_s: float | None = None
-
-
-def recovery_table(results: Sequence[EpisodeResult]) -> dict[str, Any]:
-    """How much the stuck recovery flew: its share of the ticks, and the episodes it took over in."""
-    ticks = sum(r.ticks for r in results)
-    recovery_ticks = sum(r.recovery_ticks for r in results)
-    used = [r for r in results if r.recovery_ticks > 0]
-    return {
-        "ticks": ticks,
-        "recovery_ticks": recovery_ticks,
-        "tick_share": recovery_ticks / ticks if ticks else math.nan,
-        "episodes_with_recovery": len(used),
-        "goals_with_recovery": sum(r.outcome == "goal" for r in used),
-    }
-
-
-def timing_stats(times_s: Sequence[float]) -> dict[str, float]:
-    """mean, std, p99 and max in milliseconds, and the count."""
-    if not times_s:
-        return {"n": 0, "mean_ms": math.nan, "std_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan}
-    t = 1e3 * np.asarray(times_s, dtype=np.float64)
-    return {
-        "n": int(t.size),
-        "mean_ms": float(t.mean()),
-        "std_ms": float(t.std()),
-        "p99_ms": float(np.percentile(t, 99)),
-        "max_ms": float(t.max()),
-    }
-
-
-def outcome_table(results: Sequence[EpisodeResult], classified: bool) -> dict[str, Any]:
-    """Counts and percentages per outcome (percentages sum to 100)."""
-    names = [o for o in OUTCOMES if o != "collision"] if classified else ["goal", "collision", "timeout"]
-    counts = {o: sum(r.outcome == o for r in results) for o in names}
-    n = len(results)
-    return {
-        "episodes": n,
-        "counts": counts,
-        "percent": {o: 100.0 * c / n if n else math.nan for o, c in counts.items()},
-    }
 
 
 def _placeholder_agent(encoder_path: Path, directory: Path) -> Path:
@@ -259,10 +177,6 @@ def _classify(
     return classify_collision(similarity, threshold), similarity
 
 
-# The non-learned baseline (``--policy go-to-goal``): a = a_max tanh((kp (goal - p) - kd v) / a_max), blind to
-# the latent. Through the guard and the recovery it measures what the safety layers do without the agent.
-GO_TO_GOAL_KP_1_S2 = 1.0
-GO_TO_GOAL_KD_1_S = 2.0
 POLICY_KINDS: tuple[str, ...] = ("expert", "agent", "go-to-goal")
 
 
@@ -351,6 +265,134 @@ def episode_specs(
     return worlds, episodes
 
 
+def _check_request(policy_kind: str, agent_path: object, cfg: EvalConfig) -> None:
+    """Refuses a policy and settings that do not go together (before anything flies)."""
+    if policy_kind not in POLICY_KINDS:
+        raise ValueError(f"policy_kind must be one of {', '.join(POLICY_KINDS)}, got {policy_kind!r}")
+    if policy_kind == "agent" and agent_path is None:
+        raise ValueError("an agent evaluation needs agent_path")
+    if cfg.record_episodes and policy_kind == "expert":
+        raise ValueError("recorded episodes fly the onboard core: they need the agent or go-to-goal policy")
+    if cfg.wire_episodes and policy_kind == "expert":
+        # The expert is privileged (it plans on the true geometry): there is no process to fly it over the wire.
+        raise ValueError("wire episodes fly the onboard runtime: they need the agent policy")
+
+
+def _fly_in_process(
+    policy_kind: str,
+    encoder: Path,
+    agent_path: str | os.PathLike[str] | None,
+    decoder_path: str | os.PathLike[str] | None,
+    cfg: EvalConfig,
+    rollout: RolloutConfig,
+    beta: float,
+    episodes: Sequence[tuple[str, int, EpisodeSpec]],
+    out: Path,
+    say: Any,
+    resume: bool,
+) -> tuple[Policy, Path, EpisodeLog, int]:
+    """Flies the episodes the run's log does not hold yet; returns (policy, agent file, log, episodes resumed)."""
+    # The placeholder agent of an expert run lives in the temporary directory: worker processes open it too.
+    with tempfile.TemporaryDirectory() as tmp:
+        agent = Path(agent_path) if agent_path is not None else _placeholder_agent(encoder, Path(tmp))
+        policy = load_models(encoder, agent, decoder_path)
+        identity = {
+            "policy_kind": policy_kind,
+            "models": {
+                "encoder": sha256_file(encoder),
+                # An expert run's agent is an untrained placeholder, new each run; it flies nothing.
+                "agent": None if agent_path is None else sha256_file(agent),
+                "decoder": None if decoder_path is None else sha256_file(decoder_path),
+            },
+            "config": {
+                **_config_dict(cfg),
+                "rollout": asdict(rollout),
+                # Who flies an episode does not change it: a run resumes on another backend.
+                "workers": None,
+                "backend": None,
+                "ray_address": None,
+            },
+            # The onboard core flies the episodes: after a commit the same models may fly differently.
+            "code_revision": _code_revision(),
+        }
+        episode_log = EpisodeLog(out, identity, resume=resume)
+        resumed = len(episode_log.done)
+        if resumed:
+            say(f"resuming: {resumed} of {len(episodes)} episodes already flown ({episode_log.path})")
+        todo = [k for k in range(len(episodes)) if k not in episode_log.done]
+        with RolloutPool(rollout, cfg.workers, cfg.ray_address) as pool:
+            models = ModelFiles.of(encoder, agent, decoder_path)
+            flown = pool.fly_each(models, [episodes[k][2] for k in todo], beta, cfg.expert_alongside)
+            for k, record in zip(todo, flown, strict=True):
+                split, e, spec = episodes[k]
+                result, samples = _episode_result(record, spec, split, policy, cfg)
+                wire_path = record.positions_enu_m.tolist() if e < cfg.wire_episodes else None
+                episode_log.append(k, LoggedEpisode(asdict(result), samples, wire_path))
+                say(f"{split} {e + 1}/{cfg.episodes_per_set}: layout {result.layout_seed} -> {result.outcome} "
+                    f"in {result.time_s:.1f} s")  # fmt: skip
+    return policy, agent, episode_log, resumed
+
+
+def _gathered(
+    episodes: Sequence[tuple[str, int, EpisodeSpec]], episode_log: EpisodeLog, cfg: EvalConfig
+) -> tuple[list[EpisodeResult], dict[str, list[float]], list[tuple[EpisodeResult, np.ndarray]]]:
+    """The logged episodes in flight order: (results, timing samples by row, the wire episodes' twins)."""
+    results: list[EpisodeResult] = []
+    timings: dict[str, list[float]] = {row: [] for row in _TIMING_ROWS}
+    # (result, full-rate in-process positions) of the episodes to fly again over the wire.
+    wire_twins: list[tuple[EpisodeResult, np.ndarray]] = []
+    for k, (_, e, _) in enumerate(episodes):
+        logged = episode_log.done[k]
+        results.append(EpisodeResult(**logged.result))
+        for row in _TIMING_ROWS:
+            timings[row] += logged.timing[row]
+        if e < cfg.wire_episodes and logged.positions_enu_m is not None:
+            wire_twins.append((results[-1], np.asarray(logged.positions_enu_m, dtype=np.float64)))
+    return results, timings, wire_twins
+
+
+def _add_plots_and_recordings(
+    report: dict[str, Any],
+    cfg: EvalConfig,
+    rollout: RolloutConfig,
+    worlds: dict[tuple[str, int], World],
+    encoder: Path,
+    agent: Path,
+    decoder_path: str | os.PathLike[str] | None,
+    results: Sequence[EpisodeResult],
+    episodes: Sequence[tuple[str, int, EpisodeSpec]],
+    wire_rows: list[dict[str, Any]],
+    wire_wall_s: float,
+    out: Path,
+    say: Any,
+) -> None:
+    """Draws the trajectory (and wire) plots and flies the recordings; adds what it wrote to ``report``."""
+    plots = {}
+    for s in cfg.sets:
+        path = out / f"trajectories_{s}.png"
+        plot_trajectories(
+            [r for r in results if r.set == s], worlds, s, path, cfg.max_plot_layouts, title=report["label"]
+        )
+        plots[s] = path.name
+    report["plots"] = plots
+    if wire_rows:
+        png = out / "wire_paths.png"
+        plot_wire_comparison(wire_rows, worlds, png, title=report["label"])
+        report["wire"] = {
+            "episodes_per_set": cfg.wire_episodes,
+            "config": asdict(cfg.wire),
+            "same_outcome": sum(r["comparison"]["same_outcome"] for r in wire_rows),
+            "degraded": sum(bool(r["wire"]["degraded"]) for r in wire_rows),
+            "episodes": wire_rows,
+            "plot": png.name,
+            "wall_s": wire_wall_s,
+        }
+    if cfg.record_episodes:
+        report["recordings"] = _record_chosen(
+            cfg, rollout, encoder, Path(agent), decoder_path, results, episodes, out, say
+        )
+
+
 def evaluate(
     policy_kind: Literal["expert", "agent", "go-to-goal"],
     encoder_path: str | os.PathLike[str],
@@ -390,15 +432,7 @@ def evaluate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     say = log or (lambda msg: None)
-    if policy_kind not in POLICY_KINDS:
-        raise ValueError(f"policy_kind must be one of {', '.join(POLICY_KINDS)}, got {policy_kind!r}")
-    if policy_kind == "agent" and agent_path is None:
-        raise ValueError("an agent evaluation needs agent_path")
-    if cfg.record_episodes and policy_kind == "expert":
-        raise ValueError("recorded episodes fly the onboard core: they need the agent or go-to-goal policy")
-    if cfg.wire_episodes and policy_kind == "expert":
-        # The expert is privileged (it plans on the true geometry): there is no process to fly it over the wire.
-        raise ValueError("wire episodes fly the onboard runtime: they need the agent policy")
+    _check_request(policy_kind, agent_path, cfg)
     encoder = Path(encoder_path)
     t_start = time.perf_counter()
     if policy_kind == "go-to-goal":
@@ -417,55 +451,10 @@ def evaluate(
     # The expert's episodes run the student beside it unexecuted: a recovery there would count ticks it never flew.
     rollout = replace(cfg.rollout, progress_recovery=False) if beta == 1.0 else cfg.rollout
     worlds, episodes = episode_specs(cfg)
-    # The placeholder agent of an expert run lives in the temporary directory: worker processes open it too.
-    with tempfile.TemporaryDirectory() as tmp:
-        agent = Path(agent_path) if agent_path is not None else _placeholder_agent(encoder, Path(tmp))
-        policy = load_models(encoder, agent, decoder_path)
-        identity = {
-            "policy_kind": policy_kind,
-            "models": {
-                "encoder": sha256_file(encoder),
-                # An expert run's agent is an untrained placeholder, new each run; it flies nothing.
-                "agent": None if agent_path is None else sha256_file(agent),
-                "decoder": None if decoder_path is None else sha256_file(decoder_path),
-            },
-            "config": {
-                **_config_dict(cfg),
-                "rollout": asdict(rollout),
-                # Who flies an episode does not change it: a run resumes on another backend.
-                "workers": None,
-                "backend": None,
-                "ray_address": None,
-            },
-            # The onboard core flies the episodes: after a commit the same models may fly differently.
-            "code_revision": _code_revision(),
-        }
-        episode_log = EpisodeLog(out, identity, resume=resume)
-        resumed = len(episode_log.done)
-        if resumed:
-            say(f"resuming: {resumed} of {len(episodes)} episodes already flown ({episode_log.path})")
-        todo = [k for k in range(len(episodes)) if k not in episode_log.done]
-        with RolloutPool(rollout, cfg.workers, cfg.ray_address) as pool:
-            models = ModelFiles.of(encoder, agent, decoder_path)
-            flown = pool.fly_each(models, [episodes[k][2] for k in todo], beta, cfg.expert_alongside)
-            for k, record in zip(todo, flown, strict=True):
-                split, e, spec = episodes[k]
-                result, samples = _episode_result(record, spec, split, policy, cfg)
-                wire_path = record.positions_enu_m.tolist() if e < cfg.wire_episodes else None
-                episode_log.append(k, LoggedEpisode(asdict(result), samples, wire_path))
-                say(f"{split} {e + 1}/{cfg.episodes_per_set}: layout {result.layout_seed} -> {result.outcome} "
-                    f"in {result.time_s:.1f} s")  # fmt: skip
-    results: list[EpisodeResult] = []
-    timings: dict[str, list[float]] = {row: [] for row in _TIMING_ROWS}
-    # (result, full-rate in-process positions) of the episodes to fly again over the wire.
-    wire_twins: list[tuple[EpisodeResult, np.ndarray]] = []
-    for k, (_, e, _) in enumerate(episodes):
-        logged = episode_log.done[k]
-        results.append(EpisodeResult(**logged.result))
-        for row in _TIMING_ROWS:
-            timings[row] += logged.timing[row]
-        if e < cfg.wire_episodes and logged.positions_enu_m is not None:
-            wire_twins.append((results[-1], np.asarray(logged.positions_enu_m, dtype=np.float64)))
+    policy, agent, episode_log, resumed = _fly_in_process(
+        policy_kind, encoder, agent_path, decoder_path, cfg, rollout, beta, episodes, out, say, resume
+    )
+    results, timings, wire_twins = _gathered(episodes, episode_log, cfg)
     classified = policy.decoder is not None
     wall_s = time.perf_counter() - t_start
     # After every in-process episode, so that the wire processes never share the CPU with the timing rows.
@@ -503,30 +492,21 @@ def evaluate(
         "wall_s": wall_s,
         "episodes": [asdict(r) for r in results],
     }
-    plots = {}
-    for s in cfg.sets:
-        path = out / f"trajectories_{s}.png"
-        plot_trajectories(
-            [r for r in results if r.set == s], worlds, s, path, cfg.max_plot_layouts, title=report["label"]
-        )
-        plots[s] = path.name
-    report["plots"] = plots
-    if wire_rows:
-        png = out / "wire_paths.png"
-        plot_wire_comparison(wire_rows, worlds, png, title=report["label"])
-        report["wire"] = {
-            "episodes_per_set": cfg.wire_episodes,
-            "config": asdict(cfg.wire),
-            "same_outcome": sum(r["comparison"]["same_outcome"] for r in wire_rows),
-            "degraded": sum(bool(r["wire"]["degraded"]) for r in wire_rows),
-            "episodes": wire_rows,
-            "plot": png.name,
-            "wall_s": wire_wall_s,
-        }
-    if cfg.record_episodes:
-        report["recordings"] = _record_chosen(
-            cfg, rollout, encoder, Path(agent), decoder_path, results, episodes, out, say
-        )
+    _add_plots_and_recordings(
+        report,
+        cfg,
+        rollout,
+        worlds,
+        encoder,
+        Path(agent),
+        decoder_path,
+        results,
+        episodes,
+        wire_rows,
+        wire_wall_s,
+        out,
+        say,
+    )
     (out / "evaluation.json").write_text(json.dumps(report, indent=1, allow_nan=True) + "\n")
     (out / "evaluation.md").write_text(markdown_report(report))
     return report
@@ -626,153 +606,22 @@ def _fly_wire_twins(
     return rows
 
 
-# ------------------------------------------------------------------------------------------- report
-
-
-def _pct(v: float) -> str:
-    return "-" if math.isnan(v) else f"{round(v):d} %"
-
-
-def _ms(v: float) -> str:
-    return "-" if math.isnan(v) else f"{v:.2f}"
-
-
-def markdown_report(report: dict[str, Any]) -> str:
-    """The report in the format of thesis tables 4.4-4.11 (one per layout set) and 4.2/4.3 (timing)."""
-    lines = [f"# Evaluation: {report['label']}", ""]
-    cfg = report["config"]
-    models = report["models"]
-    if report["policy_kind"] == "expert":
-        flier = "the privileged expert (RRG, committed)"
-    elif report["policy_kind"] == "go-to-goal":
-        flier = (
-            f"the non-learned go-to-goal baseline (a = a_max tanh((kp (goal - p) - kd v) / a_max), kp "
-            f"{GO_TO_GOAL_KP_1_S2:g}, kd {GO_TO_GOAL_KD_1_S:g}, blind to the latent)"
-            + (" through the onboard collision guard" if cfg["rollout"].get("collision_guard", False) else "")
-        )
-    elif cfg["rollout"].get("collision_guard", False):
-        flier = "the agent through the onboard collision guard (onboard/control/collision_guard.py)"
-    else:
-        flier = "the agent alone (no collision guard)"
-    if report["policy_kind"] != "expert" and cfg["rollout"].get("progress_recovery", False):
-        flier += (
-            ", with the stuck recovery (onboard/control/progress_recovery.py) flying towards the goal where "
-            "the agent stops making progress"
-        )
-    elif report["policy_kind"] != "expert":
-        flier += ", no stuck recovery"
-
-    lines += [
-        f"Flown by {flier}; {cfg['episodes_per_set']} episodes per layout set over {cfg['layouts_per_set']} "
-        f"`{cfg['world_kind']}` layouts each, seed {cfg['seed']}. Goal radius {cfg['rollout']['goal_radius_m']} m, "
-        f"timeout {cfg['rollout']['timeout_s_per_m']} s per metre"
-        + (f" (capped at {cfg['rollout']['max_time_s']} s)" if cfg["rollout"]["max_time_s"] else "")
-        + f", control at {cfg['rollout']['control_rate_hz']:g} Hz.",
-        "",
-        f"Models: encoder `{models['encoder']}` (revision {models['encoder_revision']})"
-        + (f", agent `{models['agent']}` (revision {models['agent_revision']})" if models["agent"] else "")
-        + (f", decoder `{models['decoder']}`" if models["decoder"] else "")
-        + ".",
-        "",
-    ]
-    if report["collisions_classified"]:
-        lines += [
-            "Collisions are classified with the thesis 4.5.4 rule: XNOR similarity of the 10 x 10 x 3 voxel "
-            "neighbourhood of the encoder's input and of the decoded latent over the last 5 scans; below "
-            f"{100 * cfg['similarity_threshold']:.0f} % the collision is encoder-caused."
-            + (
-                " The expert flies on the true geometry, so for it the split only says how well the encoder "
-                "would have represented the obstacle it hit."
-                if report["policy_kind"] == "expert"
-                else ""
-            ),
-            "",
-        ]
-    else:
-        lines += ["No decoder was given: collisions are not classified.", ""]
-    for s, table in report["outcomes"].items():
-        seeds = report["layout_seeds"][s]
-        lines += [
-            f"## {s.capitalize()} layouts",
-            "",
-            f"{table['episodes']} episodes, layout seeds {seeds[0]}..{seeds[-1]} ({s} split).",
-            "",
-        ]
-        names = list(table["counts"])
-        lines.append("| " + " | ".join(OUTCOME_TITLES[o] for o in names) + " |")
-        lines.append("|" + "---|" * len(names))
-        lines.append("| " + " | ".join(str(table["counts"][o]) for o in names) + " |")
-        lines.append("| " + " | ".join(_pct(table["percent"][o]) for o in names) + " |")
-        lines.append("")
-        lines += mission_markdown(report["mission"][s]) if "mission" in report else []
-        rec = report.get("recovery", {}).get(s)
-        if rec and rec["ticks"] and report["policy_kind"] != "expert":
-            lines += [
-                f"The stuck recovery, not the agent, flew {rec['recovery_ticks']} of {rec['ticks']} control "
-                f"ticks ({100 * rec['tick_share']:.1f} %); it took over in {rec['episodes_with_recovery']} "
-                f"episodes, {rec['goals_with_recovery']} of which reached the goal.",
-                "",
-            ]
-    t = report["timing"]
-    lines += [
-        "## Timing",
-        "",
-        "Measured side by side in this run, on this machine (wall clock per call).",
-        "",
-    ]
-    workers = report["config"].get("workers", 1)
-    if report["config"].get("backend") == "ray":
-        lines += [
-            f"The episodes flew on {workers} Ray actor(s) (Ray at `{report['config']['ray_address']}`): these "
-            "times were taken wherever the actors ran, not necessarily on this machine, with the cores there "
-            "shared with the other actors and tasks; time with one local worker for the tables 4.2 and 4.3.",
-            "",
-        ]
-    elif workers > 1:
-        lines += [
-            f"The episodes flew in {workers} processes at once: these times were taken with the cores shared "
-            "between them, not as the vehicle runs; time with one worker for the tables 4.2 and 4.3.",
-            "",
-        ]
-    lines += [
-        "| Process | mean [ms] | std [ms] | p99 [ms] | calls |",
-        "|---|---|---|---|---|",
-    ]
-    rows = [
-        ("TSDF creation (per scan)", "tsdf"),
-        ("Encoder (per scan)", "encoder"),
-        ("Agent (per tick, incl. accel -> attitude)", "agent"),
-        ("Expert path planning (fresh RRG plans)", "expert_planning"),
-        ("Expert planning and control (per tick)", "expert_tick"),
-    ]
-    for title, key in rows:
-        s = t[key]
-        lines.append(
-            f"| {title} | {_ms(s['mean_ms'])} | {_ms(s['std_ms'])} | {_ms(s['p99_ms'])} | {s['n']} |"
-        )
-    if report["policy_kind"] == "expert" and report["models"]["agent"] is None:
-        lines += ["", "The agent row times an untrained large (128-256-128) MLP: the architecture's cost."]
-    lines += ["", "## Trajectories", ""]
-    for s, png in report.get("plots", {}).items():
-        lines += [f"![{s} layouts]({png})", ""]
-    if report.get("wire"):
-        lines += wire_markdown(report["wire"]["episodes"], report["wire"]["plot"])
-    if report.get("recordings"):
-        lines += recordings_markdown(report["recordings"])
-    wall = f"Wall time of the evaluation: {report['wall_s']:.1f} s"
-    if report.get("wire"):
-        wall += f" in process, {report['wire']['wall_s']:.1f} s over the wire"
-    lines += [wall + ".", ""]
-    return "\n".join(lines)
-
-
 # ------------------------------------------------------------------------------------------------ CLI
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """CLI: ``latentpilot-evaluate --policy agent --encoder E --agent A [--decoder D] --out DIR``."""
-    line_buffered_stdout()
-    parser = argparse.ArgumentParser(description="Evaluate a policy on train and test layouts (thesis 4.5.4)")
+EVALUATE_FLAGS_EXCLUDED: tuple[str, ...] = (
+    "similarity_threshold",
+    "max_plot_layouts",
+    *(f"rollout.{f.name}" for f in fields(RolloutConfig) if f.name not in _ROLLOUT_FLAGS),
+    *(f"wire.{f.name}" for f in fields(WireConfig) if f.name != "nice"),
+)
+"""The settings ``latentpilot-evaluate`` has no flag for (the episode rules and wire limits it keeps fixed)."""
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="latentpilot-evaluate", description="Evaluate a policy on train and test layouts (thesis 4.5.4)"
+    )
     parser.add_argument(
         "--policy",
         choices=POLICY_KINDS,
@@ -780,75 +629,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="expert (privileged), agent (--agent), or go-to-goal (the non-learned baseline, flown like an agent)",
     )
     parser.add_argument("--encoder", type=Path, help="encoder.onnx (default: the analytic test encoder)")
-    parser.add_argument("--agent", type=Path)
-    parser.add_argument("--decoder", type=Path)
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--episodes", type=int, default=400, help="episodes per layout set")
-    parser.add_argument("--layouts", type=int, default=20, help="layouts per set")
-    parser.add_argument("--sets", nargs="+", default=["train", "test"], choices=sorted(SPLIT_INDEX))
-    parser.add_argument("--world", default="room")
-    parser.add_argument("--max-time-s", type=float, help="cap on each episode")
-    parser.add_argument(
-        "--layout-offset",
-        type=int,
-        default=0,
-        help="first layout of each split's range (e.g. validation layouts that no training run selected on)",
-    )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--label")
-    parser.add_argument(
-        "--no-collision-guard",
-        action="store_true",
-        help="fly the agent's raw output, without the onboard collision guard (the thesis's setting)",
-    )
-    parser.add_argument(
-        "--no-expert-timing",
-        action="store_true",
-        help="do not run the expert beside an agent (no expert timing rows; saves its planning time)",
-    )
-    parser.add_argument(
-        "--no-progress-recovery",
-        action="store_true",
-        help="fly without the onboard stuck recovery (the agent alone decides every tick)",
-    )
+    parser.add_argument("--agent", type=Path, help="agent.onnx with its contract (--policy agent)")
+    parser.add_argument("--decoder", type=Path, help="decoder.onnx: classifies collisions (default: none)")
+    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument("--label", help="name of the policy in the report (default: the agent's file name)")
     parser.add_argument(
         "--no-resume",
         action="store_true",
         help="fly every episode again, even those an interrupted run into --out logged (episodes.jsonl)",
     )
-    parser.add_argument(
-        "--workers",
-        type=positive_int,
-        default=1,
-        help="processes flying episodes side by side (same outcomes; the timing rows are then taken with "
-        "the cores shared, so keep 1 for the timing tables); with --ray-address, Ray actors",
+    add_config_flags(parser, EvalConfig, exclude=EVALUATE_FLAGS_EXCLUDED)
+    add_list_flag(parser, EvalConfig, "sets", "--sets", choices=sorted(SPLIT_INDEX), metavar="SET")
+    add_list_flag(
+        parser, EvalConfig, "record_episodes", "--record-episodes", item=_episode_selector, metavar="SEL"
     )
-    parser.add_argument("--ray-address", help="run on Ray: auto | HOST:PORT | ray://HOST:PORT | local")
-    parser.add_argument(
-        "--wire",
-        type=int,
-        default=0,
-        metavar="N",
-        help="also fly the first N episodes of each set over the SITL wire path (agent only), side by side",
-    )
-    parser.add_argument(
-        "--record-episodes",
-        nargs="+",
-        type=_episode_selector,
-        default=(),
-        metavar="SEL",
-        help="after the run, fly these episodes again with the flight recorder on, into OUT/recordings/*.rrd "
-        "(latentpilot-view FILE): failures:N (first N failures per set), all:N, or SET:INDEX",
-    )
-    parser.add_argument(
-        "--wire-nice",
-        type=int,
-        default=0,
-        metavar="INC",
-        help="niceness of the wire processes (-5 keeps them real-time on a loaded shared machine; needs root)",
-    )
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI: ``latentpilot-evaluate --policy agent --encoder E --agent A [--decoder D] --out DIR``."""
+    line_buffered_stdout()
+    parser = _parser()
     args = parser.parse_args(argv)
-    if args.wire and args.policy == "expert":
+    config = config_from_args(parser, args, base=EvalConfig())
+    if config.wire_episodes and args.policy == "expert":
         parser.error("--wire flies the onboard runtime: it needs --policy agent or go-to-goal")
     if args.policy == "go-to-goal" and args.agent is not None:
         parser.error("--policy go-to-goal builds its own controller: drop --agent (or use --policy agent)")
@@ -859,25 +663,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         encoder = args.out / "test_encoder.onnx"
         build_test_encoder(encoder)
-    config = EvalConfig(
-        episodes_per_set=args.episodes,
-        layouts_per_set=args.layouts,
-        sets=tuple(args.sets),
-        world_kind=args.world,
-        layout_offset=args.layout_offset,
-        seed=args.seed,
-        rollout=RolloutConfig(
-            max_time_s=args.max_time_s,
-            collision_guard=not args.no_collision_guard,
-            progress_recovery=not args.no_progress_recovery,
-        ),
-        wire_episodes=args.wire,
-        wire=WireConfig(nice=args.wire_nice),
-        expert_alongside=not args.no_expert_timing,
-        workers=args.workers,
-        ray_address=args.ray_address,
-        record_episodes=tuple(args.record_episodes),
-    )
     report = evaluate(
         args.policy,
         encoder,
