@@ -25,151 +25,46 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from enum import Enum, IntEnum
 from typing import Protocol
 
 import numpy as np
 
+from sim_bridge.px4.mav_enums import BaseModeFlag, LandedState, MavResult, MavState, Severity
+from sim_bridge.px4.modes import (
+    AUTO_STATES,
+    MANUAL_STATES,
+    NAV_STATE_NAMES,
+    PREVENT_ARMING,
+    AutoSubMode,
+    MainMode,
+    NavState,
+    mode_from_base_mode,
+    nav_state_from_mode,
+)
 from sim_bridge.px4.params import Params
 from sim_bridge.state import AttitudeSetpoint, BodyRateSetpoint, PositionSetpoint, Setpoint, VehicleState
+
+__all__ = [
+    "FORCE_MAGIC",
+    "AutoSubMode",
+    "BaseModeFlag",
+    "BatteryLike",
+    "CommandResult",
+    "Commander",
+    "LandedState",
+    "MainMode",
+    "MavResult",
+    "MavState",
+    "NavState",
+    "Severity",
+    "mode_from_base_mode",
+    "nav_state_from_mode",
+    "yaw_from_quat_enu_flu",
+]
 
 FORCE_MAGIC = 21196
 """COMPONENT_ARM_DISARM param2 value that forces arming (skips checks) or disarming (even in the air)."""
 
-
-class MavResult(IntEnum):
-    """MAV_RESULT values (COMMAND_ACK.result)."""
-
-    ACCEPTED = 0
-    TEMPORARILY_REJECTED = 1
-    DENIED = 2
-    UNSUPPORTED = 3
-    FAILED = 4
-    IN_PROGRESS = 5
-
-
-class MavState(IntEnum):
-    """MAV_STATE values (HEARTBEAT.system_status)."""
-
-    UNINIT = 0
-    STANDBY = 3
-    ACTIVE = 4
-    CRITICAL = 5
-    EMERGENCY = 6
-    FLIGHT_TERMINATION = 8
-
-
-class LandedState(IntEnum):
-    """MAV_LANDED_STATE values (EXTENDED_SYS_STATE.landed_state)."""
-
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
-
-
-class Severity(IntEnum):
-    """MAV_SEVERITY values (STATUSTEXT.severity)."""
-
-    EMERGENCY = 0
-    ALERT = 1
-    CRITICAL = 2
-    ERROR = 3
-    WARNING = 4
-    NOTICE = 5
-    INFO = 6
-    DEBUG = 7
-
-
-class BaseModeFlag(IntEnum):
-    """MAV_MODE_FLAG bits (HEARTBEAT.base_mode)."""
-
-    CUSTOM_MODE_ENABLED = 1
-    TEST_ENABLED = 2
-    AUTO_ENABLED = 4
-    GUIDED_ENABLED = 8
-    STABILIZE_ENABLED = 16
-    HIL_ENABLED = 32
-    MANUAL_INPUT_ENABLED = 64
-    SAFETY_ARMED = 128
-
-
-class MainMode(IntEnum):
-    """PX4_CUSTOM_MAIN_MODE values."""
-
-    MANUAL = 1
-    ALTCTL = 2
-    POSCTL = 3
-    AUTO = 4
-    ACRO = 5
-    OFFBOARD = 6
-    STABILIZED = 7
-
-
-class AutoSubMode(IntEnum):
-    """PX4_CUSTOM_SUB_MODE_AUTO values."""
-
-    READY = 1
-    TAKEOFF = 2
-    LOITER = 3
-    MISSION = 4
-    RTL = 5
-    LAND = 6
-
-
-class NavState(Enum):
-    """The navigation states this mimic knows; the value is PX4's (main_mode, sub_mode) pair."""
-
-    MANUAL = (MainMode.MANUAL, 0)
-    ALTCTL = (MainMode.ALTCTL, 0)
-    POSCTL = (MainMode.POSCTL, 0)
-    MISSION = (MainMode.AUTO, AutoSubMode.MISSION)
-    HOLD = (MainMode.AUTO, AutoSubMode.LOITER)
-    RTL = (MainMode.AUTO, AutoSubMode.RTL)
-    LAND = (MainMode.AUTO, AutoSubMode.LAND)
-    TAKEOFF = (MainMode.AUTO, AutoSubMode.TAKEOFF)
-    ACRO = (MainMode.ACRO, 0)
-    OFFBOARD = (MainMode.OFFBOARD, 0)
-    STABILIZED = (MainMode.STABILIZED, 0)
-
-    @property
-    def main_mode(self) -> int:
-        """PX4 custom main mode."""
-        return int(self.value[0])
-
-    @property
-    def sub_mode(self) -> int:
-        """PX4 custom sub mode."""
-        return int(self.value[1])
-
-    @property
-    def custom_mode(self) -> int:
-        """HEARTBEAT.custom_mode word: ``(main << 16) | (sub << 24)`` (px4_custom_mode.h)."""
-        return (self.main_mode << 16) | (self.sub_mode << 24)
-
-
-_AUTO_STATES = frozenset({NavState.MISSION, NavState.HOLD, NavState.RTL, NavState.LAND, NavState.TAKEOFF})
-# Modes that need stick input (PX4 clears their arming permission without manual control; the SITL has none).
-_MANUAL_STATES = frozenset(
-    {NavState.MANUAL, NavState.ALTCTL, NavState.POSCTL, NavState.ACRO, NavState.STABILIZED}
-)
-# PX4's mode_req_prevent_arming set, restricted to the states known here.
-_PREVENT_ARMING = frozenset({NavState.RTL, NavState.LAND})
-_BY_MODE = {s.value: s for s in NavState}
-_NAMES = {
-    NavState.MANUAL: "Manual",
-    NavState.ALTCTL: "Altitude",
-    NavState.POSCTL: "Position",
-    NavState.MISSION: "Mission",
-    NavState.HOLD: "Hold",
-    NavState.RTL: "Return",
-    NavState.LAND: "Land",
-    NavState.TAKEOFF: "Takeoff",
-    NavState.ACRO: "Acro",
-    NavState.OFFBOARD: "Offboard",
-    NavState.STABILIZED: "Stabilized",
-}
 
 # Land detector: the low-thrust + still condition must hold this long before "maybe landed" (PX4's
 # maybe-landed hysteresis is 250 ms); "landed" needs a further LNDMC_TRIG_TIME.
@@ -181,6 +76,9 @@ _TAKEOFF_ACCEPT_M = 0.2
 # Return: horizontal distance to home at which the descent starts.
 _RTL_ACCEPT_XY_M = 1.0
 _EVENT_QUEUE_LEN = 64
+# Mode changes kept for the run summary; a client flipping modes for hours cannot grow it without bound
+# (later changes are counted in ``mode_changes_dropped`` instead).
+_MODE_HISTORY_LEN = 10_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,35 +104,6 @@ class BatteryLike(Protocol):
     def remaining_frac(self) -> float:
         """State of charge in [0, 1]."""
         ...
-
-
-def nav_state_from_mode(main_mode: int, sub_mode: int) -> NavState | None:
-    """Returns the nav state for a PX4 (main, sub) custom-mode pair, or None when it is not supported.
-
-    AUTO with sub mode 0 means Mission, as in PX4's DO_SET_MODE handling.
-    """
-    if main_mode == MainMode.AUTO and sub_mode == 0:
-        return NavState.MISSION
-    if main_mode != MainMode.AUTO:
-        # Non-auto main modes ignore the sub mode except Position's variants (orbit, slow), unknown here.
-        return _BY_MODE.get((main_mode, 0)) if sub_mode == 0 else None
-    return _BY_MODE.get((main_mode, sub_mode))
-
-
-def mode_from_base_mode(base_mode: int) -> tuple[int, int]:
-    """Returns the (main, sub) PX4 picks for a DO_SET_MODE/SET_MODE without CUSTOM_MODE_ENABLED.
-
-    PX4 (Commander.cpp): AUTO -> Mission, MANUAL+GUIDED -> Position, MANUAL+STABILIZE -> Stabilized, else
-    Manual.
-    """
-    if base_mode & BaseModeFlag.AUTO_ENABLED:
-        return MainMode.AUTO, AutoSubMode.MISSION
-    if base_mode & BaseModeFlag.MANUAL_INPUT_ENABLED:
-        if base_mode & BaseModeFlag.GUIDED_ENABLED:
-            return MainMode.POSCTL, 0
-        if base_mode & BaseModeFlag.STABILIZE_ENABLED:
-            return MainMode.STABILIZED, 0
-    return MainMode.MANUAL, 0
 
 
 def yaw_from_quat_enu_flu(q: np.ndarray) -> float:
@@ -320,6 +189,9 @@ class Commander:
         self._still_since_s: float | None = -math.inf
         self._landed_since_s: float | None = None
         self._events: deque[tuple[int, str]] = deque(maxlen=_EVENT_QUEUE_LEN)
+        # (sim time, nav state) at boot and at each change after it.
+        self._mode_changes: list[tuple[float, NavState]] = [(0.0, self._nav)]
+        self._mode_changes_dropped = 0
 
     # ------------------------------------------------------------------ read-only status
 
@@ -332,6 +204,16 @@ class Commander:
     def nav_state(self) -> NavState:
         """The navigation state being flown (after any failsafe fallback)."""
         return self._nav
+
+    @property
+    def mode_changes(self) -> tuple[tuple[float, NavState], ...]:
+        """(sim time, nav state) of the boot mode and of every change since, oldest first (at most 10 000)."""
+        return tuple(self._mode_changes)
+
+    @property
+    def mode_changes_dropped(self) -> int:
+        """Mode changes left out of ``mode_changes`` because it was full."""
+        return self._mode_changes_dropped
 
     @property
     def armed_time_s(self) -> float | None:
@@ -397,7 +279,7 @@ class Commander:
         mode = int(BaseModeFlag.CUSTOM_MODE_ENABLED)
         if self._armed:
             mode |= BaseModeFlag.SAFETY_ARMED
-        if self._nav in _AUTO_STATES:
+        if self._nav in AUTO_STATES:
             mode |= BaseModeFlag.AUTO_ENABLED | BaseModeFlag.GUIDED_ENABLED | BaseModeFlag.STABILIZE_ENABLED
         elif self._nav is NavState.OFFBOARD:
             # Attitude control runs for attitude/velocity/position offboard; body-rate offboard only rates.
@@ -405,7 +287,7 @@ class Commander:
                 mode |= BaseModeFlag.STABILIZE_ENABLED
         elif self._nav is NavState.ACRO:
             mode |= BaseModeFlag.MANUAL_INPUT_ENABLED
-        elif self._nav in _MANUAL_STATES:
+        elif self._nav in MANUAL_STATES:
             mode |= BaseModeFlag.MANUAL_INPUT_ENABLED | BaseModeFlag.STABILIZE_ENABLED
         return mode
 
@@ -432,11 +314,12 @@ class Commander:
         if self._terminated:
             return CommandResult(MavResult.TEMPORARILY_REJECTED, "Arming denied: flight termination active")
         nav = self._nav
-        if nav in _PREVENT_ARMING:
+        if nav in PREVENT_ARMING:
             return CommandResult(
-                MavResult.TEMPORARILY_REJECTED, f"Arming denied: {_NAMES[nav]} mode does not allow arming"
+                MavResult.TEMPORARILY_REJECTED,
+                f"Arming denied: {NAV_STATE_NAMES[nav]} mode does not allow arming",
             )
-        if nav in _MANUAL_STATES:
+        if nav in MANUAL_STATES:
             return CommandResult(MavResult.TEMPORARILY_REJECTED, "Arming denied: no manual control input")
         if nav is NavState.MISSION:
             return CommandResult(MavResult.TEMPORARILY_REJECTED, "Arming denied: no valid mission")
@@ -486,7 +369,7 @@ class Commander:
             reason = "Disarming denied: not landed"
             self._event(Severity.CRITICAL, reason)
             return CommandResult(MavResult.TEMPORARILY_REJECTED, reason)
-        self._do_disarm("Disarmed by external command")
+        self._do_disarm("Disarmed by external command", time_s)
         return _ACCEPTED
 
     def set_mode(self, main_mode: int, sub_mode: int, time_s: float) -> CommandResult:
@@ -508,7 +391,7 @@ class Commander:
             if refusal:
                 self._event(Severity.CRITICAL, refusal)
                 return CommandResult(MavResult.TEMPORARILY_REJECTED, refusal)
-        self._enter(nav)
+        self._enter(nav, time_s)
         self._failsafe = False
         if nav is NavState.TAKEOFF and self._armed:
             self._announce_takeoff()
@@ -583,7 +466,7 @@ class Commander:
         self._arm_time_s = time_s
         self._have_taken_off = True
         self._takeoff_time_s = time_s
-        self._enter(NavState.OFFBOARD)
+        self._enter(NavState.OFFBOARD, time_s)
         self._last_setpoint = setpoint
         self._last_setpoint_time_s = time_s
         self._landed = False
@@ -615,7 +498,7 @@ class Commander:
             self._have_taken_off = True
             self._takeoff_time_s = time_s
         if self._nav is NavState.OFFBOARD and not self.offboard_signal_ok(time_s):
-            self._offboard_lost()
+            self._offboard_lost(time_s)
             if not self._armed:
                 return None
         if self._auto_disarm(time_s):
@@ -634,8 +517,8 @@ class Commander:
 
     def _cannot_run(self, nav: NavState, time_s: float) -> str:
         """Returns PX4's reason why ``nav`` cannot run while armed, or "" when it can."""
-        if nav in _MANUAL_STATES:
-            return f"{_NAMES[nav]} mode not available: no manual control input"
+        if nav in MANUAL_STATES:
+            return f"{NAV_STATE_NAMES[nav]} mode not available: no manual control input"
         if nav is NavState.MISSION:
             return "Mission mode not available: no valid mission"
         if nav is NavState.OFFBOARD and not self.offboard_signal_ok(time_s):
@@ -644,11 +527,15 @@ class Commander:
             return "Return mode not available: no home position"
         return ""
 
-    def _enter(self, nav: NavState) -> None:
+    def _enter(self, nav: NavState, time_s: float) -> None:
         if nav is self._nav:
             return
         self._nav = nav
-        if nav not in _PREVENT_ARMING:
+        if len(self._mode_changes) < _MODE_HISTORY_LEN:
+            self._mode_changes.append((time_s, nav))
+        else:
+            self._mode_changes_dropped += 1
+        if nav not in PREVENT_ARMING:
             self._nav_after_disarm = NavState.HOLD if nav is NavState.TAKEOFF else nav
         self._reset_latch()
 
@@ -657,31 +544,33 @@ class Commander:
         self._phase = ""
         self._idle = None
 
-    def _do_disarm(self, text: str) -> None:
+    def _do_disarm(self, text: str, time_s: float) -> None:
         self._armed = False
         self._failsafe = False
         self._landed_since_s = None
         self._event(Severity.INFO, text)
         # PX4 (UserModeIntention::onDisarm) returns to the last user mode that allows arming.
-        self._enter(self._nav_after_disarm)
+        self._enter(self._nav_after_disarm, time_s)
         self._reset_latch()
 
-    def _offboard_lost(self) -> None:
+    def _offboard_lost(self, time_s: float) -> None:
         action = int(self._params["COM_OBL_RC_ACT"])
         if action in (6, 7):
             text = "terminating" if action == 6 else "disarming"
             self._event(Severity.CRITICAL, f"Failsafe: offboard control lost, {text}")
             self._terminated = action == 6
-            self._do_disarm("Disarmed by failsafe")
+            self._do_disarm("Disarmed by failsafe", time_s)
             return
         # 0 Position, 1 Altitude and 2 Stabilized need sticks the SITL does not have; PX4's fallback chain
         # then ends in a mode that holds position, so they map to Hold here.
         fallback = {3: NavState.RTL, 4: NavState.LAND}.get(action, NavState.HOLD)
         if fallback is NavState.RTL and self._home_enu_m is None:
             fallback = NavState.LAND
-        self._event(Severity.CRITICAL, f"Failsafe: offboard control lost, switching to {_NAMES[fallback]}")
+        self._event(
+            Severity.CRITICAL, f"Failsafe: offboard control lost, switching to {NAV_STATE_NAMES[fallback]}"
+        )
         # PX4's fromOffboardLossActParam replaces the user-intended mode with the fallback.
-        self._enter(fallback)
+        self._enter(fallback, time_s)
         self._failsafe = True
 
     def _auto_disarm(self, time_s: float) -> bool:
@@ -703,7 +592,7 @@ class Commander:
                 "Disarmed by auto preflight disarming",
             )
         if timeout > 0.0 and time_s - since >= timeout:
-            self._do_disarm(text)
+            self._do_disarm(text, time_s)
             return True
         return False
 
@@ -801,7 +690,7 @@ class Commander:
                 velocity_enu_m_s=np.zeros(3),
                 yaw_enu_rad=yaw0,
             )
-            self._enter(NavState.HOLD)
+            self._enter(NavState.HOLD, self._time_s)
             self._latched = hold
             return hold
         if self._phase == "climb" and z >= target_z - _TAKEOFF_SLOWDOWN_M:

@@ -16,15 +16,47 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numba
 import numpy as np
 import numpy.typing as npt
 
 from sim_bridge.airframe import GRAVITY_M_S2, AirframeConfig
+from sim_bridge.px4.gains import (
+    AttitudeGains,
+    AxisGroupPositionGains,
+    AxisRateGains,
+    PositionGains,
+    PositionLimits,
+    RateGains,
+)
 from sim_bridge.px4.params import Params
 from sim_bridge.state import AttitudeSetpoint, BodyRateSetpoint, PositionSetpoint, Setpoint, VehicleState
+
+__all__ = [
+    "MODE_ATTITUDE",
+    "MODE_OFF",
+    "MODE_POSITION",
+    "MODE_RATES",
+    "AttitudeGains",
+    "AxisGroupPositionGains",
+    "AxisRateGains",
+    "ControlOutput",
+    "MulticopterController",
+    "PositionGains",
+    "PositionLimits",
+    "RateGains",
+    "allocate",
+    "apply_drag",
+    "attitude_from_thrust_dir",
+    "attitude_law",
+    "mixer_matrix",
+    "position_law",
+    "rate_law",
+    "rate_loop_from_qvel",
+    "rate_loop_step",
+    "warm_up",
+]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -39,125 +71,31 @@ _DGYRO_CUTOFF_HZ = 30.0
 _I_FACTOR_RATE_RAD_S = math.radians(400.0)
 
 
-# --- gains and limits -----------------------------------------------------------------------------------
-# Each loop's gains are a NamedTuple here; the compiled kernels take them as float64 arrays laid out as the
-# tuple's fields (``as_array``), because unboxing a tuple costs ~10x a numpy array at every 1 kHz call. The
-# kernels index those arrays with the module constants below, derived from the field names, so that the two
-# cannot drift apart.
-
-
-class AttitudeGains(NamedTuple):
-    """mc_att_control's proportional gains, (rad/s) per rad of attitude error."""
-
-    roll_p: float
-    pitch_p: float
-    yaw_p: float
-
-    def as_array(self) -> FloatArray:
-        """Returns the (3,) array ``attitude_law`` takes."""
-        return np.array(self, dtype=np.float64)
-
-
-class AxisRateGains(NamedTuple):
-    """mc_rate_control's gains of one body axis: PID on the rate error, feed-forward on the setpoint."""
-
-    p: float
-    i: float
-    d: float
-    ff: float
-
-
-class RateGains(NamedTuple):
-    """mc_rate_control's gains of the three body axes (FLU)."""
-
-    roll: AxisRateGains
-    pitch: AxisRateGains
-    yaw: AxisRateGains
-
-    def as_array(self) -> FloatArray:
-        """Returns the (3, 4) array ``rate_law`` takes: rows roll, pitch, yaw; columns ``AxisRateGains``."""
-        return np.array(self, dtype=np.float64)
-
-
-class AxisGroupPositionGains(NamedTuple):
-    """mc_pos_control's gains of one axis group (horizontal or vertical).
-
-    Attributes:
-        pos_p: position error to velocity setpoint, (m/s)/m (MPC_XY_P, MPC_Z_P).
-        vel_p: velocity error to acceleration, (m/s^2)/(m/s) (MPC_*_VEL_P_ACC).
-        vel_i: integral of the velocity error, (m/s^2)/m (MPC_*_VEL_I_ACC).
-        vel_d: velocity derivative, (m/s^2)/(m/s^2) (MPC_*_VEL_D_ACC).
-    """
-
-    pos_p: float
-    vel_p: float
-    vel_i: float
-    vel_d: float
-
-
-class PositionGains(NamedTuple):
-    """mc_pos_control's gains: horizontal (ENU x, y) and vertical (ENU z)."""
-
-    xy: AxisGroupPositionGains
-    z: AxisGroupPositionGains
-
-    def as_array(self) -> FloatArray:
-        """Returns the (2, 4) array ``position_law`` takes: rows xy, z; columns ``AxisGroupPositionGains``."""
-        return np.array(self, dtype=np.float64)
-
-
-class PositionLimits(NamedTuple):
-    """mc_pos_control's limits.
-
-    Attributes:
-        vel_xy_max_m_s: horizontal speed limit (MPC_XY_VEL_MAX).
-        vel_up_max_m_s: climb rate limit (MPC_Z_VEL_MAX_UP).
-        vel_down_max_m_s: descent rate limit (MPC_Z_VEL_MAX_DN).
-        hover_thrust_norm: collective thrust that hovers (MPC_THR_HOVER).
-        thrust_min_norm: collective thrust floor (MPC_THR_MIN).
-        thrust_max_norm: collective thrust ceiling (MPC_THR_MAX).
-        tilt_max_rad: largest tilt of the thrust axis (MPC_TILTMAX_AIR).
-    """
-
-    vel_xy_max_m_s: float
-    vel_up_max_m_s: float
-    vel_down_max_m_s: float
-    hover_thrust_norm: float
-    thrust_min_norm: float
-    thrust_max_norm: float
-    tilt_max_rad: float
-
-    def as_array(self) -> FloatArray:
-        """Returns the (7,) array ``position_law`` takes."""
-        return np.array(self, dtype=np.float64)
-
-
-# Array indices of the fields above, as the kernels read them (numba folds module-level ints as constants).
+# --- array layouts of the gains (sim_bridge.px4.gains) ----------------------------------------------------
+# The compiled kernels take each loop's gains as the float64 array of its NamedTuple (``as_array``), because
+# unboxing a tuple costs ~10x a numpy array at every 1 kHz call; they index it with these constants, derived
+# from the field names so that the two cannot drift apart (numba folds module-level ints as constants).
 # rate_law's rows are the body axes in the order of the rate vector (RateGains: roll, pitch, yaw).
-def _index(fields: tuple[str, ...], name: str) -> int:
-    return fields.index(name)
-
-
-_ROLL_P = _index(AttitudeGains._fields, "roll_p")
-_PITCH_P = _index(AttitudeGains._fields, "pitch_p")
-_YAW_P = _index(AttitudeGains._fields, "yaw_p")
-_RATE_P = _index(AxisRateGains._fields, "p")
-_RATE_I = _index(AxisRateGains._fields, "i")
-_RATE_D = _index(AxisRateGains._fields, "d")
-_RATE_FF = _index(AxisRateGains._fields, "ff")
-_XY = _index(PositionGains._fields, "xy")
-_Z = _index(PositionGains._fields, "z")
-_POS_P = _index(AxisGroupPositionGains._fields, "pos_p")
-_VEL_P = _index(AxisGroupPositionGains._fields, "vel_p")
-_VEL_I = _index(AxisGroupPositionGains._fields, "vel_i")
-_VEL_D = _index(AxisGroupPositionGains._fields, "vel_d")
-_VEL_XY_MAX = _index(PositionLimits._fields, "vel_xy_max_m_s")
-_VEL_UP_MAX = _index(PositionLimits._fields, "vel_up_max_m_s")
-_VEL_DOWN_MAX = _index(PositionLimits._fields, "vel_down_max_m_s")
-_HOVER_THRUST = _index(PositionLimits._fields, "hover_thrust_norm")
-_THRUST_MIN = _index(PositionLimits._fields, "thrust_min_norm")
-_THRUST_MAX = _index(PositionLimits._fields, "thrust_max_norm")
-_TILT_MAX = _index(PositionLimits._fields, "tilt_max_rad")
+_ROLL_P = AttitudeGains._fields.index("roll_p")
+_PITCH_P = AttitudeGains._fields.index("pitch_p")
+_YAW_P = AttitudeGains._fields.index("yaw_p")
+_RATE_P = AxisRateGains._fields.index("p")
+_RATE_I = AxisRateGains._fields.index("i")
+_RATE_D = AxisRateGains._fields.index("d")
+_RATE_FF = AxisRateGains._fields.index("ff")
+_XY = PositionGains._fields.index("xy")
+_Z = PositionGains._fields.index("z")
+_POS_P = AxisGroupPositionGains._fields.index("pos_p")
+_VEL_P = AxisGroupPositionGains._fields.index("vel_p")
+_VEL_I = AxisGroupPositionGains._fields.index("vel_i")
+_VEL_D = AxisGroupPositionGains._fields.index("vel_d")
+_VEL_XY_MAX = PositionLimits._fields.index("vel_xy_max_m_s")
+_VEL_UP_MAX = PositionLimits._fields.index("vel_up_max_m_s")
+_VEL_DOWN_MAX = PositionLimits._fields.index("vel_down_max_m_s")
+_HOVER_THRUST = PositionLimits._fields.index("hover_thrust_norm")
+_THRUST_MIN = PositionLimits._fields.index("thrust_min_norm")
+_THRUST_MAX = PositionLimits._fields.index("thrust_max_norm")
+_TILT_MAX = PositionLimits._fields.index("tilt_max_rad")
 
 
 # --- quaternion helpers (w, x, y, z), local to the compiled kernels ---------------------------------------

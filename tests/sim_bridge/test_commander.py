@@ -379,3 +379,23 @@ def test_force_airborne_offboard(cmd: Commander) -> None:
     sp = AttitudeSetpoint(np.array([1.0, 0.0, 0.0, 0.0]), 0.5)
     cmd.on_setpoint(sp, 5.01)
     assert cmd.update(5.012, est, 0.5) is sp
+
+
+def test_mode_changes_are_recorded_with_their_sim_time(clock: Clock) -> None:
+    # GIVEN a commander that boots in Hold WHEN it flies Offboard and the stream stops THEN the history holds
+    # the boot mode, the switch at the command's time and the failsafe's Hold at the update that detected it.
+    c = clock.c
+    assert c.mode_changes == ((0.0, NavState.HOLD),)
+    c.on_setpoint(ATT, clock.t)
+    t_offboard = clock.t
+    assert c.set_mode(6, 0, t_offboard).accepted
+    assert c.set_mode(6, 0, clock.t + 0.1).accepted  # a retry changes nothing
+    assert c.arm(clock.t).accepted
+    clock.run(1.0, _state(z=1.0, vz=0.5), 0.6, setpoint_every_s=0.05)
+    clock.run(3.0, _state(z=1.0), 0.5)
+    changes = c.mode_changes
+    assert [nav for _, nav in changes] == [NavState.HOLD, NavState.OFFBOARD, NavState.HOLD]
+    assert changes[1][0] == t_offboard
+    loss_t = Params()["COM_OF_LOSS_T"]
+    assert t_offboard + 1.0 + loss_t - 0.01 < changes[2][0] < t_offboard + 1.0 + loss_t + 0.06
+    assert c.mode_changes_dropped == 0
