@@ -355,6 +355,41 @@ def generate_dataset(
     say = log or (lambda _msg: None)
     identity = dataset_identity(config)
     revision = _revision()
+    manifest = _open_manifest(root, identity)
+    for stale in remove_stale_temporaries(root):
+        say(f"removed stale temporary {stale}")
+    manifest.plan = {str(k): int(v) for k, v in shards.items()}
+    manifest.code_revision = revision
+    report = GenerationReport(root, manifest)
+    tasks = _plan_tasks(root, manifest, report, say)
+    manifest.save(root)
+    n_workers = workers if workers is not None else os.cpu_count() or 1
+    n_workers = max(1, min(n_workers, len(tasks))) if ray_address is None else max(1, n_workers)
+    report.workers = n_workers
+    total = sum(config.samples_per_shard for _ in tasks)
+    if not tasks:
+        say(f"{root}: all {len(report.kept)} shards present and verified")
+        return report
+    say(
+        f"{root}: generating {len(tasks)} shards ({total} samples), keeping {len(report.kept)}; "
+        + (f"Ray at {ray_address}" if ray_address is not None else f"{n_workers} local worker(s)")
+    )
+    _run_tasks(root, tasks, config, report, revision, ray_address, n_workers, progress)
+    say(
+        f"generated {report.samples_generated} samples in {report.wall_seconds:.1f} s: "
+        f"{report.samples_per_s:.1f} samples/s ({report.samples_per_s_per_worker:.1f} per worker, "
+        f"{report.samples_per_cpu_s:.1f} per CPU second; {report.backend}, {n_workers} worker(s)); "
+        f"{report.bytes_per_sample:.0f} bytes/sample stored"
+    )
+    return report
+
+
+def _open_manifest(root: Path, identity: dict[str, Any]) -> Manifest:
+    """The manifest in ``root`` (a new, empty one when there is none).
+
+    Raises:
+        DatasetConfigMismatch: the manifest's identity differs from ``identity`` (the message lists how).
+    """
     try:
         manifest = Manifest.load(root)
     except FileNotFoundError:
@@ -375,11 +410,16 @@ def generate_dataset(
             f"{root} holds a dataset generated with a different configuration ({', '.join(diff)}{detail}); "
             "use another directory or delete this one"
         )
-    for stale in remove_stale_temporaries(root):
-        say(f"removed stale temporary {stale}")
-    manifest.plan = {str(k): int(v) for k, v in shards.items()}
-    manifest.code_revision = revision
-    report = GenerationReport(root, manifest)
+    return manifest
+
+
+def _plan_tasks(
+    root: Path, manifest: Manifest, report: GenerationReport, say: Callable[[str], None]
+) -> list[tuple[str, int]]:
+    """The (split, index) shards of the plan still to generate; verified ones are kept in ``report``.
+
+    A recorded shard that fails verification is dropped from the manifest until it is generated again.
+    """
     tasks: list[tuple[str, int]] = []
     for split, n in manifest.plan.items():
         recs = manifest.shards.setdefault(split, {})
@@ -394,20 +434,24 @@ def generate_dataset(
                 say(f"shard {split}/{index}: {problem}; regenerating")
                 del recs[index]  # until regenerated, the shard does not exist
             tasks.append((split, index))
-    manifest.save(root)
-    n_workers = workers if workers is not None else os.cpu_count() or 1
-    n_workers = max(1, min(n_workers, len(tasks))) if ray_address is None else max(1, n_workers)
-    report.workers = n_workers
-    total = sum(config.samples_per_shard for _ in tasks)
-    if not tasks:
-        say(f"{root}: all {len(report.kept)} shards present and verified")
-        return report
-    say(
-        f"{root}: generating {len(tasks)} shards ({total} samples), keeping {len(report.kept)}; "
-        + (f"Ray at {ray_address}" if ray_address is not None else f"{n_workers} local worker(s)")
-    )
+    return tasks
+
+
+def _run_tasks(
+    root: Path,
+    tasks: list[tuple[str, int]],
+    config: GenerationConfig,
+    report: GenerationReport,
+    revision: str,
+    ray_address: str | None,
+    n_workers: int,
+    progress: bool,
+) -> None:
+    """Generates ``tasks`` on the chosen backend, writing each shard and the manifest as it completes."""
     from tqdm import tqdm
 
+    manifest = report.manifest
+    total = sum(config.samples_per_shard for _ in tasks)
     bar = tqdm(
         total=total, unit="sample", desc="generating", disable=not progress, smoothing=0.1, dynamic_ncols=True
     )
@@ -441,13 +485,6 @@ def generate_dataset(
     report.wall_seconds = time.perf_counter() - t0
     manifest.extra["last_run"] = {k: v for k, v in report.to_dict().items() if k != "root"}
     manifest.save(root)
-    say(
-        f"generated {report.samples_generated} samples in {report.wall_seconds:.1f} s: "
-        f"{report.samples_per_s:.1f} samples/s ({report.samples_per_s_per_worker:.1f} per worker, "
-        f"{report.samples_per_cpu_s:.1f} per CPU second; {report.backend}, {n_workers} worker(s)); "
-        f"{report.bytes_per_sample:.0f} bytes/sample stored"
-    )
-    return report
 
 
 def preset_with_overrides(
