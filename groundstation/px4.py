@@ -1,34 +1,19 @@
 """PX4's MAVLink vocabulary as a ground station needs it: mode words, landed states, command results.
 
-Written here rather than imported from ``onboard`` or ``hil``: the ground station is a separate process with its
-own dependencies (pymavlink and onnxruntime only, DESIGN.md), and it decodes the wire as QGroundControl does,
-from the public PX4 encoding ``custom_mode = (main << 16) | (sub << 24)``.
+The mode table is the one ``onboard.io.px4_modes`` holds for onboard, ground station and hil alike: a pure
+Python module with no dependency beyond the standard library, so importing it keeps the ground station to its
+own dependencies (pymavlink and onnxruntime only, DESIGN.md). It is the second exception, beside the recording
+layout, to the ground station's "nothing from ``onboard``" rule. The rest (landed states, results, severities)
+is written here, as QGroundControl names them.
 """
 
 from __future__ import annotations
 
-PX4_MAIN_MODES: dict[str, int] = {
-    "MANUAL": 1,
-    "ALTCTL": 2,
-    "POSCTL": 3,
-    "AUTO": 4,
-    "ACRO": 5,
-    "OFFBOARD": 6,
-    "STABILIZED": 7,
-    "RATTITUDE": 8,
-}
-PX4_AUTO_SUB_MODES: dict[str, int] = {
-    "READY": 1,
-    "TAKEOFF": 2,
-    "LOITER": 3,
-    "MISSION": 4,
-    "RTL": 5,
-    "LAND": 6,
-    "FOLLOW_TARGET": 8,
-    "PRECLAND": 9,
-}
-_MAIN_BY_ID = {v: k for k, v in PX4_MAIN_MODES.items()}
-_SUB_BY_ID = {v: k for k, v in PX4_AUTO_SUB_MODES.items()}
+from onboard.io import px4_modes as _modes
+
+# Name -> number views of the shared table (onboard.io.px4_modes), as this package has always offered them.
+PX4_MAIN_MODES: dict[str, int] = {name: main for main, name in _modes.PX4_MAIN_MODES.items()}
+PX4_AUTO_SUB_MODES: dict[str, int] = {name: sub for sub, name in _modes.PX4_AUTO_SUB_MODES.items()}
 
 # MAV_LANDED_STATE
 LANDED_STATE_NAMES: dict[int, str] = {0: "UNDEFINED", 1: "ON_GROUND", 2: "IN_AIR", 3: "TAKEOFF", 4: "LANDING"}
@@ -65,14 +50,9 @@ def px4_mode_name(custom_mode: int) -> str:
         custom_mode: HEARTBEAT.custom_mode of a PX4 autopilot.
 
     Returns:
-        "OFFBOARD", "AUTO.LOITER", ...; unknown values as "MAIN9" or "AUTO.SUB12".
+        "OFFBOARD", "AUTO.LOITER", ...; codes PX4 does not define as "UNKNOWN(main.sub)".
     """
-    main = (int(custom_mode) >> 16) & 0xFF
-    sub = (int(custom_mode) >> 24) & 0xFF
-    name = _MAIN_BY_ID.get(main, f"MAIN{main}")
-    if name == "AUTO":
-        return "AUTO." + _SUB_BY_ID.get(sub, f"SUB{sub}")
-    return name
+    return _modes.px4_mode_name(custom_mode)
 
 
 def px4_mode_ids(name: str) -> tuple[int, int]:
@@ -82,27 +62,17 @@ def px4_mode_ids(name: str) -> tuple[int, int]:
         name: "OFFBOARD", "AUTO.LOITER", "POSCTL", ... (case-insensitive).
 
     Returns:
-        (main, sub); sub is 0 outside AUTO.
+        (main, sub); sub is 0 for a main mode alone.
 
     Raises:
         ValueError: an unknown name.
     """
-    main_name, _, sub_name = name.upper().partition(".")
-    if main_name not in PX4_MAIN_MODES:
-        raise ValueError(f"unknown PX4 mode {name!r}; main modes: {', '.join(PX4_MAIN_MODES)}")
-    if main_name != "AUTO":
-        if sub_name:
-            raise ValueError(f"PX4 mode {main_name} has no sub-modes (got {name!r})")
-        return PX4_MAIN_MODES[main_name], 0
-    if sub_name not in PX4_AUTO_SUB_MODES:
-        raise ValueError(f"unknown PX4 AUTO sub-mode in {name!r}; sub-modes: {', '.join(PX4_AUTO_SUB_MODES)}")
-    return PX4_MAIN_MODES["AUTO"], PX4_AUTO_SUB_MODES[sub_name]
+    return _modes.px4_mode_from_name(name)
 
 
 def px4_custom_mode(name: str) -> int:
     """Returns the ``custom_mode`` word for a PX4 mode name (the inverse of :func:`px4_mode_name`)."""
-    main, sub = px4_mode_ids(name)
-    return (main << 16) | (sub << 24)
+    return _modes.px4_custom_mode(*px4_mode_ids(name))
 
 
 def result_name(result: int | None) -> str:

@@ -15,21 +15,15 @@ from typing import Any
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
-PX4_MAIN_MODE = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
-PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
+from onboard.io.px4_modes import PX4_AUTO_SUB_MODES, PX4_MAIN_MODES
+from onboard.io.px4_modes import px4_mode_name as px4_mode_name
+
+# Name -> number views of the shared PX4 mode table, as set_mode's callers spell them.
+PX4_MAIN_MODE = {name: main for main, name in PX4_MAIN_MODES.items()}
+PX4_AUTO_SUB = {name: sub for sub, name in PX4_AUTO_SUB_MODES.items()}
 # SYS_STATUS bits MAVSDK reads for health (px4_mavlink.md 3.3).
 _HEALTH_GPS = 0x20
 _HEALTH_PREARM = 0x10000000
-
-
-def px4_mode_name(custom_mode: int) -> str:
-    """Returns 'OFFBOARD', 'AUTO.LOITER', ... for a PX4 custom_mode word."""
-    main = (custom_mode >> 16) & 0xFF
-    sub = (custom_mode >> 24) & 0xFF
-    main_name = {v: k for k, v in PX4_MAIN_MODE.items()}.get(main, f"MAIN{main}")
-    if main_name == "AUTO":
-        return "AUTO." + {v: k for k, v in PX4_AUTO_SUB.items()}.get(sub, f"SUB{sub}")
-    return main_name
 
 
 @dataclass

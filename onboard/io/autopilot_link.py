@@ -26,21 +26,20 @@ Time: every sample carries the autopilot's own timestamp (``time_boot_ms`` / ``t
 the autopilot booted) and the local ``time.monotonic()`` at which it was read; ``onboard.estimation`` maps one
 onto the other. Commands follow MAVSDK's policy: 0.5 s per attempt, 3 attempts, IN_PROGRESS extends the wait.
 Nothing here blocks except ``wait`` and ``wait_for_heartbeat``, which are meant for start-up.
+
+The parts, one job each (this module re-exports their public names): ``link_types`` (handles, poll results,
+counters), ``link_telemetry`` (NED/FRD messages -> ENU/FLU samples), ``link_commands`` (retries, timeouts,
+ACKs), ``link_statustext`` (chunking), ``link_signing`` (key file, signature check, pinned UDP peer),
+``px4_modes`` (the PX4 mode table).
 """
 
 from __future__ import annotations
 
 import contextlib
-import enum
-import errno
-import hashlib
-import hmac
 import math
 import os
-import stat
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
 from typing import Any, ClassVar, Final
 
 import numpy as np
@@ -48,17 +47,30 @@ import numpy.typing as npt
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from onboard import frames
-from onboard.messages import (
-    AttitudeSample,
-    AutopilotStatus,
-    GeodeticOrigin,
-    ImuSample,
-    PositionSample,
-    StatusText,
+from onboard.io import link_telemetry
+from onboard.io.link_commands import CommandTracker
+from onboard.io.link_signing import (
+    PinnedUdpPeer,
+    SignatureCheck,
+    allow_unsigned,
+    load_signing_key,
+    signing_timestamp_now,
 )
+from onboard.io.link_statustext import STATUSTEXT_LEN, StatusTextAssembler, split_statustext
+from onboard.io.link_types import (
+    MISSION_PROTOCOL_TYPES,
+    CommandHandle,
+    CommandState,
+    IncomingCommand,
+    IncomingMissionMessage,
+    LinkStats,
+    PollResult,
+)
+from onboard.io.px4_modes import PX4_MODES, px4_custom_mode, px4_mode_name
+from onboard.messages import AutopilotStatus, GeodeticOrigin
 
 __all__ = [
+    "MISSION_PROTOCOL_TYPES",
     "PX4_MODES",
     "AutopilotLink",
     "CommandHandle",
@@ -77,371 +89,19 @@ MAV_COMP_ID_AUTOPILOT1: Final = 1
 # QGroundControl / MAVProxy (255) and MAVSDK (245) use these system ids by default.
 DEFAULT_GCS_SYSIDS: Final = (255, 245)
 
-# PX4 custom_mode = (main << 16) | (sub << 24) (px4_custom_mode.h); names as PX4/QGC print them.
-_PX4_MAIN_MODES: Final = {
-    1: "MANUAL",
-    2: "ALTCTL",
-    3: "POSCTL",
-    4: "AUTO",
-    5: "ACRO",
-    6: "OFFBOARD",
-    7: "STABILIZED",
-    8: "RATTITUDE",
-    10: "TERMINATION",
-    11: "ALTITUDE_CRUISE",
-}
-_PX4_AUTO_SUB_MODES: Final = {
-    1: "READY",
-    2: "TAKEOFF",
-    3: "LOITER",
-    4: "MISSION",
-    5: "RTL",
-    6: "LAND",
-    8: "FOLLOW_TARGET",
-    9: "PRECLAND",
-    10: "VTOL_TAKEOFF",
-    **{10 + i: f"EXTERNAL{i}" for i in range(1, 9)},
-}
-_PX4_POSCTL_SUB_MODES: Final = {1: "ORBIT", 2: "SLOW"}
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """Packs a PX4 (main, sub) mode into the HEARTBEAT ``custom_mode`` word."""
-    return ((main_mode & 0xFF) << 16) | ((sub_mode & 0xFF) << 24)
-
-
-def px4_mode_name(custom_mode: int) -> str:
-    """Decodes a PX4 ``custom_mode`` word, e.g. 0x03040000 -> ``"AUTO.LOITER"``.
-
-    Args:
-        custom_mode: HEARTBEAT ``custom_mode`` of a PX4 autopilot.
-
-    Returns:
-        ``"MAIN"`` or ``"MAIN.SUB"``; ``"UNKNOWN(main.sub)"`` for codes PX4 does not define.
-    """
-    main = (custom_mode >> 16) & 0xFF
-    sub = (custom_mode >> 24) & 0xFF
-    name = _PX4_MAIN_MODES.get(main)
-    if name is None:
-        return f"UNKNOWN({main}.{sub})"
-    if sub == 0:
-        return name
-    subs = _PX4_AUTO_SUB_MODES if main == 4 else _PX4_POSCTL_SUB_MODES if main == 3 else {}
-    sub_name = subs.get(sub)
-    return f"{name}.{sub_name}" if sub_name is not None else f"UNKNOWN({main}.{sub})"
-
-
-# Name -> (main, sub), the inverse of px4_mode_name for every defined mode.
-PX4_MODES: Final[dict[str, tuple[int, int]]] = {
-    **{name: (main, 0) for main, name in _PX4_MAIN_MODES.items()},
-    **{f"AUTO.{name}": (4, sub) for sub, name in _PX4_AUTO_SUB_MODES.items()},
-    **{f"POSCTL.{name}": (3, sub) for sub, name in _PX4_POSCTL_SUB_MODES.items()},
-}
-
-_MAV_RESULT_ACCEPTED: Final = mavlink2.MAV_RESULT_ACCEPTED
-_MAV_RESULT_IN_PROGRESS: Final = mavlink2.MAV_RESULT_IN_PROGRESS
 # PX4's magic number for a forced arm/disarm (skip pre-arm checks / disarm in the air).
 _FORCE_ARM_MAGIC: Final = 21196.0
-_STATUSTEXT_LEN: Final = 50
 _NAMED_VALUE_NAME_LEN: Final = 10
 _DEBUG_FLOAT_ARRAY_LEN: Final = 58
 _HEARTBEAT_PERIOD_S: Final = 1.0
-_STATUSTEXT_CHUNK_TIMEOUT_S: Final = 2.0
-# chunk_seq is a uint8, so no genuine text has more chunks; and a few texts in flight at once is plenty. Both
-# bound what a peer streaming full-length chunks can make us hold.
-_STATUSTEXT_MAX_CHUNKS: Final = 256
-_STATUSTEXT_MAX_OPEN: Final = 16
 # ATTITUDE_TARGET_TYPEMASK bits.
 _IGNORE_BODY_RATES: Final = 1 | 2 | 4
 _IGNORE_ROLL_PITCH_RATES: Final = 1 | 2
-# A quaternion further than this from unit norm is not an attitude (corrupted), not just rounding.
-_QUAT_NORM_TOL: Final = 0.05
-# Unsigned messages accepted even with signing on (PX4 does the same: radios cannot sign).
-_UNSIGNED_ALLOWED_IDS: Final = frozenset({mavlink2.MAVLINK_MSG_ID_RADIO_STATUS})
 _MAX_MESSAGES_PER_POLL: Final = 2000
-# MAVLink 2 signing timestamps count 10 us ticks since 2015-01-01 00:00:00 UTC.
-_SIGNING_EPOCH_UNIX_S: Final = 1420070400
-# A new signed stream is accepted when its timestamp is at most one minute behind ours (MAVLink spec).
-_NEW_STREAM_TOLERANCE_TICKS: Final = 6_000_000
-_MAX_SIGNING_STREAMS: Final = 256
-
-
-def _signing_timestamp_now() -> int:
-    return int((time.time() - _SIGNING_EPOCH_UNIX_S) * 100_000)
-
-
-class CommandState(enum.Enum):
-    """Life of a COMMAND_LONG sent to the autopilot."""
-
-    PENDING = "pending"
-    ACKED = "acked"  # a final COMMAND_ACK arrived; see CommandHandle.result
-    TIMED_OUT = "timed_out"
-    SUPERSEDED = "superseded"  # the same command was sent again before this one was answered
-
-
-@dataclass
-class CommandHandle:
-    """A command in flight; ``poll()`` updates it. Compare ``result`` with ``mavlink2.MAV_RESULT_*``.
-
-    Attributes:
-        command: MAV_CMD id.
-        params: The seven COMMAND_LONG parameters.
-        target_component: Component the command was sent to.
-        state: Where it stands.
-        result: MAV_RESULT of the final ACK (None until acked).
-        progress: Progress of the last IN_PROGRESS ack (0-100, 255 unknown).
-        attempts: Times it was sent.
-        sent_monotonic_s: Local time of the first send.
-        done_monotonic_s: Local time it stopped being pending (None while pending).
-    """
-
-    command: int
-    params: tuple[float, float, float, float, float, float, float]
-    target_component: int
-    state: CommandState = CommandState.PENDING
-    result: int | None = None
-    progress: int = 0
-    attempts: int = 0
-    sent_monotonic_s: float = 0.0
-    done_monotonic_s: float | None = None
-    _last_sent_s: float = field(default=0.0, repr=False)
-
-    @property
-    def done(self) -> bool:
-        """True once acked, timed out or superseded."""
-        return self.state is not CommandState.PENDING
-
-    @property
-    def accepted(self) -> bool:
-        """True if the autopilot answered MAV_RESULT_ACCEPTED."""
-        return self.state is CommandState.ACKED and self.result == _MAV_RESULT_ACCEPTED
-
-
-@dataclass(frozen=True, slots=True)
-class IncomingCommand:
-    """A COMMAND_LONG / COMMAND_INT addressed to this component by the autopilot or an allowed GCS.
-
-    Attributes:
-        command: MAV_CMD id.
-        params: param1..param7 (for COMMAND_INT, x and y are the raw integers as floats).
-        source_system: Sender's system id (answer with ``send_command_ack`` to it).
-        source_component: Sender's component id.
-        received_monotonic_s: Local receive time.
-        frame: The MAV_FRAME of a COMMAND_INT's x, y, z; None for a COMMAND_LONG (which has no frame field).
-    """
-
-    command: int
-    params: tuple[float, ...]
-    source_system: int
-    source_component: int
-    received_monotonic_s: float
-    frame: int | None = None
-
-
-# The mission protocol's messages a vehicle answers (upload, download, clear).
-MISSION_PROTOCOL_TYPES: Final = frozenset(
-    {
-        "MISSION_COUNT",
-        "MISSION_ITEM_INT",
-        "MISSION_ITEM",
-        "MISSION_REQUEST_LIST",
-        "MISSION_REQUEST_INT",
-        "MISSION_REQUEST",
-        "MISSION_ACK",
-        "MISSION_CLEAR_ALL",
-    }
-)
-
-
-@dataclass(frozen=True, slots=True)
-class IncomingMissionMessage:
-    """A mission-protocol message addressed to this component by the autopilot or an allowed GCS.
-
-    Attributes:
-        msg: The pymavlink message (one of ``MISSION_PROTOCOL_TYPES``).
-        source_system: Sender's system id (answers are addressed to it).
-        source_component: Sender's component id.
-        received_monotonic_s: Local receive time.
-    """
-
-    msg: Any
-    source_system: int
-    source_component: int
-    received_monotonic_s: float
-
-
-@dataclass
-class PollResult:
-    """Everything one ``poll()`` collected, oldest first in every list.
-
-    Attributes:
-        attitude: ATTITUDE_QUATERNION samples.
-        position: LOCAL_POSITION_NED and ODOMETRY samples (see ``PositionSample.source``).
-        imu: HIGHRES_IMU samples.
-        status: The newest autopilot status if a HEARTBEAT or EXTENDED_SYS_STATE changed it, else None.
-        status_texts: STATUSTEXTs from the autopilot.
-        command_results: Commands that finished (acked, timed out, superseded) during this poll.
-        incoming_commands: Commands addressed to us by allowed senders.
-        mission_messages: Mission-protocol messages addressed to us by allowed senders.
-    """
-
-    attitude: list[AttitudeSample] = field(default_factory=list)
-    position: list[PositionSample] = field(default_factory=list)
-    imu: list[ImuSample] = field(default_factory=list)
-    status: AutopilotStatus | None = None
-    status_texts: list[StatusText] = field(default_factory=list)
-    command_results: list[CommandHandle] = field(default_factory=list)
-    incoming_commands: list[IncomingCommand] = field(default_factory=list)
-    mission_messages: list[IncomingMissionMessage] = field(default_factory=list)
-
-    def merge(self, newer: PollResult) -> None:
-        """Appends a later result to this one (used to keep what blocking helpers read)."""
-        self.attitude.extend(newer.attitude)
-        self.position.extend(newer.position)
-        self.imu.extend(newer.imu)
-        if newer.status is not None:
-            self.status = newer.status
-        self.status_texts.extend(newer.status_texts)
-        self.command_results.extend(newer.command_results)
-        self.incoming_commands.extend(newer.incoming_commands)
-        self.mission_messages.extend(newer.mission_messages)
-
-
-@dataclass
-class LinkStats:
-    """Counters of the autopilot link.
-
-    Attributes:
-        received: MAVLink messages parsed (any source, including bad data).
-        malformed: Bytes the parser could not turn into a message (bad CRC, bad prefix, unknown length...).
-        bad_signature: Messages rejected by MAVLink 2 signing when a key is set: unsigned, wrongly signed or
-            replayed (``replayed`` counts the last kind separately).
-        replayed: Correctly signed messages rejected for their timestamp: not newer than the last one of their
-            stream (a captured frame sent again), or a new stream more than a minute old.
-        rejected_commands: COMMAND_LONG / COMMAND_INT addressed to this component by a sender that is neither
-            the autopilot nor an allowed ground station (also counted in ``ignored_source``).
-        rejected_mission_messages: Mission-protocol messages addressed to this component by such a sender (also
-            counted in ``ignored_source``).
-        ignored_source: Messages from a system/component other than the autopilot (and not an accepted
-            command).
-        not_for_us: Targeted messages (ACKs, commands) addressed to another system/component.
-        non_finite: Telemetry dropped for NaN/inf (or a non-unit quaternion).
-        unsupported_frame: ODOMETRY in a frame this link does not convert.
-        link_errors: Exceptions while reading the connection (socket/serial errors).
-        sent: Messages sent.
-        send_errors: Sends that failed.
-        heartbeats_sent: Own HEARTBEATs sent.
-        rejected_setpoints: Setpoints not sent because they held non-finite numbers.
-        thrust_clipped: Setpoints whose thrust was clipped into [0, 1].
-        commands_sent: COMMAND_LONG transmissions, retries included.
-        command_retries: Retransmissions after a 0.5 s timeout.
-        command_timeouts: Commands that got no final ACK after all attempts.
-        commands_superseded: Commands replaced by a newer send of the same command before an ACK.
-    """
-
-    received: int = 0
-    malformed: int = 0
-    bad_signature: int = 0
-    replayed: int = 0
-    rejected_commands: int = 0
-    rejected_mission_messages: int = 0
-    ignored_source: int = 0
-    not_for_us: int = 0
-    non_finite: int = 0
-    unsupported_frame: int = 0
-    link_errors: int = 0
-    sent: int = 0
-    send_errors: int = 0
-    heartbeats_sent: int = 0
-    rejected_setpoints: int = 0
-    thrust_clipped: int = 0
-    commands_sent: int = 0
-    command_retries: int = 0
-    command_timeouts: int = 0
-    commands_superseded: int = 0
-
-
-def load_signing_key(path: str | os.PathLike[str]) -> bytes:
-    """Reads a 32-byte MAVLink 2 signing key from a file only its owner can read.
-
-    The file holds either the 32 raw key bytes or 64 hexadecimal digits (surrounding whitespace allowed). No
-    error message ever contains the key or the file contents.
-
-    Args:
-        path: Key file; must be a regular file with no group/other permissions (``chmod 600``).
-
-    Returns:
-        The 32-byte secret key.
-
-    Raises:
-        PermissionError: If group or others may access the file.
-        ValueError: If the file is not a regular file or does not hold a 32-byte key.
-        OSError: If it cannot be opened.
-    """
-    # O_NOFOLLOW + fstat: the checked file is the file read (no symlink or swap between check and read);
-    # O_NONBLOCK: a FIFO put in the key's place cannot hang the start-up.
-    fd = os.open(os.fspath(path), os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise ValueError(f"signing key {path} is not a regular file")
-        if st.st_mode & 0o077:
-            raise PermissionError(
-                f"signing key {path} is accessible by group/others (mode {stat.S_IMODE(st.st_mode):o}); "
-                "chmod 600 it"
-            )
-        with os.fdopen(fd, "rb", closefd=False) as handle:
-            data = handle.read(1024)
-    finally:
-        os.close(fd)
-    if len(data) == 32:
-        return data
-    text = data.strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
-    raise ValueError(f"signing key {path} must hold 32 raw bytes or 64 hex digits")
 
 
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
-
-
-class _PinnedUdpPeer:
-    """Makes a signed ``udpin`` connection answer only the address the autopilot's signed frames come from.
-
-    pymavlink's UDP server sends every message to every address it ever received a datagram from, so a third
-    process that sends one junk datagram to our port would get our whole stream (setpoints included) from
-    then on. Here the receive path records each datagram's source, and the send set is the single source of
-    the latest correctly signed autopilot frame whose origin is unambiguous.
-    """
-
-    def __init__(self, conn: Any) -> None:
-        self._conn = conn
-        self._port: Any = conn.port
-        self._source: tuple[str, int] | None = None
-        conn.clients = set()
-        conn.clients_last_alive = {}
-        conn.recv = self._recv
-
-    def _recv(self, n: int | None = None) -> bytes | str:
-        try:
-            data, source = self._port.recvfrom(65535)
-        except OSError as exc:
-            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
-                return ""
-            raise
-        # The link parses each datagram on its own (AutopilotLink._receive), so its messages are all its sender's.
-        self._source = source
-        return bytes(data)
-
-    def authenticated(self) -> None:
-        """The message just parsed is a valid signed autopilot frame: answer its source from now on."""
-        if self._source is not None:
-            self._conn.clients = {self._source}
-            self._conn.clients_last_alive = {self._source: time.time()}
 
 
 class AutopilotLink:
@@ -501,17 +161,19 @@ class AutopilotLink:
         self.status: AutopilotStatus | None = None
         self.signing_enabled = False
         self._clock = clock
-        self._command_timeout_s = command_timeout_s
-        self._command_attempts = command_attempts
         self._heartbeat_period_s = heartbeat_period_s
         self._start_s = clock()
         self._next_heartbeat_s = self._start_s
         self._system_status = mavlink2.MAV_STATE_ACTIVE
-        self._pending: dict[tuple[int, int], CommandHandle] = {}
+        self._commands = CommandTracker(
+            command_timeout_s, command_attempts, self.stats, self._send_command_long
+        )
         self._backlog = PollResult()
         self._landed_state = mavlink2.MAV_LANDED_STATE_UNDEFINED
         self._heartbeat: tuple[int, int, int, float] | None = None  # base_mode, custom_mode, status, time
-        self._text_chunks: dict[int, tuple[int, list[str], float]] = {}
+        self._statustext = StatusTextAssembler()
+        # The assembler's own dict (never rebound), named as the fuzz targets read it.
+        self._text_chunks = self._statustext.chunks
         self._text_id = 0
         self.global_origin: GeodeticOrigin | None = None
         self.home_alt_amsl_m: float | None = None
@@ -529,18 +191,14 @@ class AutopilotLink:
         conn.first_byte = False
         self._conn = conn
         self._mav: mavlink2.MAVLink = conn.mav
-        self._signing_key = b""
-        self._stream_timestamps: dict[tuple[int, int, int], int] = {}
-        self._udp_peer: _PinnedUdpPeer | None = None
+        self._udp_peer: PinnedUdpPeer | None = None
         if key is not None:
-            conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=self._allow_unsigned)
-            # pymavlink's own check records a frame's timestamp before it checks the signature, so one forged
-            # frame with a far-future timestamp would make every later genuine frame of that stream "old".
-            setattr(self._mav, "check_signature", self._check_signature)  # noqa: B010 (method override)
-            self._signing_key = key
+            conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=allow_unsigned)
+            # Replaces pymavlink's check, which lets a forged frame move a stream's timestamp on.
+            setattr(self._mav, "check_signature", SignatureCheck(key, self._mav, self.stats))  # noqa: B010
             self.signing_enabled = True
             if isinstance(conn, mavutil.mavudp) and conn.udp_server:
-                self._udp_peer = _PinnedUdpPeer(conn)
+                self._udp_peer = PinnedUdpPeer(conn)
 
     # ------------------------------------------------------------------------------------------ lifecycle
 
@@ -569,40 +227,9 @@ class AutopilotLink:
             return None
         return str(host), int(number)
 
-    @staticmethod
-    def _allow_unsigned(_mav: Any, msg_id: int) -> bool:
-        return msg_id in _UNSIGNED_ALLOWED_IDS
-
     def _is_signed_autopilot_frame(self, msg: Any) -> bool:
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         return bool(getattr(msg, "_signed", False)) and src == (self.autopilot_sysid, self.autopilot_compid)
-
-    def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
-        """MAVLink 2 signature check that, unlike pymavlink's, lets only a valid signature move a stream on.
-
-        Returns:
-            True when the signature is right and the timestamp is newer than the stream's last one (or, for
-            a new stream, at most a minute older than our clock).
-        """
-        signing = self._mav.signing
-        expected = hashlib.sha256(self._signing_key + bytes(msgbuf[:-6])).digest()[:6]
-        if not hmac.compare_digest(expected, bytes(msgbuf[-6:])):
-            return False
-        timestamp = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
-        stream = (int(msgbuf[-13]), src_system, src_component)
-        last = self._stream_timestamps.get(stream)
-        now = max(int(signing.timestamp), _signing_timestamp_now())
-        if (last is not None and timestamp <= last) or (
-            last is None and timestamp + _NEW_STREAM_TOLERANCE_TICKS < now
-        ):
-            self.stats.replayed += 1
-            return False
-        if last is None and len(self._stream_timestamps) >= _MAX_SIGNING_STREAMS:
-            self._stream_timestamps.pop(next(iter(self._stream_timestamps)))
-        self._stream_timestamps[stream] = timestamp
-        # Our next outgoing timestamp must not fall behind an accepted one (MAVLink signing rule).
-        signing.timestamp = max(int(signing.timestamp), timestamp)
-        return True
 
     def _now(self) -> float:
         return self._clock()
@@ -683,8 +310,8 @@ class AutopilotLink:
             self.send_heartbeat()
             # Re-anchor rather than accumulate, so a stalled loop does not burst heartbeats afterwards.
             self._next_heartbeat_s = max(self._next_heartbeat_s + self._heartbeat_period_s, now)
-        self._service_commands(now, result)
-        self._expire_text_chunks(now, result)
+        self._commands.service(now, result.command_results)
+        self._statustext.expire(now, result.status_texts)
         return result
 
     def _handle(self, msg: Any, now: float, result: PollResult) -> None:
@@ -753,18 +380,14 @@ class AutopilotLink:
         result.mission_messages.append(IncomingMissionMessage(msg, src[0], src[1], now))
 
     def _on_gps_global_origin(self, msg: Any, now: float, result: PollResult) -> None:
-        lat_deg, lon_deg, alt_m = msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3
-        if not (_finite(lat_deg, lon_deg, alt_m) and abs(lat_deg) <= 90.0 and abs(lon_deg) <= 180.0):
-            self.stats.non_finite += 1
-            return
-        self.global_origin = GeodeticOrigin(lat_deg, lon_deg, alt_m)
+        origin = link_telemetry.global_origin(msg, self.stats)
+        if origin is not None:
+            self.global_origin = origin
 
     def _on_home_position(self, msg: Any, now: float, result: PollResult) -> None:
-        alt_m = msg.altitude * 1e-3  # mm AMSL
-        if not _finite(alt_m):
-            self.stats.non_finite += 1
-            return
-        self.home_alt_amsl_m = float(alt_m)
+        alt_m = link_telemetry.home_alt_amsl_m(msg, self.stats)
+        if alt_m is not None:
+            self.home_alt_amsl_m = alt_m
 
     def _on_heartbeat(self, msg: Any, now: float, result: PollResult) -> None:
         self._heartbeat = (int(msg.base_mode), int(msg.custom_mode), int(msg.system_status), now)
@@ -790,109 +413,27 @@ class AutopilotLink:
         result.status = self.status
 
     def _on_attitude_quaternion(self, msg: Any, now: float, result: PollResult) -> None:
-        q_ned_frd = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=np.float64)
-        rates_frd = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=np.float64)
-        norm = float(np.linalg.norm(q_ned_frd))
-        if not (np.all(np.isfinite(q_ned_frd)) and np.all(np.isfinite(rates_frd))) or (
-            abs(norm - 1.0) > _QUAT_NORM_TOL
-        ):
-            self.stats.non_finite += 1
-            return
-        result.attitude.append(
-            AttitudeSample(
-                time_s=msg.time_boot_ms * 1e-3,
-                received_monotonic_s=now,
-                quat_enu_flu=frames.quat_ned_frd_to_enu_flu(q_ned_frd / norm),
-                rates_flu_rad_s=frames.frd_to_flu(rates_frd),
-            )
-        )
+        sample = link_telemetry.attitude_sample(msg, now, self.stats)
+        if sample is not None:
+            result.attitude.append(sample)
 
     def _on_local_position_ned(self, msg: Any, now: float, result: PollResult) -> None:
-        if not _finite(msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz):
-            self.stats.non_finite += 1
-            return
-        result.position.append(
-            PositionSample(
-                time_s=msg.time_boot_ms * 1e-3,
-                received_monotonic_s=now,
-                position_enu_m=frames.ned_to_enu([msg.x, msg.y, msg.z]),
-                velocity_enu_m_s=frames.ned_to_enu([msg.vx, msg.vy, msg.vz]),
-                source="LOCAL_POSITION_NED",
-            )
-        )
+        sample = link_telemetry.local_position_sample(msg, now, self.stats)
+        if sample is not None:
+            result.position.append(sample)
 
     def _on_odometry(self, msg: Any, now: float, result: PollResult) -> None:
-        # LOCAL_FRD is PX4's world frame without a heading reference; it is treated like NED (the same
-        # relabelling applies; only the absolute heading is arbitrary, consistently with ATTITUDE_QUATERNION).
-        world_frames = (mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_LOCAL_FRD)
-        if msg.frame_id not in world_frames or msg.child_frame_id not in (
-            *world_frames,
-            mavlink2.MAV_FRAME_BODY_FRD,
-        ):
-            self.stats.unsupported_frame += 1
-            return
-        pos_ned = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-        if not (np.all(np.isfinite(pos_ned)) and np.all(np.isfinite(vel))):
-            self.stats.non_finite += 1
-            return
-        if msg.child_frame_id == mavlink2.MAV_FRAME_BODY_FRD:
-            q_ned_frd = np.array(msg.q, dtype=np.float64)
-            norm = float(np.linalg.norm(q_ned_frd))
-            if not np.all(np.isfinite(q_ned_frd)) or abs(norm - 1.0) > _QUAT_NORM_TOL:
-                self.stats.non_finite += 1
-                return
-            vel = frames.quat_rotate(q_ned_frd / norm, vel)  # body FRD velocity -> NED
-        result.position.append(
-            PositionSample(
-                time_s=msg.time_usec * 1e-6,
-                received_monotonic_s=now,
-                position_enu_m=frames.ned_to_enu(pos_ned),
-                velocity_enu_m_s=frames.ned_to_enu(vel),
-                source="ODOMETRY",
-            )
-        )
+        sample = link_telemetry.odometry_sample(msg, now, self.stats)
+        if sample is not None:
+            result.position.append(sample)
 
     def _on_highres_imu(self, msg: Any, now: float, result: PollResult) -> None:
-        # Only accelerometer and gyro are used; magnetometer/baro fields may legitimately be NaN.
-        if not _finite(msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro):
-            self.stats.non_finite += 1
-            return
-        result.imu.append(
-            ImuSample(
-                time_s=msg.time_usec * 1e-6,
-                received_monotonic_s=now,
-                accel_flu_m_s2=frames.frd_to_flu([msg.xacc, msg.yacc, msg.zacc]),
-                gyro_flu_rad_s=frames.frd_to_flu([msg.xgyro, msg.ygyro, msg.zgyro]),
-            )
-        )
+        sample = link_telemetry.imu_sample(msg, now, self.stats)
+        if sample is not None:
+            result.imu.append(sample)
 
     def _on_statustext(self, msg: Any, now: float, result: PollResult) -> None:
-        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("utf-8", "replace")
-        text = text.split("\x00", 1)[0]
-        chunk_id = int(getattr(msg, "id", 0))
-        if chunk_id == 0:
-            result.status_texts.append(StatusText(int(msg.severity), text, now))
-            return
-        if chunk_id not in self._text_chunks and len(self._text_chunks) >= _STATUSTEXT_MAX_OPEN:
-            oldest = next(iter(self._text_chunks))
-            severity, parts, _ = self._text_chunks.pop(oldest)
-            result.status_texts.append(StatusText(severity, "".join(parts), now))
-        # The start time stays that of the first chunk, so a never-ending text still expires.
-        severity, parts, started = self._text_chunks.get(chunk_id, (int(msg.severity), [], now))
-        parts.append(text)
-        # MAVLink 2 chunking: every chunk but the last fills all 50 characters.
-        if len(text) < _STATUSTEXT_LEN or len(parts) >= _STATUSTEXT_MAX_CHUNKS:
-            self._text_chunks.pop(chunk_id, None)
-            result.status_texts.append(StatusText(severity, "".join(parts), now))
-        else:
-            self._text_chunks[chunk_id] = (severity, parts, started)
-
-    def _expire_text_chunks(self, now: float, result: PollResult) -> None:
-        for chunk_id, (severity, parts, t) in list(self._text_chunks.items()):
-            if now - t > _STATUSTEXT_CHUNK_TIMEOUT_S:
-                del self._text_chunks[chunk_id]
-                result.status_texts.append(StatusText(severity, "".join(parts), now))
+        self._statustext.add(msg, now, result.status_texts)
 
     def _on_command_ack(self, msg: Any, now: float, result: PollResult) -> None:
         target_system = int(getattr(msg, "target_system", 0))
@@ -900,18 +441,8 @@ class AutopilotLink:
         if not self._addressed_to_us(target_system, target_component):
             self.stats.not_for_us += 1
             return
-        handle = self._pending.get((int(msg.command), self.autopilot_compid))
-        if handle is None:
-            return  # an ACK to a retry we already have the answer for, or to nothing we sent
-        if msg.result == _MAV_RESULT_IN_PROGRESS:
-            handle.progress = int(msg.progress)
-            handle._last_sent_s = now  # IN_PROGRESS restarts the wait, as in MAVSDK
-            return
-        handle.result = int(msg.result)
-        handle.state = CommandState.ACKED
-        handle.done_monotonic_s = now
-        del self._pending[(handle.command, handle.target_component)]
-        result.command_results.append(handle)
+        key = (int(msg.command), self.autopilot_compid)
+        self._commands.on_ack(key, msg.result, msg.progress, now, result.command_results)
 
     _handlers: ClassVar[dict[str, Callable[[AutopilotLink, Any, float, PollResult], None]]] = {
         "HEARTBEAT": _on_heartbeat,
@@ -935,7 +466,7 @@ class AutopilotLink:
         if self.signing_enabled:
             # pymavlink only adds 1 per frame sent; a link that waited long for its autopilot would otherwise
             # sign with timestamps over a minute old, which the autopilot rejects for a new stream.
-            self._mav.signing.timestamp = max(int(self._mav.signing.timestamp), _signing_timestamp_now())
+            self._mav.signing.timestamp = max(int(self._mav.signing.timestamp), signing_timestamp_now())
         try:
             fn(*args)
         except (OSError, ValueError, TypeError, OverflowError):
@@ -1021,14 +552,11 @@ class AutopilotLink:
             True if every chunk was sent.
         """
         data = text.encode("ascii", "replace")
-        if len(data) < _STATUSTEXT_LEN:
+        if len(data) < STATUSTEXT_LEN:
             return self._send(self._mav.statustext_send, int(severity), data, 0, 0)
         self._text_id = self._text_id % 65535 + 1
-        chunks = [data[i : i + _STATUSTEXT_LEN] for i in range(0, len(data), _STATUSTEXT_LEN)]
-        if len(chunks[-1]) == _STATUSTEXT_LEN:
-            chunks.append(b"")  # a full last chunk would not say it is the last
         ok = True
-        for seq, chunk in enumerate(chunks[:256]):
+        for seq, chunk in enumerate(split_statustext(data)):
             ok &= self._send(self._mav.statustext_send, int(severity), chunk, self._text_id, seq)
         return ok
 
@@ -1147,20 +675,11 @@ class AutopilotLink:
             target_component=target,
             sent_monotonic_s=now,
         )
-        key = (handle.command, target)
-        older = self._pending.pop(key, None)
-        if older is not None:
-            older.state = CommandState.SUPERSEDED
-            older.done_monotonic_s = now
-            self.stats.commands_superseded += 1
-            self._backlog.command_results.append(older)
-        self._pending[key] = handle
-        self._transmit(handle, now)
+        self._commands.start(handle, now, self._backlog.command_results)
         return handle
 
-    def _transmit(self, handle: CommandHandle, now: float) -> None:
-        confirmation = min(handle.attempts, 255)
-        self._send(
+    def _send_command_long(self, handle: CommandHandle, confirmation: int) -> bool:
+        return self._send(
             self._mav.command_long_send,
             self.autopilot_sysid,
             handle.target_component,
@@ -1168,23 +687,6 @@ class AutopilotLink:
             confirmation,
             *handle.params,
         )
-        handle.attempts += 1
-        handle._last_sent_s = now
-        self.stats.commands_sent += 1
-
-    def _service_commands(self, now: float, result: PollResult) -> None:
-        for key, handle in list(self._pending.items()):
-            if now - handle._last_sent_s < self._command_timeout_s:
-                continue
-            if handle.attempts < self._command_attempts:
-                self.stats.command_retries += 1
-                self._transmit(handle, now)
-                continue
-            handle.state = CommandState.TIMED_OUT
-            handle.done_monotonic_s = now
-            self.stats.command_timeouts += 1
-            del self._pending[key]
-            result.command_results.append(handle)
 
     def arm(self, force: bool = False) -> CommandHandle:
         """MAV_CMD_COMPONENT_ARM_DISARM, arm (``force`` skips PX4's pre-arm checks)."""

@@ -52,7 +52,7 @@ def test_px4_mode_words_round_trip() -> None:
     assert px4_mode_ids("auto.land") == (4, 6)
     for name in ("MANUAL", "POSCTL", "OFFBOARD", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.LAND", "AUTO.RTL"):
         assert px4_mode_name(px4_custom_mode(name)) == name
-    assert px4_mode_name(42 << 16) == "MAIN42"
+    assert px4_mode_name(42 << 16) == "UNKNOWN(42.0)"
     with pytest.raises(ValueError, match="unknown PX4 mode"):
         px4_mode_ids("HOVER")
 
