@@ -10,11 +10,20 @@ import numpy as np
 import pytest
 import torch
 
+from configflags import config_from_args
 from onboard.contract import read_contract
 from onboard.policy import load_models
 from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
 from sim_bridge.worlds import make_world
-from training.agent.dagger import PRESETS, DaggerTrainer, load_shard, main, normalise_labels
+from training.agent.dagger import (
+    PRESETS,
+    DaggerConfig,
+    DaggerTrainer,
+    _parser,
+    load_shard,
+    main,
+    normalise_labels,
+)
 from training.agent.rollout import EpisodeSpec, RolloutConfig, RolloutEngine
 
 # Two 3 s episodes per iteration and one 2 s validation episode keep an iteration to a few seconds.
@@ -255,3 +264,68 @@ def test_cli_takes_a_world_list_and_refuses_an_unknown_family(
     with pytest.raises(SystemExit):
         main(["--encoder", str(encoder), "--out", str(tmp_path / "run"), "--worlds", "room,maze"])
     assert "expected layout families of" in capsys.readouterr().err
+
+
+def test_the_cli_flags_come_from_the_config_and_keep_their_old_spellings() -> None:
+    parser = _parser()
+    old = ["--test-encoder", "--out", "unused", "--preset", "full", "--episodes", "14", "--val-episodes", "3"]
+    old += ["--epochs", "4", "--latent-noise", "0.5", "--worlds", "room,poles", "--expert-retry-s", "0.5"]
+    old += [
+        "--no-collision-guard",
+        "--progress-recovery",
+        "--continue-from",
+        "runs/a/",
+        "--continue-from",
+        "b",
+    ]
+    new = ["--test-encoder", "--out", "unused", "--preset", "full", "--episodes-per-iteration", "14"]
+    new += ["--val-episodes-per-layout", "3", "--epochs-per-iteration", "4", "--latent-noise-std", "0.5"]
+    new += ["--world-mix", "room,poles", "--expert-no-route-retry-s", "0.5", "--no-collision-guard"]
+    new += ["--progress-recovery", "--continue-from", "runs/a", "--continue-from", "b"]
+    configs = [config_from_args(parser, parser.parse_args(a), base=PRESETS["full"]) for a in (old, new)]
+    assert (
+        configs[0]
+        == configs[1]
+        == dataclasses.replace(
+            PRESETS["full"],
+            episodes_per_iteration=14,
+            val_episodes_per_layout=3,
+            epochs_per_iteration=4,
+            latent_noise_std=0.5,
+            world_mix=("room", "poles"),
+            expert_no_route_retry_s=0.5,
+            collision_guard=False,
+            progress_recovery=True,
+            continue_from=("runs/a", "b"),
+        )
+    )
+    # Every flag says what it sets and its default (the small preset's, the CLI's default preset).
+    text = parser.format_help()
+    assert "(default: 2)" in text.split("--episodes-per-iteration")[2]
+    for action in parser._actions:
+        if action.option_strings and action.dest not in (
+            "help",
+            "test_encoder",
+            "encoder",
+            "out",
+            "no_resume",
+        ):
+            assert action.help and "default" in action.help, action.option_strings
+
+
+def test_a_checkpoint_written_before_the_flags_came_from_the_config_still_states_a_valid_config() -> None:
+    # The flat keys a checkpoint's "dagger_config" (and an agent contract's training["dagger"]) hold since the
+    # near field and the world mix came in; resuming reads the agent and the history, and this stays readable.
+    old = {
+        "iterations": 16, "episodes_per_iteration": 14, "val_layouts": 10, "val_episodes_per_layout": 2,
+        "world_kind": "room", "world_mix": [], "beta0": 1.0, "beta_decay": 0.7, "architecture": "large",
+        "latent_history": 0, "near_field": True, "latent_noise_std": 0.0, "a_max_m_s2": 3.0,
+        "epochs_per_iteration": 8, "batch_size": 256, "learning_rate": 0.001, "weight_decay": 0.0,
+        "max_episode_s": None, "mix_hold_s": 0.5, "control_rate_hz": 50.0, "seed": 0, "train_layout_offset": 0,
+        "collision_guard": True, "progress_recovery": False, "continue_from": [], "expert_no_route_retry_s": 0.0,
+        "domain_randomization": False,
+    }  # fmt: skip
+    config = DaggerConfig.from_dict(old)
+    assert dataclasses.asdict(config) == {**old, "world_mix": (), "continue_from": ()}
+    with pytest.raises(ValueError, match="does not know: warp_speed"):
+        DaggerConfig.from_dict({**old, "warp_speed": 9})

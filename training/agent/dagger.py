@@ -25,7 +25,6 @@ pure function of (seed, iteration), so a resumed run draws what an uninterrupted
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import math
@@ -33,7 +32,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,15 +41,25 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from onboard.contract import ModelContract, NearFieldSpec, read_contract
+from configflags import add_config_flags, config_from_args, flag
+from onboard.contract import ActionSpec, ModelContract, NearFieldSpec, read_contract
 from onboard.policy import Policy, load_models
 from sim_bridge.randomization import DomainRandomization
 from sim_bridge.worlds import WORLD_KINDS, make_world, seeds_for
+from training.agent.bc import (
+    Dataset,
+    bc_loss,
+    load_shard,
+    normalise_labels,
+    save_shard,
+    train_epochs,
+)
 from training.agent.model import AgentConfig, AgentMLP, ObservationScales, agent_contract, export_agent
 from training.agent.rollout import EpisodeRecord, RolloutConfig, sample_episode
 from training.agent.rollout_pool import ModelFiles, RolloutPool
 from training.atomic import atomic_write, atomic_write_bytes
-from training.console import line_buffered_stdout, positive_int
+from training.console import add_list_flag, line_buffered_stdout, positive_int
+from training.expert import ExpertConfig
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -59,6 +68,16 @@ DATA_DIR = "data"
 AGENT_DIR = "agents"
 LATEST = "latest.json"
 BEST_AGENT = "agent.onnx"
+
+
+def _world_list(text: str) -> tuple[str, ...]:
+    kinds = tuple(k.strip() for k in text.split(",") if k.strip())
+    unknown = [k for k in kinds if k not in WORLD_KINDS]
+    if not kinds or unknown:
+        raise argparse.ArgumentTypeError(
+            f"expected layout families of {', '.join(sorted(WORLD_KINDS))}, comma-separated; got {text!r}"
+        )
+    return kinds
 
 
 @dataclass(frozen=True)
@@ -115,31 +134,41 @@ class DaggerConfig:
     """
 
     iterations: int = 30
-    episodes_per_iteration: int = 20
+    episodes_per_iteration: int = field(default=20, metadata=flag(aliases=("--episodes",)))
     val_layouts: int = 10
-    val_episodes_per_layout: int = 2
-    world_kind: str = "room"
-    world_mix: tuple[str, ...] = ()
+    val_episodes_per_layout: int = field(default=2, metadata=flag(aliases=("--val-episodes",)))
+    world_kind: str = field(
+        default="room", metadata=flag(aliases=("--world",), choices=sorted(WORLD_KINDS), metavar="KIND")
+    )
+    world_mix: tuple[str, ...] = field(
+        default=(), metadata=flag(aliases=("--worlds",), parse=_world_list, metavar="KIND,KIND,...")
+    )
     beta0: float = 1.0
     beta_decay: float = 0.7
-    architecture: str = "large"
+    architecture: str = field(
+        default="large", metadata=flag(choices=("large", "small"), metavar="{large,small}")
+    )
     latent_history: int = 0
     near_field: bool = False
-    latent_noise_std: float = 0.0
-    a_max_m_s2: float = 3.0
-    epochs_per_iteration: int = 8
+    latent_noise_std: float = field(default=0.0, metadata=flag(aliases=("--latent-noise",)))
+    # The contract's action scale: the expert's bound, the labels' normalisation and the runtime's a_max at once.
+    a_max_m_s2: float = ActionSpec.a_max_m_s2
+    epochs_per_iteration: int = field(default=8, metadata=flag(aliases=("--epochs",)))
     batch_size: int = 256
     learning_rate: float = 1e-3
     weight_decay: float = 0.0
     max_episode_s: float | None = None
     mix_hold_s: float = 0.5
-    control_rate_hz: float = 50.0
+    control_rate_hz: float = RolloutConfig.control_rate_hz
     seed: int = 0
     train_layout_offset: int = 0
-    collision_guard: bool = True
+    collision_guard: bool = RolloutConfig.collision_guard
     progress_recovery: bool = False
-    continue_from: tuple[str, ...] = ()
-    expert_no_route_retry_s: float = 0.0
+    # Repeated on the command line (``--continue-from A --continue-from B``): added by ``add_list_flag``.
+    continue_from: tuple[str, ...] = field(default=(), metadata=flag(skip=True))
+    expert_no_route_retry_s: float = field(
+        default=ExpertConfig.no_route_retry_s, metadata=flag(aliases=("--expert-retry-s",))
+    )
     domain_randomization: bool = False
 
     def __post_init__(self) -> None:
@@ -165,6 +194,22 @@ class DaggerConfig:
             raise ValueError("latent_history and latent_noise_std must be >= 0")
         if self.train_layout_offset < 0:
             raise ValueError("train_layout_offset must be >= 0")
+
+    @staticmethod
+    def from_dict(data: dict[str, Any]) -> DaggerConfig:
+        """The config a run directory stored (``asdict``: a checkpoint's ``dagger_config``, a contract's
+        ``training["dagger"]``); a key it lacks (a run older than the setting) takes the default.
+
+        Raises:
+            ValueError: a key that is no setting of this version, or a value the config refuses.
+        """
+        names = {f.name for f in dataclasses.fields(DaggerConfig)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(
+                f"a DAgger config with settings this version does not know: {', '.join(unknown)}"
+            )
+        return DaggerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
     def beta(self, iteration: int) -> float:
         """beta_i of iteration i (0-based)."""
@@ -232,132 +277,8 @@ class DaggerResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-# ------------------------------------------------------------------------------------------- dataset
-
-
-@dataclass
-class Dataset:
-    """The aggregated dataset D: observations and normalised expert labels."""
-
-    observations: npt.NDArray[np.float32]
-    labels: npt.NDArray[np.float32]
-
-    @staticmethod
-    def empty(obs_size: int) -> Dataset:
-        """D = {} (algorithm 5, line 1)."""
-        return Dataset(np.zeros((0, obs_size), np.float32), np.zeros((0, 3), np.float32))
-
-    def __len__(self) -> int:
-        return int(self.observations.shape[0])
-
-    def extend(self, observations: npt.NDArray[np.float32], labels: npt.NDArray[np.float32]) -> None:
-        """D <- D u D_i."""
-        self.observations = np.concatenate([self.observations, observations.astype(np.float32)])
-        self.labels = np.concatenate([self.labels, labels.astype(np.float32)])
-
-
-def normalise_labels(accel_enu_m_s2: npt.ArrayLike, a_max_m_s2: float) -> npt.NDArray[np.float32]:
-    """The regression target in the network's output space: clip(a / a_max, -1, 1)."""
-    a = np.asarray(accel_enu_m_s2, dtype=np.float64).reshape(-1, 3)
-    return np.clip(a / a_max_m_s2, -1.0, 1.0).astype(np.float32)
-
-
-@contextlib.contextmanager
-def _single_thread() -> Iterator[None]:
-    """Runs torch on one thread: the MLP is tiny and, next to the simulator on 2 cores, intra-op threads
-    make each step ~50x slower (measured: 1.7 ms vs 128 ms per Adam step)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
-def bc_loss(model: AgentMLP, observations: npt.ArrayLike, labels: npt.ArrayLike, batch: int = 8192) -> float:
-    """Mean squared error of the model's tanh output against normalised labels (nan on no data)."""
-    obs = torch.as_tensor(np.asarray(observations, dtype=np.float32))
-    y = torch.as_tensor(np.asarray(labels, dtype=np.float32))
-    if obs.shape[0] == 0:
-        return math.nan
-    model.eval()
-    total = 0.0
-    with torch.no_grad(), _single_thread():
-        for i in range(0, obs.shape[0], batch):
-            total += float(torch.sum((model(obs[i : i + batch]) - y[i : i + batch]) ** 2))
-    return total / (obs.shape[0] * 3)
-
-
-def train_epochs(
-    model: AgentMLP,
-    optimizer: torch.optim.Optimizer,
-    data: Dataset,
-    epochs: int,
-    batch_size: int,
-    generator: torch.Generator,
-    latent_columns: int = 0,
-    latent_noise_std: float = 0.0,
-) -> None:
-    """Fits the student to D (algorithm 5, line 8): minibatch Adam on the BC loss.
-
-    Args:
-        model: the student.
-        optimizer: its optimiser.
-        data: D.
-        epochs: passes over D.
-        batch_size: minibatch size.
-        generator: shuffling and noise randomness.
-        latent_columns: the first this many observation columns are latents (noise goes there only).
-        latent_noise_std: Gaussian noise on those columns per minibatch (0: none).
-    """
-    obs = torch.as_tensor(data.observations)
-    y = torch.as_tensor(data.labels)
-    n = obs.shape[0]
-    if n == 0:
-        return
-    model.train()
-    with _single_thread():
-        for _ in range(epochs):
-            order = torch.randperm(n, generator=generator)
-            for i in range(0, n, batch_size):
-                idx = order[i : i + batch_size]
-                x = obs[idx]
-                if latent_noise_std > 0.0 and latent_columns > 0:
-                    x = x.clone()
-                    noise = torch.randn(x.shape[0], latent_columns, generator=generator)
-                    x[:, :latent_columns] += latent_noise_std * noise
-                optimizer.zero_grad(set_to_none=True)
-                loss = torch.mean((model(x) - y[idx]) ** 2)
-                loss.backward()
-                optimizer.step()
-    model.eval()
-
-
 def _atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
-
-
-def save_shard(path: Path, records: Sequence[EpisodeRecord], a_max_m_s2: float, obs_size: int) -> int:
-    """Writes one iteration's labelled samples (D_i) atomically; returns the sample count."""
-    obs = [r.observations for r in records]
-    labels = [normalise_labels(r.labels_accel_enu_m_s2, a_max_m_s2) for r in records]
-    episode = [np.full(len(r.observations), k, np.int32) for k, r in enumerate(records)]
-    arrays = {
-        "observations": np.concatenate(obs) if obs else np.zeros((0, obs_size), np.float32),
-        "labels": np.concatenate(labels) if labels else np.zeros((0, 3), np.float32),
-        "expert_executed": np.concatenate([r.expert_executed for r in records])
-        if records
-        else np.zeros(0, bool),
-        "episode": np.concatenate(episode) if episode else np.zeros(0, np.int32),
-    }
-    atomic_write(path, lambda h: np.savez(h, **arrays))  # type: ignore[arg-type]
-    return int(arrays["observations"].shape[0])
-
-
-def load_shard(path: Path) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """Reads a shard's (observations, normalised labels)."""
-    with np.load(path) as z:
-        return z["observations"].astype(np.float32), z["labels"].astype(np.float32)
 
 
 # -------------------------------------------------------------------------------------------- the run
@@ -703,14 +624,46 @@ def _revision() -> str:
 # ------------------------------------------------------------------------------------------------ CLI
 
 
-def _world_list(text: str) -> tuple[str, ...]:
-    kinds = tuple(k.strip() for k in text.split(",") if k.strip())
-    unknown = [k for k in kinds if k not in WORLD_KINDS]
-    if not kinds or unknown:
-        raise argparse.ArgumentTypeError(
-            f"expected layout families of {', '.join(sorted(WORLD_KINDS))}, comma-separated; got {text!r}"
-        )
-    return kinds
+DAGGER_FLAGS_EXCLUDED: tuple[str, ...] = ("a_max_m_s2", "control_rate_hz")
+"""Settings with no flag: the contract's action scale and control rate are the vehicle's, not a run's."""
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="latentpilot-train-dagger",
+        description="DAgger training of the agent (thesis algorithm 5). The settings' defaults shown are the "
+        "small preset's (the default --preset); a flag given replaces the preset's value.",
+    )
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--encoder", type=Path, help="encoder.onnx with its contract")
+    src.add_argument("--test-encoder", action="store_true", help="use the analytic test encoder")
+    parser.add_argument("--out", type=Path, required=True, help="run directory (resumed if it has a run)")
+    parser.add_argument(
+        "--preset", choices=sorted(PRESETS), default="small", help="the run's settings (default: small)"
+    )
+    add_config_flags(parser, DaggerConfig, defaults=PRESETS["small"], exclude=DAGGER_FLAGS_EXCLUDED)
+    add_list_flag(
+        parser,
+        DaggerConfig,
+        "continue_from",
+        "--continue-from",
+        item=lambda text: str(Path(text)),
+        metavar="RUN_DIR",
+        repeat=True,
+        defaults=PRESETS["small"],
+    )
+    parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
+    parser.add_argument(
+        "--workers",
+        type=positive_int,
+        default=1,
+        help="processes flying the rollouts and validation episodes side by side (the same run, sooner); "
+        "with --ray-address, Ray actors (default: 1)",
+    )
+    parser.add_argument(
+        "--ray-address", help="run on Ray: auto | HOST:PORT | ray://HOST:PORT | local (default: none)"
+    )
+    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -720,113 +673,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ``onboard.testing_models`` (smoke runs; the agent is then only useful with that encoder).
     """
     line_buffered_stdout()
-    parser = argparse.ArgumentParser(description="DAgger training of the agent (thesis algorithm 5)")
-    src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--encoder", type=Path, help="encoder.onnx with its contract")
-    src.add_argument("--test-encoder", action="store_true", help="use the analytic test encoder")
-    parser.add_argument("--out", type=Path, required=True, help="run directory (resumed if it has a run)")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="small")
-    parser.add_argument("--world", choices=sorted(WORLD_KINDS), help="layout family (default: room)")
-    parser.add_argument("--iterations", type=int)
-    parser.add_argument("--episodes", type=int, help="episodes per iteration")
-    parser.add_argument("--val-layouts", type=int)
-    parser.add_argument("--architecture", choices=["large", "small"])
-    parser.add_argument(
-        "--latent-history", type=int, help="memory: previous latents stacked into the observation"
-    )
-    parser.add_argument(
-        "--near-field",
-        action="store_true",
-        help="the observation ends with the near-field cells (proximity of the nearest observed obstacle per "
-        "direction sector, from the TSDF)",
-    )
-    parser.add_argument(
-        "--worlds",
-        type=_world_list,
-        metavar="KIND,KIND,...",
-        help="layout families flown in turn (overrides --world; validation on each)",
-    )
-    parser.add_argument("--latent-noise", type=float, help="latent noise std in training minibatches")
-    parser.add_argument("--val-episodes", type=int, help="validation episodes per layout")
-    parser.add_argument("--epochs", type=int, help="epochs per iteration")
-    parser.add_argument("--beta0", type=float, help="beta of the first iteration (1: pure expert)")
-    parser.add_argument("--beta-decay", type=float)
-    parser.add_argument(
-        "--train-layout-offset", type=int, help="first train-split layout (past a continued run's layouts)"
-    )
-    parser.add_argument(
-        "--continue-from",
-        type=Path,
-        action="append",
-        metavar="RUN_DIR",
-        help="an earlier run whose data joins D (repeatable; the first one's best weights start the student)",
-    )
-    parser.add_argument("--max-episode-s", type=float)
-    parser.add_argument("--mix-hold-s", type=float, help="how long one expert/student choice holds")
-    parser.add_argument("--seed", type=int)
-    parser.add_argument(
-        "--no-collision-guard",
-        action="store_true",
-        help="the student flies its raw output (the v1/v2 agents were trained so, before the guard existed)",
-    )
-    parser.add_argument(
-        "--progress-recovery",
-        action="store_true",
-        help="the core's stuck recovery flies where the student stops making progress (off: DAgger labels them)",
-    )
-    parser.add_argument(
-        "--expert-retry-s",
-        type=float,
-        help="after a failed plan the expert brakes this long before planning again (default 0: next tick)",
-    )
-    parser.add_argument(
-        "--domain-randomization",
-        action="store_true",
-        help="training rollouts fly a vehicle drawn per episode (mass, hover thrust, estimator latency, "
-        "LiDAR noise); validation stays on the nominal one",
-    )
-    parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
-    parser.add_argument(
-        "--workers",
-        type=positive_int,
-        default=1,
-        help="processes flying the rollouts and validation episodes side by side (the same run, sooner); "
-        "with --ray-address, Ray actors",
-    )
-    parser.add_argument("--ray-address", help="run on Ray: auto | HOST:PORT | ray://HOST:PORT | local")
+    parser = _parser()
     args = parser.parse_args(argv)
-    overrides: dict[str, Any] = {
-        k: v
-        for k, v in {
-            "world_kind": args.world,
-            "iterations": args.iterations,
-            "episodes_per_iteration": args.episodes,
-            "val_layouts": args.val_layouts,
-            "architecture": args.architecture,
-            "latent_history": args.latent_history,
-            "near_field": True if args.near_field else None,
-            "world_mix": args.worlds,
-            "latent_noise_std": args.latent_noise,
-            "val_episodes_per_layout": args.val_episodes,
-            "epochs_per_iteration": args.epochs,
-            "beta0": args.beta0,
-            "beta_decay": args.beta_decay,
-            "train_layout_offset": args.train_layout_offset,
-            "continue_from": tuple(str(p) for p in args.continue_from) if args.continue_from else None,
-            "max_episode_s": args.max_episode_s,
-            "mix_hold_s": args.mix_hold_s,
-            "seed": args.seed,
-            "collision_guard": False if args.no_collision_guard else None,
-            "progress_recovery": True if args.progress_recovery else None,
-            "expert_no_route_retry_s": args.expert_retry_s,
-            "domain_randomization": True if args.domain_randomization else None,
-        }.items()
-        if v is not None
-    }
-    try:
-        config = dataclasses.replace(PRESETS[args.preset], **overrides)
-    except ValueError as exc:
-        parser.error(str(exc))
+    config = config_from_args(parser, args, base=PRESETS[args.preset])
     out: Path = args.out
     if args.no_resume and out.exists():
         for sub in (CHECKPOINT_DIR, DATA_DIR, AGENT_DIR):
