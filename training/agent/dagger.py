@@ -209,7 +209,8 @@ class DaggerConfig:
             raise ValueError(
                 f"a DAgger config with settings this version does not know: {', '.join(unknown)}"
             )
-        return DaggerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return DaggerConfig(**values)
 
     def beta(self, iteration: int) -> float:
         """beta_i of iteration i (0-based)."""
