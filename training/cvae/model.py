@@ -109,6 +109,10 @@ class CvaeConfig:
         except KeyError:
             raise KeyError(f"unknown CVAE preset {name!r}; known: {', '.join(PRESETS)}") from None
 
+    def __str__(self) -> str:
+        """The name (a preset's key): what ``--arch`` takes and ``--help`` shows as its default."""
+        return self.name
+
     def to_dict(self) -> dict[str, Any]:
         """Returns a JSON-ready dictionary (stored in checkpoints and the ONNX contract)."""
         d = asdict(self)

@@ -47,6 +47,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from configflags import add_config_flags, config_from_args
 from training.atomic import atomic_write
 from training.console import line_buffered_stdout
 from training.cvae.data import (
@@ -56,128 +57,25 @@ from training.cvae.data import (
     batch_tensor,
     synthetic_grids,
 )
-from training.cvae.losses import FREE_WEIGHT, OCCUPIED_WEIGHT, cvae_loss
-from training.cvae.model import PRESETS, Cvae, CvaeConfig
-from training.cvae.targets import INFLATION_M, near_weights, training_targets
+from training.cvae.losses import cvae_loss
+from training.cvae.model import Cvae, CvaeConfig
+from training.cvae.targets import training_targets
+from training.cvae.train_config import _RESUME_FIXED, SYNTHETIC_SIZES, TRAIN_PRESETS, TrainConfig
 from training.cvae.validation import choose_thresholds, evaluate
 from training.heap import retain_freed_memory
 
 CHECKPOINT_FORMAT = 1
-__all__ = ["ArrayDataset", "ObservedMaskDataset", "OccupancyDataset", "evaluate", "synthetic_grids"]
+__all__ = [
+    "SYNTHETIC_SIZES",
+    "TRAIN_PRESETS",
+    "ArrayDataset",
+    "ObservedMaskDataset",
+    "OccupancyDataset",
+    "TrainConfig",
+    "evaluate",
+    "synthetic_grids",
+]
 LAST_CHECKPOINT = "last.pt"
-
-
-# ----------------------------------------------------------------------------------------------------
-# Configuration
-# ----------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Training hyper-parameters.
-
-    Attributes:
-        model: the architecture.
-        epochs: maximum number of epochs.
-        batch_size: grids per step.
-        learning_rate: Adam learning rate (table 3.1: 1e-3).
-        beta: KL weight (1.0: the plain VAE of the thesis).
-        occupied_weight: BCE weight of occupied voxels (table 3.1: 60/40).
-        free_weight: BCE weight of free voxels.
-        patience: early stop after this many epochs without a validation-loss improvement.
-        min_delta: an improvement must be larger than this.
-        seed: seed of everything random.
-        threads: torch intra-op threads (None: leave torch's default).
-        val_batch_size: grids per validation batch.
-        object_recall: compute the object recall at each validation (costs ~1 ms per grid).
-        max_steps_per_epoch: cap on training steps per epoch (None: full epochs); for smoke runs.
-        channels_last: run in torch's channels-last-3d memory layout (same maths; on CPU oneDNN is ~2x
-            faster with it for this model, mostly in the full-resolution transposed convolutions).
-        device: where the model trains: "cpu", "cuda" (or "cuda:N"), or "auto" (CUDA when torch sees a
-            device). Not a fixed field of a resumed run: a run may start on a GPU and go on on a CPU.
-        inflation_m: radius of the inflated-occupancy target of a two-output decoder
-            (``training.cvae.targets``).
-        near_gain: voxel weights ``1 + near_gain * exp(-d / near_scale_m)`` by distance d from the vehicle
-            (0: the thesis's uniform weights).
-        near_scale_m: length scale of the near weights.
-        inflated_min_precision: precision floor of the inflated head's decision threshold, chosen on
-            validation after training (``training.cvae.validation.choose_thresholds``; None: its F1-best).
-    """
-
-    model: CvaeConfig = field(default_factory=CvaeConfig)
-    epochs: int = 200
-    batch_size: int = 64
-    learning_rate: float = 1e-3
-    beta: float = 1.0
-    occupied_weight: float = OCCUPIED_WEIGHT
-    free_weight: float = FREE_WEIGHT
-    patience: int = 10
-    min_delta: float = 0.0
-    seed: int = 0
-    threads: int | None = 2
-    val_batch_size: int = 64
-    object_recall: bool = True
-    max_steps_per_epoch: int | None = None
-    channels_last: bool = True
-    device: str = "cpu"
-    inflation_m: float = INFLATION_M
-    near_gain: float = 0.0
-    near_scale_m: float = 1.5
-    inflated_min_precision: float | None = None
-
-    def __post_init__(self) -> None:
-        """Refuses loss settings that would only fail inside the first training step."""
-        if not (math.isfinite(self.inflation_m) and self.inflation_m >= 0.0):
-            raise ValueError(f"inflation_m must be finite and >= 0, got {self.inflation_m}")
-        if not (math.isfinite(self.near_gain) and self.near_gain >= 0.0):
-            raise ValueError(f"near_gain must be finite and >= 0, got {self.near_gain}")
-        if not (math.isfinite(self.near_scale_m) and self.near_scale_m > 0.0):
-            raise ValueError(f"near_scale_m must be finite and > 0, got {self.near_scale_m}")
-
-    def voxel_weight(self) -> torch.Tensor | None:
-        """The per-voxel loss factor of this configuration (None when uniform)."""
-        if self.near_gain == 0.0:
-            return None
-        return near_weights(self.model.grid_shape, self.near_gain, self.near_scale_m)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready form (stored in checkpoints and the contract)."""
-        d = asdict(self)
-        d["model"] = self.model.to_dict()
-        return d
-
-
-# Fields that must match when resuming (the others, e.g. epochs or patience, may change between sessions).
-_RESUME_FIXED = (
-    "model",
-    "batch_size",
-    "learning_rate",
-    "beta",
-    "occupied_weight",
-    "free_weight",
-    "seed",
-    "inflation_m",
-    "near_gain",
-    "near_scale_m",
-)
-
-TRAIN_PRESETS: dict[str, TrainConfig] = {
-    # A minute on 2 cores: a few hundred synthetic grids, three epochs.
-    "small": TrainConfig(epochs=3, batch_size=32, patience=3),
-    # The thesis setting: 100 000 training / 20 000 validation grids, run until the validation loss turns.
-    "full": TrainConfig(epochs=200, batch_size=64, patience=10),
-    # The collision-aware CVAE (training.pipeline "collision"): the folded architecture with the inflated
-    # head and near weights; the folded step is cheap enough to run until the validation loss turns.
-    "collision": TrainConfig(
-        model=PRESETS["fold2d_collision"], epochs=40, patience=3, near_gain=2.0, inflated_min_precision=0.9
-    ),
-}
-# Synthetic data sizes used when no data files are given.
-SYNTHETIC_SIZES: dict[str, tuple[int, int]] = {
-    "small": (256, 64),
-    "full": (2000, 400),
-    "collision": (2000, 400),
-}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -666,17 +564,22 @@ def _load_array(path: str) -> OccupancyDataset:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line interface of ``latentpilot-train-cvae``."""
+    """The command-line interface of ``latentpilot-train-cvae``.
+
+    The training settings' flags come from :class:`TrainConfig` (``configflags``); a flag given replaces the
+    preset's value, the others keep it.
+    """
     p = argparse.ArgumentParser(
         prog="latentpilot-train-cvae",
-        description="Train the occupancy CVAE (thesis 3.5), then optionally export encoder/decoder ONNX.",
+        description="Train the occupancy CVAE (thesis 3.5), then optionally export encoder/decoder ONNX. "
+        "Training settings not given keep the --preset's values (the defaults shown are the small preset's).",
     )
-    p.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default="small")
     p.add_argument(
-        "--arch",
-        choices=sorted(PRESETS),
-        help="architecture: table-3.2 presets arch1..arch12, or the folded family fold2d / fold2d_collision "
-        "(training/cvae/folded.py); default: the preset's (arch4 for small and full)",
+        "--preset",
+        choices=sorted(TRAIN_PRESETS),
+        default="small",
+        help="run preset: small (a minute on 2 cores), full (the thesis setting), collision (the folded "
+        "two-head CVAE) (default: small)",
     )
     p.add_argument("--train", help="training grids, .npy uint8 (N, 16, 64, 64) (memory-mapped)")
     p.add_argument("--val", help="validation grids, .npy uint8 (N, 16, 64, 64)")
@@ -685,74 +588,35 @@ def build_parser() -> argparse.ArgumentParser:
         help="a generated dataset directory (latentpilot-gen-dataset): its train and val splits, memory-mapped "
         "(instead of --train/--val)",
     )
-    p.add_argument("--synthetic-train", type=int, help="synthetic training grids when --train is not given")
-    p.add_argument("--synthetic-val", type=int, help="synthetic validation grids when --val is not given")
-    p.add_argument("--out", default="runs/cvae", help="output directory (checkpoints, ONNX, plots)")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--max-steps", type=int, help="cap on steps per epoch (timing runs)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads (0: torch default)")
     p.add_argument(
-        "--device", default="cpu", help="cpu, cuda, cuda:N or auto (CUDA where torch sees one); default cpu"
+        "--synthetic-train",
+        type=int,
+        help="synthetic training grids when --train is not given (default: the preset's; small 256, full and "
+        "collision 2000)",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--beta", type=float)
-    p.add_argument("--patience", type=int)
     p.add_argument(
-        "--near-gain",
-        type=float,
-        help="voxel weights 1 + GAIN * exp(-d / scale) by distance d (m) from the vehicle (default 0: uniform)",
+        "--synthetic-val",
+        type=int,
+        help="synthetic validation grids when --val is not given (default: the preset's; small 64, full and "
+        "collision 400)",
     )
-    p.add_argument("--near-scale-m", type=float, help="length scale of the near weights, m (default 1.5)")
     p.add_argument(
-        "--inflation-m",
-        type=float,
-        help="inflation radius of the second head's target, m (two-output architectures; default 0.4)",
+        "--out", default="runs/cvae", help="output directory (checkpoints, ONNX, plots) (default: runs/cvae)"
     )
-    p.add_argument("--no-object-recall", action="store_true")
+    add_config_flags(p, TrainConfig, defaults=TRAIN_PRESETS["small"])
     p.add_argument("--no-resume", action="store_true", help="ignore an existing last.pt")
     p.add_argument("--export", action="store_true", help="write encoder.onnx and decoder.onnx")
-    p.add_argument("--plots", type=int, default=0, help="reconstruction PNGs of this many validation grids")
+    p.add_argument(
+        "--plots", type=int, default=0, help="reconstruction PNGs of this many validation grids (default: 0)"
+    )
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``latentpilot-train-cvae``.
-
-    Args:
-        argv: arguments (None: ``sys.argv[1:]``).
-
-    Returns:
-        The exit status.
-    """
-    line_buffered_stdout()
-    retain_freed_memory()
-    args = build_parser().parse_args(argv)
-    base = TRAIN_PRESETS[args.preset]
-    overrides: dict[str, Any] = {
-        "model": base.model if args.arch is None else CvaeConfig.preset(args.arch),
-        "seed": args.seed,
-        "threads": None if args.threads == 0 else args.threads,
-        "object_recall": not args.no_object_recall,
-        "device": args.device,
-    }
-    for name, value in (
-        ("epochs", args.epochs),
-        ("batch_size", args.batch_size),
-        ("beta", args.beta),
-        ("patience", args.patience),
-        ("max_steps_per_epoch", args.max_steps),
-        ("near_gain", args.near_gain),
-        ("near_scale_m", args.near_scale_m),
-        ("inflation_m", args.inflation_m),
-    ):
-        if value is not None:
-            overrides[name] = value
-    try:
-        config = replace(base, **overrides)
-    except ValueError as exc:
-        raise SystemExit(f"latentpilot-train-cvae: {exc}") from exc
-    n_train, n_val = SYNTHETIC_SIZES[args.preset]
+def _datasets(
+    args: argparse.Namespace, synthetic_sizes: tuple[int, int], seed: int
+) -> tuple[OccupancyDataset, OccupancyDataset, dict[str, Any]]:
+    """The training and validation grids the command line names, and their description for summary.json."""
+    n_train, n_val = synthetic_sizes
     description: dict[str, Any] = {}
     train_data: OccupancyDataset
     val_data: OccupancyDataset
@@ -767,8 +631,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         description["train"] = {"path": args.train, "grids": len(train_data)}
     else:
         n = args.synthetic_train or n_train
-        train_data = ArrayDataset(*synthetic_grids(n, seed=1_000_000 + args.seed))
-        description["train"] = {"synthetic": n, "seed": 1_000_000 + args.seed}
+        train_data = ArrayDataset(*synthetic_grids(n, seed=1_000_000 + seed))
+        description["train"] = {"synthetic": n, "seed": 1_000_000 + seed}
     if args.dataset:
         val_data = ShardedOccupancyDataset(args.dataset, "val")
         description["val"] = {"dataset": args.dataset, "grids": len(val_data)}
@@ -778,9 +642,51 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         n = args.synthetic_val or n_val
         # Disjoint seed range from the training grids (DESIGN.md: seeds split train/validation/test).
-        val_data = ArrayDataset(*synthetic_grids(n, seed=2_000_000 + args.seed))
-        description["val"] = {"synthetic": n, "seed": 2_000_000 + args.seed}
+        val_data = ArrayDataset(*synthetic_grids(n, seed=2_000_000 + seed))
+        description["val"] = {"synthetic": n, "seed": 2_000_000 + seed}
+    return train_data, val_data, description
 
+
+def _write_plots(result: TrainResult, val_data: OccupancyDataset, count: int, out: Path) -> None:
+    """Reconstruction PNGs of the first ``count`` validation grids and the loss history plot."""
+    from training.cvae.plots import plot_history, plot_reconstructions
+
+    k = min(count, len(val_data))
+    grids = val_data[np.arange(k, dtype=np.intp)]
+    recon = result.model.reconstruct(torch.from_numpy(np.ascontiguousarray(grids)).unsqueeze(1))
+    paths = plot_reconstructions(grids, recon[:, 0].numpy(), out / "reconstructions")
+    paths.append(plot_history(result.history, out / "history.png"))
+    print("plots: " + ", ".join(str(p) for p in paths))
+
+
+def _export(result: TrainResult, final: dict[str, float], description: dict[str, Any], out: Path) -> None:
+    """encoder.onnx and decoder.onnx with their contract (the final validation metrics, the data)."""
+    from training.cvae.export import export_decoder, export_encoder, make_contract
+
+    config = result.config
+    training_info = {"cvae": config.to_dict(), "data": description, "best_epoch": result.best_epoch}
+    metrics = {k: v for k, v in final.items() if k != "samples"}
+    enc = make_contract("encoder", config.model, training=training_info, metrics=metrics)
+    export_encoder(result.model, out / "encoder.onnx", enc)
+    export_decoder(result.model, out / "decoder.onnx", replace(enc, role="decoder"))
+    print(f"exported {out / 'encoder.onnx'} and {out / 'decoder.onnx'}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``latentpilot-train-cvae``.
+
+    Args:
+        argv: arguments (None: ``sys.argv[1:]``).
+
+    Returns:
+        The exit status.
+    """
+    line_buffered_stdout()
+    retain_freed_memory()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    config = config_from_args(parser, args, base=TRAIN_PRESETS[args.preset])
+    train_data, val_data, description = _datasets(args, SYNTHETIC_SIZES[args.preset], config.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -817,23 +723,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         flush=True,
     )
     if args.plots > 0:
-        from training.cvae.plots import plot_history, plot_reconstructions
-
-        k = min(args.plots, len(val_data))
-        grids = val_data[np.arange(k, dtype=np.intp)]
-        recon = result.model.reconstruct(torch.from_numpy(np.ascontiguousarray(grids)).unsqueeze(1))
-        paths = plot_reconstructions(grids, recon[:, 0].numpy(), out / "reconstructions")
-        paths.append(plot_history(result.history, out / "history.png"))
-        print("plots: " + ", ".join(str(p) for p in paths))
+        _write_plots(result, val_data, args.plots, out)
     if args.export:
-        from training.cvae.export import export_decoder, export_encoder, make_contract
-
-        training_info = {"cvae": config.to_dict(), "data": description, "best_epoch": result.best_epoch}
-        metrics = {k: v for k, v in final.items() if k != "samples"}
-        enc = make_contract("encoder", config.model, training=training_info, metrics=metrics)
-        export_encoder(result.model, out / "encoder.onnx", enc)
-        export_decoder(result.model, out / "decoder.onnx", replace(enc, role="decoder"))
-        print(f"exported {out / 'encoder.onnx'} and {out / 'decoder.onnx'}")
+        _export(result, final, description, out)
     return 0
 
 
