@@ -4,19 +4,24 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
+
+from configflags import flag
 
 
 @dataclass(frozen=True, slots=True)
 class RuntimeConfig:
     """Behaviour of the flight loop.
 
+    ``latentpilot-onboard`` derives its ``--startup``, ``--land``/``--no-land`` and ``--max-goal-range`` flags
+    from these fields (``configflags``); the others have no flag.
+
     Attributes:
         rate_hz: control tick rate.
         startup: "auto" arms, takes off (PX4 Takeoff), streams, then switches to Offboard; "operator" waits
             for the operator to arm and take off, streams setpoints once airborne, and flies the mission when
             the operator switches to Offboard.
-        land_at_end: ask the autopilot to land after the last goal (else hover in Hold).
+        land_at_end: ask the autopilot to land after the last goal (--no-land: hold there instead).
         hover_at_end_s: brake-and-hover this long at the last goal before Hold or Land.
         stale_lidar_s: no new latent for this long = stale LiDAR (DESIGN.md: 0.3 s).
         stale_state_s: no state for this long = stale state (DESIGN.md: 0.2 s).
@@ -28,12 +33,12 @@ class RuntimeConfig:
         heartbeat_gap_restart_s: a "disarmed" HEARTBEAT after a silence this long, following an "armed" one, is
             an autopilot restart (PX4 sends HEARTBEAT at 1 Hz).
         max_goal_range_m: a goal sent in flight (DO_REPOSITION, mission upload) farther than this from the
-            vehicle is refused, metres.
+            vehicle is refused, m; such goals are also checked against the mission's map, when it has one.
     """
 
     rate_hz: float = 50.0
-    startup: str = "auto"
-    land_at_end: bool = True
+    startup: Literal["auto", "operator"] = "auto"
+    land_at_end: bool = field(default=True, metadata=flag(name="--land"))
     hover_at_end_s: float = 2.0
     stale_lidar_s: float = 0.3
     stale_state_s: float = 0.2
@@ -43,7 +48,7 @@ class RuntimeConfig:
     health_rate_hz: float = 2.0
     ready_timeout_s: float = 30.0
     heartbeat_gap_restart_s: float = 2.5
-    max_goal_range_m: float = 50.0
+    max_goal_range_m: float = field(default=50.0, metadata=flag(name="--max-goal-range", metavar="M"))
 
     def __post_init__(self) -> None:
         if not (1.0 <= self.rate_hz <= 500.0):
