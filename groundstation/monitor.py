@@ -29,25 +29,22 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import math
 import os
 import select
-import signal
 import sys
-import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
-from typing import Any, TextIO
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
+from configflags import flag
 from groundstation.mission_client import (
     GCS_COMPONENT_ID,
     GCS_SYSTEM_ID,
@@ -55,158 +52,36 @@ from groundstation.mission_client import (
     MissionUploadHandle,
     local_ned_ints,
 )
-from groundstation.px4 import px4_mode_ids, result_name
+from groundstation.operator_commands import (
+    COMMANDS,
+    GOAL_COMMANDS,
+    KEYS,
+    CommandHandle,
+    ScriptedCommand,
+    parse_goal_list,
+)
+from groundstation.px4 import px4_mode_ids
 from groundstation.signing import PinnedUdpPeer, SignatureChecker, load_signing_key, refresh_signing_clock
 from groundstation.state import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, GcsState
 from groundstation.tlog import TlogWriter
 
+__all__ = [
+    "COMMANDS",
+    "GOAL_COMMANDS",
+    "KEYS",
+    "CommandHandle",
+    "Monitor",
+    "MonitorConfig",
+    "ScriptedCommand",
+    "build_arg_parser",
+    "default_decoder_path",
+    "main",
+    "parse_goal_list",
+]
+
 M = mavutil.mavlink
-COMMANDS = ("arm", "disarm", "takeoff", "offboard", "hold", "land", "rtl")
-# Scripted retasking of the onboard computer: NAME:E,N,U[;E,N,U...] (ENU metres).
-GOAL_COMMANDS = ("goto", "mission")
-KEYS: dict[str, str] = {
-    "a": "arm",
-    "D": "disarm",  # upper case: disarming in the air drops the vehicle, so no single lower-case slip
-    "t": "takeoff",
-    "o": "offboard",
-    "h": "hold",
-    "l": "land",
-    "r": "rtl",
-}
 _MAV_RESULT_IN_PROGRESS = 5
 _RADIO_STATUS = 109
-
-
-def parse_goal_list(text: str) -> tuple[tuple[float, float, float], ...]:
-    """Parses ``"E,N,U;E,N,U"`` (ENU metres; a trailing ';' ignored) as the scripted goto/mission take it.
-
-    Raises:
-        ValueError: no goal, a goal without exactly three numbers, or a number that is not finite.
-    """
-    parts = [part.strip() for part in text.strip().split(";")]
-    if parts and parts[-1] == "":
-        parts.pop()
-    if not parts:
-        raise ValueError("no goal given (expected E,N,U in metres, ';' between goals)")
-    goals = []
-    for i, part in enumerate(parts):
-        try:
-            values = [float(v) for v in part.split(",")]
-        except ValueError:
-            raise ValueError(f"goal {i + 1} ({part!r}): expected three numbers E,N,U in metres") from None
-        if len(values) != 3:
-            raise ValueError(
-                f"goal {i + 1} ({part!r}): expected three numbers E,N,U in metres, got {len(values)}"
-            )
-        if not all(math.isfinite(v) for v in values):
-            raise ValueError(f"goal {i + 1} ({part!r}): the numbers must be finite")
-        goals.append((values[0], values[1], values[2]))
-    return tuple(goals)
-
-
-@dataclass
-class CommandHandle:
-    """One operator command in flight, and its outcome.
-
-    Attributes:
-        name: the operator's name for it ("arm", "offboard", ...).
-        command: MAV_CMD id.
-        params: the seven COMMAND_LONG parameters.
-        max_attempts: sends before giving up without an ACK.
-        attempts: sends so far.
-        first_sent_s: local time of the first send (None before it).
-        last_sent_s: local time of the latest send.
-        result: MAV_RESULT of the final ACK, None while pending or after a timeout.
-        progress: the latest IN_PROGRESS percentage.
-        done: an ACK (other than IN_PROGRESS) came, or every attempt timed out.
-        finished_s: local time it became done.
-        target_component: where it goes (None: the configured autopilot component); its ACK must come from there.
-        frame: MAV_FRAME of a COMMAND_INT (params 5 and 6 then are its integer x, y); None: a COMMAND_LONG.
-        reason: the target's STATUSTEXT about it (the onboard computer says why it refused or what it took).
-    """
-
-    name: str
-    command: int
-    params: tuple[float, float, float, float, float, float, float]
-    max_attempts: int = 3
-    attempts: int = 0
-    first_sent_s: float | None = None
-    last_sent_s: float | None = None
-    result: int | None = None
-    progress: int = 0
-    done: bool = False
-    finished_s: float | None = None
-    target_component: int | None = None
-    frame: int | None = None
-    reason: str = ""
-
-    @property
-    def accepted(self) -> bool:
-        """True when the autopilot answered MAV_RESULT_ACCEPTED."""
-        return self.done and self.result == M.MAV_RESULT_ACCEPTED
-
-    @property
-    def result_name(self) -> str:
-        """ "ACCEPTED", "DENIED", ..., "NO_ACK" after a timeout, "PENDING" before the end."""
-        return "PENDING" if not self.done else result_name(self.result)
-
-    def describe(self) -> str:
-        """A line for the operator: ``arm: ACCEPTED (1 try, 0.03 s)``."""
-        if not self.done:
-            return f"{self.name}: pending (try {self.attempts}/{self.max_attempts})"
-        took = (
-            f", {self.finished_s - self.first_sent_s:.2f} s"
-            if self.finished_s is not None and self.first_sent_s is not None
-            else ""
-        )
-        tries = f"{self.attempts} {'try' if self.attempts == 1 else 'tries'}"
-        return f"{self.name}: {self.result_name} ({tries}{took})" + (
-            f": {self.reason}" if self.reason else ""
-        )
-
-
-@dataclass(frozen=True, slots=True)
-class ScriptedCommand:
-    """``NAME`` or ``NAME@T``: T seconds after the first autopilot heartbeat (else right after the previous).
-
-    ``goto:E,N,U`` and ``mission:E,N,U;E,N,U`` carry their goals (ENU metres) in ``goals_enu_m``.
-    """
-
-    name: str
-    at_s: float | None = None
-    goals_enu_m: tuple[tuple[float, float, float], ...] = ()
-
-    @staticmethod
-    def parse(text: str) -> ScriptedCommand:
-        """Parses ``arm``, ``land@15``, ``goto:0,4,1.5@20``, ``mission:2,2,1.5;-2,2,2``.
-
-        Raises:
-            ValueError: unknown command, bad goals or bad time.
-        """
-        name, sep, at = text.strip().partition("@")
-        name, colon, args = name.strip().partition(":")
-        name = name.strip().lower()
-        goals: tuple[tuple[float, float, float], ...] = ()
-        if name in GOAL_COMMANDS:
-            if not colon:
-                raise ValueError(
-                    f"{name} needs goals: {name}:E,N,U" + (";E,N,U..." if name == "mission" else "")
-                )
-            goals = parse_goal_list(args)
-            if name == "goto" and len(goals) != 1:
-                raise ValueError(f"goto takes one goal E,N,U, got {len(goals)}; use mission: for several")
-        elif name not in COMMANDS or colon:
-            known = ", ".join((*COMMANDS, "goto:E,N,U", "mission:E,N,U;..."))
-            raise ValueError(f"unknown command {text.strip()!r}; known: {known}")
-        if not sep:
-            return ScriptedCommand(name, None, goals)
-        try:
-            t = float(at)
-        except ValueError:
-            raise ValueError(f"command time must be a number of seconds, got {at!r}") from None
-        if not (math.isfinite(t) and t >= 0):
-            raise ValueError(f"command time must be >= 0 s, got {at!r}")
-        return ScriptedCommand(name, t, goals)
 
 
 @dataclass
@@ -230,9 +105,17 @@ class MonitorConfig:
             32 raw bytes or 64 hex digits); None: no signing.
     """
 
-    url: str = "udpin:0.0.0.0:14550"
+    url: str = field(
+        default="udpin:0.0.0.0:14550",
+        metadata=flag(
+            help="pymavlink connection string (latentpilot-gcs: udpin:HOST:PORT from --host/--port)"
+        ),
+    )
     tlog_path: Path | None = None
-    system_id: int = 1
+    system_id: int = field(
+        default=1,
+        metadata=flag(name="--sysid", aliases=("--system-id",), metavar="SYSID", help="vehicle system id"),
+    )
     target_component: int = AUTOPILOT_COMPONENT
     heartbeat_rate_hz: float = 1.0
     ack_timeout_s: float = 1.0
@@ -241,7 +124,14 @@ class MonitorConfig:
     mission_timeout_s: float = 1.5
     mission_retries: int = 5
     record_sent: bool = True
-    signing_key_path: Path | None = None
+    signing_key_path: Path | None = field(
+        default=None,
+        metadata=flag(
+            name="--signing-key",
+            metavar="SIGNING_KEY",
+            help="MAVLink 2 signing key file (mode 600; 32 raw bytes or 64 hex digits); none: no signing",
+        ),
+    )
 
 
 class Monitor:
@@ -714,248 +604,25 @@ class Monitor:
 # ------------------------------------------------------------------------------------------- the CLI
 
 
-@dataclass
-class _Script:
-    """Runs scripted commands in order; ``@T`` ones wait for T s after the first autopilot heartbeat."""
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Returns the command-line parser of ``latentpilot-gcs`` (``groundstation.gcs_cli``)."""
+    from groundstation.gcs_cli import build_arg_parser as build
 
-    items: list[ScriptedCommand]
-    takeoff_alt_m: float | None = None
-    current: CommandHandle | MissionUploadHandle | None = None
-    done: list[CommandHandle | MissionUploadHandle] = field(default_factory=list)
-    t0: float | None = None
-
-    def step(self, mon: Monitor, now: float) -> None:
-        if self.t0 is None:
-            if mon.state.autopilot.last_heartbeat_s is None:
-                return
-            self.t0 = now
-        if self.current is not None:
-            if not self.current.done:
-                return
-            self.done.append(self.current)
-            self.current = None
-        if not self.items:
-            return
-        nxt = self.items[0]
-        if nxt.at_s is not None and now - self.t0 < nxt.at_s:
-            return
-        self.items.pop(0)
-        try:
-            if nxt.name == "goto":
-                self.current = mon.goto(nxt.goals_enu_m[0])
-            elif nxt.name == "mission":
-                self.current = mon.upload_mission(nxt.goals_enu_m)
-            else:
-                self.current = mon.command(nxt.name, self.takeoff_alt_m if nxt.name == "takeoff" else None)
-        except ValueError as exc:
-            mon._event(f"{nxt.name}: not sent: {exc}")
-
-    @property
-    def finished(self) -> bool:
-        return not self.items and (self.current is None or self.current.done)
-
-    @property
-    def all_accepted(self) -> bool:
-        handles = [*self.done, *([self.current] if self.current is not None else [])]
-        return all(h.accepted for h in handles)
-
-
-@contextlib.contextmanager
-def _cbreak(stream: TextIO) -> Iterator[int | None]:
-    """Puts a TTY into cbreak mode (single key presses, no echo) and restores it; yields its fd or None."""
-    if not stream.isatty():
-        yield None
-        return
-    try:
-        import termios
-        import tty
-    except ImportError:  # not POSIX: no key commands, the view still runs
-        yield None
-        return
-    fd = stream.fileno()
-    saved = termios.tcgetattr(fd)
-    try:
-        tty.setcbreak(fd)
-        yield fd
-    finally:
-        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
-
-
-def _read_keys(fd: int | None) -> str:
-    if fd is None:
-        return ""
-    ready, _, _ = select.select([fd], [], [], 0)
-    return os.read(fd, 32).decode("utf-8", "ignore") if ready else ""
+    return build()
 
 
 def default_decoder_path() -> Path | None:
-    """The shipped decoder (``onboard/models/decoder.onnx`` of this distribution), if installed.
+    """The shipped decoder, if installed (``groundstation.gcs_cli.default_decoder_path``)."""
+    from groundstation.gcs_cli import default_decoder_path as find
 
-    Located with ``importlib.util.find_spec`` so the onboard package is not imported (its dependencies are not
-    the ground station's).
-    """
-    spec = importlib.util.find_spec("onboard")
-    if spec is None or not spec.submodule_search_locations:
-        return None
-    for location in spec.submodule_search_locations:
-        p = Path(location) / "models" / "decoder.onnx"
-        if p.is_file():
-            return p
-    return None
-
-
-def build_arg_parser() -> argparse.ArgumentParser:
-    """Returns the command-line parser of ``latentpilot-gcs``."""
-    p = argparse.ArgumentParser(
-        prog="latentpilot-gcs",
-        description=(
-            "Ground station on the GCS MAVLink port (as QGroundControl connects): live view of the autopilot "
-            "and the onboard computer, the decoded latent, a .tlog recording and operator commands."
-        ),
-        epilog="keys in the live view: a arm, t takeoff, o offboard, h hold, l land, r rtl, D disarm, "
-        "v max/slab view, q quit",
-    )
-    p.add_argument("--url", default=None, help="pymavlink connection (default udpin:0.0.0.0:PORT)")
-    p.add_argument("--port", type=int, default=14550, help="GCS UDP port to listen on (default 14550)")
-    p.add_argument("--host", default="0.0.0.0", help="address to listen on (default 0.0.0.0)")
-    p.add_argument(
-        "--tlog", type=Path, default=None, help="record to this .tlog (default out/gcs/<time>.tlog)"
-    )
-    p.add_argument("--no-tlog", action="store_true", help="do not record")
-    p.add_argument(
-        "--decoder", type=Path, default=None, help="decoder.onnx (default: the shipped one if any)"
-    )
-    p.add_argument(
-        "--view", choices=("max", "slab"), default="max", help="latent top view: max over z or slab"
-    )
-    p.add_argument("--plain", action="store_true", help="a text line per second instead of the live view")
-    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds")
-    p.add_argument(
-        "--command",
-        action="append",
-        default=[],
-        metavar="NAME[:E,N,U[;E,N,U]][@T]",
-        help=f"operator command to send ({', '.join(COMMANDS)}); @T: T s after the first heartbeat; repeatable. "
-        "Retasking the onboard computer (component 191) in flight: goto:E,N,U sends one goal, E,N,U = east, "
-        "north, up in metres in the vehicle's local frame (as latentpilot-onboard --goals), as COMMAND_INT "
-        "MAV_CMD_DO_REPOSITION in MAV_FRAME_LOCAL_NED; mission:E,N,U;E,N,U uploads a goal list with the MAVLink "
-        "mission protocol (MAV_CMD_NAV_WAYPOINT items, MAV_FRAME_LOCAL_NED). Each prints ACCEPTED or the refusal "
-        "(DENIED, TEMPORARILY_REJECTED; INVALID, UNSUPPORTED, ... for a mission) with the onboard computer's "
-        "reason, e.g. a goal outside its map or too far; quote a mission for the shell (';')",
-    )
-    p.add_argument(
-        "--takeoff-alt", type=float, default=None, help="takeoff height above home (default MIS_TAKEOFF_ALT)"
-    )
-    p.add_argument("--sysid", type=int, default=1, help="vehicle system id (default 1)")
-    p.add_argument(
-        "--signing-key",
-        type=Path,
-        default=None,
-        help="MAVLink 2 signing key file (mode 600; 32 raw bytes or 64 hex digits); default: no signing",
-    )
-    return p
+    return find()
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Runs the ground station until q, Ctrl-C, SIGTERM or ``--duration``.
+    """Runs ``latentpilot-gcs`` (``groundstation.gcs_cli.main``: the CLI imports this module, not the reverse)."""
+    from groundstation.gcs_cli import main as cli_main
 
-    Returns:
-        0; 1 when a scripted command was not accepted, or (with ``--duration``) no autopilot was ever heard;
-        2 for bad arguments or an unusable decoder.
-    """
-    from groundstation import display
-
-    args = build_arg_parser().parse_args(argv)
-    try:
-        script = _Script([ScriptedCommand.parse(c) for c in args.command], args.takeoff_alt)
-    except ValueError as exc:
-        print(f"latentpilot-gcs: {exc}", file=sys.stderr)
-        return 2
-    decoder = None
-    decoder_path = args.decoder or default_decoder_path()
-    if decoder_path is not None:
-        from groundstation.latent_view import DecoderError, LatentDecoder
-
-        try:
-            decoder = LatentDecoder(decoder_path)
-        except DecoderError as exc:
-            print(f"latentpilot-gcs: {exc}", file=sys.stderr)
-            return 2
-    tlog = None
-    if not args.no_tlog:
-        tlog = args.tlog or Path("out/gcs") / time.strftime("flight-%Y%m%d-%H%M%S.tlog")
-    cfg = MonitorConfig(
-        url=args.url or f"udpin:{args.host}:{args.port}",
-        tlog_path=tlog,
-        system_id=args.sysid,
-        signing_key_path=args.signing_key,
-    )
-    try:
-        mon = Monitor(cfg, latent_size=decoder.info.latent_size if decoder else 50)
-    except (PermissionError, ValueError) as exc:
-        # The loader's messages name the file and the problem, never the key.
-        print(f"latentpilot-gcs: {exc}", file=sys.stderr)
-        return 2
-    except OSError as exc:
-        what = "signing key" if args.signing_key and exc.filename == str(args.signing_key) else cfg.url
-        print(f"latentpilot-gcs: cannot open {what}: {exc}", file=sys.stderr)
-        return 2
-
-    stop = threading.Event()
-
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        stop.set()
-
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    out = sys.stdout
-    interactive = not args.plain and out.isatty()
-    start = time.monotonic()
-    view = display.LatentCache(decoder, args.view)
-    try:
-        if interactive:
-            display.run_dashboard(mon, view, script.step, stop, args.duration, _read_keys, _cbreak)
-        else:
-            mon.on_event = lambda text: print(f"[gcs] {text}", file=out, flush=True)
-            next_line = start
-            printed_texts = 0
-            while not stop.is_set():
-                now = time.monotonic()
-                if args.duration is not None and now - start >= args.duration:
-                    break
-                mon.poll(0.05)
-                script.step(mon, now)
-                new_texts = mon.state.statustext_count - printed_texts
-                if new_texts > 0:
-                    for st in list(mon.state.statustexts)[-new_texts:]:
-                        print(display.statustext_line(st), file=out, flush=True)
-                    printed_texts = mon.state.statustext_count
-                if now >= next_line:
-                    next_line += 1.0
-                    print(display.plain_line(mon.state, now - start, view, now), file=out, flush=True)
-    finally:
-        for signum, handler in old.items():
-            signal.signal(signum, handler)
-        mon.close()
-    heard = mon.state.autopilot.last_heartbeat_s is not None
-    summary = (
-        f"[gcs] done: {mon.received} messages received, {mon.sent} sent"
-        + (
-            f", {mon.rejected_signature} rejected by signing ({mon.replayed} replayed)"
-            if mon.signing_enabled
-            else ""
-        )
-        + (f", tlog {tlog} ({mon.tlog.frames if mon.tlog else 0} frames)" if tlog else "")
-    )
-    print(summary, file=out, flush=True)
-    for h in [*script.done, *([script.current] if script.current else [])]:
-        print(f"[gcs] command {h.describe()}", file=out, flush=True)
-    if script.items or not script.all_accepted:
-        print("[gcs] FAILED: not every scripted command was accepted", file=out, flush=True)
-        return 1
-    if args.duration is not None and not heard:
-        print(f"[gcs] FAILED: no autopilot heartbeat on {cfg.url}", file=out, flush=True)
-        return 1
-    return 0
+    return cli_main(argv)
 
 
 if __name__ == "__main__":

@@ -231,8 +231,12 @@ def _take(out: RecordingContents, chunk: Any, with_latents: bool, pa: Any) -> No
     if entity == L.EVENTS and "TextLog:text" in names:
         for t, cell in zip(t_ns, batch.column("TextLog:text").to_pylist(), strict=True):
             out.events.append((int(t), str(_first(cell) or "")))
-    if not with_latents:
-        return
+    if with_latents:
+        _take_latents(out, entity, batch, names, t_ns)
+
+
+def _take_latents(out: RecordingContents, entity: str, batch: Any, names: set[str], t_ns: Any) -> None:
+    """The latent vectors and grid origins of one timed chunk (what decoding needs)."""
     if entity == L.LATENT and "BarChart:values" in names:
         for t, cell in zip(t_ns, batch.column("BarChart:values").to_pylist(), strict=True):
             tensor = _first(cell)

@@ -147,19 +147,8 @@ def load_flight(path: str | os.PathLike[str], system_id: int = 1) -> FlightLog:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"tlog {p} not found")
-    log = FlightLog(p)
+    reader = _FlightReader(FlightLog(p), system_id)
     t0: float | None = None
-    t_pos: list[float] = []
-    pos: list[tuple[float, float, float]] = []
-    vel: list[tuple[float, float, float]] = []
-    t_hb: list[float] = []
-    t_sp: list[float] = []
-    t_lat: list[float] = []
-    t_bat: list[float] = []
-    bat: list[float] = []
-    health: dict[str, tuple[list[float], list[float]]] = {}
-    pending_cmds: dict[int, tuple[float, str]] = {}
-    state = GcsState(clock=lambda: 0.0, system_id=system_id, statustext_max=10_000)
     last_t = 0.0
     for epoch_s, msg in read_tlog(p):
         if t0 is None:
@@ -167,65 +156,101 @@ def load_flight(path: str | os.PathLike[str], system_id: int = 1) -> FlightLog:
         t = epoch_s - t0
         # Frames are logged as they arrive; max() keeps the duration right if a writer's clock steps back.
         last_t = max(last_t, t)
+        reader.take(t, msg)
+    if t0 is None:
+        raise ValueError(f"{p}: no MAVLink messages in the log")
+    return reader.finish(t0, last_t)
+
+
+class _FlightReader:
+    """Collects a tlog's series message by message (``load_flight``'s loop body)."""
+
+    def __init__(self, log: FlightLog, system_id: int) -> None:
+        self.log = log
+        self.system_id = system_id
+        self.t_pos: list[float] = []
+        self.pos: list[tuple[float, float, float]] = []
+        self.vel: list[tuple[float, float, float]] = []
+        self.t_hb: list[float] = []
+        self.t_sp: list[float] = []
+        self.t_lat: list[float] = []
+        self.t_bat: list[float] = []
+        self.bat: list[float] = []
+        self.health: dict[str, tuple[list[float], list[float]]] = {}
+        self.pending_cmds: dict[int, tuple[float, str]] = {}
+        self.state = GcsState(clock=lambda: 0.0, system_id=system_id, statustext_max=10_000)
+
+    def take(self, t: float, msg: Any) -> None:
+        """One message, ``t`` seconds from the log's start."""
+        log = self.log
         kind = msg.get_type()
         log.message_counts[kind] = log.message_counts.get(kind, 0) + 1
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
-        if kind == "COMMAND_LONG" and src != system_id:
+        if kind == "COMMAND_LONG" and src != self.system_id:
             # What the ground station sent; the ACK below closes it (retries keep the first send's time).
-            pending_cmds.setdefault(
+            self.pending_cmds.setdefault(
                 int(msg.command), (t, _COMMAND_NAMES.get(int(msg.command), str(msg.command)))
             )
-            continue
-        if src != system_id:
-            continue
-        state.update(msg, t)
+            return
+        if src != self.system_id:
+            return
+        self.state.update(msg, t)
         if comp == AUTOPILOT_COMPONENT:
-            if kind == "LOCAL_POSITION_NED":
-                t_pos.append(t)
-                pos.append((msg.y, msg.x, -msg.z))
-                vel.append((msg.vy, msg.vx, -msg.vz))
-            elif kind == "HEARTBEAT" and int(msg.autopilot) != _MAV_AUTOPILOT_INVALID:
-                t_hb.append(t)
-                log.modes.append(px4_mode_name(int(msg.custom_mode)))
-                log.armed.append(bool(int(msg.base_mode) & _ARMED_FLAG))
-            elif kind == "ATTITUDE_TARGET":
-                t_sp.append(t)
-            elif kind == "BATTERY_STATUS" and msg.battery_remaining >= 0:
-                t_bat.append(t)
-                bat.append(float(msg.battery_remaining))
-            elif kind == "COMMAND_ACK" and int(msg.command) in pending_cmds:
-                sent_t, name = pending_cmds.pop(int(msg.command))
-                log.commands.append((sent_t, name, result_name(int(msg.result))))
+            self._from_autopilot(kind, t, msg)
         elif comp == ONBOARD_COMPONENT:
-            if kind == "NAMED_VALUE_FLOAT":
-                ts, vs = health.setdefault(str(msg.name).split("\x00", 1)[0], ([], []))
-                ts.append(t)
-                vs.append(float(msg.value))
-            elif kind == "DEBUG_FLOAT_ARRAY" and state.latent_time_s == t:
-                t_lat.append(t)
-                if pos:
-                    log.last_latent_pos_enu_m = np.array(pos[-1])
-            elif kind == "HEARTBEAT":
-                log.onboard_heartbeats += 1
-    if t0 is None:
-        raise ValueError(f"{p}: no MAVLink messages in the log")
-    for cmd_t, name in pending_cmds.values():
-        log.commands.append((cmd_t, name, "NO_ACK"))
-    log.commands.sort()
-    log.start_epoch_s = t0
-    log.duration_s = last_t
-    log.t_pos = np.asarray(t_pos, dtype=np.float64)
-    log.pos_enu_m = np.asarray(pos, dtype=np.float64).reshape(-1, 3)
-    log.vel_enu_m_s = np.asarray(vel, dtype=np.float64).reshape(-1, 3)
-    log.t_hb = np.asarray(t_hb, dtype=np.float64)
-    log.t_setpoint = np.asarray(t_sp, dtype=np.float64)
-    log.latent_times = np.asarray(t_lat, dtype=np.float64)
-    log.last_latent = state.latent
-    log.t_battery = np.asarray(t_bat, dtype=np.float64)
-    log.battery_pct = np.asarray(bat, dtype=np.float64)
-    log.health = {k: (np.asarray(ts), np.asarray(vs)) for k, (ts, vs) in health.items()}
-    log.statustexts = list(state.statustexts)
-    return log
+            self._from_onboard(kind, t, msg)
+
+    def _from_autopilot(self, kind: str, t: float, msg: Any) -> None:
+        log = self.log
+        if kind == "LOCAL_POSITION_NED":
+            self.t_pos.append(t)
+            self.pos.append((msg.y, msg.x, -msg.z))
+            self.vel.append((msg.vy, msg.vx, -msg.vz))
+        elif kind == "HEARTBEAT" and int(msg.autopilot) != _MAV_AUTOPILOT_INVALID:
+            self.t_hb.append(t)
+            log.modes.append(px4_mode_name(int(msg.custom_mode)))
+            log.armed.append(bool(int(msg.base_mode) & _ARMED_FLAG))
+        elif kind == "ATTITUDE_TARGET":
+            self.t_sp.append(t)
+        elif kind == "BATTERY_STATUS" and msg.battery_remaining >= 0:
+            self.t_bat.append(t)
+            self.bat.append(float(msg.battery_remaining))
+        elif kind == "COMMAND_ACK" and int(msg.command) in self.pending_cmds:
+            sent_t, name = self.pending_cmds.pop(int(msg.command))
+            log.commands.append((sent_t, name, result_name(int(msg.result))))
+
+    def _from_onboard(self, kind: str, t: float, msg: Any) -> None:
+        if kind == "NAMED_VALUE_FLOAT":
+            ts, vs = self.health.setdefault(str(msg.name).split("\x00", 1)[0], ([], []))
+            ts.append(t)
+            vs.append(float(msg.value))
+        elif kind == "DEBUG_FLOAT_ARRAY" and self.state.latent_time_s == t:
+            self.t_lat.append(t)
+            if self.pos:
+                self.log.last_latent_pos_enu_m = np.array(self.pos[-1])
+        elif kind == "HEARTBEAT":
+            self.log.onboard_heartbeats += 1
+
+    def finish(self, t0: float, last_t: float) -> FlightLog:
+        """The log, its series as arrays; commands never acknowledged as ``NO_ACK``."""
+        log = self.log
+        for cmd_t, name in self.pending_cmds.values():
+            log.commands.append((cmd_t, name, "NO_ACK"))
+        log.commands.sort()
+        log.start_epoch_s = t0
+        log.duration_s = last_t
+        log.t_pos = np.asarray(self.t_pos, dtype=np.float64)
+        log.pos_enu_m = np.asarray(self.pos, dtype=np.float64).reshape(-1, 3)
+        log.vel_enu_m_s = np.asarray(self.vel, dtype=np.float64).reshape(-1, 3)
+        log.t_hb = np.asarray(self.t_hb, dtype=np.float64)
+        log.t_setpoint = np.asarray(self.t_sp, dtype=np.float64)
+        log.latent_times = np.asarray(self.t_lat, dtype=np.float64)
+        log.last_latent = self.state.latent
+        log.t_battery = np.asarray(self.t_bat, dtype=np.float64)
+        log.battery_pct = np.asarray(self.bat, dtype=np.float64)
+        log.health = {k: (np.asarray(ts), np.asarray(vs)) for k, (ts, vs) in self.health.items()}
+        log.statustexts = list(self.state.statustexts)
+        return log
 
 
 # ------------------------------------------------------------------------------------------- numbers
