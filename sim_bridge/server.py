@@ -2,7 +2,9 @@
 
 MAVLink goes out on PX4 SITL's ports (onboard/API link bound on 14580 sending to 14540, GCS link to 14550),
 LiDAR packets to UDP 7502 as an Ouster sensor sends them, and the sensor metadata JSON is written to a file
-the onboard side reads (a real OS1 serves it over HTTP). Ctrl-C and SIGTERM shut it down cleanly.
+the onboard side reads (a real OS1 serves it over HTTP). Ctrl-C and SIGTERM shut it down cleanly; with
+``--summary-json PATH`` it then writes the run's summary (``sim_bridge.summary.SimSummary``: timing,
+collisions, the autopilot's mode changes, counters) for harnesses to read instead of its log.
 """
 
 from __future__ import annotations
@@ -20,7 +22,9 @@ from types import FrameType
 from sim_bridge.estimator import EstimatorConfig
 from sim_bridge.lidar import CASTERS, LidarConfig, LidarUdpSender
 from sim_bridge.mavlink import MavlinkAutopilot, MavlinkConfig, load_signing_key
+from sim_bridge.px4.modes import NAV_STATE_NAMES
 from sim_bridge.simulator import SimConfig, Simulator
+from sim_bridge.summary import ModeChange, SimCollision, SimSummary, write_sim_summary
 from sim_bridge.worlds import WORLD_KINDS
 
 _LOG = logging.getLogger("latentpilot.sim")
@@ -89,29 +93,68 @@ class SitlServer:
         wall0 = time.monotonic()
         sim0 = self.sim.time_s
         steps = 0
-        self.mavlink.service()
-        while self._running:
-            sim_elapsed = self.sim.time_s - sim0
-            if duration_s is not None and sim_elapsed >= duration_s:
-                break
-            wall_target = wall0 + sim_elapsed / self.speed
-            now = time.monotonic()
-            if now < wall_target:
-                # Sleep in small slices so MAVLink latency stays around a millisecond.
-                time.sleep(min(wall_target - now, 0.002))
-                self.mavlink.service()
-                continue
-            lag = now - wall_target
-            if lag > 0.05:
-                self.stats.lag_events += 1
-            self.stats.max_lag_s = max(self.stats.max_lag_s, lag)
-            self.sim.step()
-            steps += 1
-            if steps % self._mavlink_steps == 0:
-                self.mavlink.service()
-        self.stats.sim_time_s = self.sim.time_s - sim0
-        self.stats.wall_time_s = time.monotonic() - wall0
+        try:
+            self.mavlink.service()
+            while self._running:
+                sim_elapsed = self.sim.time_s - sim0
+                if duration_s is not None and sim_elapsed >= duration_s:
+                    break
+                wall_target = wall0 + sim_elapsed / self.speed
+                now = time.monotonic()
+                if now < wall_target:
+                    # Sleep in small slices so MAVLink latency stays around a millisecond.
+                    time.sleep(min(wall_target - now, 0.002))
+                    self.mavlink.service()
+                    continue
+                lag = now - wall_target
+                if lag > 0.05:
+                    self.stats.lag_events += 1
+                self.stats.max_lag_s = max(self.stats.max_lag_s, lag)
+                self.sim.step()
+                steps += 1
+                if steps % self._mavlink_steps == 0:
+                    self.mavlink.service()
+        finally:
+            # Also when a step raises: the summary then reports the time flown up to the failure.
+            self.stats.sim_time_s = self.sim.time_s - sim0
+            self.stats.wall_time_s = time.monotonic() - wall0
         return self.stats
+
+
+def run_summary(
+    sim: Simulator, mavlink: MavlinkAutopilot, stats: PacingStats, lidar_sender: LidarUdpSender | None
+) -> SimSummary:
+    """Returns what the "SITL down" and "collision at" log lines say, and the mode changes and counters.
+
+    ``counters`` holds the MAVLink counters under the names the "MAVLink counters:" log line uses, plus
+    ``lag_events`` (steps more than 50 ms behind the wall clock), ``lidar_send_errors`` and
+    ``mode_changes_dropped`` (mode changes beyond the commander's history).
+    """
+    cmdr = sim.commander
+    counters = dict(sorted(mavlink.counters.items()))
+    counters["lag_events"] = stats.lag_events
+    counters["lidar_send_errors"] = 0 if lidar_sender is None else lidar_sender.errors
+    counters["mode_changes_dropped"] = cmdr.mode_changes_dropped
+    collisions = tuple(
+        SimCollision(
+            t_s=float(c.time_s),
+            geom=c.geom_name,
+            pos_enu_m=(float(c.position_enu_m[0]), float(c.position_enu_m[1]), float(c.position_enu_m[2])),
+            speed_m_s=float(c.speed_m_s),
+        )
+        for c in sim.collisions
+    )
+    return SimSummary(
+        sim_time_s=stats.sim_time_s,
+        wall_s=stats.wall_time_s,
+        real_time_factor=stats.realtime_factor,
+        max_lag_s=stats.max_lag_s,
+        lidar_packets=stats.lidar_packets_sent,
+        collision_count=len(collisions),
+        collisions=collisions,
+        modes=tuple(ModeChange(t_s=t, mode=NAV_STATE_NAMES[nav]) for t, nav in cmdr.mode_changes),
+        counters=counters,
+    )
 
 
 def _parse_params(items: list[str]) -> dict[str, float]:
@@ -136,6 +179,17 @@ def _xy(text: str) -> tuple[float, float]:
     if not (math.isfinite(x) and math.isfinite(y)):
         raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
     return x, y
+
+
+def _write_summary(path: Path, summary: SimSummary) -> bool:
+    """Writes the run summary; an unwritable path is one error line (and exit status 1), not a traceback."""
+    try:
+        write_sim_summary(path, summary)
+    except OSError as exc:
+        print(f"latentpilot-sim: cannot write the summary to {path}: {exc.strerror or exc}", file=sys.stderr)
+        return False
+    _LOG.info("run summary written to %s", path)
+    return True
 
 
 def build_arg_parser() -> argparse.ArgumentParser:
@@ -217,6 +271,12 @@ def build_arg_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME=VALUE",
         help="PX4 parameter override at boot, repeatable (e.g. COM_OF_LOSS_T=1.0)",
+    )
+    p.add_argument(
+        "--summary-json",
+        type=Path,
+        default=None,
+        help="write the run summary (collisions, modes, counters) here at shutdown, also on SIGTERM/SIGINT",
     )
     p.add_argument("--log-level", default="INFO")
     return p
@@ -310,6 +370,10 @@ def main(argv: list[str] | None = None) -> int:
         mavlink.close()
         if sender is not None:
             sender.close()
+        # In the finally: a run that ends in an exception still leaves its summary for the harness.
+        summary_written = args.summary_json is None or _write_summary(
+            args.summary_json, run_summary(sim, mavlink, server.stats, sender)
+        )
     _LOG.info(
         "SITL down: %.1f s sim in %.1f s wall (%.2fx), max lag %.3f s, %d LiDAR packets, collisions: %d",
         stats.sim_time_s,
@@ -328,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
             c.position_enu_m,
             c.speed_m_s,
         )
-    return 0
+    return 0 if summary_written else 1
 
 
 if __name__ == "__main__":
