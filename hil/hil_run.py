@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import re
@@ -32,10 +33,17 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
-from hil.pin import parse_cores, pin_command
-from hil.sim_demo import collisions_in, free_udp_ports, prepare_models, spawn, stop_process
+from configflags import add_config_flags, config_from_args, flag
+from hil.launch import OnboardLaunch, SimLaunch
+from hil.pin import parse_cores
+from hil.procs import free_udp_ports, stop_process
+from hil.sim_demo import prepare_models, sim_collision_count
+
+if TYPE_CHECKING:
+    from hil.netns import VethNamespace
+    from hil.pty_bridge import PtyBridge
 
 # PX4 SITL's and Ouster's default ports: inside a namespace of its own the onboard side can always use them.
 PX4_PORTS = {"onboard": 14540, "onboard_bind": 14580, "gcs": 14550, "gcs_bind": 18570, "lidar": 7502}
@@ -45,53 +53,63 @@ _ONBOARD_GRACE_S = 60.0
 _TEARDOWN_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
+def _cores_flag(text: str) -> list[int]:
+    """``--cores`` / ``--sitl-cores``: ``parse_cores``, its reason in argparse's one-line error."""
+    try:
+        return parse_cores(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 @dataclass
 class HilConfig:
-    """One HIL run.
+    """One HIL run (``latentpilot-hil``'s flags, but ``--json`` and ``--cleanup``).
 
     Attributes:
         out: directory for logs, models, the metadata, the summary and the report.
-        link: MAVLink transport between the simulator and the onboard runtime: "udp" or "serial".
-        netns: run the onboard runtime in its own network namespace behind a veth pair.
-        cores: CPU cores the onboard runtime is pinned to.
+        link: MAVLink transport between the simulator and the onboard runtime.
+        netns: run the onboard runtime in its own network namespace behind a veth pair (needs root).
+        cores: CPU cores the onboard runtime is pinned to, '1' or '0,1' (by default the last two usable).
         sitl_cores: cores for the simulator (None: not pinned).
         nice: niceness increment of the simulator and the runtime (negative needs root): real-time
-            processes on a machine shared with batch jobs, so that the stand-in for hardware keeps time.
+            processes on a machine shared with batch jobs (e.g. -5), so that the stand-in for hardware keeps time.
         baud: serial line rate, bit/s (link "serial").
         world: simulator world kind.
         seed: world seed.
         goals: the mission, ENU metres from home, 'x,y,z;x,y,z'.
-        no_land: hover at the last goal instead of landing.
-        duration_s: the onboard runtime's --duration.
+        land: land at the last goal (``--no-land``: hover there instead).
+        duration_s: the onboard runtime's time limit (its --duration), s.
         free_ports: without a namespace, use OS-assigned free loopback ports instead of PX4's defaults.
-        gcs_port: where the simulator's GCS link sends, on the host's loopback (a ground station may listen).
+        gcs_port: host UDP port the simulator's GCS link sends to (a ground station may listen).
         encoder: encoder model (None: the shipped one, else a test double).
         agent: agent model (None: shipped, else the analytic test agent).
         decoder: decoder model (None: shipped or test double).
-        onboard_args: extra arguments for ``latentpilot-onboard``.
+        onboard_args: extra arguments for ``latentpilot-onboard`` (``--onboard-arg``, repeatable).
         attach: a running simulator to fly against instead of starting one: keys "autopilot" (pymavlink
             URL), "lidar_port" and "metadata" (path). Only without a namespace.
     """
 
     out: Path = Path("out/hil")
-    link: str = "udp"
+    link: Literal["udp", "serial"] = "udp"
     netns: bool = True
-    cores: list[int] = field(default_factory=lambda: default_cores())
-    sitl_cores: list[int] | None = None
+    cores: list[int] = field(
+        default_factory=lambda: default_cores(), metadata=flag(parse=_cores_flag, metavar="CORES")
+    )
+    sitl_cores: list[int] | None = field(default=None, metadata=flag(parse=_cores_flag, metavar="CORES"))
     nice: int = 0
     baud: int = 921600
     world: str = "empty"
     seed: int = 0
     goals: str = "6,0,1.5"
-    no_land: bool = False
-    duration_s: float = 120.0
+    land: bool = True
+    duration_s: float = field(default=120.0, metadata=flag(name="--duration"))
     free_ports: bool = False
     gcs_port: int = 14550
     encoder: Path | None = None
     agent: Path | None = None
     decoder: Path | None = None
-    onboard_args: list[str] = field(default_factory=list)
-    attach: dict[str, Any] | None = None
+    onboard_args: list[str] = field(default_factory=list, metadata=flag(skip=True))
+    attach: dict[str, Any] | None = field(default=None, metadata=flag(skip=True))
 
     def validate(self) -> None:
         """Raises ValueError on a contradictory or out-of-range configuration."""
@@ -213,12 +231,7 @@ def run_hil(cfg: HilConfig, log: Any = print) -> HilResult:
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()
     res = HilResult(link=cfg.link, onboard_cores=cores)
-    if cfg.encoder and cfg.agent:
-        enc, agent, dec = cfg.encoder, cfg.agent, cfg.decoder
-    else:
-        enc_d, agent_d, dec_d, which = prepare_models(out)
-        enc, agent, dec = cfg.encoder or enc_d, cfg.agent or agent_d, cfg.decoder or dec_d
-        log(f"models: {which}")
+    models = _models(cfg, out, log)
     summary_path = out / "onboard_summary.json"
     summary_path.unlink(missing_ok=True)
     procs: list[subprocess.Popen[bytes]] = []
@@ -242,87 +255,26 @@ def run_hil(cfg: HilConfig, log: Any = print) -> HilResult:
             log(f"serial line {bridge.end_a} (autopilot) <-> {bridge.end_b} (onboard) at {cfg.baud} baud")
         # Stop the children first (the ExitStack then closes the bridge and deletes the namespace).
         stack.callback(_stop_all, procs)
-        if cfg.attach is not None:
-            meta = Path(cfg.attach["metadata"])
-            autopilot_url = str(cfg.attach["autopilot"])
-            lidar_port = int(cfg.attach["lidar_port"])
-            lidar_host = "127.0.0.1"
-            sitl = None
-        else:
-            meta = out / "os1_metadata.json"
-            meta.unlink(missing_ok=True)
-            if ns is not None:
-                ports = dict(PX4_PORTS, gcs=cfg.gcs_port)
-                sim_host, onboard_addr, lidar_host = ns.host_ip, ns.ns_ip, "0.0.0.0"
-            else:
-                ports = (
-                    dict(zip(PX4_PORTS, free_udp_ports(len(PX4_PORTS)), strict=True))
-                    if cfg.free_ports
-                    else dict(PX4_PORTS, gcs=cfg.gcs_port)
-                )
-                sim_host = onboard_addr = lidar_host = "127.0.0.1"
-            sitl_cmd = [
-                *[sys.executable, "-m", "sim_bridge.server", "--world", cfg.world, "--seed", str(cfg.seed)],
-                *["--metadata", str(meta), "--host", sim_host, "--onboard-host", onboard_addr],
-                *["--gcs-host", "127.0.0.1", "--lidar-host", onboard_addr],
-                *["--onboard-bind-port", str(ports["onboard_bind"]), "--onboard-port", str(ports["onboard"])],
-                *["--gcs-bind-port", str(ports["gcs_bind"]), "--gcs-port", str(ports["gcs"])],
-                *["--lidar-port", str(ports["lidar"])],
-            ]
-            if bridge is not None:
-                sitl_cmd += ["--onboard-serial", f"{bridge.end_a},{cfg.baud}"]
-            if sitl_cores or cfg.nice:
-                sitl_cmd = pin_command(sitl_cores, sitl_cmd, cfg.nice)
-            res.commands["sitl"] = sitl_cmd
-            sitl = spawn(sitl_cmd, out / "sitl.log")
-            procs.append(sitl)
-            deadline = time.monotonic() + _METADATA_TIMEOUT_S
-            while not meta.exists() and time.monotonic() < deadline and sitl.poll() is None:
-                time.sleep(0.1)
-            if not meta.exists():
-                res.reason = f"the simulator did not start (exit {sitl.poll()}; log {out / 'sitl.log'})"
-                return _finish(res, t_start)
-            lidar_port = ports["lidar"]
-            if bridge is not None:
-                autopilot_url = f"{bridge.end_b},{cfg.baud}"
-            elif ns is not None:
-                autopilot_url = f"udpin:0.0.0.0:{ports['onboard']}"
-            else:
-                autopilot_url = f"udpin:127.0.0.1:{ports['onboard']}"
-        onboard_cmd = [
-            *[sys.executable, "-m", "onboard.cli", "--autopilot", autopilot_url],
-            *["--lidar-host", lidar_host, "--lidar-port", str(lidar_port), "--lidar-metadata", str(meta)],
-            *["--lidar-clock", "autopilot", "--encoder", str(enc), "--agent", str(agent)],
-            *(["--decoder", str(dec)] if dec else []),
-            *["--goals", cfg.goals, "--summary-json", str(summary_path), "--duration", str(cfg.duration_s)],
-            *(["--no-land"] if cfg.no_land else []),
-            *cfg.onboard_args,
-        ]
-        onboard_cmd = pin_command(cores, onboard_cmd, cfg.nice)
-        if ns is not None:
-            onboard_cmd = [*ns.exec_prefix(), *onboard_cmd]
-        res.commands["onboard"] = onboard_cmd
-        log(f"onboard runtime on cores {cores}: {autopilot_url}, LiDAR on {lidar_host}:{lidar_port}")
-        onboard = spawn(onboard_cmd, out / "onboard.log")
+        target = (
+            _attach_target(cfg)
+            if cfg.attach is not None
+            else _start_simulator(cfg, ns, bridge, procs, res, sitl_cores)
+        )
+        if target is None:
+            return _finish(res, t_start)
+        onboard_launch = _onboard_launch(cfg, target, models, cores, summary_path, ns)
+        res.commands["onboard"] = onboard_launch.argv()
+        log(
+            f"onboard runtime on cores {cores}: {target.autopilot}, LiDAR on {target.lidar_host}:{target.lidar_port}"
+        )
+        onboard = onboard_launch.start(out / "onboard.log")
         procs.append(onboard)
         watch = _ProcessWatch(onboard.pid)
-        deadline = time.monotonic() + cfg.duration_s + _ONBOARD_GRACE_S
-        while onboard.poll() is None:
-            watch.sample()
-            if sitl is not None and sitl.poll() is not None:
-                res.reason = f"the simulator exited ({sitl.returncode}) during the flight"
-                break
-            if time.monotonic() > deadline:
-                res.reason = (
-                    f"the onboard runtime did not finish within {cfg.duration_s + _ONBOARD_GRACE_S:.0f} s"
-                )
-                break
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                onboard.wait(0.5)
+        _watch_flight(cfg, onboard, target.sitl, watch, res)
         res.onboard_exit_code = stop_process(onboard)
-        if sitl is not None:
-            stop_process(sitl)
-            res.collisions = collisions_in(out / "sitl.log")
+        if target.sitl is not None:
+            stop_process(target.sitl)
+            res.collisions = sim_collision_count(out / SIM_SUMMARY)
         if ns is not None:
             res.veth_bytes_host_rx_tx = ns.host_if_bytes()
         if bridge is not None:
@@ -332,6 +284,154 @@ def run_hil(cfg: HilConfig, log: Any = print) -> HilResult:
         res.onboard_thread_cores = [list(c) for c in sorted({tuple(c) for c in watch.threads.values()})]
         if watch.netns is not None:
             res.onboard_in_own_netns = watch.netns != os.readlink("/proc/self/ns/net")
+    _judge(cfg, res, summary_path)
+    return _finish(res, t_start)
+
+
+SIM_SUMMARY = "sitl_summary.json"
+"""The simulator's summary (``latentpilot-sim --summary-json``), in the run's output directory."""
+
+
+@dataclass(frozen=True)
+class _Target:
+    """What the onboard runtime flies against: the autopilot's link, the LiDAR and the simulator process."""
+
+    autopilot: str
+    lidar_host: str
+    lidar_port: int
+    metadata: Path
+    sitl: subprocess.Popen[bytes] | None
+
+
+def _models(cfg: HilConfig, out: Path, log: Any) -> tuple[Path, Path, Path | None]:
+    """(encoder, agent, decoder): the configured ones, the shipped ones or test doubles for the rest."""
+    if cfg.encoder and cfg.agent:
+        return cfg.encoder, cfg.agent, cfg.decoder
+    enc_d, agent_d, dec_d, which = prepare_models(out)
+    log(f"models: {which}")
+    return cfg.encoder or enc_d, cfg.agent or agent_d, cfg.decoder or dec_d
+
+
+def _attach_target(cfg: HilConfig) -> _Target:
+    """A running simulator (``cfg.attach``)."""
+    assert cfg.attach is not None
+    return _Target(
+        autopilot=str(cfg.attach["autopilot"]),
+        lidar_host="127.0.0.1",
+        lidar_port=int(cfg.attach["lidar_port"]),
+        metadata=Path(cfg.attach["metadata"]),
+        sitl=None,
+    )
+
+
+def _start_simulator(
+    cfg: HilConfig,
+    ns: VethNamespace | None,
+    bridge: PtyBridge | None,
+    procs: list[subprocess.Popen[bytes]],
+    res: HilResult,
+    sitl_cores: list[int] | None,
+) -> _Target | None:
+    """Starts the simulator and waits for its LiDAR metadata; None (``res.reason`` set) when it did not come up."""
+    out = cfg.out
+    meta = out / "os1_metadata.json"
+    for stale in (meta, out / SIM_SUMMARY):
+        stale.unlink(missing_ok=True)
+    if ns is not None:
+        ports = dict(PX4_PORTS, gcs=cfg.gcs_port)
+        sim_host, onboard_addr, lidar_host = ns.host_ip, ns.ns_ip, "0.0.0.0"
+    else:
+        ports = (
+            dict(zip(PX4_PORTS, free_udp_ports(len(PX4_PORTS)), strict=True))
+            if cfg.free_ports
+            else dict(PX4_PORTS, gcs=cfg.gcs_port)
+        )
+        sim_host = onboard_addr = lidar_host = "127.0.0.1"
+    launch = SimLaunch(
+        world=cfg.world,
+        seed=cfg.seed,
+        metadata=meta,
+        summary_json=out / SIM_SUMMARY,
+        host=sim_host,
+        onboard_host=onboard_addr,
+        gcs_host="127.0.0.1",
+        lidar_host=onboard_addr,
+        onboard_serial=None if bridge is None else f"{bridge.end_a},{cfg.baud}",
+        cores=None if sitl_cores is None else tuple(sitl_cores),
+        nice=cfg.nice,
+    ).with_ports(ports)
+    res.commands["sitl"] = launch.argv()
+    sitl = launch.start(out / "sitl.log")
+    procs.append(sitl)
+    deadline = time.monotonic() + _METADATA_TIMEOUT_S
+    while not meta.exists() and time.monotonic() < deadline and sitl.poll() is None:
+        time.sleep(0.1)
+    if not meta.exists():
+        res.reason = f"the simulator did not start (exit {sitl.poll()}; log {out / 'sitl.log'})"
+        return None
+    if bridge is not None:
+        autopilot_url = f"{bridge.end_b},{cfg.baud}"
+    elif ns is not None:
+        autopilot_url = f"udpin:0.0.0.0:{ports['onboard']}"
+    else:
+        autopilot_url = f"udpin:127.0.0.1:{ports['onboard']}"
+    return _Target(autopilot_url, lidar_host, ports["lidar"], meta, sitl)
+
+
+def _onboard_launch(
+    cfg: HilConfig,
+    target: _Target,
+    models: tuple[Path, Path, Path | None],
+    cores: list[int],
+    summary_path: Path,
+    ns: VethNamespace | None,
+) -> OnboardLaunch:
+    """The onboard runtime, pinned to its cores (inside the namespace when there is one)."""
+    enc, agent, dec = models
+    return OnboardLaunch(
+        autopilot=target.autopilot,
+        lidar_host=target.lidar_host,
+        lidar_port=target.lidar_port,
+        lidar_metadata=target.metadata,
+        encoder=enc,
+        agent=agent,
+        decoder=dec or None,
+        goals=cfg.goals,
+        summary_json=summary_path,
+        duration_s=cfg.duration_s,
+        no_land=not cfg.land,
+        extra=tuple(cfg.onboard_args),
+        cores=tuple(cores),
+        nice=cfg.nice,
+        launcher=tuple(ns.exec_prefix()) if ns is not None else (),
+    )
+
+
+def _watch_flight(
+    cfg: HilConfig,
+    onboard: subprocess.Popen[bytes],
+    sitl: subprocess.Popen[bytes] | None,
+    watch: _ProcessWatch,
+    res: HilResult,
+) -> None:
+    """Samples the onboard threads until the runtime ends, the simulator dies or the time is up."""
+    deadline = time.monotonic() + cfg.duration_s + _ONBOARD_GRACE_S
+    while onboard.poll() is None:
+        watch.sample()
+        if sitl is not None and sitl.poll() is not None:
+            res.reason = f"the simulator exited ({sitl.returncode}) during the flight"
+            break
+        if time.monotonic() > deadline:
+            res.reason = (
+                f"the onboard runtime did not finish within {cfg.duration_s + _ONBOARD_GRACE_S:.0f} s"
+            )
+            break
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            onboard.wait(0.5)
+
+
+def _judge(cfg: HilConfig, res: HilResult, summary_path: Path) -> None:
+    """Reads the onboard summary and decides ``res.ok`` and ``res.reason``."""
     if summary_path.exists():
         res.summary = json.loads(summary_path.read_text())
     if not res.reason:
@@ -341,7 +441,6 @@ def run_hil(cfg: HilConfig, log: Any = print) -> HilResult:
     res.ok = bool(res.summary.get("ok")) and res.onboard_exit_code == 0 and no_collision
     if res.ok is False and res.collisions > 0:
         res.reason += f"; {res.collisions} collisions"
-    return _finish(res, t_start)
 
 
 def _stop_all(procs: list[subprocess.Popen[bytes]]) -> None:
@@ -398,34 +497,7 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="latentpilot-hil", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--link", choices=("udp", "serial"), default="udp", help="MAVLink transport (default udp)")
-    p.add_argument(
-        "--netns",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="run the onboard runtime in its own network namespace behind a veth pair (needs root)",
-    )
-    p.add_argument("--cores", default=None, help="onboard cores, '1' or '0,1' (default: the last two)")
-    p.add_argument("--sitl-cores", default=None, help="simulator cores (default: not pinned)")
-    p.add_argument(
-        "--nice",
-        type=int,
-        default=0,
-        help="niceness of the simulator and the runtime; e.g. -5 on a machine shared with batch jobs (root)",
-    )
-    p.add_argument("--baud", type=int, default=921600, help="serial line rate, bit/s (default 921600)")
-    p.add_argument("--world", default="empty")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--goals", default="6,0,1.5", help="mission, ENU metres from home: 'x,y,z;x,y,z'")
-    p.add_argument("--no-land", action="store_true", help="hover at the last goal instead of landing")
-    p.add_argument("--duration", type=float, default=120.0, help="the onboard runtime's time limit, s")
-    p.add_argument(
-        "--free-ports", action="store_true", help="without a namespace: free loopback ports, not PX4's"
-    )
-    p.add_argument("--gcs-port", type=int, default=14550, help="host UDP port the GCS link sends to")
-    p.add_argument("--encoder", type=Path, default=None)
-    p.add_argument("--agent", type=Path, default=None)
-    p.add_argument("--decoder", type=Path, default=None)
+    add_config_flags(p, HilConfig)
     p.add_argument(
         "--onboard-arg",
         action="append",
@@ -433,7 +505,6 @@ def build_arg_parser() -> argparse.ArgumentParser:
         metavar="ARG",
         help="extra latentpilot-onboard argument, repeatable (--onboard-arg=--max-jerk --onboard-arg=20)",
     )
-    p.add_argument("--out", type=Path, default=Path("out/hil"))
     p.add_argument(
         "--json", type=Path, default=None, help="write the result here (default OUT/hil_report.json)"
     )
@@ -445,7 +516,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Runs ``latentpilot-hil``; 0 on a completed mission, 1 on a failed one, 2 on bad arguments or setup."""
-    args = build_arg_parser().parse_args(argv)
+    parser = build_arg_parser()
+    args = parser.parse_args(argv)
     if args.cleanup:
         from hil.netns import capability_problem, cleanup_stale
 
@@ -456,27 +528,9 @@ def main(argv: list[str] | None = None) -> int:
         removed = cleanup_stale()
         print(f"removed: {', '.join(removed) if removed else 'nothing'}")
         return 0
+    cfg = config_from_args(parser, args, base=HilConfig())
+    cfg = dataclasses.replace(cfg, onboard_args=list(args.onboard_arg))
     try:
-        cfg = HilConfig(
-            out=args.out,
-            link=args.link,
-            netns=args.netns,
-            cores=parse_cores(args.cores) if args.cores else default_cores(),
-            sitl_cores=parse_cores(args.sitl_cores) if args.sitl_cores else None,
-            nice=args.nice,
-            baud=args.baud,
-            world=args.world,
-            seed=args.seed,
-            goals=args.goals,
-            no_land=args.no_land,
-            duration_s=args.duration,
-            free_ports=args.free_ports,
-            gcs_port=args.gcs_port,
-            encoder=args.encoder,
-            agent=args.agent,
-            decoder=args.decoder,
-            onboard_args=args.onboard_arg,
-        )
         cfg.validate()
     except ValueError as exc:
         print(f"latentpilot-hil: {exc}", file=sys.stderr)
@@ -496,7 +550,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"latentpilot-hil: {exc}", file=sys.stderr)
         return 2
     print(format_result(res))
-    report = args.json or args.out / "hil_report.json"
+    report = args.json or cfg.out / "hil_report.json"
     report.parent.mkdir(parents=True, exist_ok=True)
     report.write_text(json.dumps(asdict(res), indent=2))
     return 0 if res.ok else 1

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import subprocess
 import sys
 import time
@@ -25,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.launch import OnboardLaunch, SimLaunch, sim_summary_or_none
+from hil.procs import free_udp_ports, spawn, stop_process
 from hil.px4_client import PX4_AUTO_SUB, PX4_MAIN_MODE, Px4Client
 from onboard.recording import rerun_available
 from sim_bridge.worlds import make_world
@@ -153,17 +154,6 @@ def _run_for(client: Px4Client, seconds: float, tick: object, sample: object = N
             sample()
 
 
-def spawn(cmd: list[str], log_path: Path | None) -> subprocess.Popen[bytes]:
-    """Starts ``cmd`` in its own process group (so it can be stopped whole), output to ``log_path``."""
-    if log_path is None:
-        return subprocess.Popen(
-            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, start_new_session=True
-        )
-    # The child keeps its own copy of the descriptor; ours can close at once.
-    with open(log_path, "wb") as log:
-        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-
-
 def start_sitl(
     world: str = "empty",
     seed: int = 0,
@@ -172,31 +162,8 @@ def start_sitl(
     log_path: Path | None = None,
 ) -> subprocess.Popen[bytes]:
     """Starts ``latentpilot-sim`` as a child process (its own process group, so it can be stopped whole)."""
-    ports = ports or {}
-    cmd = [sys.executable, "-m", "sim_bridge.server", "--world", world, "--seed", str(seed)]
-    for flag, key in (
-        ("--onboard-port", "onboard"),
-        ("--onboard-bind-port", "onboard_bind"),
-        ("--gcs-port", "gcs"),
-        ("--gcs-bind-port", "gcs_bind"),
-        ("--lidar-port", "lidar"),
-    ):
-        if key in ports:
-            cmd += [flag, str(ports[key])]
-    cmd += extra or []
-    return spawn(cmd, log_path)
-
-
-def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int:
-    """SIGTERM, then SIGKILL after ``timeout_s``; returns the exit code."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
+    launch = SimLaunch(world=world, seed=seed, extra=tuple(extra or ())).with_ports(ports or {})
+    return launch.start(log_path)
 
 
 def prepare_models(out: Path) -> tuple[Path, Path, Path, str]:
@@ -254,20 +221,6 @@ def evaluation_test_mission(
     return spawn, goals
 
 
-def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
-    """Returns ``n`` distinct UDP ports on ``host`` that were free a moment ago (OS-assigned)."""
-    import socket
-
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind((host, 0))
-        return [int(s.getsockname()[1]) for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 def demo_ports(free: bool) -> dict[str, int]:
     """PX4 SITL's default ports, or free loopback ports (CI, or beside another SITL on the machine)."""
     names = ("onboard", "onboard_bind", "gcs", "gcs_bind", "lidar")
@@ -301,11 +254,15 @@ def fly_onboard_mission(
     ports = ports or demo_ports(free=False)
     encoder, agent, decoder, which = prepare_models(out)
     meta = out / "os1_metadata.json"
-    meta.unlink(missing_ok=True)
-    extra = ["--metadata", str(meta)]
-    if spawn_xy_m is not None:
-        extra.append(f"--spawn={spawn_xy_m[0]:.3f},{spawn_xy_m[1]:.3f}")  # '=': x may be negative
-    sitl = start_sitl(world, seed, ports=ports, extra=extra, log_path=out / "sitl_mission.log")
+    sim_summary_path = out / "sitl_mission_summary.json"
+    summary_path = out / "onboard_summary.json"
+    for stale in (meta, sim_summary_path):
+        stale.unlink(missing_ok=True)
+    spawn_xy = None if spawn_xy_m is None else (round(spawn_xy_m[0], 3), round(spawn_xy_m[1], 3))
+    sitl_launch = SimLaunch(
+        world=world, seed=seed, spawn_xy_m=spawn_xy, metadata=meta, summary_json=sim_summary_path
+    ).with_ports(ports)
+    sitl = sitl_launch.start(out / "sitl_mission.log")
     procs: list[subprocess.Popen[bytes]] = [sitl]
     try:
         deadline = time.monotonic() + SITL_START_TIMEOUT_S
@@ -329,38 +286,22 @@ def fly_onboard_mission(
             str(decoder),
         ]
         procs.append(spawn(gcs_cmd, out / "gcs.log"))
-        summary_path = out / "onboard_summary.json"
-        onboard_cmd = [
-            sys.executable,
-            "-m",
-            "onboard.cli",
-            "--autopilot",
-            f"udpin:127.0.0.1:{ports['onboard']}",
-            "--lidar-host",
-            "127.0.0.1",
-            "--lidar-port",
-            str(ports["lidar"]),
-            "--lidar-metadata",
-            str(meta),
-            "--lidar-clock",
-            "autopilot",
-            "--encoder",
-            str(encoder),
-            "--agent",
-            str(agent),
-            "--decoder",
-            str(decoder),
-            f"--goals={goals}",  # '=': a goal may start with a minus
-            "--summary-json",
-            str(summary_path),
-            "--duration",
-            str(onboard_duration_s),
-        ]
         recording = out / "flight.rrd"
         recording.unlink(missing_ok=True)
-        if record:
-            onboard_cmd += ["--record", str(recording)]
-        onboard = spawn(onboard_cmd, out / "onboard.log")
+        onboard_launch = OnboardLaunch(
+            autopilot=f"udpin:127.0.0.1:{ports['onboard']}",
+            lidar_host="127.0.0.1",
+            lidar_port=ports["lidar"],
+            lidar_metadata=meta,
+            encoder=encoder,
+            agent=agent,
+            decoder=decoder,
+            goals=goals,
+            summary_json=summary_path,
+            duration_s=onboard_duration_s,
+            record=recording if record else None,
+        )
+        onboard = onboard_launch.start(out / "onboard.log")
         procs.append(onboard)
         # Model loading and start-up come before the runtime's own --duration clock starts.
         limit_s = onboard_duration_s + 30
@@ -372,7 +313,7 @@ def fly_onboard_mission(
         for proc in reversed(procs):
             stop_process(proc)
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-    collisions = collisions_in(out / "sitl_mission.log")
+    collisions = sim_collision_count(sim_summary_path)
     from groundstation.report import build_report
 
     report = build_report(tlog, out / "report", world_kind=world, world_seed=seed, decoder=decoder)
@@ -398,12 +339,10 @@ def fly_onboard_mission(
     return ok, text
 
 
-def collisions_in(log: Path) -> int:
-    """Returns the collision count the SITL logged at shutdown, or -1 when its log has none (it crashed)."""
-    import re
-
-    m = re.search(r"collisions: (\d+)", log.read_text()) if log.exists() else None
-    return int(m.group(1)) if m else -1
+def sim_collision_count(summary_path: Path) -> int:
+    """The collision count of the simulator's summary, or -1 when it wrote none (it crashed)."""
+    summary = sim_summary_or_none(summary_path)
+    return -1 if summary is None else summary.collision_count
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -498,13 +437,8 @@ def main(argv: list[str] | None = None) -> int:
 def _client_checks(args: argparse.Namespace) -> int:
     print("part 1: a plain pymavlink client flies the SITL")
     ports = demo_ports(free=args.short or args.free_ports)
-    sitl = start_sitl(
-        args.world,
-        args.seed,
-        ports=ports,
-        extra=["--metadata", str(args.out / "os1_metadata.json")],
-        log_path=args.out / "sitl.log",
-    )
+    launch = SimLaunch(world=args.world, seed=args.seed, metadata=args.out / "os1_metadata.json")
+    sitl = launch.with_ports(ports).start(args.out / "sitl.log")
     client = Px4Client(port=ports["onboard"])
     client.abort_reason = lambda: (
         f"the SITL exited with code {sitl.returncode}" if sitl.poll() is not None else None

@@ -41,6 +41,13 @@ from typing import Any
 import numpy as np
 
 THESIS_MS = {"tsdf": 32.0, "encoder": 49.0, "agent": 2.4, "total": 83.0}
+ARCH4_RECIPE = (
+    "export the thesis's encoder architecture #4 with untrained weights (needs torch), "
+    'python -c "from training.cvae.export import export_encoder; from training.cvae.model import Cvae; '
+    "export_encoder(Cvae(), 'out/bench/arch4_encoder.onnx')\", "
+    "then time it with --encoder out/bench/arch4_encoder.onnx"
+)
+"""How to time the real encoder graph's cost without shipped models: the CVAE lives in training, above hil."""
 
 
 def record(n_scans: int, cache: Path, seed: int) -> dict[str, np.ndarray]:
@@ -91,23 +98,24 @@ def record(n_scans: int, cache: Path, seed: int) -> dict[str, np.ndarray]:
     return data
 
 
-def make_core(metadata_json: str, model_dir: Path, arch4: bool) -> tuple[Any, str]:
-    """Returns the PilotCore to time and what it runs: each shipped model where one exists, else a stand-in."""
+def make_core(metadata_json: str, model_dir: Path, encoder: Path | None = None) -> tuple[Any, str]:
+    """Returns the PilotCore to time and what it runs: each shipped model where one exists, else a stand-in.
+
+    Args:
+        metadata_json: the recorded scans' LiDAR metadata.
+        model_dir: where stand-in models are built.
+        encoder: an encoder.onnx to time instead of the shipped one (``--encoder``).
+    """
     from onboard.core import PilotCore
     from onboard.perception.lidar_geometry import LidarGeometry
     from onboard.policy import load_models
     from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
 
     shipped = Path(__file__).resolve().parents[1] / "onboard" / "models"
-    if (shipped / "encoder.onnx").exists():
+    if encoder is not None:
+        enc, enc_which = encoder, f"encoder {encoder}"
+    elif (shipped / "encoder.onnx").exists():
         enc, enc_which = shipped / "encoder.onnx", "shipped encoder"
-    elif arch4:
-        # The thesis's encoder architecture #4 with untrained weights: the real graph's cost.
-        from training.cvae.export import export_encoder
-        from training.cvae.model import Cvae
-
-        enc, enc_which = model_dir / "encoder.onnx", "CVAE arch #4 encoder (untrained weights)"
-        export_encoder(Cvae(), enc)
     else:
         enc, enc_which = model_dir / "encoder.onnx", "test encoder"
         build_test_encoder(enc)
@@ -304,7 +312,7 @@ def _replay(
     data = {k: (v[: args.scans] if k != "metadata" else v) for k, v in data.items()}
     os.sched_setaffinity(0, cores)
     with tempfile.TemporaryDirectory() as tmp:
-        core, which = make_core(str(data["metadata"]), Path(tmp), args.arch4)
+        core, which = make_core(str(data["metadata"]), Path(tmp), args.encoder)
         core.integrate_scan(data["ranges"][0], data["positions"][0], data["quats"][0])  # warm-up (numba)
         lat = latency(core, data)
         recorder = _replay_recorder(args, core) if args.record is not None else None
@@ -413,7 +421,7 @@ def _live(
         world=args.world,
         seed=args.seed,
         goals=args.goals,
-        no_land=True,
+        land=False,
         duration_s=args.live_seconds,
         free_ports=True,
         encoder=enc,
@@ -451,8 +459,8 @@ def _live(
     return lat, ticks, which, flight
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Runs the timing check; 0 when it passes the budget, 1 when not, 2 on bad arguments."""
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Returns the parser of ``latentpilot-timing-check``."""
     p = argparse.ArgumentParser(
         prog="latentpilot-timing-check",
         description=__doc__,
@@ -482,10 +490,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget-p99-ms", type=float, default=8.0, help="pass/fail budget of the total p99")
     p.add_argument("--max-deadline-misses", type=int, default=0)
     p.add_argument(
-        "--arch4",
-        action="store_true",
-        help="without shipped models, time the thesis's encoder architecture #4 (needs torch)",
+        "--encoder",
+        type=Path,
+        default=None,
+        metavar="ENCODER.onnx",
+        help="replay: time this encoder instead of the shipped one (or the test encoder where none ships)",
     )
+    p.add_argument("--arch4", action="store_true", help=f"replaced by --encoder: {ARCH4_RECIPE}")
     live = p.add_argument_group("live mode: the onboard runtime flying against SITL")
     live.add_argument("--live", action="store_true", help="time a live flight instead of replayed scans")
     live.add_argument("--live-seconds", type=float, default=30.0, help="how long the runtime flies, s")
@@ -505,9 +516,20 @@ def main(argv: list[str] | None = None) -> int:
     live.add_argument(
         "--live-out", type=Path, default=Path("out/bench/timing_live"), help="logs of the flight"
     )
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the timing check; 0 when it passes the budget, 1 when not, 2 on bad arguments."""
+    args = build_arg_parser().parse_args(argv)
     from hil.pin import parse_cores
 
+    if args.arch4:
+        print(
+            f"latentpilot-timing-check: --arch4 is gone (hil does not import training): {ARCH4_RECIPE}",
+            file=sys.stderr,
+        )
+        return 2
     try:
         cores = parse_cores(args.cores)
         if args.live and not (args.live_seconds > 0):
