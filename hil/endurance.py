@@ -12,8 +12,8 @@ of many goals (``--no-land``) for ``--duration-s``. Every ``--sample-s`` it reco
   ``goal_idx`` (goals reached so far);
 * the autopilot mode, how fast the SITL's clock runs against the wall clock, and the load average.
 
-At the end it stops the onboard runtime (which writes its ``--summary-json``) and the SITL (which logs its
-collisions), then writes ``endurance.json``, ``endurance.md`` (a table per ``--window-s``) and
+At the end it stops the onboard runtime (which writes its ``--summary-json``) and the SITL (which writes its
+own, with the collisions), then writes ``endurance.json``, ``endurance.md`` (a table per ``--window-s``) and
 ``endurance.png`` (memory and latency over time) into ``--out``. Passes (exit 0) when:
 
 * missed deadlines <= ``--max-miss-fraction`` of the ticks (default 0.1 %);
@@ -35,18 +35,21 @@ import json
 import math
 import os
 import signal
+import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
+from configflags import add_config_flags, config_from_args
 from hil.faults.runner import _raise_priority
 from hil.faults.stack import (
     _ONBOARD_STARTUP_PHASES,
+    SimRun,
     Stack,
     StackConfig,
     autogroup_nice,
@@ -61,6 +64,46 @@ PILLAR_LEG = ("6,0,1.5", "-6,0,1.5")
 MIN_LEG_S = 2.0
 # NAMED_VALUE_FLOAT figures sampled from the onboard runtime.
 HEALTH_NAMES = ("tick_p50", "tick_p99", "s2l_p99", "dl_miss", "ticks", "goal_idx")
+
+
+@dataclass(frozen=True)
+class EnduranceConfig:
+    """One endurance flight and the criteria it is judged by (``latentpilot-endurance``'s flags).
+
+    Attributes:
+        duration_s: flight time after the onboard start, s.
+        sample_s: sampling period, s.
+        window_s: report window, s.
+        warmup_s: samples before this are left out of fits, s.
+        seed: world and noise seed.
+        agent: the agent that flies: the shipped one (a test double where none ships) or the analytic test double.
+        out: logs, models and the report.
+        nice: niceness increment of the stack (where permitted).
+        start_timeout_s: time to get the mission under way, s.
+        max_miss_fraction: missed deadlines / ticks budget.
+        max_rss_slope_mib_h: onboard RSS growth bound, MiB/h.
+        p99_margin_ms: allowed rise of the tick p99, ms.
+        p99_margin_fraction: allowed rise of the tick p99, of the first window's.
+    """
+
+    duration_s: float = 1800.0
+    sample_s: float = 10.0
+    window_s: float = 300.0
+    warmup_s: float = 120.0
+    seed: int = 0
+    agent: Literal["shipped", "test-double"] = "shipped"
+    out: Path = Path("out/endurance")
+    nice: int = -5
+    start_timeout_s: float = 90.0
+    max_miss_fraction: float = 0.001
+    max_rss_slope_mib_h: float = 10.0
+    p99_margin_ms: float = 2.0
+    p99_margin_fraction: float = 0.5
+
+    def __post_init__(self) -> None:
+        """Refuses durations that are not positive."""
+        if self.duration_s <= 0 or self.sample_s <= 0 or self.window_s <= 0:
+            raise ValueError("durations must be positive")
 
 
 @dataclass
@@ -231,101 +274,35 @@ def _on_signal(signum: int, _frame: FrameType | None) -> None:
     raise _Interrupted(f"signal {signum}")
 
 
-def fly(args: argparse.Namespace, command: str) -> EnduranceReport:
-    """Runs the stack for ``args.duration_s`` and returns the report (every process stopped)."""
-    out: Path = args.out
+def fly(config: EnduranceConfig, command: str) -> EnduranceReport:
+    """Runs the stack for ``config.duration_s`` and returns the report (every process stopped)."""
+    out: Path = config.out
     out.mkdir(parents=True, exist_ok=True)
-    report = EnduranceReport(command=command, duration_s=args.duration_s, world="pillar")
-    report.criteria = _criteria(args)
+    report = EnduranceReport(command=command, duration_s=config.duration_s, world="pillar")
+    report.criteria = _criteria(config)
     # Before the stack exists: its threads and processes inherit the priority (as the fault campaign does).
-    niceness_before = _raise_priority(args.nice)
-    group_before = autogroup_nice(os.getpid()) if niceness_before is not None else None
-    if group_before is not None:
-        set_autogroup_nice(os.getpid(), group_before + args.nice)
-    report.priority = (
-        f"niceness {os.getpriority(os.PRIO_PROCESS, 0)}, autogroup {autogroup_nice(os.getpid())}"
-    )
-    if niceness_before is None and args.nice != 0:
-        report.priority += f" (raising the priority by {-args.nice} not permitted)"
+    niceness_before, group_before = _raise_stack_priority(config.nice, report)
     stack: Stack | None = None
-    t0 = time.monotonic()
     collisions_t_s: list[float] = []
     try:
         stack = Stack(
             StackConfig(
                 world="pillar",
-                seed=args.seed,
-                goals=mission_goals(args.duration_s),
+                seed=config.seed,
+                goals=mission_goals(config.duration_s),
                 out=out,
-                sim_nice=args.nice,
-                onboard_nice=args.nice,
+                sim_nice=config.nice,
+                onboard_nice=config.nice,
             )
         )
-        encoder, agent, decoder, report.models = prepare_models(out)
-        if args.agent == "test-double":
-            # Endurance watches the runtime (memory, latency, deadlines), not the policy: the analytic go-to-goal
-            # agent flies the same mission every time, so a collision of the learned agent cannot end the run.
-            from onboard.testing_models import build_go_to_goal_agent
-
-            agent = out / "models" / "agent_test_double.onnx"
-            agent.parent.mkdir(parents=True, exist_ok=True)
-            build_go_to_goal_agent(agent)
-            report.models = report.models.replace("agent.onnx shipped", "agent.onnx test double (--agent)")
+        encoder, agent, decoder, report.models = _models(out, config.agent)
         sim = stack.start_sim()
         summary_path = out / "onboard_summary.json"
         summary_path.unlink(missing_ok=True)
-        cmd = stack.onboard_cmd(
-            encoder=encoder, agent=agent, summary=summary_path, extra=["--decoder", str(decoder)]
-        )
-        onboard = stack.start_onboard(cmd)
+        launch = stack.onboard_launch(encoder=encoder, agent=agent, decoder=decoder, summary=summary_path)
+        onboard = stack.start_onboard(launch)
         t0 = time.monotonic()
-        next_sample = t0
-        under_way_t = math.inf
-        try:
-            if not stack.ensure_mission(args.start_timeout_s):
-                report.notes.append(
-                    f"the mission was not under way in Offboard after {args.start_timeout_s:.0f} s"
-                )
-            under_way_t = time.monotonic()
-            last_switch = -math.inf
-            while True:
-                now = time.monotonic()
-                obs = stack.observer
-                if (
-                    obs.armed
-                    and obs.landed_state == 2
-                    and obs.mode == "AUTO.LOITER"
-                    and obs.onboard_phase not in _ONBOARD_STARTUP_PHASES
-                    and now - last_switch > 1.0
-                ):
-                    # The documented recovery needs an operator (the runtime never takes the vehicle back
-                    # from Hold itself): act as one, as the fault campaign does, so one overrun does not
-                    # end the flight. Holds and switches are counted and reported.
-                    obs.set_mode(6)
-                    last_switch = now
-                    report.operator_switches += 1
-                if now >= next_sample:
-                    report.samples.append(_sample(stack, onboard.pid, sim.proc.pid, t0, now))
-                    last = report.samples[-1]
-                    print(
-                        f"[{last.t_s / 60:5.1f} min] rss onboard {last.onboard_rss_mib} MiB sim "
-                        f"{last.sim_rss_mib} MiB; tick p99 {last.tick_p99_ms} ms; misses "
-                        f"{last.deadline_misses}; goals {last.goals_reached}; {last.mode}",
-                        flush=True,
-                    )
-                    # On the grid from t0, but never a burst of catch-up samples after a slow start.
-                    next_sample += args.sample_s * max(1, math.ceil((now - next_sample) / args.sample_s))
-                if now - t0 >= args.duration_s:
-                    break
-                if onboard.poll() is not None or sim.proc.poll() is not None:
-                    who = "onboard runtime" if onboard.poll() is not None else "SITL"
-                    report.notes.append(f"the {who} ended after {(now - t0):.0f} s")
-                    report.samples.append(_sample(stack, onboard.pid, sim.proc.pid, t0, now))
-                    break
-                time.sleep(min(0.5, max(0.0, next_sample - time.monotonic())))
-        except _Interrupted as exc:
-            report.interrupted = True
-            report.notes.append(f"interrupted ({exc}) after {time.monotonic() - t0:.0f} s")
+        under_way_t = _fly_loop(stack, onboard, sim.proc, config, report, t0)
         report.flown_s = time.monotonic() - t0
         with stack.observer._lock:  # the observer's own record of mode changes
             changes = list(stack.observer.modes)
@@ -334,17 +311,7 @@ def fly(args: argparse.Namespace, command: str) -> EnduranceReport:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, signal.SIG_IGN)
         report.checks["processes up to the end"] = onboard.poll() is None and sim.proc.poll() is None
-        stack.stop_onboard()
-        reasons = stack.onboard_exit_reasons()
-        report.onboard_exit = "; ".join(reasons)
-        stack.stop_sim(sim)
-        if summary_path.exists():
-            report.onboard_summary = json.loads(summary_path.read_text())
-        report.collisions = sum(1 for i, _, _ in stack.collisions() if i == 0)
-        counts = stack.sim_logged_counts()
-        if counts and counts[0] is None:
-            report.collisions = None
-            report.notes.append("the SITL did not log its collisions (no clean shutdown)")
+        _shut_down(stack, sim, summary_path, report)
         collisions_t_s = _collision_times(stack, t0)
     finally:
         if stack is not None:
@@ -354,11 +321,125 @@ def fly(args: argparse.Namespace, command: str) -> EnduranceReport:
         if group_before is not None:
             set_autogroup_nice(os.getpid(), group_before)
     report.collision_times_s = collisions_t_s
-    analyse(report, args, collisions_t_s)
+    analyse(report, config, collisions_t_s)
     return report
 
 
-def reanalyse(path: Path, args: argparse.Namespace) -> EnduranceReport:
+def _raise_stack_priority(nice: int, report: EnduranceReport) -> tuple[int | None, int | None]:
+    """Raises this process's priority and its autogroup's by ``nice`` where permitted; what to restore."""
+    niceness_before = _raise_priority(nice)
+    group_before = autogroup_nice(os.getpid()) if niceness_before is not None else None
+    if group_before is not None:
+        set_autogroup_nice(os.getpid(), group_before + nice)
+    report.priority = (
+        f"niceness {os.getpriority(os.PRIO_PROCESS, 0)}, autogroup {autogroup_nice(os.getpid())}"
+    )
+    if niceness_before is None and nice != 0:
+        report.priority += f" (raising the priority by {-nice} not permitted)"
+    return niceness_before, group_before
+
+
+def _models(out: Path, which_agent: str) -> tuple[Path, Path, Path, str]:
+    """(encoder, agent, decoder, description) as ``prepare_models``, the agent per ``--agent``."""
+    encoder, agent, decoder, models = prepare_models(out)
+    if which_agent == "test-double":
+        # Endurance watches the runtime (memory, latency, deadlines), not the policy: the analytic go-to-goal
+        # agent flies the same mission every time, so a collision of the learned agent cannot end the run.
+        from onboard.testing_models import build_go_to_goal_agent
+
+        agent = out / "models" / "agent_test_double.onnx"
+        agent.parent.mkdir(parents=True, exist_ok=True)
+        build_go_to_goal_agent(agent)
+        models = models.replace("agent.onnx shipped", "agent.onnx test double (--agent)")
+    return encoder, agent, decoder, models
+
+
+def _fly_loop(
+    stack: Stack,
+    onboard: subprocess.Popen[bytes],
+    sim: subprocess.Popen[bytes],
+    config: EnduranceConfig,
+    report: EnduranceReport,
+    t0: float,
+) -> float:
+    """Samples the flight until ``config.duration_s``, a process's end or an interruption (noted in ``report``).
+
+    Returns:
+        The time the mission was under way in Offboard (monotonic; inf when interrupted before).
+    """
+    next_sample = t0
+    under_way_t = math.inf
+    try:
+        if not stack.ensure_mission(config.start_timeout_s):
+            report.notes.append(
+                f"the mission was not under way in Offboard after {config.start_timeout_s:.0f} s"
+            )
+        under_way_t = time.monotonic()
+        last_switch = -math.inf
+        while True:
+            now = time.monotonic()
+            if _hovers_in_hold(stack) and now - last_switch > 1.0:
+                # The documented recovery needs an operator (the runtime never takes the vehicle back
+                # from Hold itself): act as one, as the fault campaign does, so one overrun does not
+                # end the flight. Holds and switches are counted and reported.
+                stack.observer.set_mode(6)
+                last_switch = now
+                report.operator_switches += 1
+            if now >= next_sample:
+                report.samples.append(_sample(stack, onboard.pid, sim.pid, t0, now))
+                _print_sample(report.samples[-1])
+                # On the grid from t0, but never a burst of catch-up samples after a slow start.
+                next_sample += config.sample_s * max(1, math.ceil((now - next_sample) / config.sample_s))
+            if now - t0 >= config.duration_s:
+                break
+            if onboard.poll() is not None or sim.poll() is not None:
+                who = "onboard runtime" if onboard.poll() is not None else "SITL"
+                report.notes.append(f"the {who} ended after {(now - t0):.0f} s")
+                report.samples.append(_sample(stack, onboard.pid, sim.pid, t0, now))
+                break
+            time.sleep(min(0.5, max(0.0, next_sample - time.monotonic())))
+    except _Interrupted as exc:
+        report.interrupted = True
+        report.notes.append(f"interrupted ({exc}) after {time.monotonic() - t0:.0f} s")
+    return under_way_t
+
+
+def _hovers_in_hold(stack: Stack) -> bool:
+    """Airborne in Hold after a failsafe, outside the runtime's own start-up: an operator would resume."""
+    obs = stack.observer
+    return (
+        obs.armed
+        and obs.landed_state == 2
+        and obs.mode == "AUTO.LOITER"
+        and obs.onboard_phase not in _ONBOARD_STARTUP_PHASES
+    )
+
+
+def _print_sample(last: EnduranceSample) -> None:
+    print(
+        f"[{last.t_s / 60:5.1f} min] rss onboard {last.onboard_rss_mib} MiB sim "
+        f"{last.sim_rss_mib} MiB; tick p99 {last.tick_p99_ms} ms; misses "
+        f"{last.deadline_misses}; goals {last.goals_reached}; {last.mode}",
+        flush=True,
+    )
+
+
+def _shut_down(stack: Stack, sim: SimRun, summary_path: Path, report: EnduranceReport) -> None:
+    """Stops the onboard runtime and the SITL and reads what they wrote at shutdown into ``report``."""
+    stack.stop_onboard()
+    reasons = stack.onboard_exit_reasons()
+    report.onboard_exit = "; ".join(reasons)
+    stack.stop_sim(sim)
+    if summary_path.exists():
+        report.onboard_summary = json.loads(summary_path.read_text())
+    report.collisions = sum(1 for i, _, _ in stack.collisions() if i == 0)
+    counts = stack.sim_logged_counts()
+    if counts and counts[0] is None:
+        report.collisions = None
+        report.notes.append("the SITL wrote no summary (no clean shutdown)")
+
+
+def reanalyse(path: Path, config: EnduranceConfig) -> EnduranceReport:
     """Rebuilds a report from a written ``endurance.json`` with this run's windows and criteria.
 
     What was measured (samples, the onboard summary, collisions, notes) is kept; the windows, fits and checks
@@ -383,19 +464,19 @@ def reanalyse(path: Path, args: argparse.Namespace) -> EnduranceReport:
     report.notes = list(doc.get("notes", []))
     report.samples = [EnduranceSample(**x) for x in doc["samples"]]
     report.checks["processes up to the end"] = bool(doc.get("checks", {}).get("processes up to the end"))
-    report.criteria = _criteria(args)
-    analyse(report, args, report.collision_times_s)
+    report.criteria = _criteria(config)
+    analyse(report, config, report.collision_times_s)
     return report
 
 
-def _criteria(args: argparse.Namespace) -> dict[str, Any]:
+def _criteria(config: EnduranceConfig) -> dict[str, Any]:
     return {
-        "max_miss_fraction": args.max_miss_fraction,
-        "max_onboard_rss_slope_mib_h": args.max_rss_slope_mib_h,
-        "warmup_s": args.warmup_s,
-        "window_s": args.window_s,
-        "p99_margin_ms": args.p99_margin_ms,
-        "p99_margin_fraction": args.p99_margin_fraction,
+        "max_miss_fraction": config.max_miss_fraction,
+        "max_onboard_rss_slope_mib_h": config.max_rss_slope_mib_h,
+        "warmup_s": config.warmup_s,
+        "window_s": config.window_s,
+        "p99_margin_ms": config.p99_margin_ms,
+        "p99_margin_fraction": config.p99_margin_fraction,
         "max_collisions": 0,
         "min_goals_per_full_window": 1,
     }
@@ -437,7 +518,7 @@ def _collision_times(stack: Stack, t0: float) -> list[float]:
     return [float(np.interp(t, boot, local) - t0) for t in hits]
 
 
-def analyse(report: EnduranceReport, args: argparse.Namespace, collisions_t_s: list[float]) -> None:
+def analyse(report: EnduranceReport, config: EnduranceConfig, collisions_t_s: list[float]) -> None:
     """Windows, fits and the pass/fail checks of ``report`` (in place)."""
     s = report.samples
     summ = report.onboard_summary
@@ -454,10 +535,10 @@ def analyse(report: EnduranceReport, args: argparse.Namespace, collisions_t_s: l
         if "goals_reached" in summ
         else (int(last.goals_reached or 0) if last and last.goals_reached is not None else None)
     )
-    report.windows = windows(s, args.window_s, collisions_t_s)
+    report.windows = windows(s, config.window_s, collisions_t_s)
     if s:
         report.offboard_fraction = sum(1 for x in s if x.mode == "OFFBOARD") / len(s)
-    warm = [x for x in s if x.t_s >= args.warmup_s]
+    warm = [x for x in s if x.t_s >= config.warmup_s]
     t = [x.t_s for x in warm]
     report.onboard_rss_slope_mib_h = slope_per_hour(t, [x.onboard_rss_mib for x in warm])
     report.sim_rss_slope_mib_h = slope_per_hour(t, [x.sim_rss_mib for x in warm])
@@ -466,30 +547,30 @@ def analyse(report: EnduranceReport, args: argparse.Namespace, collisions_t_s: l
     c = report.checks
     c["onboard summary read"] = bool(summ)
     c["missed deadlines within budget"] = (
-        report.miss_fraction is not None and report.miss_fraction <= args.max_miss_fraction
+        report.miss_fraction is not None and report.miss_fraction <= config.max_miss_fraction
     )
     c["onboard RSS slope within bound"] = (
         report.onboard_rss_slope_mib_h is not None
-        and report.onboard_rss_slope_mib_h < args.max_rss_slope_mib_h
+        and report.onboard_rss_slope_mib_h < config.max_rss_slope_mib_h
     )
     # The first window's reference leaves out the warm-up (take-off, first scans): a start-up transient
     # must not make a later rise look small.
     ref = [
         v
         for x in s
-        if x.t_s < args.window_s and x.t_s >= args.warmup_s
+        if x.t_s < config.window_s and x.t_s >= config.warmup_s
         if (v := _num(x.tick_p99_ms)) is not None
     ]
     first = float(np.mean(ref)) if ref else (report.windows[0].tick_p99_ms if report.windows else None)
     report.first_window_p99_ref_ms = first
     final = report.windows[-1].tick_p99_ms if report.windows else None
     if first is not None and final is not None:
-        margin = max(args.p99_margin_ms, args.p99_margin_fraction * first)
+        margin = max(config.p99_margin_ms, config.p99_margin_fraction * first)
         c["tick p99 of the last window within margin of the first"] = final <= first + margin
     else:
         c["tick p99 of the last window within margin of the first"] = False
     c["no collision"] = report.collisions == 0
-    full = [w for w in report.windows if (w.end_min - w.start_min) * 60.0 >= args.window_s - 1e-6]
+    full = [w for w in report.windows if (w.end_min - w.start_min) * 60.0 >= config.window_s - 1e-6]
     c["goals reached in every full window"] = bool(report.goals_reached) and all(
         (w.goals_reached or 0) >= 1 for w in full
     )
@@ -589,32 +670,13 @@ def write_report(report: EnduranceReport, out: Path) -> tuple[Path, Path, Path]:
 
 
 def build_arg_parser() -> argparse.ArgumentParser:
-    """Returns the parser of ``latentpilot-endurance``."""
+    """Returns the parser of ``latentpilot-endurance`` (the settings' flags from ``EnduranceConfig``)."""
     p = argparse.ArgumentParser(
         prog="latentpilot-endurance",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--duration-s", type=float, default=1800.0, help="flight time after the onboard start")
-    p.add_argument("--sample-s", type=float, default=10.0, help="sampling period")
-    p.add_argument("--window-s", type=float, default=300.0, help="report window")
-    p.add_argument("--warmup-s", type=float, default=120.0, help="samples before this are left out of fits")
-    p.add_argument("--seed", type=int, default=0, help="world and noise seed")
-    p.add_argument(
-        "--agent",
-        choices=["shipped", "test-double"],
-        default="shipped",
-        help="the agent that flies: the shipped one (a test double where none ships) or the analytic test double",
-    )
-    p.add_argument("--out", type=Path, default=Path("out/endurance"), help="logs, models and the report")
-    p.add_argument("--nice", type=int, default=-5, help="niceness increment of the stack (where permitted)")
-    p.add_argument("--start-timeout-s", type=float, default=90.0, help="time to get the mission under way")
-    p.add_argument("--max-miss-fraction", type=float, default=0.001, help="missed deadlines / ticks budget")
-    p.add_argument("--max-rss-slope-mib-h", type=float, default=10.0, help="onboard RSS growth bound")
-    p.add_argument("--p99-margin-ms", type=float, default=2.0, help="allowed rise of the tick p99, ms")
-    p.add_argument(
-        "--p99-margin-fraction", type=float, default=0.5, help="allowed rise of the tick p99, of the first"
-    )
+    add_config_flags(p, EnduranceConfig)
     p.add_argument(
         "--reanalyse",
         type=Path,
@@ -627,20 +689,23 @@ def build_arg_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Runs the endurance flight; 0 on pass, 1 on fail or interruption, 2 when the stack could not start."""
-    args = build_arg_parser().parse_args(argv)
-    if args.duration_s <= 0 or args.sample_s <= 0 or args.window_s <= 0:
-        print("latentpilot-endurance: durations must be positive", file=sys.stderr)
-        return 2
+    parser = build_arg_parser()
+    args = parser.parse_args(argv)
+    config = config_from_args(parser, args, base=EnduranceConfig())
     command = "latentpilot-endurance " + " ".join(sys.argv[1:] if argv is None else argv)
     if args.reanalyse is not None:
-        report = reanalyse(args.reanalyse, args)
-        js, md, png = write_report(report, args.out)
+        try:
+            report = reanalyse(args.reanalyse, config)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"latentpilot-endurance: cannot reanalyse {args.reanalyse}: {exc!r}", file=sys.stderr)
+            return 2
+        js, md, png = write_report(report, config.out)
         print(md.read_text())
         print(f"report: {md}, {js}, {png}")
         return 0 if report.passed else 1
     old = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        report = fly(args, command.strip())
+        report = fly(config, command.strip())
     except _Interrupted:
         print("latentpilot-endurance: interrupted while starting", file=sys.stderr)
         return 1
@@ -650,7 +715,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for sig, handler in old.items():
             signal.signal(sig, handler)
-    js, md, png = write_report(report, args.out)
+    js, md, png = write_report(report, config.out)
     print(md.read_text())
     print(f"report: {md}, {js}, {png}")
     return 0 if report.passed else 1

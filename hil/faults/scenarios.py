@@ -40,6 +40,7 @@ from hil.faults.mutations import (
 )
 from hil.faults.proxy import FaultSpec
 from hil.faults.stack import MAV_CMD_MISSION_START, Stack
+from hil.launch import OnboardLaunch
 
 # Limits the checks use. The machine is small and shared: the margins are several times the nominal figures
 # (stale after 0.3 s, Hold 1 s later, a 1 Hz HEARTBEAT), not a tuning of them.
@@ -214,13 +215,13 @@ def _in_flight(
 
 
 def _startup_refusal(
-    stack: Stack, sc: Scenario, cmd: list[str], message: str, timeout_s: float = 90.0
+    stack: Stack, sc: Scenario, launch: OnboardLaunch, message: str, timeout_s: float = 90.0
 ) -> ScenarioResult:
     """Starts an onboard runtime that must refuse (exit 2, ``message`` in its output), nothing armed."""
     res = _new(sc)
     obs = stack.observer
     t0 = time.monotonic()
-    proc = stack.start_onboard(cmd)
+    proc = stack.start_onboard(launch)
     try:
         code = proc.wait(timeout_s)
     except Exception:
@@ -235,7 +236,7 @@ def _startup_refusal(
     res.checks["never armed"] = not any(armed for t, _, armed in obs.modes if t >= t0) and not obs.armed
     res.notes.append(line.replace("latentpilot-onboard: ", "")[:240])
     res.outcome = "refused before arming" if code == 2 else f"exit code {code}"
-    res.command = " ".join(cmd[2:])
+    res.command = " ".join(launch.argv()[2:])  # from the module on: "onboard.cli --autopilot ..."
     return res.finish()
 
 
@@ -404,7 +405,7 @@ def run_model_nan(stack: Stack, sc: Scenario) -> ScenarioResult:
         res.notes.append("the vehicle was not seen flying west short of the band: swapped where it was")
     stack.stop_onboard()  # the autopilot Holds (offboard failsafe); the NaN model's runtime takes over
     t_start = time.monotonic()
-    stack.start_onboard(stack.onboard_cmd(agent=nan_agent))
+    stack.start_onboard(stack.onboard_launch(agent=nan_agent))
     obs.wait(lambda: obs.first_text("already airborne", t_start) is not None, 60.0)
     flying = stack.ensure_mission(40.0)
     res.checks["NaN-band model flying (warm-up on a zero input passed)"] = flying
@@ -480,13 +481,13 @@ def build_nan_band_agent(path: Path) -> None:
 
 def run_goal_outside_map(stack: Stack, sc: Scenario) -> ScenarioResult:
     return _startup_refusal(
-        stack, sc, stack.onboard_cmd(goals="6,0,1.5;15,0,1.5"), r"goal 2 .*outside the map"
+        stack, sc, stack.onboard_launch(goals="6,0,1.5;15,0,1.5"), r"goal 2 .*outside the map"
     )
 
 
 def run_goal_in_obstacle(stack: Stack, sc: Scenario) -> ScenarioResult:
     return _startup_refusal(
-        stack, sc, stack.onboard_cmd(goals="0,4,1.5"), r"goal 1 .*inside the obstacle 'pillar'"
+        stack, sc, stack.onboard_launch(goals="0,4,1.5"), r"goal 1 .*inside the obstacle 'pillar'"
     )
 
 
@@ -495,7 +496,7 @@ def run_model_truncated(stack: Stack, sc: Scenario) -> ScenarioResult:
     data = stack.encoder.read_bytes()
     bad.write_bytes(data[: len(data) // 2])
     return _startup_refusal(
-        stack, sc, stack.onboard_cmd(encoder=bad), r"encoder model .*not a valid ONNX model"
+        stack, sc, stack.onboard_launch(encoder=bad), r"encoder model .*not a valid ONNX model"
     )
 
 
@@ -504,7 +505,7 @@ def run_model_wrong_contract(stack: Stack, sc: Scenario) -> ScenarioResult:
 
     bad = stack.config.out / "agent_latent32.onnx"
     build_go_to_goal_agent(bad, latent_size=32)
-    return _startup_refusal(stack, sc, stack.onboard_cmd(agent=bad), r"latent")
+    return _startup_refusal(stack, sc, stack.onboard_launch(agent=bad), r"latent")
 
 
 def run_metadata_corrupt(stack: Stack, sc: Scenario) -> ScenarioResult:
@@ -512,7 +513,7 @@ def run_metadata_corrupt(stack: Stack, sc: Scenario) -> ScenarioResult:
     doc = json.loads(stack.metadata.read_text())
     doc["lidar_data_format"]["columns_per_packet"] = 7  # 512 columns do not split into packets of 7
     bad.write_text(json.dumps(doc))
-    return _startup_refusal(stack, sc, stack.onboard_cmd(metadata=bad), r"metadata|columns")
+    return _startup_refusal(stack, sc, stack.onboard_launch(metadata=bad), r"metadata|columns")
 
 
 # --- the registry -----------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ The ``Observer`` pumps the GCS link on a thread and timestamps everything on arr
 detect and safe-state times are measured where an operator would see them: the onboard computer's
 STATUSTEXT and NAMED_VALUE_FLOAT health figures, and the autopilot's HEARTBEAT (1 Hz: the safe-state time is
 quantised by up to a second), LOCAL_POSITION_NED and ATTITUDE (50 Hz in SITL). Collisions come from the
-simulator's own log at shutdown ("collision at t=... s"), attributed to scenarios by sim time.
+simulator's summary file at shutdown (``latentpilot-sim --summary-json``), attributed to scenarios by sim time.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ import math
 import os
 import re
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -34,8 +33,8 @@ from pathlib import Path
 from typing import Any
 
 from hil.faults.proxy import UdpFaultProxy
-from hil.pin import pin_command
-from hil.sim_demo import free_udp_ports, spawn, stop_process
+from hil.launch import OnboardLaunch, SimLaunch, sim_summary_or_none
+from hil.procs import free_udp_ports, stop_process
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
@@ -46,8 +45,6 @@ ONBOARD_COMPID = 191
 # Onboard phases in which the runtime takes the vehicle into Offboard itself (onboard/runtime.py Phase).
 _ONBOARD_STARTUP_PHASES = frozenset({"arming", "takeoff", "enter_offboard"})
 MAV_CMD_MISSION_START = 300
-_COLLISION_RE = re.compile(r"collision at t=([0-9.]+) s with (\S+)")
-_COLLISIONS_RE = re.compile(r"collisions: (\d+)")
 
 
 @dataclass
@@ -251,10 +248,11 @@ class Observer:
 
 @dataclass
 class SimRun:
-    """One ``latentpilot-sim`` process and where its log goes."""
+    """One ``latentpilot-sim`` process, where its log goes and where it writes its summary at shutdown."""
 
     proc: subprocess.Popen[bytes]
     log: Path
+    summary: Path
     started_boot_offset_s: float = 0.0
     up_t: float = math.nan  # local time of its first HEARTBEAT on the GCS link
 
@@ -377,32 +375,23 @@ class Stack:
 
     def start_sim(self, timeout_s: float = 60.0) -> SimRun:
         """Starts ``latentpilot-sim`` and waits (bounded) for its first HEARTBEAT on the GCS link."""
-        log = self.config.out / f"sitl_{len(self.sims)}.log"
-        cmd = [
-            sys.executable,
-            "-m",
-            "sim_bridge.server",
-            "--world",
-            self.config.world,
-            "--seed",
-            str(self.config.seed),
-            "--onboard-port",
-            str(self.port_mav_near),
-            "--onboard-bind-port",
-            str(self.port_sim_bind),
-            "--gcs-port",
-            str(self.port_gcs),
-            "--gcs-bind-port",
-            str(self.port_gcs_bind),
-            "--lidar-port",
-            str(self.port_lidar_near),
-            "--metadata",
-            str(self.metadata),
-        ]
-        if self.config.sim_nice and may_raise_priority():
-            cmd = pin_command(None, cmd, nice=self.config.sim_nice)
+        n = len(self.sims)
+        log, summary = self.config.out / f"sitl_{n}.log", self.config.out / f"sitl_{n}_summary.json"
+        summary.unlink(missing_ok=True)
+        launch = SimLaunch(
+            world=self.config.world,
+            seed=self.config.seed,
+            onboard_port=self.port_mav_near,
+            onboard_bind_port=self.port_sim_bind,
+            gcs_port=self.port_gcs,
+            gcs_bind_port=self.port_gcs_bind,
+            lidar_port=self.port_lidar_near,
+            metadata=self.metadata,
+            summary_json=summary,
+            nice=self.config.sim_nice if self.config.sim_nice and may_raise_priority() else 0,
+        )
         since = time.monotonic()
-        run = SimRun(spawn(cmd, log), log)
+        run = SimRun(launch.start(log), log, summary)
         if self.config.sim_nice:
             set_autogroup_nice(run.proc.pid, 2 * self.config.sim_nice)
         self.sims.append(run)
@@ -420,73 +409,58 @@ class Stack:
         stop_process(run.proc)
 
     def collisions(self) -> list[tuple[int, float, str]]:
-        """(sim index, sim time, geom) of every collision the stopped simulators logged."""
+        """(sim index, sim time, geom) of every collision in the stopped simulators' summaries."""
         out = []
         for i, run in enumerate(self.sims):
-            text = run.log.read_text() if run.log.exists() else ""
-            for m in _COLLISION_RE.finditer(text):
-                out.append((i, float(m.group(1)), m.group(2)))
+            summary = sim_summary_or_none(run.summary)
+            for c in summary.collisions if summary is not None else ():
+                out.append((i, c.t_s, c.geom))
         return out
 
     def sim_logged_counts(self) -> list[int | None]:
-        """The "collisions: N" figure of each simulator (None if it did not shut down cleanly yet)."""
-        counts: list[int | None] = []
-        for run in self.sims:
-            m = _COLLISIONS_RE.search(run.log.read_text()) if run.log.exists() else None
-            counts.append(int(m.group(1)) if m else None)
-        return counts
+        """The collision count of each simulator's summary (None if it did not shut down cleanly yet)."""
+        summaries = [sim_summary_or_none(run.summary) for run in self.sims]
+        return [None if s is None else s.collision_count for s in summaries]
 
     # --- the onboard runtime ------------------------------------------------------------------------------
 
-    def onboard_cmd(
+    def onboard_launch(
         self,
         *,
         goals: str | None = None,
         encoder: Path | None = None,
         agent: Path | None = None,
+        decoder: Path | None = None,
         metadata: Path | None = None,
-        extra: list[str] | None = None,
+        extra: tuple[str, ...] = (),
         summary: Path | None = None,
-    ) -> list[str]:
-        """The ``latentpilot-onboard`` command line of this stack (the defaults fly the long mission)."""
-        return [
-            sys.executable,
-            "-m",
-            "onboard.cli",
-            "--autopilot",
-            f"udpin:127.0.0.1:{self.port_onboard}",
-            "--lidar-host",
-            "127.0.0.1",
-            "--lidar-port",
-            str(self.port_lidar_far),
-            "--lidar-metadata",
-            str(metadata or self.metadata),
-            "--lidar-clock",
-            "autopilot",
-            "--encoder",
-            str(encoder or self.encoder),
-            "--agent",
-            str(agent or self.agent),
-            "--goals",
-            goals or self.config.goals,
-            "--map",
-            str(self.map_file),
-            "--no-land",
-            "--summary-json",
-            str(summary or self.config.out / f"onboard_{len(self.onboards)}.json"),
-            *(extra or []),
-        ]
+    ) -> OnboardLaunch:
+        """The ``latentpilot-onboard`` process of this stack (the defaults fly the long mission)."""
+        return OnboardLaunch(
+            autopilot=f"udpin:127.0.0.1:{self.port_onboard}",
+            lidar_host="127.0.0.1",
+            lidar_port=self.port_lidar_far,
+            lidar_metadata=metadata or self.metadata,
+            encoder=encoder or self.encoder,
+            agent=agent or self.agent,
+            decoder=decoder,
+            goals=goals or self.config.goals,
+            map=self.map_file,
+            no_land=True,
+            summary_json=summary or self.config.out / f"onboard_{len(self.onboards)}.json",
+            extra=extra,
+        )
 
-    def start_onboard(self, cmd: list[str] | None = None) -> subprocess.Popen[bytes]:
+    def start_onboard(self, launch: OnboardLaunch | None = None) -> subprocess.Popen[bytes]:
         """Starts an onboard runtime (its own process group), logging to out/onboard_N.log."""
         n = len(self.onboards)
-        cmd = cmd or self.onboard_cmd()
-        summary = Path(cmd[cmd.index("--summary-json") + 1])
+        launch = launch or self.onboard_launch()
+        assert launch.summary_json is not None  # the stack's launches always ask for one
         log = self.config.out / f"onboard_{n}.log"
-        proc = spawn(cmd, log)
+        proc = launch.start(log)
         if self.config.onboard_nice:
             set_autogroup_nice(proc.pid, self.config.onboard_nice)
-        self.onboards.append((proc, log, summary))
+        self.onboards.append((proc, log, launch.summary_json))
         return proc
 
     @property

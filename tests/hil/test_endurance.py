@@ -62,7 +62,14 @@ def test_short_flight_writes_the_report_and_leaves_no_process(tmp_path: Path) ->
     proc = _run(out, "--duration-s", "30", "--window-s", "15")
     text = proc.communicate(timeout=170)[0].decode(errors="replace")
     assert proc.returncode in (0, 1), text[-3000:]
-    for name in ("endurance.json", "endurance.md", "endurance.png", "onboard_summary.json", "sitl_0.log"):
+    for name in (
+        "endurance.json",
+        "endurance.md",
+        "endurance.png",
+        "onboard_summary.json",
+        "sitl_0.log",
+        "sitl_0_summary.json",
+    ):
         assert (out / name).exists(), f"{name} missing; output {text[-2000:]}"
     assert (out / "endurance.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rep = json.loads((out / "endurance.json").read_text())
