@@ -12,8 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.launch import sim_summary_or_none
 from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
 from sim_bridge.server import build_arg_parser
+from sim_bridge.summary import SimCollision, SimSummary, write_sim_summary
 from tests.conftest import free_udp_ports
 from training.agent.rollout import RolloutConfig
 from training.evaluation.harness import EvalConfig, evaluate
@@ -23,8 +25,9 @@ from training.evaluation.wire import (
     compare,
     hausdorff_m,
     max_time_aligned_distance_m,
-    parse_sitl_log,
     path_length_m,
+    sitl_collisions,
+    sitl_stats,
 )
 
 
@@ -78,20 +81,31 @@ def test_comparison_collapses_attributed_collisions_and_fills_every_field() -> N
     assert not c.same_outcome and c.in_process_time_to_goal_s == 2.0 and c.wire_time_to_goal_s is None
 
 
-def test_sitl_shutdown_lines_give_pacing_and_collisions_in_time_order() -> None:
-    # Lines as sim_bridge/server.py logs them at shutdown (copied from a real run's log).
-    log = (
-        "2026-12-13 10:58:42,929 latentpilot.sim INFO SITL down: 30.8 s sim in 30.8 s wall (1.00x), max lag "
-        "1.166 s, 9815 LiDAR packets, collisions: 2\n"
-        "2026-12-13 10:58:42,929 latentpilot.sim WARNING collision at t=15.38 s with obstacle_cuboid_b at "
-        "(0.0658, -5.1428, 1.7020), 0.40 m/s\n"
-        "2026-12-13 10:58:42,929 latentpilot.sim WARNING collision at t=15.12 s with wall_south at "
-        "[0.0041 -5.2141 1.7392], 0.92 m/s\n"
+def test_sitl_summary_gives_pacing_and_collisions_in_time_order(tmp_path: Path) -> None:
+    # As latentpilot-sim --summary-json writes it at shutdown (collisions in the order the simulator saw them).
+    summary = SimSummary(
+        sim_time_s=30.8,
+        wall_s=30.8,
+        real_time_factor=1.0,
+        max_lag_s=1.166,
+        lidar_packets=9815,
+        collision_count=2,
+        collisions=(
+            SimCollision(
+                t_s=15.38, geom="obstacle_cuboid_b", pos_enu_m=(0.0658, -5.1428, 1.702), speed_m_s=0.4
+            ),
+            SimCollision(t_s=15.12, geom="wall_south", pos_enu_m=(0.0041, -5.2141, 1.7392), speed_m_s=0.92),
+        ),
     )
-    stats, collisions = parse_sitl_log(log)
+    write_sim_summary(tmp_path / "sitl_summary.json", summary)
+    read = sim_summary_or_none(tmp_path / "sitl_summary.json")
+    stats = sitl_stats(read)
     assert stats["realtime_factor"] == 1.0 and stats["max_lag_s"] == 1.166 and stats["collisions"] == 2
-    assert collisions == [(15.12, "wall_south"), (15.38, "obstacle_cuboid_b")]
-    assert parse_sitl_log("") == ({}, [])
+    assert stats["sim_s"] == 30.8 and stats["lidar_packets"] == 9815
+    assert sitl_collisions(read) == [(15.12, "wall_south"), (15.38, "obstacle_cuboid_b")]
+    # No summary (the SITL did not shut down cleanly): no figures, no collisions, not an error.
+    missing = sim_summary_or_none(tmp_path / "none.json")
+    assert missing is None and sitl_stats(missing) == {} and sitl_collisions(missing) == []
 
 
 def test_sim_server_takes_a_spawn_and_a_heading() -> None:
@@ -163,6 +177,8 @@ def test_an_episode_in_the_empty_room_goes_to_the_goal_in_process_and_over_the_w
     assert onboard["ticks"] > 100 and onboard["scans_integrated"] > 20
     assert onboard["timings_ms"]["tick"]["n"] == onboard["ticks"] and onboard["timings_ms"]["tick"]["p99"] > 0
     assert wire["sitl"]["collisions"] == 0 and wire["sitl"]["realtime_factor"] > 0.5
+    # The SITL's figures come from its summary file, not its log.
+    assert sim_summary_or_none(Path(wire["log_dir"]) / "sitl_summary.json") is not None
     # A run is flagged degraded exactly when the SITL lagged or the runtime braked on stale inputs.
     lagged = wire["sitl"]["max_lag_s"] > 0.3 or wire["sitl"]["realtime_factor"] < 0.95
     assert bool(wire["degraded"]) == (lagged or bool(onboard["fault_events"])), wire["degraded"]
