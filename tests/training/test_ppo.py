@@ -292,3 +292,40 @@ def test_a_few_ppo_updates_checkpoint_resume_and_export_for_the_onboard_gate(
     again = PpoTrainer(_small(192), ENCODER, ckpt, out).run()
     assert again.resumed_from == 128
     assert [h.steps for h in again.history] == [0, 64, 128, 192]
+
+
+def test_the_cli_flags_come_from_the_config_and_keep_their_old_spellings() -> None:
+    from configflags import config_from_args
+    from training.ppo.train import _parser
+
+    parser = _parser()
+    head = ["--encoder", "e.onnx", "--init", "c.pt", "--out", "unused"]
+    old = [*head, "--steps", "1000", "--eval-every", "100", "--value-warmup", "0", "--subprocess"]
+    new = [
+        *head,
+        "--total-steps",
+        "1000",
+        "--eval-every-steps",
+        "100",
+        "--value-warmup-steps",
+        "0",
+        "--subprocess",
+    ]
+    configs = [config_from_args(parser, parser.parse_args(a), base=PRESETS["short"]) for a in (old, new)]
+    assert (
+        configs[0]
+        == configs[1]
+        == dataclasses.replace(
+            PRESETS["short"], total_steps=1000, eval_every_steps=100, value_warmup_steps=0, subprocess=True
+        )
+    )
+    for action in parser._actions:
+        if action.option_strings and action.dest not in (
+            "help",
+            "encoder",
+            "init",
+            "out",
+            "reference",
+            "no_resume",
+        ):
+            assert action.help and "default" in action.help, action.option_strings

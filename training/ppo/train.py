@@ -49,6 +49,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
 from torch import nn
 
+from configflags import add_config_flags, config_from_args, flag
 from onboard.contract import ModelContract, read_contract
 from onboard.policy import Policy, load_models
 from sim_bridge.worlds import make_world, seeds_for
@@ -188,7 +189,7 @@ class PpoConfig:
         reward: the thesis reward weights.
     """
 
-    total_steps: int = 40_960
+    total_steps: int = field(default=40_960, metadata=flag(aliases=("--steps",)))
     n_envs: int = 1
     subprocess: bool = False
     n_steps: int = 2048
@@ -202,11 +203,12 @@ class PpoConfig:
     ent_coef: float = 0.0
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
-    log_std_init: float = math.log(0.1)
+    # On the command line as the std itself (``--init-std``, a fraction of a_max), not its log.
+    log_std_init: float = field(default=math.log(0.1), metadata=flag(skip=True))
     value_hidden: tuple[int, ...] = (256, 256)
-    value_warmup_steps: int = 8192
+    value_warmup_steps: int = field(default=8192, metadata=flag(aliases=("--value-warmup",)))
     reward_scale: float = 0.1
-    eval_every_steps: int = 12_288
+    eval_every_steps: int = field(default=12_288, metadata=flag(aliases=("--eval-every",)))
     val_layouts: int = 10
     val_episodes_per_layout: int = 2
     world_kind: str = "room"
@@ -709,52 +711,49 @@ class PpoTrainer:
 # ------------------------------------------------------------------------------------------------ CLI
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """CLI: ``latentpilot-train-ppo --encoder encoder.onnx --init runs/dagger/checkpoints/iter_003.pt --out D``."""
-    line_buffered_stdout()
-    parser = argparse.ArgumentParser(description="PPO fine-tuning of a DAgger agent (thesis 4.5, eq. 4.33)")
+PPO_FLAGS_EXCLUDED: tuple[str, ...] = ("reward",)
+"""Settings with no flag: the thesis reward's weights (set in code, recorded in the history and contracts)."""
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="latentpilot-train-ppo",
+        description="PPO fine-tuning of a DAgger agent (thesis 4.5, eq. 4.33). The settings' defaults shown "
+        "are the short preset's (the default --preset); a flag given replaces the preset's value.",
+    )
     parser.add_argument("--encoder", type=Path, required=True, help="encoder.onnx with its contract")
     parser.add_argument(
         "--init", type=Path, required=True, help="DAgger checkpoint (checkpoints/iter_NNN.pt)"
     )
     parser.add_argument("--out", type=Path, required=True, help="run directory (resumed if it has a run)")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default="short")
-    parser.add_argument("--steps", type=int, help="total environment steps")
-    parser.add_argument("--n-envs", type=int)
-    parser.add_argument("--subprocess", action="store_true", help="environments in worker processes")
-    parser.add_argument("--n-steps", type=int, help="steps per environment per rollout")
-    parser.add_argument("--learning-rate", type=float)
-    parser.add_argument("--eval-every", type=int, help="environment steps between validations")
-    parser.add_argument("--val-layouts", type=int)
-    parser.add_argument("--value-warmup", type=int, help="critic-only steps before PPO (0: none)")
-    parser.add_argument("--init-std", type=float, help="initial exploration std of u (a fraction of a_max)")
-    parser.add_argument("--max-episode-s", type=float)
-    parser.add_argument("--seed", type=int)
-    parser.add_argument("--reference", type=Path, action="append", default=[], help="agent.onnx to compare")
+    parser.add_argument(
+        "--preset", choices=sorted(PRESETS), default="short", help="the run's settings (default: short)"
+    )
+    add_config_flags(parser, PpoConfig, defaults=PRESETS["short"], exclude=PPO_FLAGS_EXCLUDED)
+    parser.add_argument(
+        "--init-std",
+        type=float,
+        metavar="STD",
+        help="initial exploration std of u, a fraction of a_max (sets log_std_init to its log; default: "
+        f"{math.exp(PRESETS['short'].log_std_init):g})",
+    )
+    parser.add_argument(
+        "--reference", type=Path, action="append", default=[], help="agent.onnx to compare (repeatable)"
+    )
     parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI: ``latentpilot-train-ppo --encoder encoder.onnx --init runs/dagger/checkpoints/iter_003.pt --out D``."""
+    line_buffered_stdout()
+    parser = _parser()
     args = parser.parse_args(argv)
-    overrides: dict[str, Any] = {
-        k: v
-        for k, v in {
-            "total_steps": args.steps,
-            "n_envs": args.n_envs,
-            "n_steps": args.n_steps,
-            "learning_rate": args.learning_rate,
-            "eval_every_steps": args.eval_every,
-            "val_layouts": args.val_layouts,
-            "value_warmup_steps": args.value_warmup,
-            "max_episode_s": args.max_episode_s,
-            "seed": args.seed,
-        }.items()
-        if v is not None
-    }
+    config = config_from_args(parser, args, base=PRESETS[args.preset])
     if args.init_std is not None:
         if not args.init_std > 0.0:
             parser.error("--init-std must be positive")
-        overrides["log_std_init"] = math.log(args.init_std)
-    if args.subprocess:
-        overrides["subprocess"] = True
-    config = dataclasses.replace(PRESETS[args.preset], **overrides)
+        config = dataclasses.replace(config, log_std_init=math.log(args.init_std))
     out: Path = args.out
     if args.no_resume and out.exists():
         shutil.rmtree(out / CHECKPOINT_DIR, ignore_errors=True)
