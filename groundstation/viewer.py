@@ -101,7 +101,7 @@ class CompanionResult:
 
 def default_decoder() -> Path | None:
     """The shipped decoder (``onboard/models/decoder.onnx``), found as ``latentpilot-gcs`` finds it."""
-    from groundstation.monitor import default_decoder_path
+    from groundstation.gcs_cli import default_decoder_path
 
     return default_decoder_path()
 
