@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -288,3 +289,35 @@ def test_the_go_to_goal_baseline_flies_like_an_agent_without_a_trained_model(tmp
         main(["--policy", "expert", "--out", str(tmp_path / "x"), "--wire", "1"])
     with pytest.raises(SystemExit):  # a trained agent next to the baseline is a mistake, not ignored
         main([*args[:4], "--agent", str(out / "go_to_goal_agent.onnx"), *args[4:]])
+
+
+def test_the_cli_flags_come_from_the_config_and_keep_their_old_spellings() -> None:
+    from configflags import config_from_args
+
+    parser = harness._parser()
+    head = ["--policy", "agent", "--agent", "a.onnx", "--out", "unused"]
+    old = [*head, "--episodes", "5", "--layouts", "3", "--world", "poles", "--max-time-s", "4", "--wire", "2"]
+    old += ["--no-collision-guard", "--no-progress-recovery", "--no-expert-timing", "--wire-nice", "-5"]
+    old += ["--sets", "val", "test", "--record-episodes", "failures:3", "test:17"]
+    new = [*head, "--episodes-per-set", "5", "--layouts-per-set", "3", "--world-kind", "poles"]
+    new += ["--rollout-max-time-s", "4", "--wire-episodes", "2", "--no-rollout-collision-guard"]
+    new += ["--no-rollout-progress-recovery", "--no-expert-alongside", "--wire-nice", "-5"]
+    new += ["--sets", "val", "test", "--record-episodes", "failures:3", "test:17"]
+    expected = EvalConfig(
+        episodes_per_set=5,
+        layouts_per_set=3,
+        world_kind="poles",
+        rollout=RolloutConfig(max_time_s=4.0, collision_guard=False, progress_recovery=False),
+        wire_episodes=2,
+        wire=dataclasses.replace(EvalConfig().wire, nice=-5),
+        expert_alongside=False,
+        sets=("val", "test"),
+        record_episodes=("failures:3", "test:17"),
+    )
+    for argv in (old, new):
+        assert config_from_args(parser, parser.parse_args(argv), base=EvalConfig()) == expected
+    # With no flag the run is EvalConfig's defaults (400 episodes per set: declared once, there).
+    assert config_from_args(parser, parser.parse_args(head), base=EvalConfig()) == EvalConfig()
+    for action in parser._actions:
+        if action.option_strings and action.dest not in ("help", "policy", "agent", "out", "no_resume"):
+            assert action.help and "default" in action.help, action.option_strings

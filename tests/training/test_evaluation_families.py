@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -87,3 +88,32 @@ def test_cli_refuses_unknown_families_and_reports_a_missing_agent_in_one_line(
     assert main([*argv, "--agent", f"x={tmp_path / 'missing.onnx'}"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("latentpilot-evaluate-families: ") and len(err.strip().splitlines()) == 1
+
+
+def test_the_cli_flags_come_from_the_configs_and_keep_their_old_spellings() -> None:
+    from configflags import config_from_args
+    from training.evaluation.families import FAMILIES_EPISODES, FamiliesConfig, _parser
+
+    parser = _parser()
+    head = ["--encoder", "e.onnx", "--out", "unused", "--families", "room,trap", "--baseline-safety", "guard"]
+    old = [*head, "--episodes", "20", "--layouts", "5", "--sets", "val", "test", "--workers", "2"]
+    new = [
+        *head,
+        "--episodes-per-set",
+        "20",
+        "--layouts-per-set",
+        "5",
+        "--sets",
+        "val",
+        "test",
+        "--workers",
+        "2",
+    ]
+    for argv in (old, new):
+        args = parser.parse_args(argv)
+        assert config_from_args(parser, args, base=FamiliesConfig(), namespace="families") == FamiliesConfig(
+            families=("room", "trap"), baseline_safety=("guard",)
+        )
+        assert config_from_args(parser, args, base=FAMILIES_EPISODES) == dataclasses.replace(
+            FAMILIES_EPISODES, episodes_per_set=20, layouts_per_set=5, sets=("val", "test"), workers=2
+        )

@@ -22,15 +22,16 @@ import math
 import sys
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from scipy.stats import binomtest
 
+from configflags import add_config_flags, config_from_args, flag
 from training.evaluation.difficulty import DIFFICULTY_BINS
-from training.evaluation.harness import OUTCOME_TITLES, OUTCOMES
 from training.evaluation.mission_metrics import UNKNOWN_BIN, bin_label
+from training.evaluation.report import OUTCOME_TITLES, OUTCOMES
 
 # Spawns and goals are stored as floats from the same seeded draw; millimetres tell episodes apart without
 # depending on the last bits of a JSON round trip.
@@ -397,6 +398,20 @@ def markdown(
     return "\n".join(lines) + "\n"
 
 
+@dataclass(frozen=True)
+class CompareOptions:
+    """What ``latentpilot-compare-evals`` compares (its runs are the positional arguments).
+
+    Attributes:
+        set_name: compare only this layout set (train, val or test; none: every set the runs flew).
+        common: compare the episodes all runs share (a stopped run), instead of refusing runs whose episodes
+            differ.
+    """
+
+    set_name: str | None = field(default=None, metadata=flag(name="--set", metavar="SET"))
+    common: bool = False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="latentpilot-compare-evals",
@@ -405,17 +420,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         "the paired mission-metric differences and the goals per difficulty bin.",
     )
     parser.add_argument("runs", nargs="+", help="evaluation output folders or their evaluation.json")
-    parser.add_argument("--set", dest="set_name", help="compare only this layout set (train, val or test)")
-    parser.add_argument(
-        "--common", action="store_true", help="compare the episodes all runs share (a stopped run)"
-    )
-    parser.add_argument("--json", type=Path, help="also write the comparison here")
+    add_config_flags(parser, CompareOptions)
+    parser.add_argument("--json", type=Path, help="also write the comparison here (default: none)")
     args = parser.parse_args(argv)
+    options = config_from_args(parser, args, base=CompareOptions())
     try:
         runs = [load_run(p) for p in args.runs]
-        if args.set_name is not None:
-            runs = [_only_set(r, args.set_name) for r in runs]
-        keys, results = compare_runs(runs, common_only=args.common)
+        if options.set_name is not None:
+            runs = [_only_set(r, options.set_name) for r in runs]
+        keys, results = compare_runs(runs, common_only=options.common)
     except EvaluationFileError as exc:
         print(f"latentpilot-compare-evals: {exc}", file=sys.stderr)
         return 2

@@ -18,14 +18,15 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from configflags import add_config_flags, config_from_args, flag
 from onboard.policy import ModelLoadError
 from sim_bridge.worlds import WORLD_KINDS
 from training.agent.rollout import RolloutConfig
-from training.console import line_buffered_stdout, positive_int
+from training.console import add_list_flag, line_buffered_stdout
 from training.evaluation.compare import EvaluationFileError, compare_runs, load_run
 from training.evaluation.difficulty import DIFFICULTY_BINS, UNREACHABLE_BIN
 from training.evaluation.harness import SPLIT_INDEX, EvalConfig, evaluate
@@ -37,6 +38,56 @@ SAFETY: dict[str, tuple[bool, bool]] = {
     "deployed": (True, True),
 }
 """Safety layers by name: (collision guard, stuck recovery). "deployed" is the onboard runtime's default."""
+
+
+def _names(choices: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
+    def parse(text: str) -> tuple[str, ...]:
+        names = tuple(n.strip() for n in text.split(",") if n.strip())
+        unknown = [n for n in names if n not in choices]
+        if not names or unknown or len(set(names)) != len(names):
+            raise argparse.ArgumentTypeError(
+                f"expected distinct names of {', '.join(choices)}, comma-separated; got {text!r}"
+            )
+        return names
+
+    return parse
+
+
+@dataclass(frozen=True)
+class FamiliesConfig:
+    """What ``latentpilot-evaluate-families`` flies besides the episodes (those are an ``EvalConfig``).
+
+    Attributes:
+        families: layout families, each flown by every variant (keys of ``sim_bridge.worlds.WORLD_KINDS``).
+        agent_safety: safety layers the agents fly with (``SAFETY``: alone = the raw output, guard = through
+            the collision guard, deployed = guard and stuck recovery).
+        baseline_safety: safety layers the go-to-goal baseline flies with (``SAFETY``, as ``agent_safety``).
+    """
+
+    families: tuple[str, ...] = field(
+        default=("room", "baffles", "poles", "hall", "trap", "doorways"),
+        metadata=flag(parse=_names(sorted(WORLD_KINDS)), metavar="FAMILY,FAMILY,..."),
+    )
+    agent_safety: tuple[str, ...] = field(
+        default=("alone", "guard", "deployed"),
+        metadata=flag(parse=_names(tuple(SAFETY)), metavar="SAFETY,..."),
+    )
+    baseline_safety: tuple[str, ...] = field(
+        default=("guard", "deployed"), metadata=flag(parse=_names(tuple(SAFETY)), metavar="SAFETY,...")
+    )
+
+
+FAMILIES_EPISODES = EvalConfig(
+    episodes_per_set=200,
+    layouts_per_set=40,
+    sets=("test",),
+    rollout=RolloutConfig(),
+    expert_alongside=False,
+    workers=1,
+    max_plot_layouts=6,
+)
+"""The episodes every (family, variant) run flies unless flags say otherwise; world kind and safety vary."""
+_EPISODE_FLAGS = ("episodes_per_set", "layouts_per_set", "layout_offset", "seed", "workers")
 
 
 @dataclass(frozen=True)
@@ -243,22 +294,7 @@ def _agent_arg(text: str) -> tuple[str, Path]:
     return label, Path(path)
 
 
-def _names(choices: Sequence[str]) -> Callable[[str], tuple[str, ...]]:
-    def parse(text: str) -> tuple[str, ...]:
-        names = tuple(n.strip() for n in text.split(",") if n.strip())
-        unknown = [n for n in names if n not in choices]
-        if not names or unknown or len(set(names)) != len(names):
-            raise argparse.ArgumentTypeError(
-                f"expected distinct names of {', '.join(choices)}, comma-separated; got {text!r}"
-            )
-        return names
-
-    return parse
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``latentpilot-evaluate-families``: see the module docstring."""
-    line_buffered_stdout()
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="latentpilot-evaluate-families",
         description="Fly agents and the go-to-goal baseline on the same episodes of several layout families, "
@@ -275,50 +311,40 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--decoder", type=Path, help="decoder.onnx (the thesis's collision classes)")
     parser.add_argument("--out", type=Path, required=True, help="output directory (runs resume there)")
-    parser.add_argument(
-        "--families",
-        type=_names(sorted(WORLD_KINDS)),
-        default=("room", "baffles", "poles", "hall", "trap", "doorways"),
-        help="layout families, comma-separated (default: room,baffles,poles,hall,trap,doorways)",
+    add_config_flags(parser, FamiliesConfig, namespace="families")
+    add_config_flags(
+        parser,
+        EvalConfig,
+        defaults=FAMILIES_EPISODES,
+        exclude=tuple(f.name for f in fields(EvalConfig) if f.name not in _EPISODE_FLAGS),
     )
-    parser.add_argument(
-        "--agent-safety",
-        type=_names(tuple(SAFETY)),
-        default=("alone", "guard", "deployed"),
-        help="safety layers the agents fly with (default: alone,guard,deployed)",
+    add_list_flag(
+        parser,
+        EvalConfig,
+        "sets",
+        "--sets",
+        choices=sorted(SPLIT_INDEX),
+        metavar="SET",
+        defaults=FAMILIES_EPISODES,
     )
-    parser.add_argument(
-        "--baseline-safety",
-        type=_names(tuple(SAFETY)),
-        default=("guard", "deployed"),
-        help="safety layers the go-to-goal baseline flies with (default: guard,deployed)",
-    )
-    parser.add_argument("--episodes", type=positive_int, default=200, help="episodes per set and family")
-    parser.add_argument("--layouts", type=positive_int, default=40, help="layouts per set")
-    parser.add_argument("--sets", nargs="+", choices=sorted(SPLIT_INDEX), default=["test"])
-    parser.add_argument("--layout-offset", type=int, default=0, help="first layout seed offset in each split")
-    parser.add_argument("--seed", type=int, default=0, help="seeds the spawns, goals and simulators")
-    parser.add_argument("--workers", type=positive_int, default=1, help="processes flying episodes")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``latentpilot-evaluate-families``: see the module docstring."""
+    line_buffered_stdout()
+    parser = _parser()
     args = parser.parse_args(argv)
-    base = EvalConfig(
-        episodes_per_set=args.episodes,
-        layouts_per_set=args.layouts,
-        sets=tuple(args.sets),
-        layout_offset=args.layout_offset,
-        seed=args.seed,
-        rollout=RolloutConfig(),
-        expert_alongside=False,
-        workers=args.workers,
-        max_plot_layouts=6,
-    )
-    variant_list = variants(args.agent, args.agent_safety if args.agent else (), args.baseline_safety)
+    chosen = config_from_args(parser, args, base=FamiliesConfig(), namespace="families")
+    base = config_from_args(parser, args, base=FAMILIES_EPISODES)
+    variant_list = variants(args.agent, chosen.agent_safety if args.agent else (), chosen.baseline_safety)
     if len({v.name for v in variant_list}) != len(variant_list):
         parser.error("two agents share a label")
     try:
         evaluate_families(
             args.encoder,
             args.out,
-            args.families,
+            chosen.families,
             variant_list,
             base,
             args.decoder,
