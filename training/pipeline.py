@@ -37,14 +37,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from configflags import add_config_flags, config_from_args, config_overrides, flag
 from training.console import line_buffered_stdout
 from training.dataset.runner import (
     DATASET_PRESETS,
     DatasetPreset,
     GenerationReport,
     add_generation_arguments,
+    dataset_preset_from_args,
     generate_dataset,
-    preset_with_overrides,
 )
 from training.dataset.store import Manifest, ShardedOccupancyDataset, sha256_file, write_atomic
 from training.heap import retain_freed_memory
@@ -63,11 +64,12 @@ class PipelinePreset:
         data: dataset preset.
         train_preset: key of ``training.cvae.train.TRAIN_PRESETS``.
         plots: validation samples drawn as reconstruction PNGs.
-        arch: key of ``training.cvae.model.PRESETS``.
+        arch: the architecture, a key of ``training.cvae.model.PRESETS``: arch1..arch12 (table 3.2), fold2d,
+            fold2d_collision, fold2d_collision_z100 (the collision preset's is fold2d_collision).
     """
 
-    data: DatasetPreset
-    train_preset: str
+    data: DatasetPreset = field(metadata=flag(skip=True))
+    train_preset: str = field(metadata=flag(skip=True))
     plots: int
     arch: str = "arch4"
 
@@ -517,27 +519,25 @@ def _metrics_table(m: Mapping[str, float]) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line interface of ``latentpilot-train-pipeline``."""
+    """The command-line interface of ``latentpilot-train-pipeline``.
+
+    The flags are those of the configs the stages take (``configflags``): the generation settings
+    (:class:`training.dataset.generate.GenerationConfig`, namespace ``data``, shared with
+    ``latentpilot-gen-dataset``), the training settings (:class:`training.cvae.train_config.TrainConfig`,
+    namespace ``train``, as ``latentpilot-train-cvae``'s) and the pipeline's own (:class:`PipelinePreset`).
+    """
+    from training.cvae.train_config import TRAIN_PRESETS, TrainConfig
+
     p = argparse.ArgumentParser(
         prog="latentpilot-train-pipeline",
         description="Generate the dataset, train the CVAE and export encoder/decoder ONNX with a model card; "
-        "rerun to resume.",
+        "rerun to resume. Settings not given keep the --preset's values (the defaults shown are the small "
+        "preset's).",
     )
     p.add_argument("--out", required=True, help="run directory")
     add_generation_arguments(p)
-    p.add_argument(
-        "--arch",
-        help="architecture: arch1..arch12 (table 3.2), fold2d or fold2d_collision (default: the preset's; "
-        "arch4 for small and full, fold2d_collision for collision)",
-    )
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--patience", type=int)
-    p.add_argument("--max-steps", type=int, help="cap on training steps per epoch (smoke runs)")
-    p.add_argument("--threads", type=int, help="torch threads (default: the preset's, 2)")
-    p.add_argument("--device", help="where the CVAE trains: cpu (default), cuda, cuda:N or auto")
-    p.add_argument("--seed", type=int, help="training seed")
-    p.add_argument("--plots", type=int, help="reconstruction PNGs (default: the preset's)")
+    add_config_flags(p, PipelinePreset, defaults=PIPELINE_PRESETS["small"], namespace="pipeline")
+    add_config_flags(p, TrainConfig, defaults=TRAIN_PRESETS["small"], exclude=("model",), namespace="train")
     return p
 
 
@@ -545,50 +545,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``latentpilot-train-pipeline``."""
     line_buffered_stdout()
     retain_freed_memory()  # for the training stage: see training.heap
-    args = build_parser().parse_args(argv)
-    if args.arch is not None:
-        from training.cvae.model import PRESETS
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    preset = config_from_args(parser, args, base=PIPELINE_PRESETS[args.preset], namespace="pipeline")
+    from training.cvae.model import PRESETS
 
-        if args.arch not in PRESETS:
-            raise SystemExit(
-                f"latentpilot-train-pipeline: unknown --arch {args.arch!r}; known: {', '.join(PRESETS)}"
-            )
-    data = preset_with_overrides(
-        args.preset,
-        samples_per_shard=args.samples_per_shard,
-        train_shards=args.train_shards,
-        val_shards=args.val_shards,
-        seed=args.data_seed,
-        world_mix=args.world_mix,
-    )
-    overrides: dict[str, Any] = {}
-    for name, value in (
-        ("epochs", args.epochs),
-        ("batch_size", args.batch_size),
-        ("patience", args.patience),
-        ("max_steps_per_epoch", args.max_steps),
-        ("threads", args.threads),
-        ("device", args.device),
-        ("seed", args.seed),
-    ):
-        if value is not None:
-            overrides[name] = value
-    argv_list = list(sys.argv[1:] if argv is None else argv)
-    if args.device is not None:
-        from training.cvae.train import resolve_device
+    if preset.arch not in PRESETS:
+        raise SystemExit(
+            f"latentpilot-train-pipeline: unknown --arch {preset.arch!r}; known: {', '.join(PRESETS)}"
+        )
+    data = dataset_preset_from_args(parser, args)
+    from training.cvae.train import TRAIN_PRESETS, resolve_device
 
+    # Refused now, not after the data stage (minutes to hours): settings TrainConfig rejects, an unusable device.
+    config_from_args(parser, args, base=TRAIN_PRESETS[preset.train_preset], namespace="train")
+    overrides = config_overrides(args, namespace="train")
+    if "device" in overrides:
         try:
-            resolve_device(args.device)
+            resolve_device(overrides["device"])
         except ValueError as exc:
             raise SystemExit(f"latentpilot-train-pipeline: {exc}") from exc
+    argv_list = list(sys.argv[1:] if argv is None else argv)
     try:
         result = run_pipeline(
             args.out,
-            args.preset,
+            preset,
             data=data,
             train_overrides=overrides,
-            arch=args.arch,
-            plots=args.plots,
             workers=args.workers,
             ray_address=args.ray_address,
             progress=not args.no_progress,

@@ -265,3 +265,37 @@ def test_cli_small_run_writes_checkpoint_summary_plots_and_models(tmp_path: Path
     ):
         assert (out / name).is_file(), name
     assert (out / "history.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_train_cli_flags_come_from_train_config_with_the_old_spellings() -> None:
+    from configflags import config_from_args
+    from training.cvae.train import TRAIN_PRESETS, build_parser
+
+    parser = build_parser()
+    argv = ["--preset", "collision", "--arch", "fold2d", "--max-steps", "3", "--threads", "0"]
+    argv += ["--no-object-recall", "--near-scale-m", "2.5", "--seed", "4"]
+    config = config_from_args(parser, parser.parse_args(argv), base=TRAIN_PRESETS["collision"])
+    assert config.model == CvaeConfig.preset("fold2d")
+    assert (config.max_steps_per_epoch, config.threads, config.object_recall) == (3, None, False)
+    assert (config.near_scale_m, config.seed) == (2.5, 4)
+    # The preset's values hold where no flag was given.
+    assert config.near_gain == TRAIN_PRESETS["collision"].near_gain == 2.0
+    assert config.epochs == 40
+    plain = config_from_args(parser, parser.parse_args([]), base=TRAIN_PRESETS["small"])
+    assert plain == TRAIN_PRESETS["small"]
+    assert "--max-steps-per-epoch MAX_STEPS_PER_EPOCH, --max-steps" in parser.format_help()
+    with pytest.raises(SystemExit) as exc:
+        parser.parse_args(["--arch", "arch99"])
+    assert exc.value.code == 2
+
+
+def test_onnx_eval_flags_come_from_its_config_with_the_old_spellings() -> None:
+    from configflags import config_from_args
+    from training.cvae.onnx_eval import OnnxEvalConfig, build_parser
+
+    parser = build_parser()
+    required = ["--encoder", "e.onnx", "--decoder", "d.onnx", "--dataset", "data"]
+    args = parser.parse_args([*required, "--latency", "2000", "--split", "test", "--threshold", "0.55"])
+    config = config_from_args(parser, args, base=OnnxEvalConfig())
+    assert config == OnnxEvalConfig(split="test", threshold=0.55, latency_grids=2000)
+    assert config_from_args(parser, parser.parse_args(required), base=OnnxEvalConfig()) == OnnxEvalConfig()

@@ -277,3 +277,32 @@ def test_train_cli_trains_on_a_generated_dataset(tiny_dataset: Path, tmp_path: P
     summary = json.loads((out / "summary.json").read_text())
     assert summary["data"]["train"] == {"dataset": str(tiny_dataset), "grids": 24}
     assert summary["data"]["val"]["grids"] == 12
+
+
+def test_gen_dataset_flags_come_from_generation_config_with_the_old_spellings(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    parser = runner.build_parser()
+    argv = ["--out", "d", "--preset", "collision", "--samples-per-shard", "16", "--data-seed", "5"]
+    argv += ["--world-mix", "corridor=0.7,room", "--train-shards", "4", "--val-shards", "2"]
+    argv += ["--cruise-speed-m-s", "0.5,1.5", "--observed-splits", "val,train"]
+    preset = runner.dataset_preset_from_args(parser, parser.parse_args(argv))
+    base = runner.DATASET_PRESETS["collision"].generation
+    gen = preset.generation
+    assert (gen.samples_per_shard, gen.seed, gen.cruise_speed_m_s) == (16, 5, (0.5, 1.5))
+    assert gen.world_mix == (("corridor", 0.7), ("room", 1.0))
+    assert gen.observed_splits == ("val", "train")
+    # What was not given keeps the preset's value, not the dataclass's.
+    assert gen.max_frames_per_episode == base.max_frames_per_episode == 60
+    assert preset.shards == {"train": 4, "val": 2}
+    untouched = runner.dataset_preset_from_args(parser, parser.parse_args(["--out", "d"]))
+    assert untouched == runner.DATASET_PRESETS["small"]
+    # A setting GenerationConfig refuses is a usage error: one line, exit status 2, no traceback.
+    with pytest.raises(SystemExit) as exc:
+        runner.main(["--out", "d", "--samples-per-shard", "0"])
+    assert exc.value.code == 2
+    assert "samples_per_shard must be >= 1" in capsys.readouterr().err
+    help_text = parser.format_help()
+    for spelling in ("--samples-per-shard", "--data-seed", "--world-mix", "--train-shards", "--val-shards"):
+        assert spelling in help_text
+    assert "(default: 64)" in help_text  # the small preset's samples per shard

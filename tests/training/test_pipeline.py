@@ -121,3 +121,47 @@ def test_pipeline_collision_preset_trains_the_folded_two_head_model(tmp_path: Pa
     agent = tmp_path / "agent.onnx"
     build_go_to_goal_agent(agent)
     load_models(result.encoder, agent, result.decoder)  # the onboard loader accepts the pair
+
+
+def test_pipeline_cli_hands_each_stage_its_config_with_the_old_spellings(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from types import SimpleNamespace
+    from typing import Any
+
+    from training import pipeline
+
+    seen: dict[str, Any] = {}
+
+    def fake_run(out_dir: str, preset: object, **kwargs: Any) -> SimpleNamespace:
+        seen.update(kwargs, out_dir=out_dir, preset=preset)
+        return SimpleNamespace(encoder="e", decoder="d", model_card="c", stages_run=[], metrics={})
+
+    monkeypatch.setattr(pipeline, "run_pipeline", fake_run)
+    argv = ["--out", str(tmp_path), "--preset", "full", "--samples-per-shard", "1000", "--train-shards", "16"]
+    argv += ["--val-shards", "3", "--workers", "2", "--epochs", "8", "--patience", "3", "--no-progress"]
+    argv += ["--data-seed", "5", "--seed", "7", "--max-steps", "2", "--threads", "1", "--arch", "arch2"]
+    argv += ["--plots", "3", "--batch-size", "16", "--device", "cpu"]
+    assert pipeline.main(argv) == 0
+    preset = seen["preset"]
+    assert (preset.arch, preset.plots, preset.train_preset) == ("arch2", 3, "full")
+    data = seen["data"]
+    assert (data.generation.samples_per_shard, data.generation.seed) == (1000, 5)
+    assert data.shards == {"train": 16, "val": 3}
+    assert seen["train_overrides"] == {
+        "epochs": 8,
+        "patience": 3,
+        "seed": 7,
+        "max_steps_per_epoch": 2,
+        "threads": 1,
+        "batch_size": 16,
+        "device": "cpu",
+    }
+    assert (seen["workers"], seen["progress"]) == (2, False)
+    assert seen["command"].startswith("latentpilot-train-pipeline --out ")
+    # Refused before any stage: a setting TrainConfig rejects (usage error) and an unknown architecture.
+    with pytest.raises(SystemExit) as exc:
+        pipeline.main(["--out", str(tmp_path), "--near-gain", "-1"])
+    assert exc.value.code == 2 and "near_gain" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="unknown --arch 'arch99'"):
+        pipeline.main(["--out", str(tmp_path), "--arch", "arch99"])

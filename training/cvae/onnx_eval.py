@@ -19,13 +19,16 @@ import json
 import math
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import onnxruntime as ort
 import torch
 from torch import nn
 
+from configflags import add_config_flags, config_from_args, flag
 from onboard.contract import read_contract
 from training.cvae.model import CvaeConfig, CvaeOutput
 from training.cvae.targets import INFLATION_M
@@ -64,36 +67,40 @@ class OnnxCvae(nn.Module):
         return CvaeOutput(logits, z, torch.full_like(z, math.nan), z)
 
 
+@dataclass(frozen=True)
+class OnnxEvalConfig:
+    """How an exported pair is scored.
+
+    Attributes:
+        split: the dataset split reported (thresholds are chosen on val whatever it is).
+        threshold: the raw head's decision threshold, probability (None: chosen on the validation split).
+        inflated_threshold: the inflated head's decision threshold, probability (None: chosen on the
+            validation split).
+        inflated_min_precision: choose the inflated head's threshold as the lowest whose precision reaches
+            this (None: its F1-best).
+        threads: onnxruntime and torch intra-op threads.
+        latency_grids: also time the encoder on this many validation grids, batch 1, one onnxruntime thread,
+            as onboard (0: no timing).
+    """
+
+    split: Literal["train", "val", "test"] = "val"
+    threshold: float | None = None
+    inflated_threshold: float | None = None
+    inflated_min_precision: float | None = None
+    threads: int = 2
+    latency_grids: int = field(default=0, metadata=flag(aliases=("--latency",)))
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The command line."""
+    """The command line (the scoring settings' flags come from :class:`OnnxEvalConfig`)."""
     p = argparse.ArgumentParser(
         prog="python -m training.cvae.onnx_eval", description=__doc__.split("\n\n")[0]
     )
     p.add_argument("--encoder", required=True, help="encoder.onnx")
     p.add_argument("--decoder", required=True, help="decoder.onnx")
     p.add_argument("--dataset", required=True, help="a generated dataset directory (latentpilot-gen-dataset)")
-    p.add_argument("--split", default="val", choices=("train", "val", "test"))
-    p.add_argument(
-        "--threshold", type=float, help="raw-head threshold (default: chosen on the validation split)"
-    )
-    p.add_argument(
-        "--inflated-threshold",
-        type=float,
-        help="inflated-head threshold (default: chosen on the validation split)",
-    )
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument(
-        "--inflated-min-precision",
-        type=float,
-        help="choose the inflated head's threshold as the lowest whose precision reaches this (default: F1-best)",
-    )
-    p.add_argument(
-        "--latency",
-        type=int,
-        default=0,
-        help="also time the encoder on this many validation grids, batch 1, one onnxruntime thread (as onboard)",
-    )
-    p.add_argument("--json", help="write the metrics here")
+    add_config_flags(p, OnnxEvalConfig)
+    p.add_argument("--json", help="write the metrics here (default: stdout only)")
     return p
 
 
@@ -126,28 +133,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
     from training.dataset.store import ShardedOccupancyDataset
 
-    args = build_parser().parse_args(argv)
-    torch.set_num_threads(args.threads)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    config = config_from_args(parser, args, base=OnnxEvalConfig())
+    torch.set_num_threads(config.threads)
     try:
-        model = OnnxCvae(args.encoder, args.decoder, args.threads)
-        data = ShardedOccupancyDataset(args.dataset, args.split)
+        model = OnnxCvae(args.encoder, args.decoder, config.threads)
+        data = ShardedOccupancyDataset(args.dataset, config.split)
     except (OSError, ValueError, KeyError) as exc:
         raise SystemExit(f"onnx_eval: {exc}") from exc
     # Thresholds are chosen on the validation split, never on the split being reported (the test set).
-    need_choice = args.threshold is None or (model.config.outputs == 2 and args.inflated_threshold is None)
+    need_choice = config.threshold is None or (
+        model.config.outputs == 2 and config.inflated_threshold is None
+    )
     chosen: dict[str, float] = {}
     if need_choice:
-        choice_data = data if args.split == "val" else ShardedOccupancyDataset(args.dataset, "val")
+        choice_data = data if config.split == "val" else ShardedOccupancyDataset(args.dataset, "val")
         chosen = choose_thresholds(
             model,  # type: ignore[arg-type]
             choice_data,
             inflation_m=model.inflation_m,
-            inflated_min_precision=args.inflated_min_precision,
+            inflated_min_precision=config.inflated_min_precision,
         )
-    threshold = args.threshold if args.threshold is not None else chosen["threshold"]
+    threshold = config.threshold if config.threshold is not None else chosen["threshold"]
     inflated = (
-        args.inflated_threshold
-        if args.inflated_threshold is not None
+        config.inflated_threshold
+        if config.inflated_threshold is not None
         else chosen.get("inflated_threshold", 0.5)
     )
     metrics = evaluate(
@@ -161,8 +172,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for key in ("loss", "reconstruction", "kl"):
         metrics.pop(key, None)
     metrics.update({f"chosen_{k}": v for k, v in chosen.items()})
-    if args.latency > 0:
-        index = np.linspace(0, len(data) - 1, min(args.latency, len(data))).astype(np.intp)
+    if config.latency_grids > 0:
+        index = np.linspace(0, len(data) - 1, min(config.latency_grids, len(data))).astype(np.intp)
         metrics.update(encoder_latency_ms(args.encoder, data[np.unique(index)]))
     text = json.dumps(metrics, indent=1, sort_keys=True)
     print(text)

@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from configflags import flag
 from onboard.frames import quat_rotate
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.perception.tsdf import LocalTsdf, TsdfConfig
@@ -113,13 +114,39 @@ def object_label_identity() -> dict[str, Any]:
     }
 
 
+def parse_world_mix(text: str) -> dict[str, float]:
+    """Parses ``corridor=0.7,room=0.3`` (a kind without ``=`` weighs 1)."""
+    mix: dict[str, float] = {}
+    for part in text.split(","):
+        name, _, weight = part.partition("=")
+        mix[name.strip()] = float(weight) if weight else 1.0
+    return mix
+
+
+def _world_mix_pairs(text: str) -> tuple[tuple[str, float], ...]:
+    """``--world-mix``: the (kind, weight) pairs of :func:`parse_world_mix`."""
+    return tuple((k, float(v)) for k, v in parse_world_mix(text).items())
+
+
+def _float_range(text: str) -> tuple[float, float]:
+    """A ``LO,HI`` flag value."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 2:
+        raise ValueError(f"expected LO,HI, got {text!r}")
+    return float(parts[0]), float(parts[1])
+
+
+_RANGE = flag(parse=_float_range, metavar="LO,HI")
+
+
 @dataclass(frozen=True)
 class GenerationConfig:
     """How samples are generated; part of a dataset's identity (recorded in, and checked against, its manifest).
 
     Attributes:
         samples_per_shard: samples in every shard of the split.
-        world_mix: (world kind, weight) pairs; each episode draws its kind with these weights.
+        world_mix: (world kind, weight) pairs; each episode draws its kind with these weights (on the command
+            line KIND=WEIGHT,..., e.g. corridor=0.5,room=0.5).
         seed: base seed of the flights (the layouts come from the split's seed range, see the module docstring).
         warmup_frames: frames integrated but not kept at the start of an episode (the grid is mostly unknown).
         max_frames_per_episode: frames after which an episode ends and a new world is built (the thesis
@@ -141,15 +168,18 @@ class GenerationConfig:
     """
 
     samples_per_shard: int = 1000
-    world_mix: tuple[tuple[str, float], ...] = (("corridor", 0.5), ("room", 0.5))
-    seed: int = 0
+    world_mix: tuple[tuple[str, float], ...] = field(
+        default=(("corridor", 0.5), ("room", 0.5)),
+        metadata=flag(parse=_world_mix_pairs, metavar="KIND=WEIGHT,..."),
+    )
+    seed: int = field(default=0, metadata=flag(name="--data-seed"))
     warmup_frames: int = 5
     max_frames_per_episode: int = 150
-    cruise_speed_m_s: tuple[float, float] = (0.5, 2.0)
+    cruise_speed_m_s: tuple[float, float] = field(default=(0.5, 2.0), metadata=_RANGE)
     accel_m_s2: float = 1.0
     path_margin_m: float = 0.5
-    altitude_m: tuple[float, float] = (1.0, 2.5)
-    waypoint_distance_m: tuple[float, float] = (2.0, 8.0)
+    altitude_m: tuple[float, float] = field(default=(1.0, 2.5), metadata=_RANGE)
+    waypoint_distance_m: tuple[float, float] = field(default=(2.0, 8.0), metadata=_RANGE)
     waypoint_tries: int = 200
     arrive_radius_m: float = 0.3
     control_dt_s: float = 0.02

@@ -32,10 +32,17 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from configflags import add_config_flags, config_from_args
 from onboard.perception.tsdf import TsdfConfig
 from sim_bridge.lidar import LidarConfig
 from training.console import line_buffered_stdout
-from training.dataset.generate import GenerationConfig, ShardData, ShardGenerator, object_label_identity
+from training.dataset.generate import (
+    GenerationConfig,
+    ShardData,
+    ShardGenerator,
+    object_label_identity,
+)
+from training.dataset.generate import parse_world_mix as parse_world_mix  # re-exported: it lived here
 from training.dataset.packing import GRID_SHAPE_ZYX, packed_size
 from training.dataset.store import (
     DatasetConfigMismatch,
@@ -513,35 +520,55 @@ def preset_with_overrides(
     return DatasetPreset(gen, shards)
 
 
-def parse_world_mix(text: str) -> dict[str, float]:
-    """Parses ``corridor=0.7,room=0.3``."""
-    mix: dict[str, float] = {}
-    for part in text.split(","):
-        name, _, weight = part.partition("=")
-        mix[name.strip()] = float(weight) if weight else 1.0
-    return mix
-
-
 def add_generation_arguments(p: argparse.ArgumentParser) -> None:
-    """The generation options (shared with ``latentpilot-train-pipeline``)."""
-    p.add_argument("--preset", choices=sorted(DATASET_PRESETS), default="small")
-    p.add_argument("--samples-per-shard", type=int)
-    p.add_argument("--train-shards", type=int)
-    p.add_argument("--val-shards", type=int)
+    """The generation options (shared with ``latentpilot-train-pipeline``).
+
+    The per-shard settings' flags come from :class:`GenerationConfig` (``configflags``, namespace ``data``);
+    a flag given replaces the preset's value. Read them back with :func:`dataset_preset_from_args`.
+    """
     p.add_argument(
-        "--data-seed", type=int, help="base seed of the flights (layouts come from the split ranges)"
+        "--preset",
+        choices=sorted(DATASET_PRESETS),
+        default="small",
+        help="preset: small (seconds to minutes), full (thesis scale: 100 000 + 20 000 samples), collision "
+        "(the mixed worlds of the collision-aware CVAE) (default: small)",
     )
-    p.add_argument("--world-mix", type=parse_world_mix, help="e.g. corridor=0.5,room=0.5")
+    add_config_flags(p, GenerationConfig, defaults=DATASET_PRESETS["small"].generation, namespace="data")
+    p.add_argument(
+        "--train-shards", type=int, help="shards of the training split (default: the preset's; small 2)"
+    )
+    p.add_argument(
+        "--val-shards", type=int, help="shards of the validation split (default: the preset's; small 1)"
+    )
     p.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
-    p.add_argument("--ray-address", help="run on Ray: auto | HOST:PORT | ray://HOST:PORT | local")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--ray-address",
+        help="run on Ray: auto | HOST:PORT | ray://HOST:PORT | local (default: local processes)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def dataset_preset_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> DatasetPreset:
+    """The ``--preset`` with the generation flags of :func:`add_generation_arguments` applied.
+
+    An invalid combination (``GenerationConfig`` refuses it) is a usage error: one line, exit status 2.
+    """
+    base = DATASET_PRESETS[args.preset]
+    generation = config_from_args(parser, args, base=base.generation, namespace="data")
+    shards = dict(base.shards)
+    if args.train_shards is not None:
+        shards["train"] = args.train_shards
+    if args.val_shards is not None:
+        shards["val"] = args.val_shards
+    return DatasetPreset(generation, shards)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface of ``latentpilot-gen-dataset``."""
     p = argparse.ArgumentParser(
         prog="latentpilot-gen-dataset",
-        description="Generate the CVAE's binarised TSDF dataset by flying the simulator (thesis 3.6.1); resumable.",
+        description="Generate the CVAE's binarised TSDF dataset by flying the simulator (thesis 3.6.1); "
+        "resumable. Settings not given keep the --preset's values (the defaults shown are the small preset's).",
     )
     p.add_argument("--out", required=True, help="dataset directory")
     add_generation_arguments(p)
@@ -554,7 +581,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``latentpilot-gen-dataset``."""
     line_buffered_stdout()
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.verify:
         manifest = Manifest.load(args.out)
         bad = {
@@ -570,14 +598,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         )
         return 0 if not bad and manifest.is_complete() else 1
-    preset = preset_with_overrides(
-        args.preset,
-        samples_per_shard=args.samples_per_shard,
-        train_shards=args.train_shards,
-        val_shards=args.val_shards,
-        seed=args.data_seed,
-        world_mix=args.world_mix,
-    )
+    preset = dataset_preset_from_args(parser, args)
     try:
         report = generate_dataset(
             args.out,
