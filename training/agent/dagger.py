@@ -60,6 +60,7 @@ from training.agent.rollout_pool import ModelFiles, RolloutPool
 from training.atomic import atomic_write, atomic_write_bytes
 from training.console import add_list_flag, line_buffered_stdout, positive_int
 from training.expert import ExpertConfig
+from training.rates import CONTROL_RATE_HZ
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -159,7 +160,7 @@ class DaggerConfig:
     weight_decay: float = 0.0
     max_episode_s: float | None = None
     mix_hold_s: float = 0.5
-    control_rate_hz: float = RolloutConfig.control_rate_hz
+    control_rate_hz: float = CONTROL_RATE_HZ
     seed: int = 0
     train_layout_offset: int = 0
     collision_guard: bool = RolloutConfig.collision_guard

@@ -31,6 +31,7 @@ import torch
 from torch import nn
 
 from onboard.contract import ActionSpec, ModelContract, NearFieldSpec, ObservationSlice, write_contract
+from training.rates import CONTROL_RATE_HZ
 
 OPSET = 17
 AGENT_INPUT = "observation"
@@ -79,7 +80,7 @@ class AgentConfig:
     hidden: tuple[int, ...] = ()
     latent_size: int = 50
     latent_history: int = 0
-    a_max_m_s2: float = 3.0
+    a_max_m_s2: float = ActionSpec.a_max_m_s2
     scales: ObservationScales = field(default_factory=ObservationScales)
     near_field: NearFieldSpec | None = None
 
@@ -177,7 +178,7 @@ def agent_contract(
     encoder_contract: ModelContract,
     config: AgentConfig,
     *,
-    control_rate_hz: float = 50.0,
+    control_rate_hz: float = CONTROL_RATE_HZ,
     training: Mapping[str, Any] | None = None,
     metrics: Mapping[str, float] | None = None,
     revision: str = "unknown",

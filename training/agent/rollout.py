@@ -45,6 +45,7 @@ from sim_bridge.simulator import SimConfig, Simulator
 from sim_bridge.state import AttitudeSetpoint
 from sim_bridge.worlds import World
 from training.expert import Expert, ExpertConfig
+from training.rates import CONTROL_RATE_HZ
 
 FloatArray = npt.NDArray[np.float64]
 _Scalar = TypeVar("_Scalar", bound=np.generic)
@@ -83,7 +84,7 @@ class RolloutConfig:
             vehicle changes: the onboard core keeps the PX4 hover thrust parameter as its assumption.
     """
 
-    control_rate_hz: float = 50.0
+    control_rate_hz: float = CONTROL_RATE_HZ
     goal_radius_m: float = 1.0
     timeout_s_per_m: float = 3.0
     max_time_s: float | None = field(default=None, metadata=flag(aliases=("--max-time-s",)))

@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from onboard.contract import ActionSpec
 from sim_bridge.worlds import World
 from training.expert.rrg import PlanResult, RRGConfig, RRGPlanner, relaxed_clearance, shortcut_path
 from training.expert.rrg_kernels import route_locate, route_track
@@ -84,7 +85,8 @@ class ExpertConfig:
     """
 
     v_max_m_s: float = 1.5
-    a_max_m_s2: float = 3.0
+    # The agent contract's action scale: the expert's labels are in the range the agent can command.
+    a_max_m_s2: float = ActionSpec.a_max_m_s2
     velocity_gain_per_s: float = 2.0
     lookahead_m: float = 1.0
     goal_brake_accel_m_s2: float = 1.0

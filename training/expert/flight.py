@@ -39,6 +39,7 @@ from sim_bridge.state import AttitudeSetpoint
 from sim_bridge.worlds import Solid, World, make_world, seeds_for
 from training.console import line_buffered_stdout
 from training.expert.expert import Expert, ExpertCommand, ExpertConfig
+from training.rates import CONTROL_RATE_HZ
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -237,7 +238,7 @@ def fly_expert(
     goal_enu_m: npt.ArrayLike,
     config: ExpertConfig | None = None,
     seed: int = 0,
-    control_rate_hz: float = 50.0,
+    control_rate_hz: float = CONTROL_RATE_HZ,
     goal_radius_m: float = 1.0,
     timeout_s_per_m: float = 3.0,
     sim: Simulator | None = None,
