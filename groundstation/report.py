@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from configflags import add_config_flags, config_from_args, flag
 from groundstation.px4 import SEVERITY_NAMES, px4_mode_name, result_name
 from groundstation.state import AUTOPILOT_COMPONENT, ONBOARD_COMPONENT, GcsState, StatusText
 from groundstation.tlog import read_tlog
@@ -690,26 +691,43 @@ def _xyz(v: list[float]) -> str:
     return "(" + ", ".join(f"{c:.2f}" for c in v) + ")"
 
 
-def main(argv: list[str] | None = None) -> int:
-    """CLI entry point; returns 0, or 1 with a message when the log cannot be read."""
+@dataclass(frozen=True)
+class ReportConfig:
+    """What ``latentpilot-gcs-report`` draws beside the tlog (its flags are derived from this).
+
+    Attributes:
+        out_dir: output folder (none: <tlog stem>_report next to the tlog)
+        world_kind: sim_bridge world kind flown in (draws its obstacles)
+        world_seed: world seed
+        decoder_path: decoder.onnx, to draw the last latent
+        recording_path: the flight's recording (.rrd) to link to (none: <tlog stem>.rrd beside the tlog, if any)
+    """
+
+    out_dir: Path | None = field(default=None, metadata=flag(name="--out", metavar="OUT"))
+    world_kind: str | None = field(default=None, metadata=flag(name="--world", metavar="WORLD"))
+    world_seed: int = field(default=0, metadata=flag(name="--seed", metavar="SEED"))
+    decoder_path: Path | None = field(default=None, metadata=flag(name="--decoder", metavar="DECODER"))
+    recording_path: Path | None = field(default=None, metadata=flag(name="--recording", metavar="RECORDING"))
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Returns the command-line parser of ``latentpilot-gcs-report``."""
     p = argparse.ArgumentParser(prog="latentpilot-gcs-report", description="Post-flight report from a .tlog.")
     p.add_argument("tlog", type=Path)
-    p.add_argument(
-        "--out", type=Path, default=None, help="output folder (default: <tlog stem>_report next to it)"
-    )
-    p.add_argument("--world", default=None, help="sim_bridge world kind flown in (draws its obstacles)")
-    p.add_argument("--seed", type=int, default=0, help="world seed")
-    p.add_argument("--decoder", type=Path, default=None, help="decoder.onnx, to draw the last latent")
-    p.add_argument(
-        "--recording",
-        type=Path,
-        default=None,
-        help="the flight's recording (.rrd) to link to (default: <tlog stem>.rrd beside the tlog, if any)",
-    )
+    add_config_flags(p, ReportConfig)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; returns 0, or 1 with a message when the log cannot be read."""
+    p = build_arg_parser()
     args = p.parse_args(argv)
-    out = args.out or args.tlog.with_name(args.tlog.stem + "_report")
+    cfg = config_from_args(p, args, base=ReportConfig())
+    out = cfg.out_dir or args.tlog.with_name(args.tlog.stem + "_report")
     try:
-        rep = build_report(args.tlog, out, args.world, args.seed, args.decoder, args.recording)
+        rep = build_report(
+            args.tlog, out, cfg.world_kind, cfg.world_seed, cfg.decoder_path, cfg.recording_path
+        )
     except (OSError, ValueError) as exc:
         print(f"latentpilot-gcs-report: {exc}", file=sys.stderr)
         return 1

@@ -51,13 +51,14 @@ import threading
 import time
 import urllib.parse
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from configflags import add_config_flags, config_from_args, flag
 from groundstation.recording_reader import (
     INSTALL_HINT,
     PROG,
@@ -74,6 +75,32 @@ from onboard.recording import layout as L
 DEFAULT_GRPC_PORT = 9876  # rerun's viewer listens here by default
 DEFAULT_WEB_PORT = 9090  # rerun's web viewer's HTTP port by default
 DEFAULT_BIND = "127.0.0.1"
+
+
+@dataclass(frozen=True)
+class ViewerConfig:
+    """How ``latentpilot-view`` decodes, opens and serves a recording (its flags are derived from this).
+
+    Attributes:
+        decoder_path: decoder.onnx for the recorded latents (none: the shipped onboard/models/decoder.onnx)
+        decode: decode the recorded latents into FLIGHT.decoded.rrd first (--no-decode: open the recording as
+            it is)
+        decode_every: decode every N-th latent only (a smaller companion file for a long flight; 1: all)
+        open_viewer: open the viewer (--no-open: write FLIGHT.decoded.rrd and print the command that opens it)
+        web: serve rerun's web viewer instead of opening a window
+        grpc_port: the viewer's gRPC port (none: rerun's default, 9876)
+        web_port: the web viewer's HTTP port
+        bind: address the live or web servers listen on (loopback; 0.0.0.0 to serve other machines)
+    """
+
+    decoder_path: Path | None = field(default=None, metadata=flag(name="--decoder", metavar="DECODER"))
+    decode: bool = True
+    decode_every: int = field(default=1, metadata=flag(metavar="N"))
+    open_viewer: bool = field(default=True, metadata=flag(name="--open"))
+    web: bool = False
+    grpc_port: int | None = field(default=None, metadata=flag(name="--port", metavar="PORT"))
+    web_port: int = field(default=DEFAULT_WEB_PORT, metadata=flag(metavar="WEB_PORT"))
+    bind: str = field(default=DEFAULT_BIND, metadata=flag(metavar="BIND"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -440,58 +467,23 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("recording", nargs="?", type=Path, help="the flight's .rrd")
     p.add_argument("--live", action="store_true", help="start a viewer waiting for a live flight's stream")
     p.add_argument("--summary", action="store_true", help="print what the recording holds; no viewer")
-    p.add_argument(
-        "--decoder",
-        type=Path,
-        default=None,
-        help="decoder.onnx for the recorded latents (default: the shipped onboard/models/decoder.onnx)",
-    )
-    p.add_argument("--no-decode", action="store_true", help="open the recording as it is, without decoding")
-    p.add_argument(
-        "--decode-every",
-        type=int,
-        default=1,
-        metavar="N",
-        help="decode every N-th latent only (a smaller companion file for a long flight; 1: all)",
-    )
-    p.add_argument(
-        "--no-open", action="store_true", help="write FLIGHT.decoded.rrd and print the command that opens it"
-    )
-    p.add_argument("--web", action="store_true", help="serve rerun's web viewer instead of opening a window")
-    p.add_argument(
-        "--port", type=int, default=None, help=f"the viewer's gRPC port (default {DEFAULT_GRPC_PORT})"
-    )
-    p.add_argument(
-        "--web-port",
-        type=int,
-        default=DEFAULT_WEB_PORT,
-        help=f"the web viewer's HTTP port ({DEFAULT_WEB_PORT})",
-    )
-    p.add_argument(
-        "--bind",
-        default=DEFAULT_BIND,
-        help="address the live or web servers listen on (default loopback; 0.0.0.0 to serve other machines)",
-    )
+    add_config_flags(p, ViewerConfig)
     return p
 
 
-def _open_recording(args: argparse.Namespace) -> int:
-    path: Path = args.recording
-    if args.summary:
-        print(format_summary(summarize(path)))
-        return 0
+def _open_recording(path: Path, cfg: ViewerConfig) -> int:
     files = [path]
     summary = summarize(path, with_companion=False)
-    if not (args.web or args.no_open):
+    if not (cfg.web or not cfg.open_viewer):
         _require_display()
-    if summary.decoded == 0 and summary.scans > 0 and not args.no_decode:
-        decoder_path = args.decoder or default_decoder()
+    if summary.decoded == 0 and summary.scans > 0 and cfg.decode:
+        decoder_path = cfg.decoder_path or default_decoder()
         if decoder_path is None:
             raise ViewerError(
                 "no decoder: pass --decoder decoder.onnx (the shipped onboard/models/decoder.onnx is not "
                 "installed), or --no-decode"
             )
-        result = write_companion(path, decoder_path, every_n=args.decode_every)
+        result = write_companion(path, decoder_path, every_n=cfg.decode_every)
         files.append(result.path)
         print(
             f"wrote {result.path}: {result.decoded} decoded latents ({result.voxels} voxels), decoder {decoder_path}"
@@ -503,22 +495,22 @@ def _open_recording(args: argparse.Namespace) -> int:
             )
         if result.non_finite:
             print(f"  not finite: {result.non_finite} of {result.decoded} latents, drawn empty")
-    command = open_command(files, web=args.web, port=args.port, web_port=args.web_port, bind=args.bind)
-    if args.no_open:
+    command = open_command(files, web=cfg.web, port=cfg.grpc_port, web_port=cfg.web_port, bind=cfg.bind)
+    if not cfg.open_viewer:
         print(f"open with: {shlex.join(command)}")
         return 0
     process = _spawn(command)
-    if args.web:
-        port = args.port or DEFAULT_GRPC_PORT
-        print(f"web viewer: {web_viewer_url(args.web_port, port, _url_host(args.bind))} (Ctrl-C stops it)")
+    if cfg.web:
+        port = cfg.grpc_port or DEFAULT_GRPC_PORT
+        print(f"web viewer: {web_viewer_url(cfg.web_port, port, _url_host(cfg.bind))} (Ctrl-C stops it)")
     sys.stdout.flush()  # the address, before blocking on the viewer (stdout may be a pipe to a log)
     return _run_foreground(process)
 
 
-def _live(args: argparse.Namespace) -> int:
-    port = args.port or DEFAULT_GRPC_PORT
-    host = _url_host(args.bind)
-    if not args.web:
+def _live(cfg: ViewerConfig) -> int:
+    port = cfg.grpc_port or DEFAULT_GRPC_PORT
+    host = _url_host(cfg.bind)
+    if not cfg.web:
         _require_display()
     with tempfile.TemporaryDirectory(prefix="latentpilot-view-") as tmp:
         layout = write_layout(Path(tmp) / "layout.rbl")
@@ -528,14 +520,14 @@ def _live(args: argparse.Namespace) -> int:
             # windows (after the address is printed, say) would kill this process and orphan the server.
             with _terminate_as_interrupt():
                 process = _spawn(
-                    live_command(layout, port=port, web=args.web, web_port=args.web_port, bind=args.bind)
+                    live_command(layout, port=port, web=cfg.web, web_port=cfg.web_port, bind=cfg.bind)
                 )
                 if wait_listening(host, port, process, timeout_s=30.0):
                     print(f"viewer listening on {live_url(port, host)}")
-                    if args.web:
-                        print(f"web viewer: {web_viewer_url(args.web_port, port, host)}")
+                    if cfg.web:
+                        print(f"web viewer: {web_viewer_url(cfg.web_port, port, host)}")
                     print(f"give the runtime: latentpilot-onboard --record-live {live_url(port, host)}")
-                    if args.bind in ("0.0.0.0", "::"):
+                    if cfg.bind in ("0.0.0.0", "::"):
                         print(f"  (from another machine: this machine's address instead of {host})")
                     sys.stdout.flush()  # the address, before blocking on the viewer (stdout may be a pipe)
                     return _run_foreground(process)
@@ -556,12 +548,18 @@ def main(argv: list[str] | None = None) -> int:
     """
     p = build_arg_parser()
     args = p.parse_args(argv)
+    cfg = config_from_args(p, args, base=ViewerConfig())
     if args.live == (args.recording is not None):
         p.error("give either a recording (FLIGHT.rrd) or --live")
-    if args.live and (args.summary or args.no_open or args.decoder is not None):
+    if args.live and (args.summary or not cfg.open_viewer or cfg.decoder_path is not None):
         p.error("--summary, --no-open and --decoder are for a recorded file, not --live")
     try:
-        return _live(args) if args.live else _open_recording(args)
+        if args.live:
+            return _live(cfg)
+        if args.summary:
+            print(format_summary(summarize(args.recording)))
+            return 0
+        return _open_recording(args.recording, cfg)
     except ViewerError as exc:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2

@@ -51,3 +51,49 @@ def test_a_bad_number_is_one_line_not_a_traceback(capsys: pytest.CaptureFixture[
         build_arg_parser().parse_args(["--sysid", "one"])
     assert exc.value.code == 2
     assert "--sysid" in capsys.readouterr().err
+
+
+def test_report_and_viewer_flags_come_from_their_configs() -> None:
+    from groundstation import report, viewer
+
+    parser = viewer.build_arg_parser()
+    argv = ["f.rrd", "--decoder", "d.onnx", "--no-decode", "--decode-every", "3", "--no-open", "--web"]
+    args = parser.parse_args([*argv, "--port", "9999", "--web-port", "9091", "--bind", "0.0.0.0"])
+    cfg = config_from_args(parser, args, base=viewer.ViewerConfig())
+    assert cfg == viewer.ViewerConfig(
+        decoder_path=Path("d.onnx"),
+        decode=False,
+        decode_every=3,
+        open_viewer=False,
+        web=True,
+        grpc_port=9999,
+        web_port=9091,
+        bind="0.0.0.0",
+    )
+    assert (
+        config_from_args(parser, parser.parse_args(["f.rrd"]), base=viewer.ViewerConfig())
+        == viewer.ViewerConfig()
+    )
+    parser = report.build_arg_parser()
+    argv = [
+        "f.tlog",
+        "--out",
+        "o",
+        "--world",
+        "room",
+        "--seed",
+        "3",
+        "--decoder",
+        "d.onnx",
+        "--recording",
+        "r.rrd",
+    ]
+    args = parser.parse_args(argv)
+    assert args.tlog == Path("f.tlog")
+    assert config_from_args(parser, args, base=report.ReportConfig()) == report.ReportConfig(
+        out_dir=Path("o"),
+        world_kind="room",
+        world_seed=3,
+        decoder_path=Path("d.onnx"),
+        recording_path=Path("r.rrd"),
+    )
