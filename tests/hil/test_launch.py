@@ -86,8 +86,7 @@ def test_sim_launch_argv_parses_to_every_field() -> None:
     for flag, value in expected.items():
         assert _value(p, a, flag) == value, flag
     _check_switches(p, a, [], ["--no-lidar"])
-    if "--summary-json" in p._option_string_actions:  # the simulator's summary flag
-        assert Path(_value(p, a, "--summary-json")) == Path("/tmp/x/sim.json")
+    assert _value(p, a, "--summary-json") == Path("/tmp/x/sim.json")
     with pytest.raises(ValueError, match="unknown simulator ports"):
         SimLaunch().with_ports({"mavlink": 1})
 
