@@ -75,8 +75,14 @@ AUTOPILOT_RESTART_PHASES: frozenset[Phase] = frozenset(
 )
 # Phases in which the runtime streams setpoints (a failing tick brakes there; elsewhere the autopilot flies).
 STREAMING_PHASES: frozenset[Phase] = frozenset({P.ENTER_OFFBOARD, P.MISSION, P.HOVER_END, P.OPERATOR})
+# The PX4 modes the phases watch for, by the names of ``onboard.io.px4_modes`` (a test holds them to that table).
+MODE_OFFBOARD = "OFFBOARD"
+MODE_HOLD = "AUTO.LOITER"
+MODE_TAKEOFF = "AUTO.TAKEOFF"
 # PX4 modes in which arming is refused (px4_mavlink.md section 4): leave them for Hold before arming.
-_PREVENTS_ARMING = frozenset({"AUTO.LAND", "AUTO.RTL", "AUTO.PRECLAND", "AUTO.FOLLOW_TARGET", "TERMINATION"})
+MODES_PREVENTING_ARMING = frozenset(
+    {"AUTO.LAND", "AUTO.RTL", "AUTO.PRECLAND", "AUTO.FOLLOW_TARGET", "TERMINATION"}
+)
 
 
 class PhaseTransitionError(RuntimeError):
@@ -293,7 +299,7 @@ class MissionPhases:
             self.pending = None
             self.set_phase(Phase.TAKEOFF, now, "armed")
             return
-        if status is not None and status.mode_name in _PREVENTS_ARMING:
+        if status is not None and status.mode_name in MODES_PREVENTING_ARMING:
             # E.g. a failsafe Land that reached a freshly restarted autopilot: PX4 refuses to arm in Land.
             if self.pending is None:
                 self.pending = self.link.hold()
@@ -307,7 +313,7 @@ class MissionPhases:
         if (
             self.pending is None
             and status is not None
-            and status.mode_name != "AUTO.TAKEOFF"
+            and status.mode_name != MODE_TAKEOFF
             and not self._took_off
         ):
             self.pending = self.link.takeoff()
@@ -327,7 +333,7 @@ class MissionPhases:
         if (
             self._took_off
             and status is not None
-            and status.mode_name == "AUTO.LOITER"
+            and status.mode_name == MODE_HOLD
             and status.landed_state == IN_AIR
             and status.heartbeat_monotonic_s > self._takeoff_acked_s
         ):
@@ -337,7 +343,7 @@ class MissionPhases:
     def _enter_offboard(self, now: float, est: EstimatedState) -> None:
         self.fly(now, est)
         status = self.link.status
-        if status is not None and status.mode_name == "OFFBOARD":
+        if status is not None and status.mode_name == MODE_OFFBOARD:
             # In Offboard already (our request's ACK was lost, or the operator switched while we were still
             # braking on bad inputs): we are flying the vehicle, so the mission's fault handling (brake, then
             # Hold) must apply, not this phase's wait for good inputs.
@@ -356,14 +362,14 @@ class MissionPhases:
             return
         if now - self._stream_since < self.config.offboard_stream_s:
             return
-        self._command(lambda: self.link.set_mode_name("OFFBOARD"), now, Phase.MISSION, "Offboard")
+        self._command(lambda: self.link.set_mode_name(MODE_OFFBOARD), now, Phase.MISSION, "Offboard")
 
     def _mission(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
         # The heartbeat (1 Hz) confirms the switch some time after the ACK; only then can we tell a takeover.
-        if status is not None and status.mode_name == "OFFBOARD":
+        if status is not None and status.mode_name == MODE_OFFBOARD:
             self._entered_offboard = True
-        if status is not None and status.mode_name != "OFFBOARD" and self._entered_offboard:
+        if status is not None and status.mode_name != MODE_OFFBOARD and self._entered_offboard:
             self._hand_over(now, status, f"autopilot left Offboard for {status.mode_name}")
             return
         if est.valid:
@@ -383,12 +389,12 @@ class MissionPhases:
 
     def _hover_end(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
-        if status is not None and status.mode_name == "OFFBOARD":
+        if status is not None and status.mode_name == MODE_OFFBOARD:
             self._entered_offboard = True
         if (
             self.pending is None
             and status is not None
-            and status.mode_name != "OFFBOARD"
+            and status.mode_name != MODE_OFFBOARD
             and self._entered_offboard
         ):
             # Left Offboard before we asked for Land or Hold: not ours to end any more.
@@ -412,14 +418,14 @@ class MissionPhases:
 
     def _failsafe_hold(self, now: float, est: EstimatedState) -> None:
         status = self.link.status
-        if status is not None and status.mode_name not in ("AUTO.LOITER", "OFFBOARD"):
+        if status is not None and status.mode_name not in (MODE_HOLD, MODE_OFFBOARD):
             # Neither our Hold nor the Offboard it replaces: the operator (or the autopilot's own failsafe)
             # has the vehicle, and a Land from here would override them.
             self._hand_over(now, status, f"{status.mode_name} took over from the failsafe Hold")
             return
-        if status is not None and status.mode_name == "AUTO.LOITER":
+        if status is not None and status.mode_name == MODE_HOLD:
             self._hold_confirmed = True
-        elif status is not None and status.mode_name == "OFFBOARD" and self._hold_confirmed:
+        elif status is not None and status.mode_name == MODE_OFFBOARD and self._hold_confirmed:
             # Offboard after the Hold was confirmed is the operator resuming the mission (our setpoints made it
             # possible: they only stream while the inputs are good).
             self.pending = None
@@ -458,7 +464,7 @@ class MissionPhases:
             return
         # Airborne under the operator: stream so that an Offboard switch is accepted, and fly once it is.
         self.fly(now, est)
-        if status.mode_name == "OFFBOARD":
+        if status.mode_name == MODE_OFFBOARD:
             self.set_phase(Phase.MISSION, now, "operator switched to Offboard")
 
     def _wait_operator(self, now: float, est: EstimatedState) -> None:

@@ -12,11 +12,19 @@ from pathlib import Path
 import pytest
 
 from onboard.core import PilotCore
+from onboard.io.px4_modes import PX4_MODES
 from onboard.messages import AutopilotStatus
 from onboard.perception.lidar_geometry import LidarGeometry
 from onboard.policy import load_models
 from onboard.runtime import TRANSITIONS, Phase, PhaseTransitionError
-from onboard.runtime.phases import AUTOPILOT_RESTART_PHASES, STREAMING_PHASES
+from onboard.runtime.phases import (
+    AUTOPILOT_RESTART_PHASES,
+    MODE_HOLD,
+    MODE_OFFBOARD,
+    MODE_TAKEOFF,
+    MODES_PREVENTING_ARMING,
+    STREAMING_PHASES,
+)
 from onboard.runtime.restarts import RestartDetector
 from tests.onboard.test_runtime import NO_RECOVERY, ON_GROUND, Rig, sim_lidar
 
@@ -56,6 +64,10 @@ def test_a_phase_change_the_table_does_not_list_is_refused(core: PilotCore) -> N
     assert rig.rt.phase is Phase.WAIT_AUTOPILOT
     rig.rt.phases.set_phase(Phase.WAIT_READY, rig.now, "listed")
     assert rig.rt.phase is Phase.WAIT_READY
+
+
+def test_the_modes_the_phases_watch_for_are_px4_modes() -> None:
+    assert {MODE_OFFBOARD, MODE_HOLD, MODE_TAKEOFF, *MODES_PREVENTING_ARMING} <= set(PX4_MODES)
 
 
 def _status(armed: bool, heartbeat_s: float) -> AutopilotStatus:
