@@ -6,7 +6,8 @@ heard from), sends its own GCS HEARTBEAT (system 255, MAV_TYPE_GCS) at 1 Hz, fee
 MAVProxy does), and sends operator commands to the autopilot (1, 1) as COMMAND_LONG with QGroundControl's
 retry behaviour, reporting each COMMAND_ACK.
 
-Use ``Monitor`` from Python (tests, the SITL demo) or the CLI::
+Use ``Monitor`` from Python (tests, the SITL demo) or the CLI (``groundstation.gcs_cli``; the command names,
+keys and ``--command`` syntax are ``groundstation.operator_commands``')::
 
     latentpilot-gcs                                  # live terminal view; keys a/t/o/h/l/r, D disarm, q quit
     latentpilot-gcs --plain --duration 60 --tlog out/gcs/flight.tlog
