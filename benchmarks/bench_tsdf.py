@@ -98,7 +98,10 @@ def _room_scan(geom: LidarGeometry, pos: np.ndarray, rot: np.ndarray) -> np.ndar
 
 
 def _load_baseline(rev: str) -> ModuleType:
-    """The ``onboard.perception`` TSDF and LiDAR geometry of git revision ``rev``, as a temporary package.
+    """The ``onboard.perception`` TSDF, its kernels and LiDAR geometry of git revision ``rev``, as a temporary package.
+
+    Revisions before ``tsdf_kernels.py`` existed kept the kernels in ``tsdf.py``; from it on, the revision's own
+    kernels are taken too (imported from the tree, they would time the current kernels twice).
 
     Raises:
         RuntimeError: when git cannot produce the files (not a git checkout, unknown revision).
@@ -107,15 +110,18 @@ def _load_baseline(rev: str) -> ModuleType:
     root = Path(tempfile.gettempdir()) / "latentpilot_bench_tsdf"
     pkg = root / name
     pkg.mkdir(parents=True, exist_ok=True)
-    for module in ("tsdf", "lidar_geometry"):
+    for module in ("tsdf", "lidar_geometry", "tsdf_kernels"):
         try:
             text = subprocess.run(
                 ["git", "show", f"{rev}:onboard/perception/{module}.py"],
                 cwd=_REPO, check=True, capture_output=True, text=True,
             ).stdout  # fmt: skip
         except (OSError, subprocess.CalledProcessError) as exc:
+            if module == "tsdf_kernels":  # an older revision: its kernels are in its tsdf.py
+                continue
             raise RuntimeError(f"git show {rev}:onboard/perception/{module}.py failed: {exc}") from exc
-        text = text.replace("onboard.perception.lidar_geometry", f"{name}.lidar_geometry")
+        for sibling in ("lidar_geometry", "tsdf_kernels"):
+            text = text.replace(f"onboard.perception.{sibling}", f"{name}.{sibling}")
         target = pkg / f"{module}.py"
         # Rewrite only on change: numba's on-disk cache is keyed on the file's modification time.
         if not target.exists() or target.read_text(encoding="utf-8") != text:
@@ -133,7 +139,13 @@ def _stats_ms(samples_s: list[float]) -> dict[str, float]:
             "n": int(a.size)}  # fmt: skip
 
 
-def main() -> None:
+Scan = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""(position ENU m, quaternion w x y z, range image m) of one benchmark scan."""
+
+_N_POSES = 16
+
+
+def _parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=500)
     parser.add_argument("--reference-runs", type=int, default=3)
@@ -146,69 +158,78 @@ def main() -> None:
         help="git revision whose TSDF kernel is timed beside the current one (one thread)",
     )
     parser.add_argument("--no-baseline", action="store_true", help="do not time an older revision's kernel")
-    args = parser.parse_args()
-    if args.cpus is not None:
-        os.sched_setaffinity(0, {int(c) for c in args.cpus.split(",")})
+    return parser.parse_args(argv)
 
-    geom = _sim_geometry()
-    cfg = TsdfConfig()
-    n_poses = 16
+
+def _scans(geom: LidarGeometry) -> list[Scan]:
+    """The benchmark's scans: a yaw sweep with a little roll and pitch, moving slowly across the room."""
     poses = []
-    for n in range(n_poses):
+    for n in range(_N_POSES):
         pos = np.array([0.3 + 0.05 * n, -0.2 + 0.03 * n, 0.1])
-        rot, quat = _rot(0.05 * math.sin(n), 0.04 * math.cos(n), 2 * math.pi * n / n_poses)
+        rot, quat = _rot(0.05 * math.sin(n), 0.04 * math.cos(n), 2 * math.pi * n / _N_POSES)
         poses.append((pos, quat, _room_scan(geom, pos, rot)))
+    return poses
 
-    tsdf = LocalTsdf(cfg, threads=1)
-    t0 = time.perf_counter()
-    tsdf.integrate(poses[0][2], geom, poses[0][0], poses[0][1])  # compile or load the numba cache
-    first_call_s = time.perf_counter() - t0
-    parallel = LocalTsdf(cfg, threads=min(int(numba.config.NUMBA_NUM_THREADS), len(os.sched_getaffinity(0))))
-    parallel.integrate(poses[0][2], geom, poses[0][0], poses[0][1])  # start numba's thread pool
 
+def _machine(first_call_s: float) -> dict[str, object]:
+    """The machine's description, which the results start with."""
     try:
         threading_layer = numba.threading_layer()
     except ValueError:  # one allowed core: only the single-threaded kernel ran, no thread pool started
         threading_layer = "not started"
-    results: dict[str, object] = {
+    return {
         "machine": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "affinity": sorted(os.sched_getaffinity(0)),
         "numba_threading_layer": threading_layer,
         "first_call_s": first_call_s,
     }
-    baseline: Any = None
-    baseline_geom: Any = None
-    if not args.no_baseline:
-        try:
-            old = _load_baseline(args.baseline_rev)
-            old_lg = sys.modules[old.__name__.rsplit(".", 1)[0] + ".lidar_geometry"]
-            baseline_geom = old_lg.LidarGeometry.from_metadata_json(_sim_metadata_json())
-            baseline = old.LocalTsdf(old.TsdfConfig(), threads=1)
-            t0 = time.perf_counter()
-            baseline.integrate(poses[0][2], baseline_geom, poses[0][0], poses[0][1])
-            results["baseline_rev"] = args.baseline_rev
-            results["baseline_first_call_s"] = time.perf_counter() - t0
-        except Exception as exc:  # a benchmark without its baseline still reports the current figures
-            print(f"baseline {args.baseline_rev} not timed: {type(exc).__name__}: {exc}", file=sys.stderr)
-            baseline = None
-    # The grids must agree before their timings mean anything: one scan into fresh grids of both kernels.
-    if baseline is not None:
-        fresh, fresh_old = LocalTsdf(cfg, threads=1), type(baseline)(type(baseline.config)(), threads=1)
-        for pos, quat, scan in poses[:4]:
-            fresh.integrate(scan, geom, pos, quat)
-            fresh_old.integrate(scan, baseline_geom, pos, quat)
-        same_weights = bool(np.array_equal(fresh.weights(), fresh_old.weights()))
-        max_dist_diff = float(np.max(np.abs(fresh.distances_m() - fresh_old.distances_m())))
-        results["baseline_same_weights"] = same_weights
-        results["baseline_max_distance_diff_m"] = max_dist_diff
-        if not same_weights or max_dist_diff > 1e-5:
-            print("WARNING: the baseline kernel's grid differs from the current one", file=sys.stderr)
+
+
+def _baseline_tsdf(rev: str, first: Scan, results: dict[str, object]) -> tuple[Any, Any]:
+    """(TSDF, geometry) of revision ``rev``, its first scan integrated; (None, None) when it cannot be loaded."""
+    try:
+        old = _load_baseline(rev)
+        old_lg = sys.modules[old.__name__.rsplit(".", 1)[0] + ".lidar_geometry"]
+        baseline_geom = old_lg.LidarGeometry.from_metadata_json(_sim_metadata_json())
+        baseline = old.LocalTsdf(old.TsdfConfig(), threads=1)
+        t0 = time.perf_counter()
+        baseline.integrate(first[2], baseline_geom, first[0], first[1])
+        results["baseline_rev"] = rev
+        results["baseline_first_call_s"] = time.perf_counter() - t0
+    except Exception as exc:  # a benchmark without its baseline still reports the current figures
+        print(f"baseline {rev} not timed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return None, None
+    return baseline, baseline_geom
+
+
+def _check_baseline_grid(
+    cfg: TsdfConfig, geom: LidarGeometry, baseline: Any, baseline_geom: Any, poses: list[Scan],
+    results: dict[str, object],
+) -> None:  # fmt: skip
+    """The grids must agree before their timings mean anything: a few scans into fresh grids of both kernels."""
+    fresh, fresh_old = LocalTsdf(cfg, threads=1), type(baseline)(type(baseline.config)(), threads=1)
+    for pos, quat, scan in poses[:4]:
+        fresh.integrate(scan, geom, pos, quat)
+        fresh_old.integrate(scan, baseline_geom, pos, quat)
+    same_weights = bool(np.array_equal(fresh.weights(), fresh_old.weights()))
+    max_dist_diff = float(np.max(np.abs(fresh.distances_m() - fresh_old.distances_m())))
+    results["baseline_same_weights"] = same_weights
+    results["baseline_max_distance_diff_m"] = max_dist_diff
+    if not same_weights or max_dist_diff > 1e-5:
+        print("WARNING: the baseline kernel's grid differs from the current one", file=sys.stderr)
+
+
+def _time_integration(
+    tsdf: LocalTsdf, parallel: LocalTsdf, baseline: Any, baseline_geom: Any, geom: LidarGeometry,
+    poses: list[Scan], args: argparse.Namespace, results: dict[str, object],
+) -> None:  # fmt: skip
+    """The fast kernel on one thread and on N, and the baseline's, interleaved scan by scan."""
     samples: list[float] = []
     samples_parallel: list[float] = []
     samples_baseline: list[float] = []
     for n in range(args.runs):
-        pos, quat, scan = poses[n % n_poses]
+        pos, quat, scan = poses[n % _N_POSES]
         t0 = time.perf_counter()
         tsdf.integrate(scan, geom, pos, quat)
         t1 = time.perf_counter()
@@ -226,54 +247,96 @@ def main() -> None:
         results[f"integrate_baseline_{args.baseline_rev}"] = _stats_ms(samples_baseline)
         results["speedup_vs_baseline_median"] = float(np.median(samples_baseline) / np.median(samples))
 
-    # De-skew: per-column poses (a 0.5 m / 10 deg sweep across the scan).
+
+def _time_deskew(tsdf: LocalTsdf, geom: LidarGeometry, first: Scan, runs: int) -> dict[str, float]:
+    """De-skew: per-column poses (a 0.5 m / 10 deg sweep across the scan)."""
     frac = (np.arange(geom.columns) + 0.5) / geom.columns
-    pos0, quat0, scan0 = poses[0]
+    pos0, quat0, scan0 = first
     col_pos = pos0 + np.outer(frac - 0.5, [0.5, 0.0, 0.0])
     col_quat = np.stack([_rot(0.0, 0.0, math.radians(10) * (f - 0.5))[1] for f in frac])
     tsdf.integrate(scan0, geom, pos0, quat0, col_pos, col_quat)
     samples = []
-    for _ in range(max(args.runs // 5, 20)):
+    for _ in range(max(runs // 5, 20)):
         t0 = time.perf_counter()
         tsdf.integrate(scan0, geom, pos0, quat0, col_pos, col_quat)
         samples.append(time.perf_counter() - t0)
-    results["integrate_fast_deskew"] = _stats_ms(samples)
+    return _stats_ms(samples)
 
+
+def _time_reference(cfg: TsdfConfig, geom: LidarGeometry, poses: list[Scan], runs: int) -> dict[str, float]:
     ref = TsdfReference(cfg)
     samples = []
-    for n in range(args.reference_runs):
-        pos, quat, scan = poses[n % n_poses]
+    for n in range(runs):
+        pos, quat, scan = poses[n % _N_POSES]
         t0 = time.perf_counter()
         ref.integrate(scan, geom, pos, quat)
         samples.append(time.perf_counter() - t0)
-    results["integrate_reference"] = _stats_ms(samples)
+    return _stats_ms(samples)
 
-    # Recenter: alternate between two positions one voxel apart on every axis, so every call shifts.
+
+def _time_recenter(tsdf: LocalTsdf, runs: int) -> dict[str, float]:
+    """Alternates between two positions one voxel apart on every axis, so every call shifts."""
     a, b = np.array([0.05, 0.05, 0.05]), np.array([0.25, 0.25, 0.25])
     tsdf.recenter(a)
     samples = []
-    for n in range(args.runs):
+    for n in range(runs):
         t0 = time.perf_counter()
         tsdf.recenter(b if n % 2 == 0 else a)
         samples.append(time.perf_counter() - t0)
-    results["recenter_shift_1_voxel_xyz"] = _stats_ms(samples)
+    return _stats_ms(samples)
 
+
+def _time_binarize(tsdf: LocalTsdf, cfg: TsdfConfig, runs: int) -> dict[str, float]:
     out = np.empty(cfg.grid_shape_zyx, dtype=np.uint8)
     d, w = tsdf.distances_m(), tsdf.weights()
     binarize(d, w, out=out)
     samples = []
-    for _ in range(args.runs):
+    for _ in range(runs):
         t0 = time.perf_counter()
         binarize(d, w, cfg.occupancy_threshold_m, out=out)
         samples.append(time.perf_counter() - t0)
-    results["binarize"] = _stats_ms(samples)
+    return _stats_ms(samples)
 
+
+def _print_results(results: dict[str, object]) -> None:
     for key, value in results.items():
         if isinstance(value, dict):
             print(f"{key:28s} median {value['median_ms']:9.3f} ms   p99 {value['p99_ms']:9.3f} ms   "
                   f"min {value['min_ms']:9.3f} ms   (n={value['n']})")  # fmt: skip
         else:
             print(f"{key:28s} {value}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Runs every timing, prints the results (and writes them to ``--json``)."""
+    args = _parse_args(argv)
+    if args.cpus is not None:
+        os.sched_setaffinity(0, {int(c) for c in args.cpus.split(",")})
+
+    geom = _sim_geometry()
+    cfg = TsdfConfig()
+    poses = _scans(geom)
+    tsdf = LocalTsdf(cfg, threads=1)
+    t0 = time.perf_counter()
+    tsdf.integrate(poses[0][2], geom, poses[0][0], poses[0][1])  # compile or load the numba cache
+    first_call_s = time.perf_counter() - t0
+    parallel = LocalTsdf(cfg, threads=min(int(numba.config.NUMBA_NUM_THREADS), len(os.sched_getaffinity(0))))
+    parallel.integrate(poses[0][2], geom, poses[0][0], poses[0][1])  # start numba's thread pool
+
+    results = _machine(first_call_s)
+    baseline: Any = None
+    baseline_geom: Any = None
+    if not args.no_baseline:
+        baseline, baseline_geom = _baseline_tsdf(args.baseline_rev, poses[0], results)
+    if baseline is not None:
+        _check_baseline_grid(cfg, geom, baseline, baseline_geom, poses, results)
+    _time_integration(tsdf, parallel, baseline, baseline_geom, geom, poses, args, results)
+    results["integrate_fast_deskew"] = _time_deskew(tsdf, geom, poses[0], args.runs)
+    results["integrate_reference"] = _time_reference(cfg, geom, poses, args.reference_runs)
+    results["recenter_shift_1_voxel_xyz"] = _time_recenter(tsdf, args.runs)
+    results["binarize"] = _time_binarize(tsdf, cfg, args.runs)
+
+    _print_results(results)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(results, f, indent=2)
