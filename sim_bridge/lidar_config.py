@@ -89,6 +89,11 @@ class LidarConfig:
 
     def __post_init__(self) -> None:
         """Rejects configurations that no OS1 could have or that the packet format cannot carry."""
+        self._check_scan_pattern()
+        self._check_ranges()
+        self._check_metadata_fields()
+
+    def _check_scan_pattern(self) -> None:
         if self.beams not in _BEAM_COUNTS:
             raise ValueError(f"beams must be one of {_BEAM_COUNTS}, got {self.beams}")
         if (self.columns, self.rate_hz) not in _LIDAR_MODES:
@@ -102,6 +107,8 @@ class LidarConfig:
             raise ValueError("azimuth_offsets_deg must be a non-empty pattern whose length divides beams")
         if any(not math.isfinite(a) or abs(a) >= 45.0 for a in self.azimuth_offsets_deg):
             raise ValueError("azimuth offsets must be finite and smaller than 45 deg")
+
+    def _check_ranges(self) -> None:
         if self.udp_profile not in _RANGE_BITS:
             raise ValueError(f"udp_profile must be one of {sorted(_RANGE_BITS)}, got {self.udp_profile!r}")
         wire_max_m = ((1 << _RANGE_BITS[self.udp_profile]) - 1) / 1000.0
@@ -113,6 +120,8 @@ class LidarConfig:
             raise ValueError("range_noise_sigma_m must be finite and >= 0")
         if not (0.0 <= self.dropout_prob < 1.0):
             raise ValueError("dropout_prob must be in [0, 1)")
+
+    def _check_metadata_fields(self) -> None:
         if not (0 < self.udp_port_lidar < 65536):
             raise ValueError("udp_port_lidar must be in 1..65535")
         if not (0.0 <= self.lidar_origin_to_beam_origin_mm < 100.0):

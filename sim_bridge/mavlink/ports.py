@@ -1,0 +1,49 @@
+"""What the MAVLink layer reads from the simulator: the ports ``MavlinkAutopilot`` is written against."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+from sim_bridge.px4.commander import Commander
+from sim_bridge.px4.params import Params
+from sim_bridge.state import AttitudeSetpoint, Setpoint, VehicleState
+
+
+class BatteryLike(Protocol):
+    """The battery figures the telemetry reports (``sim_bridge.px4.battery.Battery`` fits)."""
+
+    @property
+    def voltage_v(self) -> float: ...
+    @property
+    def current_a(self) -> float: ...
+    @property
+    def remaining_frac(self) -> float: ...
+    @property
+    def cell_voltages_v(self) -> Sequence[float]: ...
+
+
+class SimLike(Protocol):
+    """What the MAVLink layer reads from the simulator (``sim_bridge.simulator.Simulator`` fits)."""
+
+    @property
+    def time_s(self) -> float: ...
+    @property
+    def time_us(self) -> int: ...
+    @property
+    def params(self) -> Params: ...
+    @property
+    def commander(self) -> Commander: ...
+    @property
+    def estimated_state(self) -> VehicleState: ...
+    @property
+    def attitude_target(self) -> AttitudeSetpoint | None: ...
+    @property
+    def collective_thrust_norm(self) -> float: ...
+    @property
+    def motor_outputs(self) -> Any: ...
+    @property
+    def battery(self) -> BatteryLike: ...
+    @property
+    def home_enu_m(self) -> Any: ...
+    def submit_setpoint(self, setpoint: Setpoint) -> None: ...
