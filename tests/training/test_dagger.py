@@ -25,6 +25,7 @@ from training.agent.dagger import (
     normalise_labels,
 )
 from training.agent.rollout import EpisodeSpec, RolloutConfig, RolloutEngine
+from training.expert import ExpertConfig
 
 # Two 3 s episodes per iteration and one 2 s validation episode keep an iteration to a few seconds.
 TINY = dataclasses.replace(
@@ -109,6 +110,15 @@ def test_one_iteration_aggregates_trains_checkpoints_and_resumes(encoder: Path, 
     assert (
         c.role == "agent" and "val_bc_loss" in c.metrics and c.training["dataset_samples"] == m0.new_samples
     )
+
+    # A run written before the expert's settings were nested stored them flat: it resumes all the same, and
+    # its stored config reads back as the run's.
+    ckpt = out / "checkpoints" / "iter_000.pt"
+    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    flat = dict(state["dagger_config"])
+    flat["expert_no_route_retry_s"] = flat.pop("expert")["no_route_retry_s"]
+    torch.save({**state, "dagger_config": flat}, ckpt)
+    assert DaggerConfig.from_dict(flat) == TINY
 
     # Resume: a two-iteration run in the same directory continues at iteration 1 with D restored.
     second = DaggerTrainer(dataclasses.replace(TINY, iterations=2), encoder, out).run()
@@ -208,7 +218,9 @@ def test_the_students_rollouts_fly_without_the_stuck_recovery_unless_asked(
 def test_the_world_kind_and_the_experts_retry_reach_the_layouts_and_the_rollouts(
     encoder: Path, tmp_path: Path
 ) -> None:
-    config = dataclasses.replace(TINY, world_kind="baffles", expert_no_route_retry_s=0.5)
+    config = dataclasses.replace(
+        TINY, world_kind="baffles", expert=dataclasses.replace(TINY.expert, no_route_retry_s=0.5)
+    )
     trainer = DaggerTrainer(config, encoder, tmp_path / "run")
     assert trainer.rollout_config.expert.no_route_retry_s == 0.5
     assert trainer.rollout_config.expert.commit  # the rest of the expert's settings are kept
@@ -219,7 +231,7 @@ def test_the_world_kind_and_the_experts_retry_reach_the_layouts_and_the_rollouts
 
 @pytest.mark.parametrize(
     ("flags", "message"),
-    [(["--world", "maze"], "invalid choice"), (["--expert-retry-s", "-1"], "expert_no_route_retry_s")],
+    [(["--world", "maze"], "invalid choice"), (["--expert-retry-s", "-1"], "no_route_retry_s must be >= 0")],
 )
 def test_cli_refuses_an_unknown_world_or_a_negative_retry(
     encoder: Path, tmp_path: Path, flags: list[str], message: str, capsys: pytest.CaptureFixture[str]
@@ -293,7 +305,7 @@ def test_the_cli_flags_come_from_the_config_and_keep_their_old_spellings() -> No
             epochs_per_iteration=4,
             latent_noise_std=0.5,
             world_mix=("room", "poles"),
-            expert_no_route_retry_s=0.5,
+            expert=dataclasses.replace(PRESETS["full"].expert, no_route_retry_s=0.5),
             collision_guard=False,
             progress_recovery=True,
             continue_from=("runs/a", "b"),
@@ -326,6 +338,14 @@ def test_a_checkpoint_written_before_the_flags_came_from_the_config_still_states
         "domain_randomization": False,
     }  # fmt: skip
     config = DaggerConfig.from_dict(old)
-    assert dataclasses.asdict(config) == {**old, "world_mix": (), "continue_from": ()}
+    flat = dataclasses.asdict(config)
+    assert flat.pop("expert") == dataclasses.asdict(ExpertConfig(no_route_retry_s=0.0))
+    del old["expert_no_route_retry_s"]
+    assert flat == {**old, "world_mix": (), "continue_from": ()}
+    # The nested form this version stores reads back to the same config, its RRG settings included.
+    stored = json.loads(json.dumps(dataclasses.asdict(PRESETS["small"])))
+    assert DaggerConfig.from_dict(stored) == PRESETS["small"]
+    retry = DaggerConfig.from_dict({**old, "expert_no_route_retry_s": 0.5})
+    assert retry.expert == ExpertConfig(no_route_retry_s=0.5)
     with pytest.raises(ValueError, match="does not know: warp_speed"):
         DaggerConfig.from_dict({**old, "warp_speed": 9})

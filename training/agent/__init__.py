@@ -3,6 +3,7 @@
 * `training.agent.model`: the large (128-256-128) and small (256-128) tanh MLPs, their contract, ONNX export.
 * `training.agent.rollout`: closed-loop episodes flown by the onboard core in the in-process simulator.
 * `training.agent.rollout_pool`: the same episodes flown by several worker processes (``--workers``).
+* `training.agent.bc`: the aggregated dataset D, its shards, the BC loss and the minibatch fit DAgger uses.
 * `training.agent.dagger`: the DAgger run (aggregation, decaying beta, validation, checkpoints, resume) and
   the ``latentpilot-train-dagger`` CLI (not imported here, so that ``python -m`` runs it cleanly).
 """

@@ -32,6 +32,7 @@ import os
 import shutil
 import sys
 import time
+import typing
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -63,6 +64,7 @@ from training.expert import ExpertConfig
 from training.rates import CONTROL_RATE_HZ
 
 FloatArray = npt.NDArray[np.float64]
+_Config = typing.TypeVar("_Config")
 
 CHECKPOINT_DIR = "checkpoints"
 DATA_DIR = "data"
@@ -79,6 +81,23 @@ def _world_list(text: str) -> tuple[str, ...]:
             f"expected layout families of {', '.join(sorted(WORLD_KINDS))}, comma-separated; got {text!r}"
         )
     return kinds
+
+
+def _from_dict(cls: type[_Config], data: dict[str, Any], what: str) -> _Config:
+    """``cls`` from its ``asdict`` form (JSON lists back to tuples, nested configs from their dicts)."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"a {what} with settings this version does not know: {', '.join(unknown)}")
+    values: dict[str, Any] = {}
+    for key, value in data.items():
+        nested = hints[key]
+        if isinstance(value, dict) and dataclasses.is_dataclass(nested) and isinstance(nested, type):
+            values[key] = _from_dict(nested, value, f"{what}'s {key}")
+        else:
+            values[key] = tuple(value) if isinstance(value, list) else value
+    return cls(**values)
 
 
 @dataclass(frozen=True)
@@ -124,10 +143,11 @@ class DaggerConfig:
             weights of the *first* one's best iteration (by its own validation). Pair it with a
             ``train_layout_offset`` past their layouts and a ``beta0`` below 1: the student is no longer
             untrained, so pure-expert iterations would only relabel states the earlier runs visited.
-        expert_no_route_retry_s: the expert's wait after a failed plan before it plans again
-            (``ExpertConfig.no_route_retry_s``; 0: at the next tick, as the recorded runs did). Where a
-            student holds the vehicle in states with no route every failed tick costs a full planning
-            budget (about 1.7 s on the 2-core VM).
+        expert: the expert that labels every visited state (and flies with probability beta): the committed
+            expert of ``RolloutConfig``. On the command line only its ``no_route_retry_s``
+            (``--expert-no-route-retry-s``, the wait after a failed plan before it plans again; 0: at the next
+            tick, as the recorded runs did): where a student holds the vehicle in states with no route every
+            failed tick costs a full planning budget (about 1.7 s on the 2-core VM).
         domain_randomization: the training rollouts fly a vehicle drawn per episode (mass, hover thrust,
             estimator latency, LiDAR noise: ``sim_bridge.randomization``, the rollout configuration's ranges
             or the defaults); the validation episodes fly the nominal vehicle, so that validation scores stay
@@ -167,9 +187,7 @@ class DaggerConfig:
     progress_recovery: bool = False
     # Repeated on the command line (``--continue-from A --continue-from B``): added by ``add_list_flag``.
     continue_from: tuple[str, ...] = field(default=(), metadata=flag(skip=True))
-    expert_no_route_retry_s: float = field(
-        default=ExpertConfig.no_route_retry_s, metadata=flag(aliases=("--expert-retry-s",))
-    )
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
     domain_randomization: bool = False
 
     def __post_init__(self) -> None:
@@ -181,8 +199,6 @@ class DaggerConfig:
             raise ValueError(
                 f"world_mix must list distinct layout families of {', '.join(WORLD_KINDS)}, got {self.world_mix}"
             )
-        if not (math.isfinite(self.expert_no_route_retry_s) and self.expert_no_route_retry_s >= 0.0):
-            raise ValueError(f"expert_no_route_retry_s must be >= 0, got {self.expert_no_route_retry_s}")
         if self.iterations < 1 or self.episodes_per_iteration < 1:
             raise ValueError("iterations and episodes_per_iteration must be >= 1")
         if self.val_layouts < 0 or self.val_episodes_per_layout < 0:
@@ -201,17 +217,18 @@ class DaggerConfig:
         """The config a run directory stored (``asdict``: a checkpoint's ``dagger_config``, a contract's
         ``training["dagger"]``); a key it lacks (a run older than the setting) takes the default.
 
+        Runs written before the expert's settings were nested store the one they had flat, as
+        ``expert_no_route_retry_s``; it is read into ``expert.no_route_retry_s``.
+
         Raises:
             ValueError: a key that is no setting of this version, or a value the config refuses.
         """
-        names = {f.name for f in dataclasses.fields(DaggerConfig)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(
-                f"a DAgger config with settings this version does not know: {', '.join(unknown)}"
-            )
-        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return DaggerConfig(**values)
+        data = dict(data)
+        if "expert_no_route_retry_s" in data:
+            if "expert" in data:
+                raise ValueError("a DAgger config with both expert_no_route_retry_s and expert")
+            data["expert"] = {"no_route_retry_s": data.pop("expert_no_route_retry_s")}
+        return _from_dict(DaggerConfig, data, "DAgger config")
 
     def beta(self, iteration: int) -> float:
         """beta_i of iteration i (0-based)."""
@@ -335,7 +352,7 @@ class DaggerTrainer:
             mix_hold_s=config.mix_hold_s,
             collision_guard=config.collision_guard,
             progress_recovery=config.progress_recovery,
-            expert=dataclasses.replace(base.expert, no_route_retry_s=config.expert_no_route_retry_s),
+            expert=config.expert,
             domain_randomization=(base.domain_randomization or DomainRandomization())
             if config.domain_randomization
             else None,
@@ -626,8 +643,13 @@ def _revision() -> str:
 # ------------------------------------------------------------------------------------------------ CLI
 
 
-DAGGER_FLAGS_EXCLUDED: tuple[str, ...] = ("a_max_m_s2", "control_rate_hz")
-"""Settings with no flag: the contract's action scale and control rate are the vehicle's, not a run's."""
+DAGGER_FLAGS_EXCLUDED: tuple[str, ...] = (
+    "a_max_m_s2",
+    "control_rate_hz",
+    *(f"expert.{f.name}" for f in dataclasses.fields(ExpertConfig) if f.name != "no_route_retry_s"),
+)
+"""Settings with no flag: the contract's action scale and control rate are the vehicle's, not a run's, and
+of the expert only its retry wait is a run's choice."""
 
 
 def _parser() -> argparse.ArgumentParser:

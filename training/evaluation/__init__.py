@@ -4,6 +4,8 @@
 * `training.evaluation.harness`: N episodes per layout set, outcome tables in the thesis format, timings side
   by side, trajectory plots; the ``latentpilot-evaluate`` CLI (not imported here, so ``python -m`` runs it
   cleanly).
+* `training.evaluation.report`: the outcome classes, one episode's result, the outcome, recovery and timing tables,
+  and the Markdown report (``evaluation.md``) built from the harness's report dictionary.
 * `training.evaluation.episode_log`: the run's ``episodes.jsonl``, from which an interrupted evaluation resumes.
 * `training.evaluation.compare`: paired comparison of runs flown on the same episodes (``latentpilot-compare-evals``).
 * `training.evaluation.difficulty`: an episode's difficulty from its geometry (the shortest collision-free path, its

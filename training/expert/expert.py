@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from configflags import flag
 from onboard.contract import ActionSpec
 from sim_bridge.worlds import World
 from training.expert.rrg import PlanResult, RRGConfig, RRGPlanner, relaxed_clearance, shortcut_path
@@ -94,7 +95,7 @@ class ExpertConfig:
     commit: bool = True
     commit_length_factor: float = 1.3
     commit_length_slack_m: float = 0.3
-    no_route_retry_s: float = 0.0
+    no_route_retry_s: float = field(default=0.0, metadata=flag(aliases=("--expert-retry-s",)))
     rrg: RRGConfig = field(default_factory=RRGConfig)
 
     def __post_init__(self) -> None:
