@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Generator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import closing
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -492,32 +492,6 @@ def _run_tasks(
     report.wall_seconds = time.perf_counter() - t0
     manifest.extra["last_run"] = {k: v for k, v in report.to_dict().items() if k != "root"}
     manifest.save(root)
-
-
-def preset_with_overrides(
-    preset: str,
-    *,
-    samples_per_shard: int | None = None,
-    train_shards: int | None = None,
-    val_shards: int | None = None,
-    seed: int | None = None,
-    world_mix: Mapping[str, float] | None = None,
-) -> DatasetPreset:
-    """A preset with command-line overrides applied."""
-    base = DATASET_PRESETS[preset]
-    gen = base.generation
-    if samples_per_shard is not None:
-        gen = replace(gen, samples_per_shard=samples_per_shard)
-    if seed is not None:
-        gen = replace(gen, seed=seed)
-    if world_mix is not None:
-        gen = replace(gen, world_mix=tuple((k, float(v)) for k, v in world_mix.items()))
-    shards = dict(base.shards)
-    if train_shards is not None:
-        shards["train"] = train_shards
-    if val_shards is not None:
-        shards["val"] = val_shards
-    return DatasetPreset(gen, shards)
 
 
 def add_generation_arguments(p: argparse.ArgumentParser) -> None:
