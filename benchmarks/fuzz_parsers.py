@@ -4,7 +4,7 @@ Run from the repository root (the documented run, ~25 min of one core)::
 
     nice .venv/bin/python -m benchmarks.fuzz_parsers --inputs 100000 --out docs/results/fuzz_parsers.json
 
-The harnesses and input generators are in ``benchmarks/fuzz_targets.py`` (the CI's short run in
+The harnesses and input generators are gathered by ``benchmarks/fuzz_targets.py`` (the CI's short run in
 ``tests/fuzz`` uses the same ones through hypothesis). Inputs are seeded mutational fuzzing rather than
 coverage-guided: a CRC-protected protocol is explored far better by building valid messages with hostile field
 values than by flipping bits, and a seed makes every run reproducible (``--seed``; a finding prints the input).
