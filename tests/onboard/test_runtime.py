@@ -1,9 +1,10 @@
 """OnboardRuntime, tick by tick: start-up, the safety behaviour (DESIGN.md "Safety behaviour") and the loop timing.
 
 Fast and deterministic: the runtime is driven through ``tick(now)`` (and ``run()`` once, with a fake clock and
-a fake sleep) with duck-typed fakes of the autopilot link, the LiDAR receiver and the state estimator, and the
-real ``PilotCore`` flying the test models of ``onboard.testing_models`` (a fixed-weight encoder and the analytic
-go-to-goal agent) on the simulated OS1-64's geometry. Scans are integrated inside the tick
+a fake sleep) with fakes of the autopilot link, the LiDAR receiver and the state estimator (each satisfies its
+port in ``onboard.runtime.ports``, which mypy checks), and the real ``PilotCore`` flying the test models of
+``onboard.testing_models`` (a fixed-weight encoder and the analytic go-to-goal agent) on the simulated OS1-64's
+geometry. Scans are integrated inside the tick
 (``threaded_perception=False``), so no test waits on a thread. Every setpoint is checked as the autopilot would
 see it: the SET_ATTITUDE_TARGET arguments, converted back from NED/FRD.
 
