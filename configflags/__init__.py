@@ -64,6 +64,7 @@ class FlagSpec:
         metavar: the value's placeholder in ``--help``.
         choices: the accepted values.
         parse: turns the flag's text into the field's value (for types the rules do not cover).
+        show: turns the default into the text ``--help`` shows (with ``parse``: its inverse).
         skip: the field has no flag.
     """
 
@@ -73,6 +74,7 @@ class FlagSpec:
     metavar: str | None = None
     choices: tuple[Any, ...] | None = None
     parse: Callable[[str], Any] | None = None
+    show: Callable[[Any], str] | None = None
     skip: bool = False
 
 
@@ -84,6 +86,7 @@ def flag(
     metavar: str | None = None,
     choices: Iterable[Any] | None = None,
     parse: Callable[[str], Any] | None = None,
+    show: Callable[[Any], str] | None = None,
     skip: bool = False,
 ) -> dict[str, FlagSpec]:
     """Field metadata that adjusts how the field appears as a flag: ``field(default=..., metadata=flag(...))``."""
@@ -95,6 +98,7 @@ def flag(
             metavar=metavar,
             choices=None if choices is None else tuple(choices),
             parse=parse,
+            show=show,
             skip=skip,
         )
     }
@@ -317,7 +321,8 @@ def _add(
                 "or give flag(help=...)"
             )
         if default is not dataclasses.MISSING:
-            text = f"{text} (default: {_format_default(default)})"
+            shown = spec.show(default) if spec.show is not None else _format_default(default)
+            text = f"{text} (default: {shown})"
         names = [spec.name or f"--{prefix}{f.name.replace('_', '-')}", *spec.aliases]
         kwargs: dict[str, Any] = {
             "dest": f"{namespace}.{dotted}",

@@ -171,8 +171,12 @@ def test_an_unsupported_type_needs_a_parser() -> None:
         """
 
         table: dict[str, int] = field(default_factory=dict)
-        ok: dict[str, int] = field(
-            default_factory=dict, metadata=flag(parse=lambda s: dict(kv.split("=") for kv in s.split(",")))
+        ok: dict[str, str] = field(
+            default_factory=lambda: {"b": "2"},
+            metadata=flag(
+                parse=lambda s: dict(kv.split("=") for kv in s.split(",")),
+                show=lambda d: ",".join(f"{k}={v}" for k, v in d.items()),
+            ),
         )
 
     with pytest.raises(TypeError, match=r"Odd\.table: unsupported flag type"):
@@ -180,6 +184,7 @@ def test_an_unsupported_type_needs_a_parser() -> None:
     parser = argparse.ArgumentParser()
     add_config_flags(parser, Odd, exclude=("table",))
     assert config_from_args(parser, parser.parse_args(["--ok", "a=1"]), Odd()).ok == {"a": "1"}
+    assert "(default: b=2)" in " ".join(parser.format_help().split())
 
 
 def test_two_configs_in_one_parser_use_namespaces_and_prefixes() -> None:

@@ -170,7 +170,11 @@ class GenerationConfig:
     samples_per_shard: int = 1000
     world_mix: tuple[tuple[str, float], ...] = field(
         default=(("corridor", 0.5), ("room", 0.5)),
-        metadata=flag(parse=_world_mix_pairs, metavar="KIND=WEIGHT,..."),
+        metadata=flag(
+            parse=_world_mix_pairs,
+            show=lambda pairs: ",".join(f"{k}={w:g}" for k, w in pairs),
+            metavar="KIND=WEIGHT,...",
+        ),
     )
     seed: int = field(default=0, metadata=flag(name="--data-seed"))
     warmup_frames: int = 5
