@@ -218,6 +218,142 @@ def _connection_radius(gamma: float, n: int, steer: float) -> float:
     return steer if n < 2 else min(gamma * (math.log(n) / n) ** (1.0 / _DIM), steer)
 
 
+# The parts of `_grow_kernel`, one step of a sample each. Same flags as the kernel (numpy's error model, no
+# fast-math), so each one computes what the kernel's own body did, in the same order.
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nearest_vertex(verts: FloatArray, n: int, rx: float, ry: float, rz: float) -> tuple[int, float]:
+    """Nearest of the first n vertices to (rx, ry, rz) and its distance: np.argmin over the row norms (the first
+    of equal ones)."""
+    i_nearest = 0
+    dist = math.inf
+    for i in range(n):
+        d = _norm3(verts[i, 0] - rx, verts[i, 1] - ry, verts[i, 2] - rz)
+        if i == 0 or d < dist:
+            i_nearest, dist = i, d
+    return i_nearest, dist
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _near_vertices(
+    verts: FloatArray, n: int, i_nearest: int, nx: float, ny: float, nz: float, radius: float, near: IntArray
+) -> int:
+    """Writes the vertices other than ``i_nearest`` within ``radius`` of the new one into ``near``; their count."""
+    n_near = 0
+    for i in range(n):
+        if i != i_nearest and _norm3(verts[i, 0] - nx, verts[i, 1] - ny, verts[i, 2] - nz) <= radius:
+            near[n_near] = i
+            n_near += 1
+    return n_near
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _check_edges(
+    nx: float,
+    ny: float,
+    nz: float,
+    verts: FloatArray,
+    allowance: FloatArray,
+    i_nearest: int,
+    near: IntArray,
+    n_near: int,
+    ok: BoolArray,
+    margin: float,
+    new_cl: float,
+    step: float,
+    rate: float,
+    lo: FloatArray,
+    hi: FloatArray,
+    floor_z: FloatArray,
+    boxes: FloatArray,
+    cyls: FloatArray,
+    spheres: FloatArray,
+) -> bool:
+    """Whether each edge from the new vertex is free (``ok[0]``: to the nearest, then to each near vertex);
+    returns ``ok[0]`` (when it is False, the others are not checked)."""
+    for c in range(n_near + 1):
+        i = i_nearest if c == 0 else near[c - 1]
+        end_cl = allowance[i]
+        # NaN allowance means "no allowance": the margin, which makes min() a no-op.
+        if end_cl != end_cl:
+            end_cl = margin
+        ok[c] = _segment_free(
+            nx,
+            ny,
+            nz,
+            verts[i, 0],
+            verts[i, 1],
+            verts[i, 2],
+            margin,
+            True,
+            new_cl,
+            True,
+            end_cl,
+            step,
+            rate,
+            lo,
+            hi,
+            floor_z,
+            boxes,
+            cyls,
+            spheres,
+        )
+        if c == 0 and not ok[0]:
+            break
+    return ok[0]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _add_vertex(
+    nx: float,
+    ny: float,
+    nz: float,
+    reaches_goal: bool,
+    goal_ok: bool,
+    goal: FloatArray,
+    goal_cl: float,
+    verts: FloatArray,
+    allowance: FloatArray,
+    n: int,
+    edges: IntArray,
+    n_edges: int,
+    goal_index: int,
+    i_nearest: int,
+    near: IntArray,
+    n_near: int,
+    ok: BoolArray,
+) -> tuple[int, int, int, IntArray]:
+    """Adds the new vertex, its free edges and (``goal_ok``) the goal joined to it; returns (n, n_edges,
+    goal_index, edges), edges reallocated when it filled up."""
+    if n + (2 if goal_ok else 1) > verts.shape[0]:
+        raise RuntimeError("RRG vertex buffer full")
+    if n_edges + n_near + 2 > edges.shape[0]:
+        grown = np.empty((2 * edges.shape[0] + n_near + 2, 2), dtype=np.int64)
+        grown[:n_edges] = edges[:n_edges]
+        edges = grown
+    j = n
+    verts[j, 0], verts[j, 1], verts[j, 2] = nx, ny, nz
+    allowance[j] = goal_cl if reaches_goal else math.nan
+    n += 1
+    if reaches_goal:
+        goal_index = j
+    for c in range(n_near + 1):
+        if ok[c]:
+            edges[n_edges, 0] = i_nearest if c == 0 else near[c - 1]
+            edges[n_edges, 1] = j
+            n_edges += 1
+    if goal_ok:
+        verts[n, 0], verts[n, 1], verts[n, 2] = goal[0], goal[1], goal[2]
+        allowance[n] = goal_cl
+        goal_index = n
+        edges[n_edges, 0] = j
+        edges[n_edges, 1] = n
+        n_edges += 1
+        n += 1
+    return n, n_edges, goal_index, edges
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _grow_kernel(
     pool: FloatArray,
@@ -260,13 +396,7 @@ def _grow_kernel(
             rx, ry, rz = goal[0], goal[1], goal[2]
         else:
             rx, ry, rz = pool[k, 0], pool[k, 1], pool[k, 2]
-        # Nearest vertex: np.argmin over the row norms (the first of equal ones).
-        i_nearest = 0
-        dist = math.inf
-        for i in range(n):
-            d = _norm3(verts[i, 0] - rx, verts[i, 1] - ry, verts[i, 2] - rz)
-            if i == 0 or d < dist:
-                i_nearest, dist = i, d
+        i_nearest, dist = _nearest_vertex(verts, n, rx, ry, rz)
         if dist < 1e-9:
             continue
         reaches_goal = is_bias and dist <= steer
@@ -277,93 +407,25 @@ def _grow_kernel(
             vx, vy, vz = verts[i_nearest, 0], verts[i_nearest, 1], verts[i_nearest, 2]
             nx, ny, nz = vx + f * (rx - vx), vy + f * (ry - vy), vz + f * (rz - vz)
         radius = _connection_radius(gamma, n, steer)
-        n_near = 0
-        for i in range(n):
-            if i != i_nearest and _norm3(verts[i, 0] - nx, verts[i, 1] - ny, verts[i, 2] - nz) <= radius:
-                near[n_near] = i
-                n_near += 1
+        n_near = _near_vertices(verts, n, i_nearest, nx, ny, nz, radius, near)
         # The goal joins the graph as soon as a new vertex sees it within eta.
         try_goal = (
             goal_index < 0 and not reaches_goal and _norm3(goal[0] - nx, goal[1] - ny, goal[2] - nz) <= steer
         )
-        # NaN allowance means "no allowance": the margin, which makes min() a no-op.
         new_cl = goal_cl if reaches_goal else margin
-        for c in range(n_near + 1):
-            i = i_nearest if c == 0 else near[c - 1]
-            end_cl = allowance[i]
-            if end_cl != end_cl:
-                end_cl = margin
-            ok[c] = _segment_free(
-                nx,
-                ny,
-                nz,
-                verts[i, 0],
-                verts[i, 1],
-                verts[i, 2],
-                margin,
-                True,
-                new_cl,
-                True,
-                end_cl,
-                step,
-                rate,
-                lo,
-                hi,
-                floor_z,
-                boxes,
-                cyls,
-                spheres,
-            )
-            if c == 0 and not ok[0]:
-                break
-        if not ok[0]:
+        if not _check_edges(
+            nx, ny, nz, verts, allowance, i_nearest, near, n_near, ok, margin, new_cl, step, rate, lo, hi,
+            floor_z, boxes, cyls, spheres,
+        ):  # fmt: skip
             continue
         goal_ok = try_goal and _segment_free(
-            nx,
-            ny,
-            nz,
-            goal[0],
-            goal[1],
-            goal[2],
-            margin,
-            True,
-            new_cl,
-            True,
-            goal_cl,
-            step,
-            rate,
-            lo,
-            hi,
-            floor_z,
-            boxes,
-            cyls,
-            spheres,
-        )
-        if n + (2 if goal_ok else 1) > verts.shape[0]:
-            raise RuntimeError("RRG vertex buffer full")
-        if n_edges + n_near + 2 > edges.shape[0]:
-            grown = np.empty((2 * edges.shape[0] + n_near + 2, 2), dtype=np.int64)
-            grown[:n_edges] = edges[:n_edges]
-            edges = grown
-        j = n
-        verts[j, 0], verts[j, 1], verts[j, 2] = nx, ny, nz
-        allowance[j] = goal_cl if reaches_goal else math.nan
-        n += 1
-        if reaches_goal:
-            goal_index = j
-        for c in range(n_near + 1):
-            if ok[c]:
-                edges[n_edges, 0] = i_nearest if c == 0 else near[c - 1]
-                edges[n_edges, 1] = j
-                n_edges += 1
-        if goal_ok:
-            verts[n, 0], verts[n, 1], verts[n, 2] = goal[0], goal[1], goal[2]
-            allowance[n] = goal_cl
-            goal_index = n
-            edges[n_edges, 0] = j
-            edges[n_edges, 1] = n
-            n_edges += 1
-            n += 1
+            nx, ny, nz, goal[0], goal[1], goal[2], margin, True, new_cl, True, goal_cl, step, rate, lo, hi,
+            floor_z, boxes, cyls, spheres,
+        )  # fmt: skip
+        n, n_edges, goal_index, edges = _add_vertex(
+            nx, ny, nz, reaches_goal, goal_ok, goal, goal_cl, verts, allowance, n, edges, n_edges, goal_index,
+            i_nearest, near, n_near, ok,
+        )  # fmt: skip
     return n, n_edges, goal_index, drawn, edges
 
 
