@@ -40,6 +40,9 @@ def test_demo_short_mode_passes_writes_its_reports_and_leaves_nothing_running(tm
     summary = json.loads((out / "onboard_summary.json").read_text())
     assert summary["ok"] and summary["goals_reached"] == 1 and summary["reason"] == "mission complete, landed"
     assert (out / "flight.tlog").stat().st_size > 10_000
+    # The collision count comes from the simulator's summary file, not its log.
+    sitl = json.loads((out / "sitl_mission_summary.json").read_text())
+    assert sitl["collision_count"] == 0 and sitl["sim_time_s"] > 5.0
     report_md = (out / "report" / "report.md").read_text()
     assert "png" in report_md
     assert list((out / "report").glob("*.png"))
