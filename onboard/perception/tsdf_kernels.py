@@ -365,8 +365,11 @@ def _integrate_serial(
 
     The per-voxel work stays inside one function per slice on purpose: numba does not reliably inline helpers
     that take arrays, and the reference-count traffic of calling one per voxel costs more than the whole
-    update. ``error_model="numpy"`` (no ZeroDivisionError checks; every division here has a non-zero or a
-    deliberately NaN-producing divisor) is what lets LLVM vectorise the loops.
+    update. One helper per pass and row is no better: inlined (``inline="always"``), two or more of them in the
+    row loop leave NRT increments and decrements of their array arguments in it (the pruning pass gives up);
+    called, they pay for the call. Either way the slice gets measurably slower. ``error_model="numpy"`` (no
+    ZeroDivisionError checks; every division here has a non-zero or a deliberately NaN-producing divisor) is
+    what lets LLVM vectorise the loops.
     """
     _classify_ranges(range_m, meas, min_range_m, max_range_m, clear_no_return)
     nz, _, nx = dist.shape
