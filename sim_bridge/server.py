@@ -9,7 +9,6 @@ collisions, the autopilot's mode changes, counters) for harnesses to read instea
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import signal
@@ -20,12 +19,14 @@ from pathlib import Path
 from types import FrameType
 
 from sim_bridge.estimator import EstimatorConfig
-from sim_bridge.lidar import CASTERS, LidarConfig, LidarUdpSender
-from sim_bridge.mavlink import MavlinkAutopilot, MavlinkConfig, load_signing_key
+from sim_bridge.lidar import LidarConfig, LidarUdpSender
+from sim_bridge.mavlink import MavlinkAutopilot, load_signing_key
 from sim_bridge.px4.modes import NAV_STATE_NAMES
+from sim_bridge.server_config import SitlConfig, build_arg_parser, parse_args
 from sim_bridge.simulator import SimConfig, Simulator
 from sim_bridge.summary import ModeChange, SimCollision, SimSummary, write_sim_summary
-from sim_bridge.worlds import WORLD_KINDS
+
+__all__ = ["PacingStats", "SitlConfig", "SitlServer", "build_arg_parser", "main", "run_summary"]
 
 _LOG = logging.getLogger("latentpilot.sim")
 
@@ -157,30 +158,6 @@ def run_summary(
     )
 
 
-def _parse_params(items: list[str]) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--param expects NAME=VALUE, got {item!r}")
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            raise SystemExit(f"--param {name}: {value!r} is not a number") from None
-    return out
-
-
-def _xy(text: str) -> tuple[float, float]:
-    parts = text.split(",")
-    try:
-        x, y = (float(v) for v in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected 'x,y' in metres, got {text!r}") from None
-    if not (math.isfinite(x) and math.isfinite(y)):
-        raise argparse.ArgumentTypeError(f"expected finite numbers, got {text!r}")
-    return x, y
-
-
 def _write_summary(path: Path, summary: SimSummary) -> bool:
     """Writes the run summary; an unwritable path is one error line (and exit status 1), not a traceback."""
     try:
@@ -192,97 +169,29 @@ def _write_summary(path: Path, summary: SimSummary) -> bool:
     return True
 
 
-def build_arg_parser() -> argparse.ArgumentParser:
-    """Returns the command-line parser of ``latentpilot-sim``."""
-    p = argparse.ArgumentParser(
-        prog="latentpilot-sim",
-        description=(
-            "MuJoCo quadrotor SITL that PX4 clients can fly. Takes a world and a seed; emits PX4-style MAVLink "
-            "(onboard link bound on UDP 14580 sending to 14540, GCS link to 14550) and Ouster OS1-64 LEGACY "
-            "LiDAR packets (UDP 7502), and writes the sensor metadata JSON."
-        ),
+def _build_simulator(run: SitlConfig) -> Simulator:
+    """The simulator the run asks for, booted on the floor of its world in Hold.
+
+    Raises:
+        ValueError: a bad parameter override or world.
+    """
+    lidar_cfg = LidarConfig() if run.lidar else None
+    sim = Simulator(
+        SimConfig(
+            lidar=lidar_cfg,
+            emit_lidar_packets=lidar_cfg is not None,
+            lidar_caster=run.lidar_caster,
+            estimator=EstimatorConfig.perfect() if run.perfect_estimate else EstimatorConfig(),
+            param_overrides=dict(run.param_overrides),
+        )
     )
-    p.add_argument(
-        "--world", default="empty", choices=sorted(WORLD_KINDS), help="world kind (default: empty)"
-    )
-    p.add_argument("--seed", type=int, default=0, help="world and noise seed (default: 0)")
-    p.add_argument(
-        "--spawn",
-        type=_xy,
-        default=None,
-        metavar="X,Y",
-        help="home: where the vehicle boots on the floor, ENU m (default: the world's spawn; --spawn=-1,2 for a negative x)",
-    )
-    p.add_argument("--yaw-deg", type=float, default=0.0, help="initial heading, deg from east, CCW")
-    p.add_argument("--speed", type=float, default=1.0, help="sim seconds per wall second (default: 1.0)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many sim seconds")
-    p.add_argument(
-        "--host",
-        default="127.0.0.1",
-        help="address the MAVLink links bind to, and where MAVLink and LiDAR traffic goes unless overridden",
-    )
-    p.add_argument(
-        "--onboard-host",
-        default=None,
-        help="where the onboard link speaks first, the companion computer (PX4 'mavlink start -t'; default --host)",
-    )
-    p.add_argument("--gcs-host", default=None, help="where the GCS link speaks first (default --host)")
-    p.add_argument(
-        "--lidar-host", default=None, help="LiDAR destination, the OS1's udp_dest (default --host)"
-    )
-    p.add_argument(
-        "--onboard-serial",
-        default=None,
-        metavar="DEVICE[,BAUD]",
-        help="run the onboard link on a serial line instead of UDP, as PX4 on TELEM2 (baud default 921600)",
-    )
-    p.add_argument("--onboard-bind-port", type=int, default=14580)
-    p.add_argument("--onboard-port", type=int, default=14540, help="onboard/API link remote port")
-    p.add_argument("--gcs-bind-port", type=int, default=18570)
-    p.add_argument("--gcs-port", type=int, default=14550, help="GCS link remote port")
-    p.add_argument("--lidar-port", type=int, default=7502, help="LiDAR UDP destination port")
-    p.add_argument("--no-lidar", action="store_true", help="run without the LiDAR")
-    p.add_argument(
-        "--lidar-caster",
-        choices=CASTERS,
-        default="auto",
-        help="LiDAR ray caster: analytic (closed forms for the worlds' primitives), mujoco (mj_multiRay, the "
-        "reference), auto (analytic where the world allows it; default)",
-    )
-    p.add_argument(
-        "--metadata",
-        type=Path,
-        default=Path("out/os1_metadata.json"),
-        help="where to write the Ouster sensor metadata JSON",
-    )
-    p.add_argument(
-        "--onboard-signing-key",
-        type=Path,
-        default=None,
-        help="32-byte MAVLink 2 signing key file for the onboard link (default: signing off)",
-    )
-    p.add_argument("--gcs-signing-key", type=Path, default=None, help="signing key file for the GCS link")
-    p.add_argument(
-        "--perfect-estimate", action="store_true", help="report ground truth (no noise, no latency)"
-    )
-    p.add_argument(
-        "--param",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="PX4 parameter override at boot, repeatable (e.g. COM_OF_LOSS_T=1.0)",
-    )
-    p.add_argument(
-        "--summary-json",
-        type=Path,
-        default=None,
-        help="write the run summary (collisions, modes, counters) here at shutdown, also on SIGTERM/SIGINT",
-    )
-    p.add_argument("--log-level", default="INFO")
-    return p
+    # On the floor the vehicle rests below the spawn point, so only x, y matter (Simulator.reset).
+    spawn = None if run.spawn_xy_m is None else (run.spawn_xy_m[0], run.spawn_xy_m[1], 0.0)
+    sim.reset(run.world, seed=run.seed, spawn_enu_m=spawn, yaw_enu_rad=math.radians(run.yaw_deg))
+    return sim
 
 
-def _build_autopilot(sim: Simulator, cfg: MavlinkConfig, args: argparse.Namespace) -> MavlinkAutopilot:
+def _build_autopilot(sim: Simulator, run: SitlConfig) -> MavlinkAutopilot:
     """Opens the MAVLink links the command line asks for: UDP as PX4 SITL, or the onboard link on a serial line.
 
     Raises:
@@ -290,12 +199,13 @@ def _build_autopilot(sim: Simulator, cfg: MavlinkConfig, args: argparse.Namespac
         OSError: a port cannot be bound or the serial device cannot be opened.
         ImportError: a serial link without pyserial installed.
     """
+    cfg = run.mavlink
     onboard_link = None
-    if args.onboard_serial is not None:
+    if run.onboard_serial is not None:
         # Imported here: pyserial is needed only for a serial link.
         from sim_bridge.mavlink.serial_link import SerialMavlinkLink, parse_serial_device
 
-        device, baud = parse_serial_device(args.onboard_serial)
+        device, baud = parse_serial_device(run.onboard_serial)
         key = load_signing_key(cfg.onboard_signing_key_path) if cfg.onboard_signing_key_path else None
         onboard_link = SerialMavlinkLink("onboard", device, baud, cfg.sysid, cfg.compid, key, link_id=0)
         _LOG.info("onboard link on serial %s at %d baud", device, baud)
@@ -306,56 +216,36 @@ def _build_autopilot(sim: Simulator, cfg: MavlinkConfig, args: argparse.Namespac
             onboard_link.close()
         raise
     # Where each UDP link speaks first until a peer talks (PX4's -t partner address), when not --host.
-    if onboard_link is None and args.onboard_host:
-        mavlink.onboard.default_remote = (args.onboard_host, cfg.onboard_remote_port)
-    if mavlink.gcs is not None and args.gcs_host:
-        mavlink.gcs.default_remote = (args.gcs_host, cfg.gcs_remote_port)
+    if onboard_link is None and run.onboard_host:
+        mavlink.onboard.default_remote = (run.onboard_host, cfg.onboard_remote_port)
+    if mavlink.gcs is not None and run.gcs_host:
+        mavlink.gcs.default_remote = (run.gcs_host, cfg.gcs_remote_port)
     return mavlink
 
 
 def main(argv: list[str] | None = None) -> int:
     """Runs the SITL server until Ctrl-C, SIGTERM or ``--duration``; returns the exit code."""
-    args = build_arg_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    run, log_level = parse_args(argv)
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        lidar_cfg = None if args.no_lidar else LidarConfig()
-        sim_cfg = SimConfig(
-            lidar=lidar_cfg,
-            emit_lidar_packets=lidar_cfg is not None,
-            lidar_caster=args.lidar_caster,
-            estimator=EstimatorConfig.perfect() if args.perfect_estimate else EstimatorConfig(),
-            param_overrides=_parse_params(args.param),
-        )
-        sim = Simulator(sim_cfg)
-        # On the floor the vehicle rests below the spawn point, so only x, y matter (Simulator.reset).
-        spawn = None if args.spawn is None else (args.spawn[0], args.spawn[1], 0.0)
-        sim.reset(args.world, seed=args.seed, spawn_enu_m=spawn, yaw_enu_rad=math.radians(args.yaw_deg))
-        mav_cfg = MavlinkConfig(
-            host=args.host,
-            onboard_bind_port=args.onboard_bind_port,
-            onboard_remote_port=args.onboard_port,
-            gcs_bind_port=args.gcs_bind_port,
-            gcs_remote_port=args.gcs_port,
-            onboard_signing_key_path=args.onboard_signing_key,
-            gcs_signing_key_path=args.gcs_signing_key,
-        )
-        mavlink = _build_autopilot(sim, mav_cfg, args)
+        sim = _build_simulator(run)
+        mavlink = _build_autopilot(sim, run)
     except (ValueError, OSError, ImportError) as exc:
         print(f"latentpilot-sim: {exc}", file=sys.stderr)
         return 2
     sender = None
     if sim.lidar is not None:
-        sim.lidar.write_metadata(args.metadata)
-        lidar_host = args.lidar_host or args.host
-        sender = LidarUdpSender(lidar_host, args.lidar_port)
+        sim.lidar.write_metadata(run.metadata)
+        lidar_host = run.lidar_host or run.mavlink.host
+        sender = LidarUdpSender(lidar_host, run.lidar_port)
         _LOG.info(
             "LiDAR metadata written to %s; packets to %s:%d; rays cast by %s",
-            args.metadata,
+            run.metadata,
             lidar_host,
-            args.lidar_port,
+            run.lidar_port,
             "the analytic caster" if sim.lidar.caster_name == "analytic" else "mj_multiRay",
         )
-    server = SitlServer(sim, mavlink, sender, speed=args.speed)
+    server = SitlServer(sim, mavlink, sender, speed=run.speed)
 
     def _on_signal(signum: int, _frame: FrameType | None) -> None:
         _LOG.info("signal %d: shutting down", signum)
@@ -363,16 +253,16 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
-    _LOG.info("SITL up: world=%s seed=%d speed=%.2fx", args.world, args.seed, args.speed)
+    _LOG.info("SITL up: world=%s seed=%d speed=%.2fx", run.world, run.seed, run.speed)
     try:
-        stats = server.run(args.duration)
+        stats = server.run(run.duration_s)
     finally:
         mavlink.close()
         if sender is not None:
             sender.close()
         # In the finally: a run that ends in an exception still leaves its summary for the harness.
-        summary_written = args.summary_json is None or _write_summary(
-            args.summary_json, run_summary(sim, mavlink, server.stats, sender)
+        summary_written = run.summary_json is None or _write_summary(
+            run.summary_json, run_summary(sim, mavlink, server.stats, sender)
         )
     _LOG.info(
         "SITL down: %.1f s sim in %.1f s wall (%.2fx), max lag %.3f s, %d LiDAR packets, collisions: %d",

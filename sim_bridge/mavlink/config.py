@@ -8,6 +8,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from configflags import flag
+
 SIGNING_KEY_LEN = 32
 
 
@@ -18,15 +20,16 @@ class MavlinkConfig:
     Attributes:
         host: address both links bind to and send to (loopback by default).
         onboard_bind_port: local UDP port of the onboard/API link (PX4: 14580; 0 = OS-assigned).
-        onboard_remote_port: where the onboard link speaks first (PX4: 14540, MAVSDK/MAVROS listen there).
+        onboard_remote_port: where the onboard link speaks first, its remote port (PX4: 14540,
+            MAVSDK/MAVROS listen there).
         gcs_enabled: whether the GCS link is opened at all.
         gcs_bind_port: local UDP port of the GCS link (PX4: 18570; 0 = OS-assigned).
-        gcs_remote_port: where the GCS link speaks first (14550, QGroundControl/MAVProxy).
+        gcs_remote_port: where the GCS link speaks first, its remote port (14550, QGroundControl/MAVProxy).
         sysid: MAVLink system id (MAV_SYS_ID).
         compid: MAVLink component id of the autopilot (MAV_COMP_ID, 1 = AUTOPILOT1).
-        onboard_signing_key_path: 32-byte MAVLink 2 signing key for the onboard link, or None (no signing,
-            which MAVSDK needs: it cannot sign).
-        gcs_signing_key_path: the same for the GCS link.
+        onboard_signing_key_path: 32-byte MAVLink 2 signing key file for the onboard link, or None (no
+            signing, which MAVSDK needs: it cannot sign).
+        gcs_signing_key_path: signing key file for the GCS link, or None (no signing).
         home_lat_deg: latitude of the boot home position (PX4 SITL default, Zurich).
         home_lon_deg: longitude of the boot home position.
         home_alt_amsl_m: altitude of the boot home position above mean sea level.
@@ -41,19 +44,24 @@ class MavlinkConfig:
 
     host: str = "127.0.0.1"
     onboard_bind_port: int = 14580
-    onboard_remote_port: int = 14540
+    onboard_remote_port: int = field(default=14540, metadata=flag(name="--onboard-port"))
     gcs_enabled: bool = True
     gcs_bind_port: int = 18570
-    gcs_remote_port: int = 14550
+    gcs_remote_port: int = field(default=14550, metadata=flag(name="--gcs-port"))
     sysid: int = 1
     compid: int = 1
-    onboard_signing_key_path: Path | None = None
-    gcs_signing_key_path: Path | None = None
+    onboard_signing_key_path: Path | None = field(
+        default=None, metadata=flag(name="--onboard-signing-key", metavar="FILE")
+    )
+    gcs_signing_key_path: Path | None = field(
+        default=None, metadata=flag(name="--gcs-signing-key", metavar="FILE")
+    )
     home_lat_deg: float = 47.397742
     home_lon_deg: float = 8.545594
     home_alt_amsl_m: float = 488.0
-    onboard_rates_hz: Mapping[str, float] = field(default_factory=dict)
-    gcs_rates_hz: Mapping[str, float] = field(default_factory=dict)
+    # Rate tables have no command-line form (a program that needs one can parse its own).
+    onboard_rates_hz: Mapping[str, float] = field(default_factory=dict, metadata=flag(skip=True))
+    gcs_rates_hz: Mapping[str, float] = field(default_factory=dict, metadata=flag(skip=True))
     gcs_sitl_extras: bool = True
     max_datagrams_per_service: int = 512
 

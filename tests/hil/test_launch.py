@@ -14,6 +14,7 @@ from hil.launch import ONBOARD_MODULE, SIM_MODULE, OnboardLaunch, SimLaunch
 from hil.pin import main as pin_main
 from onboard.cli import build_arg_parser as onboard_parser
 from sim_bridge.server import build_arg_parser as sim_parser
+from sim_bridge.server_config import parse_args as sim_parse_args
 
 HIL = Path(__file__).resolve().parents[2] / "hil"
 
@@ -92,9 +93,8 @@ def test_sim_launch_argv_parses_to_every_field() -> None:
 
 
 def test_sim_launch_defaults_leave_the_flags_to_the_program() -> None:
-    p = sim_parser()
-    ours = p.parse_args(_program_args(SimLaunch().argv(), SIM_MODULE))
-    assert vars(ours) == vars(p.parse_args([]))
+    # The run's config, not the namespace: a configflags flag given at its default still shows in the latter.
+    assert sim_parse_args(_program_args(SimLaunch().argv(), SIM_MODULE)) == sim_parse_args([])
 
 
 def test_onboard_launch_argv_parses_to_every_field() -> None:

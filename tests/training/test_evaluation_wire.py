@@ -15,6 +15,7 @@ import pytest
 from hil.launch import sim_summary_or_none
 from onboard.testing_models import build_go_to_goal_agent, build_test_encoder
 from sim_bridge.server import build_arg_parser
+from sim_bridge.server_config import parse_args as sim_parse_args
 from sim_bridge.summary import SimCollision, SimSummary, write_sim_summary
 from tests.conftest import free_udp_ports
 from training.agent.rollout import RolloutConfig
@@ -109,9 +110,9 @@ def test_sitl_summary_gives_pacing_and_collisions_in_time_order(tmp_path: Path) 
 
 
 def test_sim_server_takes_a_spawn_and_a_heading() -> None:
-    args = build_arg_parser().parse_args(["--spawn=-1.5,2.25", "--yaw-deg", "90"])
-    assert args.spawn == (-1.5, 2.25) and args.yaw_deg == 90.0
-    assert build_arg_parser().parse_args([]).spawn is None
+    run, _ = sim_parse_args(["--spawn=-1.5,2.25", "--yaw-deg", "90"])
+    assert run.spawn_xy_m == (-1.5, 2.25) and run.yaw_deg == 90.0
+    assert sim_parse_args([])[0].spawn_xy_m is None
     with pytest.raises(SystemExit):
         build_arg_parser().parse_args(["--spawn", "1,2,3"])
 
