@@ -15,9 +15,40 @@ import os
 import statistics
 import sys
 import time
+from dataclasses import dataclass, field
 
+from configflags import add_config_flags, config_from_args, flag
 from sim_bridge.lidar import LidarConfig
 from sim_bridge.simulator import SimConfig, Simulator
+from sim_bridge.worlds import WORLD_KINDS
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """One benchmark run.
+
+    Attributes:
+        world: world kind flown.
+        seed: world seed.
+        sim_seconds: simulated seconds per variant and repeat.
+        repeats: repeats of every variant (the table shows medians).
+        cpu: core to pin to (-1: no pinning).
+    """
+
+    world: str = field(
+        default="room",
+        metadata=flag(choices=sorted(WORLD_KINDS), metavar="{" + ",".join(sorted(WORLD_KINDS)) + "}"),
+    )
+    seed: int = 1_100_000
+    sim_seconds: float = 10.0
+    repeats: int = 3
+    cpu: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.sim_seconds) and self.sim_seconds > 0):
+            raise ValueError(f"sim_seconds must be a positive number, got {self.sim_seconds}")
+        if self.repeats < 1:
+            raise ValueError(f"repeats must be >= 1, got {self.repeats}")
 
 
 def _realtime_factor(cfg: SimConfig, world: str, seed: int, sim_seconds: float) -> float:
@@ -60,15 +91,22 @@ def _bare_multiray_ms(world: str, seed: int, repeats: int = 20) -> float:
     return best * 1e3
 
 
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Returns the command-line parser of ``latentpilot-sim-bench`` (its flags: ``BenchConfig``'s fields)."""
+    p = argparse.ArgumentParser(prog="latentpilot-sim-bench", description=__doc__)
+    add_config_flags(p, BenchConfig)
+    return p
+
+
+def parse_args(argv: list[str] | None = None) -> BenchConfig:
+    """Returns the benchmark's config from its command line (a bad value: one usage error, status 2)."""
+    p = build_arg_parser()
+    return config_from_args(p, p.parse_args(argv), BenchConfig())
+
+
 def main(argv: list[str] | None = None) -> int:
     """Prints the real-time factors as a table and JSON; returns 0."""
-    p = argparse.ArgumentParser(prog="latentpilot-sim-bench", description=__doc__)
-    p.add_argument("--world", default="room")
-    p.add_argument("--seed", type=int, default=1_100_000)
-    p.add_argument("--sim-seconds", type=float, default=10.0)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: no pinning)")
-    args = p.parse_args(argv)
+    args = parse_args(argv)
     if args.cpu >= 0 and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {args.cpu})
     lidar = LidarConfig()

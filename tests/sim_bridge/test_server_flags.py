@@ -82,3 +82,16 @@ def test_a_bad_flag_is_one_error_line_and_status_2(argv: list[str], message: str
 def test_a_bad_param_override_is_one_line() -> None:
     with pytest.raises(SystemExit, match="--param expects NAME=VALUE"):
         parse_args(["--param", "COM_OF_LOSS_T"])
+
+
+def test_the_benchmark_keeps_its_flags() -> None:
+    from sim_bridge.benchmark import BenchConfig
+    from sim_bridge.benchmark import parse_args as bench_args
+
+    assert bench_args([]) == BenchConfig()
+    cfg = bench_args(
+        ["--world", "pillar", "--seed", "3", "--sim-seconds", "5", "--repeats", "2", "--cpu", "-1"]
+    )
+    assert cfg == BenchConfig(world="pillar", seed=3, sim_seconds=5.0, repeats=2, cpu=-1)
+    with pytest.raises(SystemExit):
+        bench_args(["--repeats", "0"])
