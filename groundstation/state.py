@@ -28,7 +28,7 @@ ONBOARD_COMPONENT = 191
 # DEBUG_FLOAT_ARRAY array_id and name the onboard runtime gives the latent vector.
 LATENT_ARRAY_ID = 1
 LATENT_ARRAY_NAME = "latent"
-# NAMED_VALUE_FLOAT names the onboard runtime reports (onboard/runtime.py ``_send_health``).
+# NAMED_VALUE_FLOAT names the onboard runtime reports (onboard/runtime/health.py ``HealthReporter``).
 HEALTH_NAMES = ("lidar_age", "state_age", "dl_miss", "scans", "fault", "goal_idx", "goal_dist")
 # MAVLink 2 STATUSTEXT carries 50 characters; a shorter chunk is the last of a chunked text.
 _STATUSTEXT_LEN = 50

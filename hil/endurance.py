@@ -6,7 +6,7 @@ permitted, the ground-station observer; its fault proxies stay transparent) and 
 of many goals (``--no-land``) for ``--duration-s``. Every ``--sample-s`` it records:
 
 * the resident memory (``/proc/PID/status`` VmRSS) of the onboard runtime and of the SITL;
-* the onboard health figures on the GCS link (NAMED_VALUE_FLOAT, onboard/runtime.py ``_send_health``):
+* the onboard health figures on the GCS link (NAMED_VALUE_FLOAT, onboard/runtime/health.py ``HealthReporter``):
   ``tick_p50`` / ``tick_p99`` (tick compute time over the last 500 ticks, ms), ``s2l_p99`` (scan received to
   latent published over the last 100 scans, ms), ``dl_miss`` (missed deadlines so far), ``ticks``,
   ``goal_idx`` (goals reached so far);

@@ -23,6 +23,7 @@ from typing import ClassVar
 
 from hil.pin import pin_command
 from hil.procs import spawn
+from onboard import deployed
 from sim_bridge.summary import SimSummary, read_sim_summary
 
 SIM_MODULE = "sim_bridge.server"
@@ -208,8 +209,8 @@ class OnboardLaunch:
     no_land: bool = False
     threads: int | None = None
     rate_hz: float | None = None
-    collision_guard: bool = True
-    progress_recovery: bool = True
+    collision_guard: bool = deployed.COLLISION_GUARD
+    progress_recovery: bool = deployed.PROGRESS_RECOVERY
     record: Path | None = None
     summary_json: Path | None = None
     duration_s: float | None = None

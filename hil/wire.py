@@ -56,6 +56,7 @@ from hil.wire_compare import (
     path_length_m,
     wire_markdown,
 )
+from onboard import deployed
 from onboard.frames import ned_to_enu
 from sim_bridge.airframe import AirframeConfig
 from sim_bridge.summary import SimSummary
@@ -122,8 +123,8 @@ class WireConfig:
     startup_timeout_s: float = 90.0
     stall_factor: float = 3.0
     control_rate_hz: float | None = None
-    collision_guard: bool = True
-    progress_recovery: bool = True
+    collision_guard: bool = deployed.COLLISION_GUARD
+    progress_recovery: bool = deployed.PROGRESS_RECOVERY
     threads: int = 1
     host: str = "127.0.0.1"
     ports: tuple[int, int, int, int, int] | None = None

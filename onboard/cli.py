@@ -24,6 +24,8 @@ from typing import Any, Literal
 import numpy as np
 
 from configflags import add_config_flags, config_from_args, config_overrides, flag
+from onboard import deployed
+from onboard.contract import CONTROL_RATE_HZ
 from onboard.control.accel_to_attitude import AttitudeParams
 from onboard.control.collision_guard import CollisionGuardConfig
 from onboard.control.progress_recovery import ProgressRecoveryConfig
@@ -180,8 +182,8 @@ class ControlSettings:
     max_jerk_m_s3: float | None = field(
         default=CoreConfig().max_jerk_m_s3, metadata=flag(name="--max-jerk", metavar="J")
     )
-    collision_guard: bool = True
-    progress_recovery: bool = True
+    collision_guard: bool = deployed.COLLISION_GUARD
+    progress_recovery: bool = deployed.PROGRESS_RECOVERY
 
 
 @dataclass(frozen=True)
@@ -337,7 +339,7 @@ def _start(args: argparse.Namespace, s: OnboardSettings) -> _Flight:
     geometry = LidarGeometry.from_metadata_json(s.lidar_metadata)
     land_at_end = bool(s.runtime_overrides.get("land_at_end", _RUNTIME_DEFAULTS.land_at_end))
     goals, mission_map, reach_radius_m = _goals(args, s, land_at_end)
-    rate = args.rate or policy.agent_contract.control_rate_hz or 50.0
+    rate = args.rate or policy.agent_contract.control_rate_hz or CONTROL_RATE_HZ
     core = PilotCore(policy, geometry, _core_config(s.control, s.lidar, rate))
     core.deskew = s.lidar.deskew
     # Everything the flight will run, once, now: no JIT compile or first-run allocation in the air (and

@@ -12,6 +12,7 @@ __all__ = [
     "ACTION_ACTIVATIONS",
     "CONTRACT_KEY",
     "CONTRACT_VERSION",
+    "CONTROL_RATE_HZ",
     "OBSERVATION_FRAMES",
     "ROLES",
     "ActionSpec",
@@ -38,6 +39,12 @@ OBSERVATION_FRAMES: dict[str, str] = {
     "near_field": "ENU",
 }
 ACTION_ACTIVATIONS: tuple[str, ...] = ("tanh",)
+
+CONTROL_RATE_HZ: float = 50.0
+"""The control tick rate (docs/DESIGN.md, "Fixed rates and budgets"): agents are trained, validated and
+evaluated at it and state it in their contract (``control_rate_hz``); the onboard runtime flies at the
+contract's rate, and at this one when a contract states none. Declared here once; everything else refers to it.
+"""
 
 
 class ContractError(ValueError):

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from onboard import frames
+from onboard import deployed, frames
 from onboard.contract import ModelContract
 from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
 from onboard.control.collision_guard import CollisionGuard, CollisionGuardConfig
@@ -61,8 +61,12 @@ class CoreConfig:
     control_dt_s: float = 0.02
     brake_gain_1_s: float = 1.5
     brake_accel_max_m_s2: float = 3.0
-    collision_guard: CollisionGuardConfig | None = field(default_factory=CollisionGuardConfig)
-    progress_recovery: ProgressRecoveryConfig | None = field(default_factory=ProgressRecoveryConfig)
+    collision_guard: CollisionGuardConfig | None = field(
+        default_factory=lambda: CollisionGuardConfig() if deployed.COLLISION_GUARD else None
+    )
+    progress_recovery: ProgressRecoveryConfig | None = field(
+        default_factory=lambda: ProgressRecoveryConfig() if deployed.PROGRESS_RECOVERY else None
+    )
     tsdf_threads: int = 1
 
     def __post_init__(self) -> None:

@@ -94,9 +94,8 @@ class Retasking:
 
     def frame_context(self) -> FrameContext:
         link = self._rt.link
-        origin = getattr(link, "global_origin", None)
-        home = getattr(link, "home_alt_amsl_m", None)
-        return FrameContext(origin, None if home is None else float(home))
+        home = link.home_alt_amsl_m
+        return FrameContext(link.global_origin, None if home is None else float(home))
 
     def check_phase(self) -> None:
         """Raises ``GoalRefused`` (TEMPORARILY_REJECTED) when the phase takes no new goal."""
@@ -168,7 +167,5 @@ class Retasking:
     def _send_mission_reply(self, reply: MissionReply) -> None:
         for text in reply.notes:
             self._rt._note(text, _SEV_WARNING)
-        send = getattr(self._rt.link, "send_mission_message", None)
-        if send is not None:
-            for msg in reply.messages:
-                send(msg)
+        for msg in reply.messages:
+            self._rt.link.send_mission_message(msg)

@@ -25,7 +25,14 @@ import numpy.typing as npt
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from onboard.contract import ActionSpec, ModelContract, NearFieldSpec, ObservationSlice, write_contract
+from onboard.contract import (
+    CONTROL_RATE_HZ,
+    ActionSpec,
+    ModelContract,
+    NearFieldSpec,
+    ObservationSlice,
+    write_contract,
+)
 
 OPSET = 17
 IR_VERSION = 8
@@ -127,11 +134,11 @@ def build_test_encoder(
 
 def go_to_goal_contract(
     *,
-    a_max_m_s2: float = 3.0,
+    a_max_m_s2: float = ActionSpec.a_max_m_s2,
     goal_scale: float = 0.1,
     velocity_scale: float = 0.5,
     latent_size: int = 50,
-    control_rate_hz: float = 50.0,
+    control_rate_hz: float = CONTROL_RATE_HZ,
     **overrides: Any,
 ) -> ModelContract:
     """Returns the contract of the go-to-goal agent (observation [latent, goal - position, velocity]).
@@ -164,13 +171,13 @@ def go_to_goal_contract(
 def build_go_to_goal_agent(
     path: str | os.PathLike[str],
     *,
-    a_max_m_s2: float = 3.0,
+    a_max_m_s2: float = ActionSpec.a_max_m_s2,
     kp_1_s2: float = 1.0,
     kd_1_s: float = 2.0,
     goal_scale: float = 0.1,
     velocity_scale: float = 0.5,
     latent_size: int = 50,
-    control_rate_hz: float = 50.0,
+    control_rate_hz: float = CONTROL_RATE_HZ,
     latent_history: int = 0,
     near_field: NearFieldSpec | None = None,
     near_field_gain_m_s2: float = 0.0,

@@ -1,12 +1,11 @@
-"""The control rate training shares with the vehicle, declared once for every training module.
+"""The control rate training shares with the vehicle: ``onboard.contract.CONTROL_RATE_HZ``, re-exported.
 
-``CONTROL_RATE_HZ``: the onboard control tick rate agents are trained, validated and evaluated at
-(docs/DESIGN.md, "Fixed rates": default 50 Hz). An agent's contract states the rate it was trained at
-(``control_rate_hz``) and the onboard runtime flies at the contract's rate unless told otherwise. Stdlib only, so
-that the expert, the rollout engine and the agent model import it without pulling in each other.
+Declared once in onboard (the agent's contract states the rate it was trained at; the runtime flies at it). The
+expert, the rollout engine and the agent model import it from here, a module that pulls in nothing else.
 """
 
 from __future__ import annotations
 
-CONTROL_RATE_HZ: float = 50.0
-"""Control ticks per second of the rollouts, the expert's flights and an exported agent's contract."""
+from onboard.contract_specs import CONTROL_RATE_HZ
+
+__all__ = ["CONTROL_RATE_HZ"]

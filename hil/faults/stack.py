@@ -42,7 +42,7 @@ from pymavlink import mavutil
 from hil.px4_client import px4_mode_name
 
 ONBOARD_COMPID = 191
-# Onboard phases in which the runtime takes the vehicle into Offboard itself (onboard/runtime.py Phase).
+# Onboard phases in which the runtime takes the vehicle into Offboard itself (onboard/flight_phase.py Phase).
 _ONBOARD_STARTUP_PHASES = frozenset({"arming", "takeoff", "enter_offboard"})
 MAV_CMD_MISSION_START = 300
 

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from configflags import flag
+from onboard.contract_specs import CONTROL_RATE_HZ
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,7 +37,7 @@ class RuntimeConfig:
             vehicle is refused, m; such goals are also checked against the mission's map, when it has one.
     """
 
-    rate_hz: float = 50.0
+    rate_hz: float = CONTROL_RATE_HZ
     startup: Literal["auto", "operator"] = "auto"
     land_at_end: bool = field(default=True, metadata=flag(name="--land"))
     hover_at_end_s: float = 2.0

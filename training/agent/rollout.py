@@ -32,7 +32,7 @@ import numpy as np
 import numpy.typing as npt
 
 from configflags import flag
-from onboard import frames
+from onboard import deployed, frames
 from onboard.control.accel_to_attitude import AttitudeCommand, AttitudeParams, accel_to_attitude
 from onboard.control.collision_guard import CollisionGuardConfig
 from onboard.control.progress_recovery import ProgressRecoveryConfig
@@ -93,8 +93,12 @@ class RolloutConfig:
     mix_hold_s: float = 0.0
     window_steps: int = WINDOW_STEPS
     neighbourhood_xyz: tuple[int, int, int] = NEIGHBOURHOOD_XYZ
-    collision_guard: bool = field(default=True, metadata=flag(aliases=("--collision-guard",)))
-    progress_recovery: bool = field(default=True, metadata=flag(aliases=("--progress-recovery",)))
+    collision_guard: bool = field(
+        default=deployed.COLLISION_GUARD, metadata=flag(aliases=("--collision-guard",))
+    )
+    progress_recovery: bool = field(
+        default=deployed.PROGRESS_RECOVERY, metadata=flag(aliases=("--progress-recovery",))
+    )
     domain_randomization: DomainRandomization | None = None
 
     def __post_init__(self) -> None:
