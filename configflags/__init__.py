@@ -315,6 +315,8 @@ def _add(
             )
             continue
         text = spec.help if spec.help is not None else docs.get(f.name)
+        if text:
+            text = text.replace("``", "'")  # reST literals read as quotes in a terminal
         if not text:
             raise TypeError(
                 f"{where} has no description: add it to the class docstring's Attributes section "

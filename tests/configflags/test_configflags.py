@@ -38,7 +38,7 @@ class Outer:
     Attributes:
         episodes_per_iteration: rollouts per iteration
             (each on a new layout; 5% of them on val).
-        max_episode_s: cap on each rollout (None: no cap).
+        max_episode_s: cap on each rollout (None: no cap; see ``RolloutConfig``).
         guard: the student flies through the guard.
         worlds: layout families flown in turn.
         architecture: the network's shape.
@@ -144,7 +144,7 @@ def test_help_documents_every_flag_with_its_default(capsys: pytest.CaptureFixtur
     assert "--episodes-per-iteration EPISODES_PER_ITERATION, --episodes EPISODES_PER_ITERATION" in flat
     assert "rollouts per iteration (each on a new layout; 5% of them on val). (default: 24)" in flat
     assert "--guard, --no-guard" in flat
-    assert "(default: none)" in flat
+    assert "cap on each rollout (None: no cap; see 'RolloutConfig'). (default: none)" in flat
     assert "{large,small}" in flat
     assert "--inner-retry-s" in flat and "wait after a failed plan. (default: 0.0)" in flat
 
