@@ -219,3 +219,17 @@ def test_simulator_command_runs_as_written_on_a_fresh_clone(
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr
     assert any((tmp_path / "out").iterdir()), "the simulator wrote nothing under out/"
+
+
+def test_source_paths_the_docs_name_exist() -> None:
+    # A module that moves must take its mentions in the user docs along (results files record history).
+    named = {
+        m.group(1)
+        for path in [*DOCS, ROOT / "onboard" / "models" / "MODEL_CARD.md"]
+        for m in re.finditer(
+            r"`((?:onboard|sim_bridge|training|hil|groundstation|benchmarks|configflags)/[\w/]+\.py)`",
+            path.read_text(),
+        )
+    }
+    assert len(named) > 20
+    assert sorted(p for p in named if not (ROOT / p).exists()) == []
