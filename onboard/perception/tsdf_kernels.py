@@ -22,6 +22,8 @@ _QUAT_MIN_NORM = 1e-9
 # decision: the column's guard band and the row's boundaries are far wider than an ulp). No other fast-math
 # flag: NaN and +-inf carry meaning in the kernels.
 _FASTMATH = {"contract"}
+# The fusion settings of ``_fuse``: truncation, 1 / dropoff span, use dropoff, max weight, weight, carving.
+_Fusion = tuple[float, float, bool, float, float, bool]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -143,6 +145,106 @@ def _exact_column(az0_rad: float, y: float, x: float, cols_per_rad: float, n_col
     return col
 
 
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
+def _deskewed_positions(
+    nx: int,
+    vy: float,
+    vz: float,
+    a00: float,
+    a10: float,
+    a20: float,
+    cx: float,
+    cy: float,
+    cz: float,
+    voxel_x_m: NDArray[np.float64],
+    xs: NDArray[np.float64],
+    ys: NDArray[np.float64],
+    zs: NDArray[np.float64],
+    ss: NDArray[np.float64],
+    cfs: NDArray[np.float64],
+    row_lut_rank: NDArray[np.int32],
+    row_boundary_sin: NDArray[np.float64],
+    rank_az0_cols: NDArray[np.float64],
+    row_by_rank: NDArray[np.int32],
+    azimuth_zero_rad: NDArray[np.float64],
+    params: NDArray[np.float64],
+    n_cols: int,
+    poses: NDArray[np.float64],
+) -> None:
+    """De-skew: the lidar-frame positions ``xs, ys, zs`` of a row of voxels, each in its own column's pose.
+
+    The column that saw each voxel comes from the nominal pose (``a00, a10, a20``: its first column, ``cx, cy,
+    cz``: the row's offset) with rows clamped, so that a voxel just outside the nominal FOV still finds its
+    column; ``ss`` and ``cfs`` are scratch here. NaN at the sensor origin itself (no direction, no column).
+
+    The one helper of ``_integrate_slice`` that takes arrays (see ``_integrate_serial``): every array is last
+    used in the same loop, which is what lets numba's reference-count pruning drop their increments and
+    decrements from the row loop (inlined, arrays that die at different points keep theirs).
+    """
+    s_low, s_high, lut_s0, lut_inv_bin, cols_per_rad, guard = (
+        params[0], params[1], params[2], params[3], params[4], params[5],
+    )  # fmt: skip
+    n_bins = row_lut_rank.shape[0]
+    cols_plus_half = n_cols + 0.5
+    for i in range(nx):
+        x = a00 * voxel_x_m[i] + cx
+        y = a10 * voxel_x_m[i] + cy
+        z = a20 * voxel_x_m[i] + cz
+        ss[i], cfs[i] = _sin_elevation_and_column(x, y, z, np.inf, cols_plus_half, cols_per_rad)
+        xs[i] = x
+        ys[i] = y
+    for i in range(nx):
+        s = ss[i]
+        vx = voxel_x_m[i]
+        if math.isnan(s):  # the sensor origin itself: no direction, no column
+            xs[i] = np.nan
+            ys[i] = np.nan
+            zs[i] = np.nan
+            continue
+        s = min(max(s, s_low), s_high)
+        b = min(int((s - lut_s0) * lut_inv_bin), n_bins - 1)
+        rank = row_lut_rank[np.uint64(b)]
+        rank += 1 if s >= row_boundary_sin[np.uint64(rank)] else 0
+        col_f = rank_az0_cols[np.uint64(rank)] + cfs[i]
+        c = int(col_f)
+        frac = col_f - c
+        if frac < guard or frac > 1.0 - guard:
+            row = row_by_rank[np.uint64(rank)]
+            c = _exact_column(azimuth_zero_rad[np.uint64(row)], ys[i], xs[i], cols_per_rad, n_cols)
+        if c >= n_cols:
+            c -= n_cols
+        if c >= n_cols:
+            c -= n_cols
+        xs[i] = poses[c, 0] * vx + poses[c, 1] * vy + poses[c, 2] * vz + poses[c, 9]
+        ys[i] = poses[c, 3] * vx + poses[c, 4] * vy + poses[c, 5] * vz + poses[c, 10]
+        zs[i] = poses[c, 6] * vx + poses[c, 7] * vy + poses[c, 8] * vz + poses[c, 11]
+
+
+@numba.njit(cache=True, nogil=True, inline="always", error_model="numpy", fastmath=_FASTMATH)
+def _fuse(sdf: float, dist: np.float32, weight: np.float32, fusion: _Fusion) -> tuple[float, float, int]:
+    """One voxel of pass 3: Voxblox's weighted running average (see LocalTsdf.integrate); scalars only.
+
+    Returns the new distance, the new weight (both in float64) and 1 if the voxel was updated, else 0.
+    """
+    trunc_m, inv_dropoff_span, use_dropoff, max_weight, meas_weight, carving = fusion
+    keep = (sdf >= -trunc_m) & (carving | (sdf <= trunc_m))
+    sdf = min(sdf, trunc_m)
+    w = meas_weight
+    if use_dropoff:
+        # Linear ramp from 1 at -eps to 0 at -trunc; min() instead of a branch. It is exactly 1 for
+        # sdf >= -eps, because then (trunc + sdf) >= (trunc - eps), so the product is >= 1.
+        w = meas_weight * min(1.0, (trunc_m + sdf) * inv_dropoff_span)
+    w_old = np.float64(weight)
+    d_old = np.float64(dist)
+    w_sum = w_old + w
+    update = keep & (w_sum >= _MIN_FUSED_WEIGHT)
+    return (
+        (d_old * w_old + sdf * w) / w_sum if update else d_old,
+        min(w_sum, max_weight) if update else w_old,
+        1 if update else 0,
+    )
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
 def _integrate_slice(
     k: int,
@@ -163,12 +265,7 @@ def _integrate_slice(
     poses: NDArray[np.float64],
     per_column: bool,
     voxel_m: float,
-    trunc_m: float,
-    inv_dropoff_span: float,
-    use_dropoff: bool,
-    max_weight: float,
-    meas_weight: float,
-    carving: bool,
+    fusion: _Fusion,
     max_range2: float,
     scratch: NDArray[np.float64],
     iscratch: NDArray[np.int64],
@@ -186,10 +283,9 @@ def _integrate_slice(
         scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5], scratch[6], scratch[7], scratch[8],
     )  # fmt: skip
     pix_row, pixs = iscratch[0], iscratch[1]
-    p = n_cols  # the nominal pose
-    a00, a01, a02, b0 = poses[p, 0], poses[p, 1], poses[p, 2], poses[p, 9]
-    a10, a11, a12, b1 = poses[p, 3], poses[p, 4], poses[p, 5], poses[p, 10]
-    a20, a21, a22, b2 = poses[p, 6], poses[p, 7], poses[p, 8], poses[p, 11]
+    a00, a01, a02, b0 = poses[n_cols, 0], poses[n_cols, 1], poses[n_cols, 2], poses[n_cols, 9]
+    a10, a11, a12, b1 = poses[n_cols, 3], poses[n_cols, 4], poses[n_cols, 5], poses[n_cols, 10]
+    a20, a21, a22, b2 = poses[n_cols, 6], poses[n_cols, 7], poses[n_cols, 8], poses[n_cols, 11]
     vz = (origin[2] + k + 0.5) * voxel_m
     n_updated = 0
     for j in range(ny):
@@ -203,45 +299,13 @@ def _integrate_slice(
                 x = a00 * voxel_x_m[i] + cx
                 y = a10 * voxel_x_m[i] + cy
                 z = a20 * voxel_x_m[i] + cz
-                xs[i] = x
-                ys[i] = y
-                zs[i] = z
+                xs[i], ys[i], zs[i] = x, y, z
                 ss[i], cfs[i] = _sin_elevation_and_column(x, y, z, max_range2, cols_plus_half, cols_per_rad)
         else:
-            # De-skew: the column that saw each voxel, from the nominal pose with rows clamped (a voxel just
-            # outside the nominal FOV still finds its column), then that column's pose decides.
-            for i in range(nx):
-                x = a00 * voxel_x_m[i] + cx
-                y = a10 * voxel_x_m[i] + cy
-                z = a20 * voxel_x_m[i] + cz
-                ss[i], cfs[i] = _sin_elevation_and_column(x, y, z, np.inf, cols_plus_half, cols_per_rad)
-                xs[i] = x
-                ys[i] = y
-            for i in range(nx):
-                s = ss[i]
-                vx = voxel_x_m[i]
-                if math.isnan(s):  # the sensor origin itself: no direction, no column
-                    xs[i] = np.nan
-                    ys[i] = np.nan
-                    zs[i] = np.nan
-                    continue
-                s = min(max(s, s_low), s_high)
-                b = min(int((s - lut_s0) * lut_inv_bin), n_bins - 1)
-                rank = row_lut_rank[np.uint64(b)]
-                rank += 1 if s >= row_boundary_sin[np.uint64(rank)] else 0
-                col_f = rank_az0_cols[np.uint64(rank)] + cfs[i]
-                c = int(col_f)
-                frac = col_f - c
-                if frac < guard or frac > 1.0 - guard:
-                    row = row_by_rank[np.uint64(rank)]
-                    c = _exact_column(azimuth_zero_rad[np.uint64(row)], ys[i], xs[i], cols_per_rad, n_cols)
-                if c >= n_cols:
-                    c -= n_cols
-                if c >= n_cols:
-                    c -= n_cols
-                xs[i] = poses[c, 0] * vx + poses[c, 1] * vy + poses[c, 2] * vz + poses[c, 9]
-                ys[i] = poses[c, 3] * vx + poses[c, 4] * vy + poses[c, 5] * vz + poses[c, 10]
-                zs[i] = poses[c, 6] * vx + poses[c, 7] * vy + poses[c, 8] * vz + poses[c, 11]
+            _deskewed_positions(
+                nx, vy, vz, a00, a10, a20, cx, cy, cz, voxel_x_m, xs, ys, zs, ss, cfs, row_lut_rank,
+                row_boundary_sin, rank_az0_cols, row_by_rank, azimuth_zero_rad, params, n_cols, poses,
+            )  # fmt: skip
             for i in range(nx):
                 ss[i], cfs[i] = _sin_elevation_and_column(
                     xs[i], ys[i], zs[i], max_range2, cols_plus_half, cols_per_rad
@@ -263,9 +327,8 @@ def _integrate_slice(
                 first_pixel = rank_pixel_offset[np.uint64(rank)]
             azs[i] = az_cols
             pix_row[i] = first_pixel
-        # Pass 2b (vectorised): the column; decisions within the guard band of a column boundary are flagged
-        # here and redone exactly below (a few voxels per scan). (An or-reduction: a counting one kept LLVM
-        # from vectorising the loop.)
+        # Pass 2b (vectorised): the column; decisions in the guard band of a column boundary are flagged here
+        # and redone exactly below (a few per scan; an or-reduction: a counting one did not vectorise).
         any_near = np.int64(0)
         for i in range(nx):
             valid = pix_row[i] >= 0
@@ -283,11 +346,8 @@ def _integrate_slice(
                     col_f = azs[i] + cfs[i]
                     frac = col_f - math.floor(col_f)
                     if frac < guard or frac > 1.0 - guard:
-                        row = pix_row[i] // n_cols
-                        c = _exact_column(
-                            azimuth_zero_rad[np.uint64(row)], ys[i], xs[i], cols_per_rad, n_cols
-                        )
-                        pixs[i] = pix_row[i] + c
+                        az0 = azimuth_zero_rad[np.uint64(pix_row[i] // n_cols)]
+                        pixs[i] = pix_row[i] + _exact_column(az0, ys[i], xs[i], cols_per_rad, n_cols)
         # Pass 2c (scalar gathers): signed distance along the pixel's own ray, -inf where nothing is fused.
         for i in range(nx):
             pix = pixs[i]
@@ -297,24 +357,11 @@ def _integrate_slice(
                 along = xs[i] * rays[q] + ys[i] * rays[q + np.uint64(1)] + zs[i] * rays[q + np.uint64(2)]
                 sdf = meas[np.uint64(pix)] - (along - rays[q + np.uint64(3)])
             sdfs[i] = sdf
-        # Pass 3 (vectorised): Voxblox's weighted running average (see LocalTsdf.integrate). The results go to
-        # scratch first: written straight into the grid, the "unchanged" lanes became masked stores (slow).
+        # Pass 3 (vectorised): the running average (_fuse). The results go to scratch first: written straight
+        # into the grid, the "unchanged" lanes became masked stores (slow).
         for i in range(nx):
-            sdf = sdfs[i]
-            keep = (sdf >= -trunc_m) & (carving | (sdf <= trunc_m))
-            sdf = min(sdf, trunc_m)
-            w = meas_weight
-            if use_dropoff:
-                # Linear ramp from 1 at -eps to 0 at -trunc; min() instead of a branch. It is exactly 1 for
-                # sdf >= -eps, because then (trunc + sdf) >= (trunc - eps), so the product is >= 1.
-                w = meas_weight * min(1.0, (trunc_m + sdf) * inv_dropoff_span)
-            w_old = np.float64(weight[k, j, i])
-            d_old = np.float64(dist[k, j, i])
-            w_sum = w_old + w
-            update = keep & (w_sum >= _MIN_FUSED_WEIGHT)
-            d_new[i] = (d_old * w_old + sdf * w) / w_sum if update else d_old
-            w_new[i] = min(w_sum, max_weight) if update else w_old
-            n_updated += 1 if update else 0
+            d_new[i], w_new[i], updated = _fuse(sdfs[i], dist[k, j, i], weight[k, j, i], fusion)
+            n_updated += updated
         for i in range(nx):
             dist[k, j, i] = d_new[i]
             weight[k, j, i] = w_new[i]
@@ -365,11 +412,12 @@ def _integrate_serial(
 
     The per-voxel work stays inside one function per slice on purpose: numba does not reliably inline helpers
     that take arrays, and the reference-count traffic of calling one per voxel costs more than the whole
-    update. One helper per pass and row is no better: inlined (``inline="always"``), two or more of them in the
-    row loop leave NRT increments and decrements of their array arguments in it (the pruning pass gives up);
-    called, they pay for the call. Either way the slice gets measurably slower. ``error_model="numpy"`` (no
-    ZeroDivisionError checks; every division here has a non-zero or a deliberately NaN-producing divisor) is
-    what lets LLVM vectorise the loops.
+    update. The helpers inlined into the row loop (``inline="always"``) take scalars only (``_fuse``), but for
+    one (``_deskewed_positions``) whose arrays all die in the same loop: two or more that take arrays, or one
+    whose arrays die at different points, leave NRT increments and decrements of their array arguments in the
+    loop (the pruning pass gives up); called, they pay for the call. Either way the slice gets slower.
+    ``error_model="numpy"`` (no ZeroDivisionError checks; every division here has a non-zero or a deliberately
+    NaN-producing divisor) is what lets LLVM vectorise the loops.
     """
     _classify_ranges(range_m, meas, min_range_m, max_range_m, clear_no_return)
     nz, _, nx = dist.shape
@@ -377,13 +425,13 @@ def _integrate_serial(
         voxel_x_m[i] = (origin[0] + i + 0.5) * voxel_m
     rays_flat = rays.reshape(-1)
     max_range2 = max_range_m * max_range_m
+    fusion = (trunc_m, inv_dropoff_span, use_dropoff, max_weight, meas_weight, carving)
     n_updated = 0
     for k in range(nz):
         n_updated += _integrate_slice(
             k, dist, weight, origin, meas, voxel_x_m, rays_flat, row_lut_rank, row_boundary_sin, rank_az0_cols,
             rank_pixel_offset, row_by_rank, azimuth_zero_rad, params, n_cols, poses, per_column, voxel_m,
-            trunc_m, inv_dropoff_span, use_dropoff, max_weight, meas_weight, carving, max_range2, scratch[k],
-            iscratch[k],
+            fusion, max_range2, scratch[k], iscratch[k],
         )  # fmt: skip
     return n_updated
 
@@ -431,13 +479,13 @@ def _integrate_parallel(
         voxel_x_m[i] = (origin[0] + i + 0.5) * voxel_m
     rays_flat = rays.reshape(-1)
     max_range2 = max_range_m * max_range_m
+    fusion = (trunc_m, inv_dropoff_span, use_dropoff, max_weight, meas_weight, carving)
     n_updated = 0
     for k in numba.prange(nz):
         n_updated += _integrate_slice(
             k, dist, weight, origin, meas, voxel_x_m, rays_flat, row_lut_rank, row_boundary_sin, rank_az0_cols,
             rank_pixel_offset, row_by_rank, azimuth_zero_rad, params, n_cols, poses, per_column, voxel_m,
-            trunc_m, inv_dropoff_span, use_dropoff, max_weight, meas_weight, carving, max_range2, scratch[k],
-            iscratch[k],
+            fusion, max_range2, scratch[k], iscratch[k],
         )  # fmt: skip
     return n_updated
 
