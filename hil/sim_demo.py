@@ -8,7 +8,8 @@ client-side altitude loop, fly a roll manoeuvre, stop streaming and watch the of
 Part 2 is the product's wire path: a fresh SITL, the onboard runtime (``latentpilot-onboard``) with the models
 in onboard/models (test doubles for any that is missing: a fixed-weight encoder, an analytic go-to-goal agent)
 flying a mission of goals, the ground station recording a tlog, and its post-flight report.
-Every process is stopped at the end; the exit code says whether everything passed.
+Every process is stopped at the end; the exit code says whether everything passed. The flags are derived from
+``DemoConfig``.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from configflags import add_config_flags, config_from_args
 from hil.launch import OnboardLaunch, SimLaunch, sim_summary_or_none
 from hil.procs import free_udp_ports, spawn, stop_process
 from hil.px4_client import PX4_AUTO_SUB, PX4_MAIN_MODE, Px4Client
@@ -345,110 +347,120 @@ def sim_collision_count(summary_path: Path) -> int:
     return -1 if summary is None else summary.collision_count
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Runs the demo; exits 0 when every check passed, 1 with the reason otherwise."""
+@dataclass(frozen=True)
+class DemoConfig:
+    """One demo run (``latentpilot-demo``'s flags).
+
+    Attributes:
+        world: world kind (none: room, a test-split layout; empty with --short).
+        seed: world seed (none: 1100000, the first test-split layout, for room and corridor; else 0).
+        episode: room/corridor without --goals: fly the evaluation harness's test episode with this index (its
+            spawn and goal by the thesis 4.5.2 rules).
+        goals: part 2's mission, ENU metres from home, 'x,y,z;x,y,z' (none: the test episode's goal and legs
+            on room/corridor; other worlds: 3 fixed goals; --short: 1).
+        mission_goals: room/corridor without --goals: goals in the mission (the test episode, then legs from
+            each goal).
+        skip_client_checks: run part 2 only.
+        short: CI mode: a shorter hover in part 1, one goal 3 m away in part 2, bounded time, free ports.
+        free_ports: free loopback ports instead of PX4's (implied by --short).
+        record: record part 2's flight to OUT/flight.rrd when rerun-sdk is installed (--no-record: do not).
+        out: directory for the logs, the reports, the tlog and the recording.
+    """
+
+    world: str | None = None
+    seed: int | None = None
+    episode: int = 0
+    goals: str | None = None
+    mission_goals: int = 3
+    skip_client_checks: bool = False
+    short: bool = False
+    free_ports: bool = False
+    record: bool = True
+    out: Path = Path("out/demo")
+
+    @property
+    def world_kind(self) -> str:
+        """The world flown: ``world``, else room (empty with ``short``: CI tests the plumbing, not the policy)."""
+        if self.world is not None:
+            return self.world
+        return "empty" if self.short else "room"
+
+    @property
+    def world_seed(self) -> int:
+        """The world's seed: ``seed``, else the first test-split layout for room and corridor, else 0."""
+        if self.seed is not None:
+            return self.seed
+        return TEST_LAYOUT_SEED if self.world_kind in ("room", "corridor") else 0
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Returns the parser of ``latentpilot-demo`` (its flags from ``DemoConfig``)."""
     p = argparse.ArgumentParser(
         prog="latentpilot-demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument(
-        "--world",
-        default=None,
-        help="world kind (default: room, a test-split layout; empty with --short)",
-    )
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=None,
-        help=f"world seed (default: {TEST_LAYOUT_SEED} for room/corridor, else 0)",
-    )
-    p.add_argument(
-        "--episode",
-        type=int,
-        default=0,
-        help="room/corridor without --goals: fly the evaluation harness's test episode with this index "
-        "(its spawn and goal by the thesis 4.5.2 rules)",
-    )
-    p.add_argument(
-        "--goals",
-        default=None,
-        help="part 2's mission, ENU metres (default: the test episode's goal; fixtures: 3 goals; --short: 1)",
-    )
-    p.add_argument(
-        "--mission-goals",
-        type=int,
-        default=3,
-        help="room/corridor without --goals: goals in the mission (the test episode, then legs from each goal)",
-    )
-    p.add_argument("--skip-client-checks", action="store_true", help="run part 2 only")
-    p.add_argument(
-        "--short",
-        action="store_true",
-        help="CI mode: a shorter hover in part 1, one goal 3 m away in part 2, bounded time, free ports",
-    )
-    p.add_argument(
-        "--free-ports", action="store_true", help="free loopback ports instead of PX4's (implied by --short)"
-    )
-    p.add_argument(
-        "--no-record",
-        action="store_true",
-        help="do not record part 2's flight (recorded to OUT/flight.rrd when rerun-sdk is installed)",
-    )
-    p.add_argument("--out", type=Path, default=Path("out/demo"))
-    args = p.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    if args.world is None:
-        # CI's short mode keeps the empty room: it tests the plumbing in bounded time, not the policy.
-        args.world = "empty" if args.short else "room"
-    if args.seed is None:
-        args.seed = TEST_LAYOUT_SEED if args.world in ("room", "corridor") else 0
-    spawn_xy: tuple[float, float] | None = None
-    if args.goals is None and args.world in ("room", "corridor"):
-        spawn_enu, goal_list = evaluation_test_mission(
-            args.world, args.seed, args.episode, args.mission_goals
-        )
-        spawn_xy = (float(spawn_enu[0]), float(spawn_enu[1]))
-        goals = ";".join(",".join(f"{v:.3f}" for v in g) for g in goal_list)
-        print(
-            f"{args.world} layout {args.seed} (test split), test episode {args.episode} and "
-            f"{len(goal_list) - 1} more legs: spawn ({spawn_enu[0]:.2f}, {spawn_enu[1]:.2f}) m, goals {goals}"
-        )
-    else:
-        goals = args.goals or ("3,0,1.5" if args.short else "6,0,1.5;6,6,2.0;0,4,1.5")
-    if not args.skip_client_checks:
-        code = _client_checks(args)
+    add_config_flags(p, DemoConfig)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the demo; exits 0 when every check passed, 1 with the reason otherwise."""
+    parser = build_arg_parser()
+    config = config_from_args(parser, parser.parse_args(argv), base=DemoConfig())
+    config.out.mkdir(parents=True, exist_ok=True)
+    goals, spawn_xy = demo_mission(config)
+    if not config.skip_client_checks:
+        code = _client_checks(config)
         if code:
             return code
     print("part 2: the onboard runtime flies a mission over the wire, the ground station records")
     ok, text = fly_onboard_mission(
-        args.world,
-        args.seed,
+        config.world_kind,
+        config.world_seed,
         goals,
-        args.out,
-        ports=demo_ports(free=args.short or args.free_ports),
-        onboard_duration_s=60.0 if args.short else 120.0,
+        config.out,
+        ports=demo_ports(free=config.short or config.free_ports),
+        onboard_duration_s=60.0 if config.short else 120.0,
         spawn_xy_m=spawn_xy,
-        record=not args.no_record and rerun_available(),
+        record=config.record and rerun_available(),
     )
     print(text)
-    print("demo OK" if ok else f"demo FAILED (logs in {args.out})")
+    print("demo OK" if ok else f"demo FAILED (logs in {config.out})")
     return 0 if ok else 1
 
 
-def _client_checks(args: argparse.Namespace) -> int:
+def demo_mission(config: DemoConfig) -> tuple[str, tuple[float, float] | None]:
+    """Part 2's mission ('x,y,z;...') and where the vehicle boots (ENU m; None: the world's default spawn).
+
+    On room and corridor without ``goals``: the evaluation harness's test episode, then legs from each goal.
+    """
+    world, seed = config.world_kind, config.world_seed
+    if config.goals is None and world in ("room", "corridor"):
+        spawn_enu, goal_list = evaluation_test_mission(world, seed, config.episode, config.mission_goals)
+        goals = ";".join(",".join(f"{v:.3f}" for v in g) for g in goal_list)
+        print(
+            f"{world} layout {seed} (test split), test episode {config.episode} and "
+            f"{len(goal_list) - 1} more legs: spawn ({spawn_enu[0]:.2f}, {spawn_enu[1]:.2f}) m, goals {goals}"
+        )
+        return goals, (float(spawn_enu[0]), float(spawn_enu[1]))
+    return config.goals or ("3,0,1.5" if config.short else "6,0,1.5;6,6,2.0;0,4,1.5"), None
+
+
+def _client_checks(config: DemoConfig) -> int:
     print("part 1: a plain pymavlink client flies the SITL")
-    ports = demo_ports(free=args.short or args.free_ports)
-    launch = SimLaunch(world=args.world, seed=args.seed, metadata=args.out / "os1_metadata.json")
-    sitl = launch.with_ports(ports).start(args.out / "sitl.log")
+    ports = demo_ports(free=config.short or config.free_ports)
+    out = config.out
+    launch = SimLaunch(world=config.world_kind, seed=config.world_seed, metadata=out / "os1_metadata.json")
+    sitl = launch.with_ports(ports).start(out / "sitl.log")
     client = Px4Client(port=ports["onboard"])
     client.abort_reason = lambda: (
         f"the SITL exited with code {sitl.returncode}" if sitl.poll() is not None else None
     )
     try:
-        report = fly_attitude_demo(client, hover_s=2.0 if args.short else 5.0)
+        report = fly_attitude_demo(client, hover_s=2.0 if config.short else 5.0)
     finally:
         client.close()
         code = stop_process(sitl)
-    (args.out / "report.json").write_text(json.dumps(asdict(report), indent=2))
+    (out / "report.json").write_text(json.dumps(asdict(report), indent=2))
     for name, passed in report.checks.items():
         print(f"  {'PASS' if passed else 'FAIL'}  {name}")
     print(
@@ -456,7 +468,7 @@ def _client_checks(args: argparse.Namespace) -> int:
         f" failsafe -> {report.failsafe_mode} after {report.failsafe_detect_s:.2f} s; SITL exit code {code}"
     )
     if not report.ok:
-        print(f"demo FAILED: {report.error or 'a check failed'} (log: {args.out / 'sitl.log'})")
+        print(f"demo FAILED: {report.error or 'a check failed'} (log: {out / 'sitl.log'})")
         return 1
     return 0
 

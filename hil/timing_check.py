@@ -4,7 +4,7 @@
 2. Replays them through the flying code (onboard.core.PilotCore: TSDF -> occupancy -> encoder -> agent ->
    acceleration-to-attitude) plus the SET_ATTITUDE_TARGET encoding, pinned to the given cores with one
    onnxruntime thread, and reports per-stage and total latency p50/p99/max beside the thesis's table 4.2.
-3. Runs the real-time tick: --ticks control ticks at --rate Hz with a scan handed to a perception thread
+3. Runs the real-time tick: --ticks control ticks at --rate-hz with a scan handed to a perception thread
    every 1/10 s, as the runtime does, and counts missed deadlines.
 
 Uses the shipped models in onboard/models when present, else the test models (fixed-weight encoder, analytic
@@ -14,15 +14,16 @@ agent: the same graph shapes as the thesis's, so the timing is representative; i
 
 Live mode (--live) times the runtime as it flies instead: ``latentpilot-onboard`` pinned to the cores
 (``hil.pin``), against a SITL it starts on free loopback ports (or a running one: --autopilot,
---lidar-port, --lidar-metadata; or across a veth pair with --netns), for --live-seconds of a mission. The
+--lidar-port, --lidar-metadata; or across a veth pair with --netns), for --live-duration-s of a mission. The
 figures come from the runtime's own summary: TSDF, encoder, scan received -> latent (queueing + TSDF +
 encoder), agent + conversion, the whole tick, the tick-start jitter and the missed deadlines; the total is
 scan received -> latent plus the tick that sends the setpoint (each percentile added, an upper estimate).
 
-    latentpilot-timing-check --live --cores 0,1 --live-seconds 60 --json out/bench/timing_live.json
+    latentpilot-timing-check --live --cores 0,1 --live-duration-s 60 --json out/bench/timing_live.json
 
 Passes (exit 0) when the total scan-to-setpoint p99 is within --budget-p99-ms and no 50 Hz deadline was
-missed; fails (exit 1) otherwise. Output: a table and, with --json, the figures as JSON.
+missed; fails (exit 1) otherwise. Output: a table and, with --json, the figures as JSON. The settings' flags
+are derived from ``TimingCheckConfig`` (older spellings such as --rate and --live-seconds still parse).
 """
 
 from __future__ import annotations
@@ -35,10 +36,13 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from configflags import add_config_flags, config_from_args, flag
 
 THESIS_MS = {"tsdf": 32.0, "encoder": 49.0, "agent": 2.4, "total": 83.0}
 ARCH4_RECIPE = (
@@ -48,6 +52,76 @@ ARCH4_RECIPE = (
     "then time it with --encoder out/bench/arch4_encoder.onnx"
 )
 """How to time the real encoder graph's cost without shipped models: the CVAE lives in training, above hil."""
+
+
+@dataclass(frozen=True)
+class TimingCheckConfig:
+    """One timing check (``latentpilot-timing-check``'s flags, but ``--json`` and ``--arch4``).
+
+    Attributes:
+        cores: CPU cores to pin to, comma-separated, ranges allowed ('0,1', '2-3'); each must be one this
+            process may use.
+        scans: recorded LiDAR frames replayed through the pipeline.
+        ticks: real-time control ticks after the replay (0 skips the tick loop).
+        rate_hz: control rate of the replayed tick loop and of the live runtime, Hz.
+        seed: seed of the room flown to record the scans, and of the live SITL's world.
+        cache: the recorded scans (.npz): reused when it holds --scans frames, else flown and written.
+        record: replay: hand every tick and scan of the tick loop to the flight recorder, as the runtime
+            does, writing this .rrd (none: no recorder).
+        record_alternate_s: with --record: the recorder on for this long, off for as long, and so on; the
+            tick work of each half reported apart, s (none: on throughout).
+        budget_p99_ms: pass/fail budget of the total scan-to-setpoint p99, ms.
+        max_deadline_misses: missed control deadlines allowed for a pass.
+        encoder: replay: time this encoder .onnx (none: the shipped one, or the test encoder where none ships).
+        live: time a live flight of the onboard runtime against SITL instead of replayed scans.
+        live_duration_s: how long the runtime flies, s.
+        world: world kind of the self-started SITL.
+        goals: the mission flown (then hover), ENU metres from home, 'x,y,z;x,y,z'.
+        netns: run the runtime in its own network namespace behind a veth pair (needs root).
+        live_record: the runtime records the flight (latentpilot-onboard --record; into --live-out): its
+            cost on the tick.
+        autopilot: a running SITL's pymavlink URL (none: one is started on free loopback ports).
+        lidar_port: with --autopilot: the running SITL's LiDAR UDP port.
+        lidar_metadata: with --autopilot: the running SITL's LiDAR metadata JSON.
+        live_out: directory for the live flight's logs, models and summaries.
+    """
+
+    cores: str = field(default="0,1", metadata=flag(metavar="CORES"))
+    scans: int = 1000
+    ticks: int = 10000
+    rate_hz: float = field(default=50.0, metadata=flag(aliases=("--rate",)))
+    seed: int = 1_100_000
+    cache: Path = Path("out/bench/recorded_scans.npz")
+    record: Path | None = field(default=None, metadata=flag(metavar="FILE.rrd"))
+    record_alternate_s: float | None = field(default=None, metadata=flag(metavar="S"))
+    budget_p99_ms: float = 8.0
+    max_deadline_misses: int = 0
+    encoder: Path | None = field(default=None, metadata=flag(metavar="ENCODER.onnx"))
+    live: bool = False
+    live_duration_s: float = field(default=30.0, metadata=flag(aliases=("--live-seconds",), metavar="S"))
+    world: str = "empty"
+    goals: str = "3,0,1.5;0,0,1.5"
+    netns: bool = False
+    live_record: bool = False
+    autopilot: str | None = field(default=None, metadata=flag(metavar="URL"))
+    lidar_port: int = 7502
+    lidar_metadata: Path | None = field(default=None, metadata=flag(metavar="JSON"))
+    live_out: Path = Path("out/bench/timing_live")
+
+
+LIVE_FIELDS = (
+    "live",
+    "live_duration_s",
+    "world",
+    "goals",
+    "netns",
+    "live_record",
+    "autopilot",
+    "lidar_port",
+    "lidar_metadata",
+    "live_out",
+)
+"""The settings of live mode (their own section of ``--help``); the others are the replay's and the budget's."""
 
 
 def record(n_scans: int, cache: Path, seed: int) -> dict[str, np.ndarray]:
@@ -305,20 +379,20 @@ def tick_loop(
 
 
 def _replay(
-    args: argparse.Namespace, cores: list[int]
+    config: TimingCheckConfig, cores: list[int]
 ) -> tuple[dict[str, dict[str, float]], dict[str, Any] | None, str]:
     """Replays recorded scans through the pipeline and (--ticks) the real-time tick; returns (latency, ticks, models)."""
-    data = record(args.scans, args.cache, args.seed)
-    data = {k: (v[: args.scans] if k != "metadata" else v) for k, v in data.items()}
+    data = record(config.scans, config.cache, config.seed)
+    data = {k: (v[: config.scans] if k != "metadata" else v) for k, v in data.items()}
     os.sched_setaffinity(0, cores)
     with tempfile.TemporaryDirectory() as tmp:
-        core, which = make_core(str(data["metadata"]), Path(tmp), args.encoder)
+        core, which = make_core(str(data["metadata"]), Path(tmp), config.encoder)
         core.integrate_scan(data["ranges"][0], data["positions"][0], data["quats"][0])  # warm-up (numba)
         lat = latency(core, data)
-        recorder = _replay_recorder(args, core) if args.record is not None else None
+        recorder = _replay_recorder(config.record, core) if config.record is not None else None
         ticks = (
-            tick_loop(core, data, args.ticks, args.rate, recorder, args.record_alternate_s)
-            if args.ticks
+            tick_loop(core, data, config.ticks, config.rate_hz, recorder, config.record_alternate_s)
+            if config.ticks
             else None
         )
         if recorder is not None:
@@ -330,7 +404,7 @@ def _replay(
             if ticks is not None and "tick_work_recorder_on_ms" in ticks:
                 on, off = ticks["tick_work_recorder_on_ms"], ticks["tick_work_recorder_off_ms"]
                 print(
-                    f"tick work with the recorder on / off (alternating every {args.record_alternate_s:g} s): "
+                    f"tick work with the recorder on / off (alternating every {config.record_alternate_s:g} s): "
                     f"p50 {on['p50']:.3f} / {off['p50']:.3f} ms, p99 {on['p99']:.3f} / {off['p99']:.3f} ms"
                 )
     print(
@@ -339,12 +413,12 @@ def _replay(
     return lat, ticks, which
 
 
-def _replay_recorder(args: argparse.Namespace, core: Any) -> Any:
-    """A started flight recorder for the replayed tick loop (``--record``)."""
+def _replay_recorder(path: Path, core: Any) -> Any:
+    """A started flight recorder for the replayed tick loop, writing ``path`` (``--record``)."""
     from onboard.recording import FlightRecorder, RecorderConfig
     from onboard.recording.taps import static_info
 
-    recorder = FlightRecorder(RecorderConfig(args.record), static_info(core, 1.0))
+    recorder = FlightRecorder(RecorderConfig(path), static_info(core, 1.0))
     recorder.start()
     return recorder
 
@@ -400,35 +474,39 @@ def live_latency(summary: dict[str, Any]) -> dict[str, dict[str, float]]:
 
 
 def _live(
-    args: argparse.Namespace, cores: list[int]
+    config: TimingCheckConfig, cores: list[int]
 ) -> tuple[dict[str, dict[str, float]], dict[str, Any], str, dict[str, Any]]:
-    """Flies the onboard runtime for --live-seconds; returns (latency, ticks, models, flight)."""
+    """Flies the onboard runtime for --live-duration-s; returns (latency, ticks, models, flight)."""
     from hil.hil_run import HilConfig, run_hil
     from hil.sim_demo import prepare_models
 
     attach = None
-    if args.autopilot is not None:
-        if args.lidar_metadata is None:
+    if config.autopilot is not None:
+        if config.lidar_metadata is None:
             raise ValueError("--autopilot (a running SITL) needs --lidar-metadata and --lidar-port")
-        attach = {"autopilot": args.autopilot, "lidar_port": args.lidar_port, "metadata": args.lidar_metadata}
-    out = args.live_out
+        attach = {
+            "autopilot": config.autopilot,
+            "lidar_port": config.lidar_port,
+            "metadata": config.lidar_metadata,
+        }
+    out = config.live_out
     enc, agent, dec, which = prepare_models(out)
     cfg = HilConfig(
         out=out,
         link="udp",
-        netns=args.netns,
+        netns=config.netns,
         cores=cores,
-        world=args.world,
-        seed=args.seed,
-        goals=args.goals,
+        world=config.world,
+        seed=config.seed,
+        goals=config.goals,
         land=False,
-        duration_s=args.live_seconds,
+        duration_s=config.live_duration_s,
         free_ports=True,
         encoder=enc,
         agent=agent,
         decoder=dec,
-        onboard_args=["--rate", str(args.rate)]
-        + (["--record", str(out / "timing_flight.rrd")] if args.live_record else []),
+        onboard_args=["--rate", str(config.rate_hz)]
+        + (["--record", str(out / "timing_flight.rrd")] if config.live_record else []),
         attach=attach,
     )
     res = run_hil(cfg, log=lambda line: print(f"  {line}"))
@@ -439,7 +517,7 @@ def _live(
     t = summary["timings_ms"]
     ticks = {
         "ticks": int(summary.get("ticks", 0)),
-        "rate_hz": args.rate,
+        "rate_hz": config.rate_hz,
         "deadline_misses": int(summary.get("deadline_misses", 0)),
         "start_lateness_ms": t.get("tick_start_jitter", {}),
         "tick_work_ms": t.get("tick", {}),
@@ -460,68 +538,25 @@ def _live(
 
 
 def build_arg_parser() -> argparse.ArgumentParser:
-    """Returns the parser of ``latentpilot-timing-check``."""
+    """Returns the parser of ``latentpilot-timing-check`` (the settings' flags from ``TimingCheckConfig``)."""
     p = argparse.ArgumentParser(
         prog="latentpilot-timing-check",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--cores", default="0,1", help="comma-separated CPU cores to pin to")
-    p.add_argument("--scans", type=int, default=1000)
-    p.add_argument("--ticks", type=int, default=10000, help="0 skips the real-time tick loop")
-    p.add_argument("--rate", type=float, default=50.0)
-    p.add_argument("--seed", type=int, default=1_100_000)
-    p.add_argument("--cache", type=Path, default=Path("out/bench/recorded_scans.npz"))
-    p.add_argument("--json", type=Path, default=None)
-    p.add_argument(
-        "--record",
-        type=Path,
-        default=None,
-        metavar="FILE.rrd",
-        help="replay: hand every tick and scan of the tick loop to the flight recorder, as the runtime does",
-    )
-    p.add_argument(
-        "--record-alternate-s",
-        type=float,
-        default=None,
-        metavar="S",
-        help="with --record: the recorder on for S seconds, off for S, ...; the tick work of each half apart",
-    )
-    p.add_argument("--budget-p99-ms", type=float, default=8.0, help="pass/fail budget of the total p99")
-    p.add_argument("--max-deadline-misses", type=int, default=0)
-    p.add_argument(
-        "--encoder",
-        type=Path,
-        default=None,
-        metavar="ENCODER.onnx",
-        help="replay: time this encoder instead of the shipped one (or the test encoder where none ships)",
-    )
+    add_config_flags(p, TimingCheckConfig, exclude=LIVE_FIELDS)
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the figures here as JSON")
     p.add_argument("--arch4", action="store_true", help=f"replaced by --encoder: {ARCH4_RECIPE}")
     live = p.add_argument_group("live mode: the onboard runtime flying against SITL")
-    live.add_argument("--live", action="store_true", help="time a live flight instead of replayed scans")
-    live.add_argument("--live-seconds", type=float, default=30.0, help="how long the runtime flies, s")
-    live.add_argument("--world", default="empty", help="world of the self-started SITL")
-    live.add_argument("--goals", default="3,0,1.5;0,0,1.5", help="the mission flown (then hover)")
-    live.add_argument("--netns", action="store_true", help="run the runtime in its own network namespace")
-    live.add_argument(
-        "--live-record",
-        action="store_true",
-        help="the runtime records the flight (latentpilot-onboard --record; into --live-out): its cost on the tick",
-    )
-    live.add_argument(
-        "--autopilot", default=None, help="a running SITL's pymavlink URL (else one is started)"
-    )
-    live.add_argument("--lidar-port", type=int, default=7502, help="with --autopilot: the LiDAR port")
-    live.add_argument("--lidar-metadata", type=Path, default=None, help="with --autopilot: its metadata JSON")
-    live.add_argument(
-        "--live-out", type=Path, default=Path("out/bench/timing_live"), help="logs of the flight"
-    )
+    others = [f.name for f in fields(TimingCheckConfig) if f.name not in LIVE_FIELDS]
+    add_config_flags(live, TimingCheckConfig, exclude=others)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Runs the timing check; 0 when it passes the budget, 1 when not, 2 on bad arguments."""
-    args = build_arg_parser().parse_args(argv)
+    parser = build_arg_parser()
+    args = parser.parse_args(argv)
     from hil.pin import parse_cores
 
     if args.arch4:
@@ -530,36 +565,65 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    config = config_from_args(parser, args, base=TimingCheckConfig())
     try:
-        cores = parse_cores(args.cores)
-        if args.live and not (args.live_seconds > 0):
-            raise ValueError(f"--live-seconds must be positive, got {args.live_seconds}")
+        cores = parse_cores(config.cores)
+        if config.live and not (config.live_duration_s > 0):
+            raise ValueError(f"--live-duration-s must be positive, got {config.live_duration_s}")
     except ValueError as exc:
         print(f"latentpilot-timing-check: {exc}", file=sys.stderr)
         return 2
     flight: dict[str, Any] | None = None
     ticks: dict[str, Any] | None
-    if args.live:
+    if config.live:
         try:
-            lat, ticks, which, flight = _live(args, cores)
+            lat, ticks, which, flight = _live(config, cores)
         except ValueError as exc:
             print(f"latentpilot-timing-check: FAIL: {exc}", file=sys.stderr)
             return 1
-        print(
-            f"onboard runtime live on cores {cores} for {args.live_seconds:.0f} s "
-            f"({flight['scans_integrated']} scans integrated, {flight['reason']}), models: {which}"
-        )
-        rec = flight["recording"]
-        if rec:
-            dropped = sum(rec["dropped"].values()) + sum(rec["dropped_by_writer"].values())
-            print(
-                f"flight recorder on: {rec['path']}, {rec['bytes'] / 1e6:.1f} MB "
-                f"({rec['bytes'] / 1e6 / max(ticks['ticks'] / args.rate / 60.0, 1e-9):.1f} MB per minute of "
-                "flight), "
-                f"written {rec['written']}, {dropped} dropped"
-            )
+        _print_flight(config, cores, which, flight, ticks)
     else:
-        lat, ticks, which = _replay(args, cores)
+        lat, ticks, which = _replay(config, cores)
+    _print_table(lat, ticks)
+    passed, verdict = judge(lat, ticks, config.budget_p99_ms, config.max_deadline_misses)
+    print(verdict)
+    out = {
+        "mode": "live" if config.live else "replay",
+        "cores": sorted(cores),
+        "models": which,
+        "flight": flight,
+        "latency_ms": lat,
+        "ticks": ticks,
+        "passed": passed,
+        "budget_p99_ms": config.budget_p99_ms,
+    }
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2))
+    return 0 if passed else 1
+
+
+def _print_flight(
+    config: TimingCheckConfig, cores: list[int], which: str, flight: dict[str, Any], ticks: dict[str, Any]
+) -> None:
+    """The live flight's line, and the flight recorder's when it recorded."""
+    print(
+        f"onboard runtime live on cores {cores} for {config.live_duration_s:.0f} s "
+        f"({flight['scans_integrated']} scans integrated, {flight['reason']}), models: {which}"
+    )
+    rec = flight["recording"]
+    if rec:
+        dropped = sum(rec["dropped"].values()) + sum(rec["dropped_by_writer"].values())
+        print(
+            f"flight recorder on: {rec['path']}, {rec['bytes'] / 1e6:.1f} MB "
+            f"({rec['bytes'] / 1e6 / max(ticks['ticks'] / config.rate_hz / 60.0, 1e-9):.1f} MB per minute of "
+            "flight), "
+            f"written {rec['written']}, {dropped} dropped"
+        )
+
+
+def _print_table(lat: dict[str, dict[str, float]], ticks: dict[str, Any] | None) -> None:
+    """The per-stage latency table beside the thesis's, and the tick loop's line."""
     print(f"{'stage':<22}{'p50 ms':>9}{'p99 ms':>9}{'max ms':>9}{'thesis ms':>11}")
     for name, s in lat.items():
         thesis = THESIS_MS.get(name, math.nan)
@@ -571,22 +635,6 @@ def main(argv: list[str] | None = None) -> int:
             f"tick start jitter p50/p99/max {late.get('p50', math.nan):.2f}/{late.get('p99', math.nan):.2f}/"
             f"{late.get('max', math.nan):.2f} ms, tick work p99 {ticks['tick_work_ms'].get('p99', math.nan):.2f} ms"
         )
-    passed, verdict = judge(lat, ticks, args.budget_p99_ms, args.max_deadline_misses)
-    print(verdict)
-    out = {
-        "mode": "live" if args.live else "replay",
-        "cores": sorted(cores),
-        "models": which,
-        "flight": flight,
-        "latency_ms": lat,
-        "ticks": ticks,
-        "passed": passed,
-        "budget_p99_ms": args.budget_p99_ms,
-    }
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2))
-    return 0 if passed else 1
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ real-time processes on a shared bench machine: niceness -5 for the proxies, the 
 runtime, -10 for the SITL, and the same for their sessions' scheduler autogroups (which is what counts on a
 kernel with ``sched_autogroup_enabled``: CPU time is shared between sessions first). The SITL must keep real
 time for the onboard clock mapping to hold; every result records how fast its clock actually ran and the
-load average.
+load average. The command's settings are ``FaultReportConfig``'s fields (its flags derived from them).
 """
 
 from __future__ import annotations
@@ -22,16 +22,39 @@ import json
 import os
 import sys
 import time
-from collections.abc import Iterable
-from dataclasses import asdict
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
+from configflags import add_config_flags, attribute_docs, config_from_args, flag
 from hil.faults.scenarios import SCENARIOS, SCENARIOS_BY_NAME, ScenarioResult
 from hil.faults.stack import Stack, StackConfig, autogroup_nice, set_autogroup_nice
 
 # Below this SITL speed (autopilot seconds per wall second) a failure says more about the machine than the
 # product: the onboard clock mapping assumes a real-time autopilot (onboard/estimation.py).
 SLOW_SITL_FACTOR = 0.9
+
+
+@dataclass(frozen=True)
+class FaultReportConfig:
+    """One fault campaign (``latentpilot-fault-report``'s flags, but ``--list``; ``run_campaign``'s defaults).
+
+    Attributes:
+        only: run only these scenarios, space-separated, in the registry's order.
+        out: directory for the logs, models, summaries and the report.
+        nice: niceness increment of the stack while it runs, where permitted (0: unchanged).
+        budget_s: no scenario starts after this much campaign time; the ones left are reported as not run,
+            s (none: no limit).
+    """
+
+    only: tuple[str, ...] | None = field(default=None, metadata=flag(skip=True))  # space-separated: _add_only
+    out: Path = Path("out/faults")
+    nice: int = -5
+    budget_s: float | None = None
+
+
+_DEFAULTS = FaultReportConfig()
 
 
 def _raise_priority(increment: int) -> int | None:
@@ -51,10 +74,10 @@ def _raise_priority(increment: int) -> int | None:
 
 
 def run_campaign(
-    names: Iterable[str] | None = None,
-    out: Path = Path("out/faults"),
-    nice: int = -5,
-    budget_s: float | None = None,
+    names: Iterable[str] | None = _DEFAULTS.only,
+    out: Path = _DEFAULTS.out,
+    nice: int = _DEFAULTS.nice,
+    budget_s: float | None = _DEFAULTS.budget_s,
 ) -> list[ScenarioResult]:
     """Runs the named scenarios (all when None) in the registry's order and returns their results.
 
@@ -185,29 +208,54 @@ def markdown_table(results: list[ScenarioResult]) -> str:
     return "\n".join(lines) + "\n"
 
 
+class _StoreTuple(argparse.Action):
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[Any] | None,
+        option_string: str | None = None,
+    ) -> None:
+        setattr(namespace, self.dest, tuple(values or ()))
+
+
+def _add_only(parser: argparse.ArgumentParser) -> None:
+    """``--only NAME [NAME ...]``: ``FaultReportConfig.only``, space-separated (configflags reads commas)."""
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        action=_StoreTuple,
+        dest="config.only",
+        default=argparse.SUPPRESS,
+        metavar="NAME",
+        help=f"{attribute_docs(FaultReportConfig)['only']} (default: all)",
+    )
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Returns the parser of ``latentpilot-fault-report`` (the settings' flags from ``FaultReportConfig``)."""
+    p = argparse.ArgumentParser(prog="latentpilot-fault-report", description=__doc__)
+    _add_only(p)
+    p.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    add_config_flags(p, FaultReportConfig)
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     """``latentpilot-fault-report``: runs the scenarios, prints the table, exits 0 when all passed."""
-    p = argparse.ArgumentParser(prog="latentpilot-fault-report", description=__doc__)
-    p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only these scenarios")
-    p.add_argument("--list", action="store_true", help="list the scenarios and exit")
-    p.add_argument("--out", type=Path, default=Path("out/faults"), help="logs, models and the report")
-    p.add_argument(
-        "--nice",
-        type=int,
-        default=-5,
-        help="niceness increment of the stack while it runs (default -5 where permitted; 0: unchanged)",
-    )
-    args = p.parse_args(argv)
+    parser = build_arg_parser()
+    args = parser.parse_args(argv)
     if args.list:
         for sc in SCENARIOS:
             print(f"{sc.name:24s} {sc.group:8s} {sc.fault} -> {sc.expected}")
         return 0
+    config = config_from_args(parser, args, base=FaultReportConfig())
     try:
-        results = run_campaign(args.only, args.out, args.nice)
+        results = run_campaign(config.only, config.out, config.nice, config.budget_s)
     except ValueError as exc:
         print(f"latentpilot-fault-report: {exc}", file=sys.stderr)
         return 2
-    js, md = write_report(results, args.out)
+    js, md = write_report(results, config.out)
     print(md.read_text())
     print(f"report: {md} and {js}")
     return 0 if all(r.passed for r in results) else 1
