@@ -43,9 +43,9 @@ import inspect
 import re
 import types
 import typing
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 __all__ = ["FlagSpec", "add_config_flags", "attribute_docs", "config_from_args", "config_overrides", "flag"]
 
@@ -65,6 +65,9 @@ class FlagSpec:
         choices: the accepted values.
         parse: turns the flag's text into the field's value (for types the rules do not cover).
         show: turns the default into the text ``--help`` shows (with ``parse``: its inverse).
+        nargs: for a ``tuple[T, ...]`` field, how its values are written when not comma-separated: ``"+"``
+            space-separated after one flag (``--sets train test``), ``"append"`` one per repetition of the flag
+            (``--continue-from A --continue-from B``); ``parse`` and ``choices`` then apply to each value.
         skip: the field has no flag.
     """
 
@@ -75,6 +78,7 @@ class FlagSpec:
     choices: tuple[Any, ...] | None = None
     parse: Callable[[str], Any] | None = None
     show: Callable[[Any], str] | None = None
+    nargs: Literal["+", "append"] | None = None
     skip: bool = False
 
 
@@ -87,6 +91,7 @@ def flag(
     choices: Iterable[Any] | None = None,
     parse: Callable[[str], Any] | None = None,
     show: Callable[[Any], str] | None = None,
+    nargs: Literal["+", "append"] | None = None,
     skip: bool = False,
 ) -> dict[str, FlagSpec]:
     """Field metadata that adjusts how the field appears as a flag: ``field(default=..., metadata=flag(...))``."""
@@ -99,6 +104,7 @@ def flag(
             choices=None if choices is None else tuple(choices),
             parse=parse,
             show=show,
+            nargs=nargs,
             skip=skip,
         )
     }
@@ -323,7 +329,12 @@ def _add(
                 "or give flag(help=...)"
             )
         if default is not dataclasses.MISSING:
-            shown = spec.show(default) if spec.show is not None else _format_default(default)
+            if spec.show is not None:
+                shown = spec.show(default)
+            elif spec.nargs is not None and isinstance(default, tuple) and default:
+                shown = " ".join(_format_default(v) for v in default)
+            else:
+                shown = _format_default(default)
             text = f"{text} (default: {shown})"
         names = [spec.name or f"--{prefix}{f.name.replace('_', '-')}", *spec.aliases]
         kwargs: dict[str, Any] = {
@@ -331,6 +342,9 @@ def _add(
             "default": argparse.SUPPRESS,
             "help": text.replace("%", "%%"),
         }
+        if spec.nargs is not None:
+            _add_multi(parser, names, tp, spec, where, kwargs)
+            continue
         if tp is bool and spec.parse is None:
             parser.add_argument(*names, action=argparse.BooleanOptionalAction, **kwargs)
             continue
@@ -349,6 +363,58 @@ def _add(
             choices=choices,
             **kwargs,
         )
+
+
+class _StoreTuple(argparse.Action):
+    """Stores the flag's values as a tuple, what a ``tuple[T, ...]`` field holds."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[Any] | None,
+        option_string: str | None = None,
+    ) -> None:
+        setattr(namespace, self.dest, tuple(values or ()))
+
+
+class _AppendTuple(argparse.Action):
+    """Appends the flag's value to a tuple, one per repetition of the flag."""
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: str | Sequence[Any] | None,
+        option_string: str | None = None,
+    ) -> None:
+        setattr(namespace, self.dest, (*getattr(namespace, self.dest, ()), values))
+
+
+def _add_multi(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    names: list[str],
+    tp: Any,
+    spec: FlagSpec,
+    where: str,
+    kwargs: dict[str, Any],
+) -> None:
+    """A ``tuple[T, ...]`` field written space-separated (``nargs="+"``) or by repeating the flag."""
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) is not tuple or not (len(args) == 2 and args[1] is Ellipsis):
+        raise TypeError(f"{where}: flag(nargs=...) needs a tuple[T, ...] field, got {tp}")
+    item = spec.parse or _scalar_parser(args[0])
+    if item is None:
+        raise TypeError(f"{where}: unsupported list item type {args[0]}; give flag(parse=...)")
+    parser.add_argument(
+        *names,
+        type=item,
+        choices=spec.choices,
+        metavar=spec.metavar or names[0].lstrip("-").replace("-", "_").upper(),
+        nargs="+" if spec.nargs == "+" else None,
+        action=_StoreTuple if spec.nargs == "+" else _AppendTuple,
+        **kwargs,
+    )
 
 
 def config_overrides(args: argparse.Namespace, *, namespace: str = "config") -> dict[str, Any]:

@@ -22,12 +22,11 @@ import json
 import os
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
-from configflags import add_config_flags, attribute_docs, config_from_args, flag
+from configflags import add_config_flags, config_from_args, flag
 from hil.faults.scenarios import SCENARIOS, SCENARIOS_BY_NAME, ScenarioResult
 from hil.faults.stack import Stack, StackConfig, autogroup_nice, set_autogroup_nice
 
@@ -48,7 +47,9 @@ class FaultReportConfig:
             s (none: no limit).
     """
 
-    only: tuple[str, ...] | None = field(default=None, metadata=flag(skip=True))  # space-separated: _add_only
+    only: tuple[str, ...] | None = field(
+        default=None, metadata=flag(nargs="+", metavar="NAME", show=lambda _: "all")
+    )
     out: Path = Path("out/faults")
     nice: int = -5
     budget_s: float | None = None
@@ -208,34 +209,9 @@ def markdown_table(results: list[ScenarioResult]) -> str:
     return "\n".join(lines) + "\n"
 
 
-class _StoreTuple(argparse.Action):
-    def __call__(
-        self,
-        parser: argparse.ArgumentParser,
-        namespace: argparse.Namespace,
-        values: str | Sequence[Any] | None,
-        option_string: str | None = None,
-    ) -> None:
-        setattr(namespace, self.dest, tuple(values or ()))
-
-
-def _add_only(parser: argparse.ArgumentParser) -> None:
-    """``--only NAME [NAME ...]``: ``FaultReportConfig.only``, space-separated (configflags reads commas)."""
-    parser.add_argument(
-        "--only",
-        nargs="+",
-        action=_StoreTuple,
-        dest="config.only",
-        default=argparse.SUPPRESS,
-        metavar="NAME",
-        help=f"{attribute_docs(FaultReportConfig)['only']} (default: all)",
-    )
-
-
 def build_arg_parser() -> argparse.ArgumentParser:
     """Returns the parser of ``latentpilot-fault-report`` (the settings' flags from ``FaultReportConfig``)."""
     p = argparse.ArgumentParser(prog="latentpilot-fault-report", description=__doc__)
-    _add_only(p)
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     add_config_flags(p, FaultReportConfig)
     return p

@@ -220,3 +220,48 @@ def test_attribute_docs_read_continuations_and_bases() -> None:
     assert attribute_docs(Outer)["episodes_per_iteration"] == (
         "rollouts per iteration (each on a new layout; 5% of them on val)."
     )
+
+
+def test_lists_written_space_separated_or_by_repeating_the_flag(capsys: pytest.CaptureFixture[str]) -> None:
+    @dataclass(frozen=True)
+    class Lists:
+        """Lists.
+
+        Attributes:
+            sets: the splits flown.
+            runs: earlier runs continued.
+            only: these scenarios alone (None: all).
+        """
+
+        sets: tuple[str, ...] = field(
+            default=("train", "test"), metadata=flag(nargs="+", choices=("train", "val", "test"))
+        )
+        runs: tuple[Path, ...] = field(default=(), metadata=flag(name="--continue-from", nargs="append"))
+        only: tuple[int, ...] | None = field(default=None, metadata=flag(nargs="+", show=lambda _: "all"))
+
+    parser = argparse.ArgumentParser()
+    add_config_flags(parser, Lists)
+    args = parser.parse_args(["--sets", "val", "test", "--continue-from", "a", "--continue-from", "b/c"])
+    assert config_from_args(parser, args, Lists()) == Lists(
+        sets=("val", "test"), runs=(Path("a"), Path("b/c")), only=None
+    )
+    assert config_from_args(parser, parser.parse_args(["--only", "3", "1"]), Lists()).only == (3, 1)
+    flat = " ".join(parser.format_help().split())
+    assert "the splits flown. (default: train test)" in flat
+    assert "(default: all)" in flat
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--sets", "holdout"])
+    assert "invalid choice: 'holdout'" in capsys.readouterr().err
+
+    @dataclass(frozen=True)
+    class Bad:
+        """Bad.
+
+        Attributes:
+            n: a number.
+        """
+
+        n: int = field(default=1, metadata=flag(nargs="+"))
+
+    with pytest.raises(TypeError, match=r"Bad\.n: flag\(nargs=...\) needs a tuple"):
+        add_config_flags(argparse.ArgumentParser(), Bad)

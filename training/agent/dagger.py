@@ -59,7 +59,7 @@ from training.agent.model import AgentConfig, AgentMLP, ObservationScales, agent
 from training.agent.rollout import EpisodeRecord, RolloutConfig, sample_episode
 from training.agent.rollout_pool import ModelFiles, RolloutPool
 from training.atomic import atomic_write, atomic_write_bytes
-from training.console import add_list_flag, line_buffered_stdout, positive_int
+from training.console import line_buffered_stdout, positive_int
 from training.expert import ExpertConfig
 from training.rates import CONTROL_RATE_HZ
 
@@ -185,8 +185,9 @@ class DaggerConfig:
     train_layout_offset: int = 0
     collision_guard: bool = RolloutConfig.collision_guard
     progress_recovery: bool = False
-    # Repeated on the command line (``--continue-from A --continue-from B``): added by ``add_list_flag``.
-    continue_from: tuple[str, ...] = field(default=(), metadata=flag(skip=True))
+    continue_from: tuple[str, ...] = field(
+        default=(), metadata=flag(nargs="append", parse=lambda text: str(Path(text)), metavar="RUN_DIR")
+    )
     expert: ExpertConfig = field(default_factory=ExpertConfig)
     domain_randomization: bool = False
 
@@ -666,16 +667,6 @@ def _parser() -> argparse.ArgumentParser:
         "--preset", choices=sorted(PRESETS), default="small", help="the run's settings (default: small)"
     )
     add_config_flags(parser, DaggerConfig, defaults=PRESETS["small"], exclude=DAGGER_FLAGS_EXCLUDED)
-    add_list_flag(
-        parser,
-        DaggerConfig,
-        "continue_from",
-        "--continue-from",
-        item=lambda text: str(Path(text)),
-        metavar="RUN_DIR",
-        repeat=True,
-        defaults=PRESETS["small"],
-    )
     parser.add_argument("--no-resume", action="store_true", help="start over even if out has a run")
     parser.add_argument(
         "--workers",

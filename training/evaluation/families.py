@@ -26,10 +26,10 @@ from configflags import add_config_flags, config_from_args, flag
 from onboard.policy import ModelLoadError
 from sim_bridge.worlds import WORLD_KINDS
 from training.agent.rollout import RolloutConfig
-from training.console import add_list_flag, line_buffered_stdout
+from training.console import line_buffered_stdout
 from training.evaluation.compare import EvaluationFileError, compare_runs, load_run
 from training.evaluation.difficulty import DIFFICULTY_BINS, UNREACHABLE_BIN
-from training.evaluation.harness import SPLIT_INDEX, EvalConfig, evaluate
+from training.evaluation.harness import EvalConfig, evaluate
 
 COLLISION_OUTCOMES = ("agent_collision", "encoder_collision", "collision")
 SAFETY: dict[str, tuple[bool, bool]] = {
@@ -87,7 +87,7 @@ FAMILIES_EPISODES = EvalConfig(
     max_plot_layouts=6,
 )
 """The episodes every (family, variant) run flies unless flags say otherwise; world kind and safety vary."""
-_EPISODE_FLAGS = ("episodes_per_set", "layouts_per_set", "layout_offset", "seed", "workers")
+_EPISODE_FLAGS = ("episodes_per_set", "layouts_per_set", "layout_offset", "seed", "workers", "sets")
 
 
 @dataclass(frozen=True)
@@ -317,15 +317,6 @@ def _parser() -> argparse.ArgumentParser:
         EvalConfig,
         defaults=FAMILIES_EPISODES,
         exclude=tuple(f.name for f in fields(EvalConfig) if f.name not in _EPISODE_FLAGS),
-    )
-    add_list_flag(
-        parser,
-        EvalConfig,
-        "sets",
-        "--sets",
-        choices=sorted(SPLIT_INDEX),
-        metavar="SET",
-        defaults=FAMILIES_EPISODES,
     )
     return parser
 

@@ -52,7 +52,7 @@ from onboard.policy import Policy, load_models
 from sim_bridge.worlds import World, make_world, seeds_for
 from training.agent.rollout import EpisodeRecord, EpisodeSpec, RolloutConfig, sample_episode
 from training.agent.rollout_pool import ModelFiles, RolloutPool
-from training.console import add_list_flag, line_buffered_stdout, positive_int
+from training.console import line_buffered_stdout, positive_int
 from training.dataset.store import sha256_file
 from training.evaluation.collisions import SIMILARITY_THRESHOLD, classify_collision, window_similarity
 from training.evaluation.episode_log import EpisodeLog, LoggedEpisode
@@ -89,6 +89,15 @@ _ROLLOUT_FLAGS = ("max_time_s", "collision_guard", "progress_recovery")
 """The episode rules an evaluation sets from the command line (the others keep ``RolloutConfig``'s)."""
 
 
+def _episode_selector(text: str) -> str:
+    """A ``--record-episodes`` value, checked as a recordings selector."""
+    try:
+        parse_selectors([text])
+    except RecordingSelectionError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """An evaluation run.
@@ -121,8 +130,9 @@ class EvalConfig:
 
     episodes_per_set: int = field(default=400, metadata=flag(aliases=("--episodes",)))
     layouts_per_set: int = field(default=20, metadata=flag(aliases=("--layouts",)))
-    # Space-separated on the command line (``--sets train test``): added by ``add_list_flag``.
-    sets: tuple[str, ...] = field(default=("train", "test"), metadata=flag(skip=True))
+    sets: tuple[str, ...] = field(
+        default=("train", "test"), metadata=flag(nargs="+", choices=sorted(SPLIT_INDEX), metavar="SET")
+    )
     world_kind: str = field(default="room", metadata=flag(aliases=("--world",)))
     layout_offset: int = 0
     seed: int = 0
@@ -134,7 +144,9 @@ class EvalConfig:
     expert_alongside: bool = field(default=True, metadata=flag(aliases=("--expert-timing",)))
     workers: int = field(default=1, metadata=flag(parse=positive_int))
     ray_address: str | None = None
-    record_episodes: tuple[str, ...] = field(default=(), metadata=flag(skip=True))
+    record_episodes: tuple[str, ...] = field(
+        default=(), metadata=flag(nargs="+", parse=_episode_selector, metavar="SEL")
+    )
 
     def __post_init__(self) -> None:
         """Validates."""
@@ -512,14 +524,6 @@ def evaluate(
     return report
 
 
-def _episode_selector(text: str) -> str:
-    try:
-        parse_selectors([text])
-    except RecordingSelectionError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
-
-
 def _record_chosen(
     cfg: EvalConfig,
     rollout: RolloutConfig,
@@ -639,10 +643,6 @@ def _parser() -> argparse.ArgumentParser:
         help="fly every episode again, even those an interrupted run into --out logged (episodes.jsonl)",
     )
     add_config_flags(parser, EvalConfig, exclude=EVALUATE_FLAGS_EXCLUDED)
-    add_list_flag(parser, EvalConfig, "sets", "--sets", choices=sorted(SPLIT_INDEX), metavar="SET")
-    add_list_flag(
-        parser, EvalConfig, "record_episodes", "--record-episodes", item=_episode_selector, metavar="SEL"
-    )
     return parser
 
 
