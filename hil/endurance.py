@@ -56,6 +56,7 @@ from hil.faults.stack import (
     set_autogroup_nice,
 )
 from hil.sim_demo import prepare_models
+from onboard.io.px4_modes import PX4_MODES
 
 # One leg of the fault campaign's mission in the pillar fixture (ENU m from home; clear of the pillar's
 # keep-out box): the vehicle flies it back and forth.
@@ -382,7 +383,7 @@ def _fly_loop(
                 # The documented recovery needs an operator (the runtime never takes the vehicle back
                 # from Hold itself): act as one, as the fault campaign does, so one overrun does not
                 # end the flight. Holds and switches are counted and reported.
-                stack.observer.set_mode(6)
+                stack.observer.set_mode(*PX4_MODES["OFFBOARD"])
                 last_switch = now
                 report.operator_switches += 1
             if now >= next_sample:

@@ -40,6 +40,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from hil.px4_client import px4_mode_name
+from onboard.io.px4_modes import PX4_MODES
 
 ONBOARD_COMPID = 191
 # Onboard phases in which the runtime takes the vehicle into Offboard itself (onboard/flight_phase.py Phase).
@@ -525,7 +526,7 @@ class Stack:
                 and obs.onboard_phase not in _ONBOARD_STARTUP_PHASES
                 and time.monotonic() - last_switch > 1.0
             ):
-                obs.set_mode(6)
+                obs.set_mode(*PX4_MODES["OFFBOARD"])
                 last_switch = time.monotonic()
             time.sleep(0.05)
         return False
